@@ -1,0 +1,176 @@
+//! `drsc bench`: network speed for both presets (not a timed test; numbers for humans and JSON).
+
+use crate::infer::{Corrector, Model, Precision, RsPair, Schedule};
+use crate::net::Preset;
+use crate::{Error, Result};
+use serde::Serialize;
+use std::path::PathBuf;
+use std::time::Instant;
+use tch::{Device, Kind, Tensor};
+
+#[derive(Debug, clap::Args)]
+pub struct BenchArgs {
+    /// Sizes as WxH.
+    #[arg(long, value_delimiter = ',', default_value = "256x256,640x480")]
+    pub sizes: Vec<String>,
+    /// Presets to measure.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "official,lite"
+    )]
+    pub presets: Vec<Preset>,
+    /// Precisions to measure (bf16 also reports its PSNR against f32).
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "f32,bf16")]
+    pub precisions: Vec<Precision>,
+    /// Timed repetitions (median reported) after one warm-up.
+    #[arg(long, default_value_t = 5)]
+    pub runs: usize,
+    /// Intra-op threads (default: libtorch's choice).
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Device.
+    #[arg(long, value_enum, default_value = "cpu")]
+    pub device: crate::device::DeviceChoice,
+    /// Also write the results as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+#[derive(Debug, Serialize)]
+struct Row {
+    preset: String,
+    precision: String,
+    width: i64,
+    height: i64,
+    threads: i32,
+    ms_per_call: f64,
+    ms_per_frame_n9: f64,
+    frames_per_s_n9: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    psnr_vs_f32_db: Option<f64>,
+}
+
+fn parse_size(s: &str) -> Result<(i64, i64)> {
+    let bad = || Error::InvalidArgument(format!("bad size {s:?} (expected WxH, e.g. 640x480)"));
+    let (w, h) = s.split_once('x').ok_or_else(bad)?;
+    let w: i64 = w.parse().map_err(|_| bad())?;
+    let h: i64 = h.parse().map_err(|_| bad())?;
+    if w < 8 || h < 8 {
+        return Err(bad());
+    }
+    Ok((w, h))
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+fn time_ms(runs: usize, mut f: impl FnMut()) -> f64 {
+    f();
+    median(
+        (0..runs.max(1))
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64() * 1e3
+            })
+            .collect(),
+    )
+}
+
+/// A smooth synthetic scene (the weights are untrained, so content only matters for bf16 error).
+fn synthetic_pair(h: i64, w: i64) -> RsPair {
+    tch::manual_seed(0);
+    let base = Tensor::rand([1, 3, h / 8 + 1, w / 8 + 1], (Kind::Float, Device::Cpu));
+    let img = base
+        .upsample_bilinear2d([h, w], false, None, None)
+        .squeeze_dim(0);
+    RsPair {
+        b2t: img.roll([3], [2]),
+        t2b: img,
+    }
+}
+
+fn psnr(a: &Tensor, b: &Tensor) -> f64 {
+    let mse = f64::try_from((a - b).square().mean(Kind::Double)).unwrap_or(f64::NAN);
+    10.0 * (1.0 / mse.max(1e-20)).log10()
+}
+
+pub fn run(a: BenchArgs) -> Result<()> {
+    if let Some(t) = a.threads {
+        tch::set_num_threads(t.max(1) as i32);
+    }
+    let device = a.device.resolve()?;
+    let threads = tch::get_num_threads();
+    let sizes: Vec<(i64, i64)> = a
+        .sizes
+        .iter()
+        .map(|s| parse_size(s))
+        .collect::<Result<_>>()?;
+    let n9 = Schedule::uniform(9)?;
+    let one = Schedule::uniform(3)?;
+    let mut rows = Vec::new();
+    println!(
+        "| preset | precision | size | threads | ms/call | ms/GS frame (N=9) | frames/s | PSNR vs f32 |"
+    );
+    println!("|---|---|---|---|---|---|---|---|");
+    for &preset in &a.presets {
+        for &(w, h) in &sizes {
+            let pair = synthetic_pair(h, w);
+            let mut reference: Option<Tensor> = None;
+            for &prec in &a.precisions {
+                let model = Model::deterministic(preset.config(), 1.0, device);
+                let c = Corrector::new(model).with_precision(prec).with_max_batch(1);
+                let call = time_ms(a.runs, || {
+                    let _ = c.correct(&pair, &one);
+                });
+                let mut out = None;
+                let full = time_ms(a.runs.div_ceil(2), || {
+                    out = c.correct(&pair, &n9).ok();
+                });
+                let out = out.ok_or_else(|| Error::InvalidArgument("bench run failed".into()))?;
+                let psnr_db = match (&reference, prec) {
+                    (Some(r), Precision::Bf16) => Some(psnr(&out, r)),
+                    _ => None,
+                };
+                if prec == Precision::F32 {
+                    reference = Some(out);
+                }
+                let row = Row {
+                    preset: preset.to_string(),
+                    precision: format!("{prec:?}").to_lowercase(),
+                    width: w,
+                    height: h,
+                    threads,
+                    ms_per_call: call,
+                    ms_per_frame_n9: full / 9.0,
+                    frames_per_s_n9: 9.0 * 1e3 / full,
+                    psnr_vs_f32_db: psnr_db,
+                };
+                println!(
+                    "| {} | {} | {}x{} | {} | {:.1} | {:.1} | {:.2} | {} |",
+                    row.preset,
+                    row.precision,
+                    w,
+                    h,
+                    threads,
+                    row.ms_per_call,
+                    row.ms_per_frame_n9,
+                    row.frames_per_s_n9,
+                    row.psnr_vs_f32_db
+                        .map_or("-".into(), |p| format!("{p:.1} dB"))
+                );
+                rows.push(row);
+            }
+        }
+    }
+    if let Some(path) = &a.json {
+        let text = serde_json::to_string_pretty(&rows)
+            .map_err(|e| Error::InvalidArgument(e.to_string()))?;
+        std::fs::write(path, text).map_err(|e| Error::io(path, e))?;
+    }
+    Ok(())
+}

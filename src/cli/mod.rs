@@ -1,0 +1,74 @@
+//! The `drsc` command line. Each subcommand turns its flags into library calls; no logic of its
+//! own lives here.
+
+pub mod bench;
+pub mod convert;
+pub mod correct;
+pub mod model_args;
+
+use clap::{Parser, Subcommand};
+use std::process::ExitCode;
+
+/// Dual reversed rolling-shutter correction: synchronized t2b/b2t pairs → global-shutter frames.
+#[derive(Debug, Parser)]
+#[command(name = "drsc", version, about, long_about = None)]
+pub struct Cli {
+    /// Log format on stderr.
+    #[arg(
+        long,
+        global = true,
+        value_enum,
+        default_value = "pretty",
+        env = "DRSC_LOG_FORMAT"
+    )]
+    pub log_format: LogFormat,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum LogFormat {
+    Pretty,
+    Json,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Correct one dual RS pair into GS frames (PNG files + frames.json).
+    Correct(correct::CorrectArgs),
+    /// Convert an original SelfDRSC PyTorch checkpoint (.pth) to safetensors.
+    Convert(convert::ConvertArgs),
+    /// Measure network speed for both presets (ms per call, ms per GS frame, frames/s).
+    Bench(bench::BenchArgs),
+}
+
+/// Sets up `tracing` on stderr (RUST_LOG filters; default `info`).
+pub fn init_tracing(format: LogFormat) {
+    use tracing_subscriber::EnvFilter;
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    let _ = match format {
+        LogFormat::Pretty => builder.try_init(),
+        LogFormat::Json => builder.json().try_init(),
+    };
+}
+
+/// Entry point of the binary: runs the command, prints errors as one line, returns the exit code.
+pub fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_tracing(cli.log_format);
+    let res = match cli.command {
+        Command::Correct(a) => correct::run(a),
+        Command::Convert(a) => convert::run(a),
+        Command::Bench(a) => bench::run(a),
+    };
+    match res {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("drsc: error: {e:#}");
+            ExitCode::from(1)
+        }
+    }
+}

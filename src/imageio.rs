@@ -1,0 +1,242 @@
+//! Image decoding and encoding at the edges of drsc.
+//!
+//! Inputs: PNG (8- or 16-bit, gray, gray+alpha, RGB, RGBA) and JPEG. Everything becomes a planar
+//! RGB `f32` image in [0, 1] (alpha is dropped, gray is replicated). Outputs are 8-bit RGB.
+//! The network works in BGR internally; that conversion lives in [`crate::infer`], not here.
+
+use crate::{Error, Result};
+use image::{DynamicImage, ImageFormat};
+use std::io::Cursor;
+use std::path::Path;
+use tch::{Kind, Tensor};
+
+/// A decoded image: planar RGB `f32` in [0, 1].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RgbImage {
+    pub width: usize,
+    pub height: usize,
+    /// `[3, H, W]` row-major planes R, G, B.
+    pub data: Vec<f32>,
+    /// Bits per sample of the source (8 or 16).
+    pub source_bits: u8,
+}
+
+impl RgbImage {
+    /// As a `[3, H, W]` f32 tensor on the CPU (RGB).
+    pub fn to_tensor(&self) -> Tensor {
+        Tensor::from_slice(&self.data).view([3, self.height as i64, self.width as i64])
+    }
+
+    /// From a `[3, H, W]` tensor (RGB, values clamped to [0, 1]).
+    pub fn from_tensor(t: &Tensor) -> Result<Self> {
+        let s = t.size();
+        if s.len() != 3 || s[0] != 3 {
+            return Err(Error::InvalidImage(format!(
+                "expected a [3, H, W] image tensor, got {s:?}"
+            )));
+        }
+        let data: Vec<f32> = Vec::<f32>::try_from(
+            t.to_device(tch::Device::Cpu)
+                .to_kind(Kind::Float)
+                .clamp(0.0, 1.0)
+                .contiguous()
+                .view([-1]),
+        )?;
+        Ok(Self {
+            width: s[2] as usize,
+            height: s[1] as usize,
+            data,
+            source_bits: 8,
+        })
+    }
+
+    /// Interleaved 8-bit RGB (`round(255·v)`), the official uint8 conversion.
+    pub fn to_rgb8(&self) -> Vec<u8> {
+        let n = self.width * self.height;
+        let mut out = vec![0u8; n * 3];
+        for c in 0..3 {
+            for i in 0..n {
+                out[i * 3 + c] = (self.data[c * n + i].clamp(0.0, 1.0) * 255.0).round() as u8;
+            }
+        }
+        out
+    }
+
+    /// Builds from interleaved 8-bit RGB.
+    pub fn from_rgb8(width: usize, height: usize, rgb: &[u8]) -> Result<Self> {
+        let n = width * height;
+        if rgb.len() != n * 3 {
+            return Err(Error::InvalidImage(format!(
+                "{width}x{height} RGB needs {} bytes, got {}",
+                n * 3,
+                rgb.len()
+            )));
+        }
+        let mut data = vec![0f32; n * 3];
+        for i in 0..n {
+            for c in 0..3 {
+                data[c * n + i] = rgb[i * 3 + c] as f32 / 255.0;
+            }
+        }
+        Ok(Self {
+            width,
+            height,
+            data,
+            source_bits: 8,
+        })
+    }
+}
+
+/// Input formats drsc accepts.
+pub fn sniff_format(bytes: &[u8]) -> Result<ImageFormat> {
+    match image::guess_format(bytes) {
+        Ok(f @ (ImageFormat::Png | ImageFormat::Jpeg)) => Ok(f),
+        Ok(f) => Err(Error::UnsupportedFormat(format!(
+            "{f:?} (drsc reads PNG and JPEG)"
+        ))),
+        Err(_) => Err(Error::UnsupportedFormat(
+            "not a PNG or JPEG file (unrecognised signature)".into(),
+        )),
+    }
+}
+
+/// Decodes PNG/JPEG bytes. `what` names the input in error messages.
+pub fn decode(bytes: &[u8], what: &str) -> Result<RgbImage> {
+    let format = sniff_format(bytes).map_err(|e| match e {
+        Error::UnsupportedFormat(m) => Error::UnsupportedFormat(format!("{what}: {m}")),
+        other => other,
+    })?;
+    let img = image::load_from_memory_with_format(bytes, format).map_err(|e| Error::Decode {
+        what: what.to_string(),
+        reason: e.to_string(),
+    })?;
+    Ok(from_dynamic(img))
+}
+
+fn from_dynamic(img: DynamicImage) -> RgbImage {
+    let bits = match img {
+        DynamicImage::ImageLuma16(_)
+        | DynamicImage::ImageLumaA16(_)
+        | DynamicImage::ImageRgb16(_)
+        | DynamicImage::ImageRgba16(_) => 16,
+        _ => 8,
+    };
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let n = w * h;
+    let mut data = vec![0f32; 3 * n];
+    if bits == 16 {
+        let rgb = img.to_rgb16();
+        for (i, p) in rgb.pixels().enumerate() {
+            for c in 0..3 {
+                data[c * n + i] = p.0[c] as f32 / 65535.0;
+            }
+        }
+    } else {
+        let rgb = img.to_rgb8();
+        for (i, p) in rgb.pixels().enumerate() {
+            for c in 0..3 {
+                data[c * n + i] = p.0[c] as f32 / 255.0;
+            }
+        }
+    }
+    RgbImage {
+        width: w,
+        height: h,
+        data,
+        source_bits: bits,
+    }
+}
+
+/// Reads and decodes an image file.
+pub fn read(path: &Path) -> Result<RgbImage> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+    decode(&bytes, &path.display().to_string())
+}
+
+/// Encodes 8-bit RGB as PNG.
+pub fn encode_png(img: &RgbImage) -> Result<Vec<u8>> {
+    encode(img, ImageFormat::Png)
+}
+
+/// Encodes 8-bit RGB as JPEG (quality 90).
+pub fn encode_jpeg(img: &RgbImage) -> Result<Vec<u8>> {
+    let buf = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.to_rgb8())
+        .ok_or_else(|| Error::InvalidImage("frame buffer size mismatch".into()))?;
+    let mut out = Vec::new();
+    let enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90);
+    buf.write_with_encoder(enc).map_err(|e| Error::Decode {
+        what: "jpeg encoder".into(),
+        reason: e.to_string(),
+    })?;
+    Ok(out)
+}
+
+fn encode(img: &RgbImage, format: ImageFormat) -> Result<Vec<u8>> {
+    let buf = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.to_rgb8())
+        .ok_or_else(|| Error::InvalidImage("frame buffer size mismatch".into()))?;
+    let mut out = Cursor::new(Vec::new());
+    buf.write_to(&mut out, format).map_err(|e| Error::Decode {
+        what: format!("{format:?} encoder"),
+        reason: e.to_string(),
+    })?;
+    Ok(out.into_inner())
+}
+
+/// Writes a frame as a PNG file.
+pub fn write_png(img: &RgbImage, path: &Path) -> Result<()> {
+    let bytes = encode_png(img)?;
+    std::fs::write(path, bytes).map_err(|e| Error::io(path, e))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn png_bytes(img: DynamicImage) -> Vec<u8> {
+        let mut c = Cursor::new(Vec::new());
+        img.write_to(&mut c, ImageFormat::Png).unwrap();
+        c.into_inner()
+    }
+
+    #[test]
+    fn decodes_gray_16bit_and_rgba() {
+        let g = image::ImageBuffer::<image::Luma<u16>, _>::from_fn(4, 3, |x, _| {
+            image::Luma([(x * 20000) as u16])
+        });
+        let img = decode(&png_bytes(DynamicImage::ImageLuma16(g)), "g16").unwrap();
+        assert_eq!((img.width, img.height, img.source_bits), (4, 3, 16));
+        let n = 12;
+        assert!((img.data[1] - 20000.0 / 65535.0).abs() < 1e-7);
+        assert_eq!(img.data[1], img.data[n + 1]);
+        assert_eq!(img.data[1], img.data[2 * n + 1]);
+        let rgba = image::RgbaImage::from_fn(2, 2, |_, _| image::Rgba([255, 0, 51, 7]));
+        let img = decode(&png_bytes(DynamicImage::ImageRgba8(rgba)), "rgba").unwrap();
+        assert_eq!(img.data[0], 1.0);
+        assert_eq!(img.data[4], 0.0);
+        assert_eq!(img.data[8], 0.2);
+    }
+
+    #[test]
+    fn rejects_other_formats_and_garbage() {
+        assert!(matches!(
+            decode(b"GIF89a....", "x"),
+            Err(Error::UnsupportedFormat(_))
+        ));
+        assert!(matches!(
+            decode(b"hello", "x"),
+            Err(Error::UnsupportedFormat(_))
+        ));
+        let mut png = png_bytes(DynamicImage::ImageRgb8(image::RgbImage::new(8, 8)));
+        png.truncate(40);
+        assert!(matches!(decode(&png, "x"), Err(Error::Decode { .. })));
+    }
+
+    #[test]
+    fn rgb8_round_trip() {
+        let rgb: Vec<u8> = (0..2 * 3 * 3).map(|i| (i * 13) as u8).collect();
+        let img = RgbImage::from_rgb8(3, 2, &rgb).unwrap();
+        assert_eq!(img.to_rgb8(), rgb);
+        let back = decode(&encode_png(&img).unwrap(), "png").unwrap();
+        assert_eq!(back.to_rgb8(), rgb);
+    }
+}

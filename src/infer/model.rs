@@ -1,0 +1,103 @@
+//! A DRSC network with its weights, on a device, ready for inference.
+
+use crate::device::device_name;
+use crate::net::{self, Drsc, NetConfig, Preset};
+use crate::weights::WeightsFile;
+use crate::{Error, Result};
+use serde::Serialize;
+use std::path::Path;
+use tch::{nn, Device};
+
+/// Where a model's weights came from.
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelInfo {
+    /// Preset name, or `custom`.
+    pub preset: String,
+    pub config: NetConfig,
+    pub parameters: i64,
+    /// File path, `embedded:<name>`, or `deterministic` (untrained test weights).
+    pub source: String,
+    pub device: String,
+}
+
+/// A network and the var store that owns its weights.
+#[derive(Debug)]
+pub struct Model {
+    pub vs: nn::VarStore,
+    pub net: Drsc,
+    pub info: ModelInfo,
+}
+
+impl Model {
+    fn build(cfg: NetConfig, device: Device, source: String) -> Self {
+        let vs = nn::VarStore::new(device);
+        let net = Drsc::new(&vs.root(), cfg);
+        let info = ModelInfo {
+            preset: Preset::of(&cfg).map_or("custom".into(), |p| p.to_string()),
+            config: cfg,
+            parameters: net::parameter_count(&vs),
+            source,
+            device: device_name(device),
+        };
+        Self { vs, net, info }
+    }
+
+    /// Loads weights; the config comes from the file's metadata, or `preset` for files
+    /// without one (converted original checkpoints).
+    pub fn from_weights(w: &WeightsFile, preset: Option<Preset>, device: Device) -> Result<Self> {
+        let cfg = w.resolve_config(preset)?;
+        let mut m = Self::build(cfg, device, w.label.clone());
+        w.apply(&m.vs)?;
+        m.vs.freeze();
+        Ok(m)
+    }
+
+    /// Loads a `.safetensors` file.
+    pub fn load(path: &Path, preset: Option<Preset>, device: Device) -> Result<Self> {
+        if path.extension().and_then(|e| e.to_str()) == Some("pth") {
+            return Err(Error::Weights {
+                path: path.display().to_string(),
+                problems: "this is a PyTorch checkpoint; convert it first with \
+                           `drsc convert IN.pth OUT.safetensors`"
+                    .into(),
+            });
+        }
+        Self::from_weights(&WeightsFile::read(path)?, preset, device)
+    }
+
+    /// Untrained deterministic weights (fixtures README §3), for tests and benchmarks.
+    pub fn deterministic(cfg: NetConfig, gain: f64, device: Device) -> Self {
+        let mut m = Self::build(cfg, device, "deterministic".into());
+        net::init::fill_deterministic(&m.vs, gain, net::init::drsc_param_kind);
+        m.vs.freeze();
+        m
+    }
+}
+
+/// The default model shipped in `models/default.safetensors`, embedded at build time.
+#[cfg(drsc_default_model)]
+pub const EMBEDDED_DEFAULT: Option<&[u8]> = Some(include_bytes!(concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/models/default.safetensors"
+)));
+/// No default model was present at build time.
+#[cfg(not(drsc_default_model))]
+pub const EMBEDDED_DEFAULT: Option<&[u8]> = None;
+
+impl Model {
+    /// The embedded default model (see `models/README.md`), or a clear error if this build has
+    /// none.
+    pub fn embedded_default(preset: Option<Preset>, device: Device) -> Result<Self> {
+        match EMBEDDED_DEFAULT {
+            Some(bytes) => {
+                let w = WeightsFile::from_bytes(bytes, "embedded:models/default.safetensors")?;
+                Self::from_weights(&w, preset, device)
+            }
+            None => Err(Error::NoModel(
+                "no default model is embedded in this build; pass --model FILE.safetensors \
+                 (original SelfDRSC checkpoints: convert with `drsc convert IN.pth OUT.safetensors`)"
+                    .into(),
+            )),
+        }
+    }
+}

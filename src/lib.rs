@@ -1,0 +1,27 @@
+//! drsc: dual reversed rolling-shutter correction (SelfDRSC, ICCV 2023) as a library, a CLI and
+//! a service. A rig of two rolling-shutter cameras, one reading top-to-bottom (t2b) and one
+//! bottom-to-top (b2t), yields pairs from which the network reconstructs global-shutter frames at
+//! any scan time inside the readout.
+//!
+//! # Layout
+//! * [`geometry`]: scan-time conventions, distortion/time maps, padding to the size grid.
+//! * [`net`]: the DRSC network with the official parameter names, presets, deterministic init.
+//! * [`warp`]: backward warps (each official variant under its own name).
+//! * [`weights`]: safetensors load/save with self-describing metadata; `.pth` conversion.
+//! * [`infer`]: the public inference API ([`infer::Corrector`]): frame schedules, batching of
+//!   network calls, image conversion.
+//! * [`imageio`]: decoding (8/16-bit PNG, JPEG, gray or RGB) and encoding frames.
+//! * [`device`]: run-time CPU/CUDA selection.
+//! * [`cli`]: the `drsc` command line (thin; all logic lives in the modules above).
+
+pub mod cli;
+pub mod device;
+pub mod error;
+pub mod geometry;
+pub mod imageio;
+pub mod infer;
+pub mod net;
+pub mod warp;
+pub mod weights;
+
+pub use error::{Error, Result};

@@ -1,0 +1,7 @@
+//! The `drsc` binary: parses flags and hands over to the library's CLI.
+
+use std::process::ExitCode;
+
+fn main() -> ExitCode {
+    drsc::cli::main()
+}

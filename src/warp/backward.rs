@@ -1,0 +1,89 @@
+//! The DRSC network's in-network warp (`models/warplayer.py`, SELFDRSC.md §3.1).
+
+use tch::{Kind, Tensor};
+
+/// `linspace(−1, 1)` base grid as `[N, H, W, 2]` (x, y), in the input's dtype and device.
+pub fn base_grid(n: i64, h: i64, w: i64, like: &Tensor) -> Tensor {
+    let opts = (Kind::Float, like.device());
+    let gx = Tensor::linspace(-1.0, 1.0, w, opts)
+        .view([1, 1, w])
+        .expand([n, h, w], false);
+    let gy = Tensor::linspace(-1.0, 1.0, h, opts)
+        .view([1, h, 1])
+        .expand([n, h, w], false);
+    Tensor::stack(&[gx, gy], 3).to_kind(like.kind())
+}
+
+/// Bilinear backward warp with the sample position clamped to the image (border behaviour):
+/// `out(p) = img(clamp(p + flow(p)))`.
+///
+/// * `img`: `[N, C, H, W]`
+/// * `flow`: `[N, 2, H, W]` in pixels (channel 0 = dx, 1 = dy)
+/// * returns `[N, C, H, W]`
+///
+/// Exactly `warplayer.warp`: grid = linspace(−1,1) + flow/((size−1)/2), clamped to [−1, 1],
+/// `grid_sample(bilinear, zeros, align_corners=True)`.
+pub fn warp_clamped(img: &Tensor, flow: &Tensor) -> Tensor {
+    let s = img.size();
+    let (n, h, w) = (flow.size()[0], flow.size()[2], flow.size()[3]);
+    let fx = flow.narrow(1, 0, 1) / ((s[3] as f64 - 1.0) / 2.0);
+    let fy = flow.narrow(1, 1, 1) / ((s[2] as f64 - 1.0) / 2.0);
+    let f = Tensor::cat(&[fx, fy], 1).permute([0, 2, 3, 1]);
+    let g = (base_grid(n, h, w, flow) + f).clamp(-1.0, 1.0);
+    img.grid_sampler(&g, 0, 0, true)
+}
+
+/// `multi_warp`: warps `img` with each of the K flow pairs of `flows` and concatenates the results
+/// frame-major.
+///
+/// * `img`: `[N, C, H, W]`
+/// * `flows`: `[N, 2K, H, W]`
+/// * returns `[N, K·C, H, W]` (channels `k·C .. (k+1)·C` = `img` warped by pair k)
+pub fn multi_warp_clamped(img: &Tensor, flows: &Tensor) -> Tensor {
+    let s = img.size();
+    let (n, c, h, w) = (s[0], s[1], s[2], s[3]);
+    let k = flows.size()[1] / 2;
+    let fh = flows.size()[2];
+    let fw = flows.size()[3];
+    // One batched grid_sample: [N·K, C, H, W] images, [N·K, 2, H, W] flows.
+    let imgs = img
+        .unsqueeze(1)
+        .expand([n, k, c, h, w], false)
+        .reshape([n * k, c, h, w]);
+    let f = flows.reshape([n * k, 2, fh, fw]);
+    warp_clamped(&imgs, &f).reshape([n, k * c, fh, fw])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    #[test]
+    fn zero_flow_is_identity_and_shift_is_exact() {
+        let img = Tensor::rand([1, 3, 8, 10], (Kind::Float, Device::Cpu));
+        let zero = Tensor::zeros([1, 2, 8, 10], (Kind::Float, Device::Cpu));
+        let out = warp_clamped(&img, &zero);
+        assert!(f64::try_from((out - &img).abs().max()).unwrap() < 1e-6);
+        // dx = +1: out(x) = img(x+1), last column clamps to the border.
+        let shift = Tensor::zeros([1, 2, 8, 10], (Kind::Float, Device::Cpu));
+        let _ = shift.narrow(1, 0, 1).fill_(1.0);
+        let out = warp_clamped(&img, &shift);
+        let want = img.narrow(3, 1, 9);
+        let got = out.narrow(3, 0, 9);
+        assert!(f64::try_from((got - want).abs().max()).unwrap() < 1e-5);
+        let border = out.narrow(3, 9, 1) - img.narrow(3, 9, 1);
+        assert!(f64::try_from(border.abs().max()).unwrap() < 1e-5);
+    }
+
+    #[test]
+    fn multi_warp_equals_per_pair_warps() {
+        let img = Tensor::rand([2, 3, 8, 8], (Kind::Float, Device::Cpu));
+        let flows = Tensor::randn([2, 6, 8, 8], (Kind::Float, Device::Cpu));
+        let all = multi_warp_clamped(&img, &flows);
+        for k in 0..3 {
+            let one = warp_clamped(&img, &flows.narrow(1, 2 * k, 2));
+            assert!(all.narrow(1, 3 * k, 3).equal(&one));
+        }
+    }
+}
