@@ -1,5 +1,6 @@
 //! drsc's integration tests, compiled as one binary (see Cargo.toml `autotests = false`).
 
+mod cli;
 mod common;
 mod parity_drsc;
 mod parity_encodings;

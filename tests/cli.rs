@@ -1,0 +1,286 @@
+//! `drsc correct` and `drsc convert` through the real binary: outputs and every bad input.
+
+use drsc::infer::Model;
+use drsc::net::Preset;
+use drsc::weights;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use tch::{Device, Kind, Tensor};
+
+fn drsc(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_drsc"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run drsc")
+}
+
+/// Asserts a clean failure: non-zero exit, one `drsc: error:` line naming `needle`, no panic.
+fn assert_fails(out: &Output, needle: &str) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "expected failure, got success; stderr: {err}"
+    );
+    assert!(!err.contains("panicked"), "panicked: {err}");
+    let lines: Vec<&str> = err
+        .lines()
+        .filter(|l| l.starts_with("drsc: error:"))
+        .collect();
+    assert_eq!(lines.len(), 1, "one error line expected, stderr: {err}");
+    assert!(
+        lines[0].to_lowercase().contains(&needle.to_lowercase()),
+        "error line {:?} does not mention {needle:?}",
+        lines[0]
+    );
+}
+
+fn write_png(path: &Path, w: u32, h: u32, seed: u32) {
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        let v = |k: u32| ((x * (3 + k + seed) + y * (5 + 2 * k) + seed * 17) % 256) as u8;
+        image::Rgb([v(0), v(1), v(2)])
+    });
+    img.save(path).unwrap();
+}
+
+fn tiny_model(dir: &Path, preset: Preset) -> PathBuf {
+    let m = Model::deterministic(preset.config(), 1.0, Device::Cpu);
+    let path = dir.join(format!("{preset}.safetensors"));
+    weights::save_var_store(
+        &m.vs,
+        &path,
+        &weights::config_metadata(&preset.config()),
+        false,
+    )
+    .unwrap();
+    path
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+#[test]
+fn correct_writes_frames_and_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (a, b) = (d.join("a.png"), d.join("b.png"));
+    write_png(&a, 56, 40, 1);
+    write_png(&b, 56, 40, 2);
+    let model = tiny_model(d, Preset::Lite);
+    let out = d.join("out");
+    let r = drsc(&[
+        "correct",
+        "--t2b",
+        s(&a),
+        "--b2t",
+        s(&b),
+        "--out",
+        s(&out),
+        "--model",
+        s(&model),
+        "--frames",
+        "5",
+        "--threads",
+        "1",
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    for k in 0..5 {
+        let img = image::open(out.join(format!("frame_{k:03}.png"))).unwrap();
+        assert_eq!((img.width(), img.height()), (56, 40));
+    }
+    assert!(!out.join("frame_005.png").exists());
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("frames.json")).unwrap()).unwrap();
+    let frames = json["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 5);
+    assert_eq!(frames[2]["time"].as_f64().unwrap(), 0.5);
+    assert!(frames[0].get("offset_us").is_none());
+    assert_eq!(json["model"]["preset"], "lite");
+
+    // fps + readout: 39 rows x 10 us = 390 us window; 10 kfps -> frames at 0,100,200,300 us.
+    let out2 = d.join("out2");
+    let r = drsc(&[
+        "correct",
+        "--t2b",
+        s(&a),
+        "--b2t",
+        s(&b),
+        "--out",
+        s(&out2),
+        "--model",
+        s(&model),
+        "--fps",
+        "10000",
+        "--readout-us",
+        "10",
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out2.join("frames.json")).unwrap()).unwrap();
+    let frames = json["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 4);
+    assert!((frames[3]["offset_us"].as_f64().unwrap() - 300.0).abs() < 1e-6);
+
+    // Explicit times, and a gray 16-bit input.
+    let g = image::ImageBuffer::<image::Luma<u16>, _>::from_fn(56, 40, |x, y| {
+        image::Luma([((x * 1000 + y * 77) % 65536) as u16])
+    });
+    let gray = d.join("g.png");
+    g.save(&gray).unwrap();
+    let out3 = d.join("out3");
+    let r = drsc(&[
+        "correct",
+        "--t2b",
+        s(&gray),
+        "--b2t",
+        s(&gray),
+        "--out",
+        s(&out3),
+        "--model",
+        s(&model),
+        "--times",
+        "0.1,0.9",
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(out3.join("frame_001.png").exists());
+}
+
+#[test]
+fn correct_rejects_bad_input_with_one_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (a, b, small, other) = (
+        d.join("a.png"),
+        d.join("b.png"),
+        d.join("s.png"),
+        d.join("o.png"),
+    );
+    write_png(&a, 40, 32, 1);
+    write_png(&b, 40, 32, 2);
+    write_png(&small, 4, 4, 3);
+    write_png(&other, 48, 32, 4);
+    let text = d.join("t.png");
+    std::fs::write(&text, "hello").unwrap();
+    let lite = tiny_model(d, Preset::Lite);
+    let out = d.join("out");
+    let base = |t2b: &Path, b2t: &Path| {
+        vec![
+            "correct".to_string(),
+            "--t2b".into(),
+            s(t2b).into(),
+            "--b2t".into(),
+            s(b2t).into(),
+            "--out".into(),
+            s(&out).into(),
+            "--model".into(),
+            s(&lite).into(),
+        ]
+    };
+    let run = |args: Vec<String>| drsc(&args.iter().map(String::as_str).collect::<Vec<_>>());
+    assert_fails(&run(base(&d.join("missing.png"), &b)), "missing.png");
+    assert_fails(&run(base(&a, &other)), "same size");
+    assert_fails(&run(base(&small, &small)), "at least");
+    assert_fails(&run(base(&text, &b)), "unsupported image format");
+    let mut bad_times = base(&a, &b);
+    bad_times.extend(["--times".into(), "0.5,1.5".into()]);
+    assert_fails(&run(bad_times), "outside [0, 1]");
+    let mut one = base(&a, &b);
+    one.extend(["--frames".into(), "1".into()]);
+    assert_fails(&run(one), "at least 2 frames");
+    let mut slow = base(&a, &b);
+    slow.extend([
+        "--fps".into(),
+        "10".into(),
+        "--readout-us".into(),
+        "10".into(),
+    ]);
+    assert_fails(&run(slow), "fewer than 2 frames");
+    let mut wrong = base(&a, &b);
+    wrong.extend(["--preset".into(), "official".into()]);
+    assert_fails(&run(wrong), "--preset");
+    // A file with no metadata that does not fit the preset: names the mis-shaped tensors.
+    let raw = d.join("raw.safetensors");
+    let m = Model::deterministic(Preset::Lite.config(), 1.0, Device::Cpu);
+    weights::save_var_store(&m.vs, &raw, &Default::default(), false).unwrap();
+    let mut args = base(&a, &b);
+    args[8] = s(&raw).into();
+    args.extend(["--preset".into(), "official".into()]);
+    assert_fails(&run(args), "mis-shaped");
+    let mut no_model = base(&a, &b);
+    no_model.truncate(7);
+    assert_fails(&run(no_model), "--model");
+    let garbage = d.join("g.safetensors");
+    std::fs::write(&garbage, b"\x08\x00\x00\x00\x00\x00\x00\x00{}").unwrap();
+    let mut args = base(&a, &b);
+    args[8] = s(&garbage).into();
+    assert_fails(&run(args), "g.safetensors");
+}
+
+#[test]
+fn convert_reads_original_checkpoints() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    // Dump deterministic lite weights raw, then let the Python writer wrap them as an original
+    // checkpoint would be: {'params': state_dict} with DataParallel 'module.' keys.
+    let m = Model::deterministic(Preset::Lite.config(), 1.0, Device::Cpu);
+    let mut manifest = Vec::new();
+    let mut raw: Vec<f32> = Vec::new();
+    let mut vars: Vec<(String, Tensor)> = m.vs.variables().into_iter().collect();
+    vars.sort_by(|a, b| a.0.cmp(&b.0));
+    for (name, t) in &vars {
+        manifest.push(serde_json::json!({"name": name, "shape": t.size(), "offset": raw.len()}));
+        raw.extend(Vec::<f32>::try_from(t.flatten(0, -1)).unwrap());
+    }
+    std::fs::write(d.join("m.json"), serde_json::to_string(&manifest).unwrap()).unwrap();
+    let bytes: Vec<u8> = raw.iter().flat_map(|v| v.to_le_bytes()).collect();
+    std::fs::write(d.join("raw.bin"), bytes).unwrap();
+    let pth = d.join("ckpt.pth");
+    let tool = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tools/make_test_pth.py");
+    let st = Command::new("python3")
+        .arg(&tool)
+        .args([
+            "from-raw",
+            s(&d.join("m.json")),
+            s(&d.join("raw.bin")),
+            s(&pth),
+        ])
+        .args(["--wrap", "params", "--prefix", "module."])
+        .status()
+        .expect("python3");
+    assert!(st.success());
+
+    let out = d.join("ckpt.safetensors");
+    let r = drsc(&["convert", s(&pth), s(&out), "--preset", "lite"]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    // Self-describing: loads without --preset, values identical.
+    let loaded = Model::load(&out, None, Device::Cpu).unwrap();
+    assert_eq!(loaded.info.preset, "lite");
+    let lv = loaded.vs.variables();
+    for (name, t) in &vars {
+        assert!(lv[name].to_kind(Kind::Float).equal(t), "{name}");
+    }
+    // Half storage halves the file and restores f32 on load.
+    let half = d.join("half.safetensors");
+    let r = drsc(&["convert", s(&pth), s(&half), "--preset", "lite", "--half"]);
+    assert!(r.status.success());
+    let size = |p: &Path| std::fs::metadata(p).unwrap().len() as f64;
+    assert!(size(&half) < 0.55 * size(&out));
+    let hm = Model::load(&half, None, Device::Cpu).unwrap();
+    assert_eq!(
+        hm.vs.variables()["ife_net.conv1.0.weight"].kind(),
+        Kind::Float
+    );
+
+    // The wrong preset names the problem; nothing is written.
+    let bad = d.join("bad.safetensors");
+    assert_fails(
+        &drsc(&["convert", s(&pth), s(&bad), "--preset", "official"]),
+        "mis-shaped",
+    );
+    assert!(!bad.exists());
+    assert_fails(
+        &drsc(&["convert", s(&d.join("nope.pth")), s(&bad)]),
+        "nope.pth",
+    );
+}
