@@ -17,6 +17,7 @@
 pub mod cli;
 pub mod device;
 pub mod error;
+pub mod geometric;
 pub mod geometry;
 pub mod imageio;
 pub mod infer;

@@ -144,6 +144,24 @@ fn correct_writes_frames_and_json() {
     ]);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     assert!(out3.join("frame_001.png").exists());
+
+    // The training-free corrector needs no model.
+    let out4 = d.join("out4");
+    let r = drsc(&[
+        "correct",
+        "--t2b",
+        s(&a),
+        "--b2t",
+        s(&b),
+        "--out",
+        s(&out4),
+        "--method",
+        "geometric",
+        "--frames",
+        "3",
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(out4.join("frame_002.png").exists());
 }
 
 #[test]

@@ -2,6 +2,7 @@
 
 mod cli;
 mod common;
+mod geometric;
 mod parity_drsc;
 mod parity_encodings;
 mod state_dict;

@@ -1,6 +1,7 @@
 //! `drsc correct`: one pair in, PNG frames + `frames.json` out.
 
 use super::model_args::ModelArgs;
+use crate::geometric::GeometricCorrector;
 use crate::imageio;
 use crate::infer::{Corrector, RsPair, Schedule};
 use crate::{Error, Result};
@@ -20,8 +21,18 @@ pub struct CorrectArgs {
     pub out: PathBuf,
     #[command(flatten)]
     pub timing: TimingArgs,
+    /// `network`: the learned DRSC model; `geometric`: the training-free corrector (no weights).
+    #[arg(long, value_enum, default_value = "network")]
+    pub method: Method,
     #[command(flatten)]
     pub model: ModelArgs,
+}
+
+/// Which corrector to run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Method {
+    Network,
+    Geometric,
 }
 
 /// How many frames, at which times. Exactly one of `--frames`, `--times`, `--fps`.
@@ -76,7 +87,8 @@ pub struct FramesJson {
     pub height: usize,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub readout_us: Option<f64>,
-    pub model: crate::infer::ModelInfo,
+    /// The model's description (`ModelInfo`), or `{"method": "geometric"}`.
+    pub model: serde_json::Value,
     pub frames: Vec<FrameEntry>,
 }
 
@@ -86,11 +98,19 @@ pub fn run(a: CorrectArgs) -> Result<()> {
     let pair = RsPair::from_images(&t2b, &b2t)?;
     let (h, w) = pair.size();
     let schedule = a.timing.schedule(h)?;
-    let model = a.model.load()?;
-    let info = model.info.clone();
-    let corrector = Corrector::new(model).with_precision(a.model.precision);
     let started = std::time::Instant::now();
-    let frames = corrector.correct(&pair, &schedule)?;
+    let (frames, info) = match a.method {
+        Method::Network => {
+            let model = a.model.load()?;
+            let info = serde_json::to_value(&model.info).unwrap_or_default();
+            let corrector = Corrector::new(model).with_precision(a.model.precision);
+            (corrector.correct(&pair, &schedule)?, info)
+        }
+        Method::Geometric => {
+            let frames = GeometricCorrector::default().correct(&pair, &schedule)?;
+            (frames, serde_json::json!({"method": "geometric"}))
+        }
+    };
     tracing::info!(
         frames = schedule.len(),
         calls = schedule.calls.len(),
