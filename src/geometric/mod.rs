@@ -34,6 +34,9 @@ pub struct GeometricParams {
     pub steps: usize,
     /// Exposure-time tolerance of the blend (normalised time).
     pub blend_tau: f64,
+    /// Flows and velocities are estimated on a copy scaled to at most this many pixels on the
+    /// long side (the velocity field is smooth; this bounds the cost on large frames).
+    pub max_side: i64,
 }
 
 impl Default for GeometricParams {
@@ -44,6 +47,7 @@ impl Default for GeometricParams {
             smooth: 0.01,
             steps: 6,
             blend_tau: 0.05,
+            max_side: 320,
         }
     }
 }
@@ -138,12 +142,53 @@ impl GeometricCorrector {
     /// Estimates the velocity fields of a pair (`[1, 3, H, W]` RGB images).
     pub fn velocities(&self, t2b: &Tensor, b2t: &Tensor) -> Velocities {
         tch::no_grad(|| {
-            let (ga, gb) = (gray(t2b), gray(b2t));
-            let f = hs_flow(&ga, &gb, &self.params.flow);
-            let g = hs_flow(&gb, &ga, &self.params.flow);
+            let s = t2b.size();
+            let (h, w) = (s[2], s[3]);
+            let scale = (self.params.max_side as f64 / h.max(w) as f64).min(1.0);
+            let (a, b) = if scale < 1.0 {
+                let (sh, sw) = (
+                    ((h as f64 * scale).round() as i64).max(8),
+                    ((w as f64 * scale).round() as i64).max(8),
+                );
+                let small = |x: &Tensor| {
+                    let sigma = 0.5 / scale;
+                    let c: Vec<Tensor> = (0..3)
+                        .map(|i| hs_flow::blur(&x.narrow(1, i, 1), sigma))
+                        .collect();
+                    Tensor::cat(&c, 1).upsample_bilinear2d([sh, sw], false, None, None)
+                };
+                (small(t2b), small(b2t))
+            } else {
+                (t2b.shallow_clone(), b2t.shallow_clone())
+            };
+            let (ga, gb) = (gray(&a), gray(&b));
+            // Both directions in one batch: [t2b→b2t, b2t→t2b].
+            let fg = hs_flow(
+                &Tensor::cat(&[&ga, &gb], 0),
+                &Tensor::cat(&[&gb, &ga], 0),
+                &self.params.flow,
+            );
+            let (f, g) = (fg.narrow(0, 0, 1), fg.narrow(0, 1, 1));
+            let va = velocity(&a, &b, &f, &g, false, &self.params);
+            let vb = velocity(&b, &a, &g, &f, true, &self.params);
+            let full = |v: Tensor| {
+                if scale < 1.0 {
+                    let sz = v.size();
+                    let up = v.upsample_bilinear2d([h, w], false, None, None);
+                    Tensor::cat(
+                        &[
+                            up.narrow(1, 0, 1) * (w as f64 / sz[3] as f64),
+                            up.narrow(1, 1, 1) * (h as f64 / sz[2] as f64),
+                        ],
+                        1,
+                    )
+                } else {
+                    v
+                }
+            };
             Velocities {
-                t2b: velocity(t2b, b2t, &f, &g, false, &self.params),
-                b2t: velocity(b2t, t2b, &g, &f, true, &self.params),
+                t2b: full(va),
+                b2t: full(vb),
             }
         })
     }
