@@ -232,6 +232,24 @@ mod tests {
     }
 
     #[test]
+    fn decodes_jpeg() {
+        let rgb: Vec<u8> = (0..16 * 8 * 3).map(|i| (i % 7 * 30) as u8).collect();
+        let img = RgbImage::from_rgb8(16, 8, &rgb).unwrap();
+        let jpg = encode_jpeg(&img).unwrap();
+        assert_eq!(sniff_format(&jpg).unwrap(), ImageFormat::Jpeg);
+        let back = decode(&jpg, "jpg").unwrap();
+        assert_eq!((back.width, back.height, back.source_bits), (16, 8, 8));
+        let err: f32 = back
+            .data
+            .iter()
+            .zip(&img.data)
+            .map(|(a, b)| (a - b).abs())
+            .sum::<f32>()
+            / img.data.len() as f32;
+        assert!(err < 0.1, "mean JPEG error {err}");
+    }
+
+    #[test]
     fn rgb8_round_trip() {
         let rgb: Vec<u8> = (0..2 * 3 * 3).map(|i| (i * 13) as u8).collect();
         let img = RgbImage::from_rgb8(3, 2, &rgb).unwrap();
