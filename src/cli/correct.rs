@@ -3,8 +3,9 @@
 use super::model_args::ModelArgs;
 use crate::imageio;
 use crate::infer::{Corrector, RsPair, Schedule};
+use crate::timing::TimingSpec;
+pub use crate::timing::{FrameEntry, FramesJson};
 use crate::{Error, Result};
-use serde::Serialize;
 use std::path::PathBuf;
 
 #[derive(Debug, clap::Args)]
@@ -42,42 +43,20 @@ pub struct TimingArgs {
 }
 
 impl TimingArgs {
+    /// The library's timing request.
+    pub fn spec(&self) -> TimingSpec {
+        TimingSpec {
+            frames: self.frames,
+            times: self.times.clone(),
+            fps: self.fps,
+            readout_us: self.readout_us,
+        }
+    }
+
     /// The schedule for an image of height `h`.
     pub fn schedule(&self, h: usize) -> Result<Schedule> {
-        if let Some(t) = &self.times {
-            return Schedule::from_times(t);
-        }
-        if let Some(fps) = self.fps {
-            let r = self
-                .readout_us
-                .ok_or_else(|| Error::InvalidArgument("--fps needs --readout-us".into()))?;
-            return Schedule::from_fps(fps, r, h);
-        }
-        Schedule::uniform(self.frames.unwrap_or(9))
+        self.spec().schedule(h)
     }
-}
-
-/// One entry of `frames.json`.
-#[derive(Debug, Serialize)]
-pub struct FrameEntry {
-    pub index: usize,
-    pub file: String,
-    /// Normalised scan time in [0, 1].
-    pub time: f64,
-    /// Microseconds after the first t2b row's exposure, when the readout is known.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub offset_us: Option<f64>,
-}
-
-/// `frames.json`.
-#[derive(Debug, Serialize)]
-pub struct FramesJson {
-    pub width: usize,
-    pub height: usize,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub readout_us: Option<f64>,
-    pub model: crate::infer::ModelInfo,
-    pub frames: Vec<FrameEntry>,
 }
 
 pub fn run(a: CorrectArgs) -> Result<()> {
@@ -98,30 +77,13 @@ pub fn run(a: CorrectArgs) -> Result<()> {
         "corrected"
     );
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
-    let window = a.timing.readout_us.map(|r| (h as f64 - 1.0) * r);
-    let mut entries = Vec::new();
-    for (i, &t) in schedule.times.iter().enumerate() {
-        let file = format!("frame_{i:03}.png");
-        let img = imageio::RgbImage::from_tensor(&frames.get(i as i64))?;
-        imageio::write_png(&img, &a.out.join(&file))?;
-        entries.push(FrameEntry {
-            index: i,
-            file,
-            time: t,
-            offset_us: window.map(|w| t * w),
-        });
+    let json = FramesJson::new((w, h), &a.timing.spec(), info, &schedule.times);
+    for entry in &json.frames {
+        let img = imageio::RgbImage::from_tensor(&frames.get(entry.index as i64))?;
+        imageio::write_png(&img, &a.out.join(&entry.file))?;
     }
-    let json = FramesJson {
-        width: w,
-        height: h,
-        readout_us: a.timing.readout_us,
-        model: info,
-        frames: entries,
-    };
     let path = a.out.join("frames.json");
-    let text = serde_json::to_string_pretty(&json)
-        .map_err(|e| Error::InvalidArgument(format!("frames.json: {e}")))?;
-    std::fs::write(&path, text + "\n").map_err(|e| Error::io(&path, e))?;
+    std::fs::write(&path, json.to_json()).map_err(|e| Error::io(&path, e))?;
     println!("wrote {} frames to {}", schedule.len(), a.out.display());
     Ok(())
 }
