@@ -1,0 +1,131 @@
+//! The inference engine behind the server: a pool of model workers on dedicated OS threads, a
+//! bounded queue with cancellation, and dynamic batching of same-size network calls.
+//!
+//! # Layout
+//! * [`pool`]: [`Engine`] — worker threads (one model replica each), restarts, readiness,
+//!   draining on shutdown.
+//! * [`queue`]: the bounded FIFO shared by the workers; [`Ticket`]s cancel their queued work
+//!   when dropped.
+//! * [`batching`]: which queued requests go into one batch, and running a batch on a
+//!   [`crate::infer::Corrector`] (concatenate calls, split outputs back).
+//! * [`stats`]: Prometheus metrics the engine updates.
+//!
+//! The async side sees only [`Infer`] and the plain data types of this module (no `tch`
+//! types): requests carry decoded images, outputs carry 8-bit frames.
+
+pub mod batching;
+pub mod pool;
+pub mod queue;
+pub mod stats;
+
+pub use pool::{Engine, EngineConfig, Factory, HookAction, Hooks};
+pub use queue::Ticket;
+pub use stats::EngineMetrics;
+
+use crate::imageio::RgbImage;
+use crate::infer::{ModelInfo, Schedule};
+use serde::Serialize;
+use std::time::{Duration, Instant};
+
+/// One pair to correct: two decoded images of the same size and the frames wanted.
+#[derive(Debug, Clone)]
+pub struct Job {
+    pub t2b: RgbImage,
+    pub b2t: RgbImage,
+    pub schedule: Schedule,
+    /// After this instant the result is useless: queued work is skipped and answered
+    /// [`EngineError::DeadlineExceeded`].
+    pub deadline: Option<Instant>,
+}
+
+/// The frames of one job.
+#[derive(Debug, Clone)]
+pub struct Output {
+    pub width: usize,
+    pub height: usize,
+    /// `N` frames, each interleaved 8-bit RGB, `H·W·3` bytes, rows top to bottom.
+    pub frames: Vec<Vec<u8>>,
+    /// Normalised scan time of each frame.
+    pub times: Vec<f64>,
+    pub timing: Timing,
+}
+
+/// Where a job's time went inside the engine.
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct Timing {
+    /// Enqueue → picked up by a worker.
+    pub queue_wait: Duration,
+    /// Picked up → frames ready (preparation, network calls of its batch, assembly, to 8-bit).
+    pub engine: Duration,
+    /// Network calls in the batch(es) this job ran in, and jobs sharing them.
+    pub batch_calls: usize,
+    pub batch_jobs: usize,
+}
+
+/// Why a job got no frames.
+#[derive(Debug, Clone, thiserror::Error, PartialEq)]
+pub enum EngineError {
+    /// The queue holds `--queue-capacity` jobs already.
+    #[error("the server is overloaded: {capacity} requests are already queued; retry later")]
+    QueueFull { capacity: usize },
+    /// Workers are still loading the model or warming up.
+    #[error("the model is not ready yet (workers are loading or warming up)")]
+    NotReady,
+    /// The engine is draining for shutdown.
+    #[error("the server is shutting down")]
+    ShuttingDown,
+    /// The job's deadline passed before it ran.
+    #[error("the request deadline passed before the work finished")]
+    DeadlineExceeded,
+    /// The inputs were rejected by the network code (e.g. too small).
+    #[error("{0}")]
+    Invalid(String),
+    /// The worker failed (libtorch error, panic, out of memory); it is being rebuilt.
+    #[error("inference failed: {0}")]
+    WorkerFailed(String),
+}
+
+/// Readiness and counters, for health endpoints.
+#[derive(Debug, Clone, Serialize)]
+pub struct Health {
+    /// Every worker has loaded its replica and run its warm-up.
+    pub ready: bool,
+    /// Jobs are accepted: some replica has warmed up (a worker being rebuilt after a failure
+    /// does not stop the service) and the engine is not closed.
+    pub accepting: bool,
+    pub workers: usize,
+    pub workers_ready: usize,
+    pub queue_depth: usize,
+    pub queue_capacity: usize,
+    pub restarts: u64,
+    pub closed: bool,
+}
+
+/// What the engine runs, for `GET /v1/models`.
+#[derive(Debug, Clone, Serialize)]
+pub struct EngineInfo {
+    /// The model of the first loaded replica (all replicas load the same weights).
+    pub model: Option<ModelInfo>,
+    pub workers: usize,
+    pub threads_per_worker: Option<usize>,
+    pub max_batch: usize,
+    pub batch_delay_ms: f64,
+    pub queue_capacity: usize,
+}
+
+/// The engine as the server sees it. Object-safe, so tests can substitute a fake.
+pub trait Infer: Send + Sync + 'static {
+    /// Queues a job without blocking.
+    ///
+    /// # Errors
+    /// [`EngineError::QueueFull`] at once when the queue is full, [`EngineError::NotReady`]
+    /// before warm-up, [`EngineError::ShuttingDown`] after [`Infer::close`].
+    fn submit(&self, job: Job) -> Result<Ticket, EngineError>;
+    fn health(&self) -> Health;
+    fn info(&self) -> EngineInfo;
+    /// Stops accepting jobs; queued and running work continues.
+    fn close(&self);
+    /// Blocks until every worker has finished the queued work and exited, at most `timeout`;
+    /// jobs still queued then are answered [`EngineError::ShuttingDown`]. True if drained.
+    fn drain(&self, timeout: Duration) -> bool;
+}

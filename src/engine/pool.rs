@@ -1,0 +1,340 @@
+//! [`Engine`]: `workers` OS threads, each owning one model replica, fed by one bounded queue.
+//!
+//! Each worker: builds its [`Corrector`] with the factory (on its own thread, with its own
+//! intra-op thread count), runs a warm-up pair, reports ready, then loops taking batches. A
+//! batch that fails (libtorch error or panic) answers its jobs with
+//! [`EngineError::WorkerFailed`]; the worker drops its replica, counts a restart and builds a
+//! new one. On [`Infer::close`] the workers finish the queue and exit.
+
+use super::batching::{batch_key, run_batch};
+use super::queue::Queue;
+use super::stats::EngineMetrics;
+use super::{EngineError, EngineInfo, Health, Infer, Job, Ticket};
+use crate::imageio::RgbImage;
+use crate::infer::{Corrector, ModelInfo, Schedule};
+use crate::Result;
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+/// Builds a worker's model replica; called on the worker thread with the worker index.
+pub type Factory = Arc<dyn Fn(usize) -> Result<Corrector> + Send + Sync>;
+
+/// What a [`Hooks::before_batch`] hook tells the worker.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HookAction {
+    Continue,
+    /// Fail this batch as a libtorch panic would (fault injection for tests).
+    Panic,
+}
+
+/// Test seams: code that runs on the worker thread at fixed points. Not reachable by clients.
+#[derive(Clone, Default)]
+pub struct Hooks {
+    /// Runs before each batch with `(worker, jobs in batch)`; may block (to hold work in
+    /// flight) or ask for a failure.
+    pub before_batch: Option<Arc<dyn Fn(usize, usize) -> HookAction + Send + Sync>>,
+}
+
+impl std::fmt::Debug for Hooks {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Hooks")
+            .field("before_batch", &self.before_batch.is_some())
+            .finish()
+    }
+}
+
+/// Pool settings (the `drsc serve` engine flags).
+#[derive(Debug, Clone)]
+pub struct EngineConfig {
+    pub workers: usize,
+    /// Intra-op threads per worker (libtorch default when `None`).
+    pub threads: Option<usize>,
+    pub queue_capacity: usize,
+    /// Network calls per forward batch.
+    pub max_batch: usize,
+    /// How long the oldest job may wait for a fuller batch.
+    pub batch_delay: Duration,
+    /// Size of the warm-up pair, `(H, W)`.
+    pub warmup_size: (usize, usize),
+}
+
+impl Default for EngineConfig {
+    fn default() -> Self {
+        Self {
+            workers: 1,
+            threads: None,
+            queue_capacity: 64,
+            max_batch: 4,
+            batch_delay: Duration::from_millis(2),
+            warmup_size: (64, 64),
+        }
+    }
+}
+
+struct Shared {
+    cfg: EngineConfig,
+    queue: Arc<Queue>,
+    factory: Factory,
+    hooks: Hooks,
+    metrics: EngineMetrics,
+    ready: Vec<AtomicBool>,
+    restarts: AtomicU64,
+    stopping: AtomicBool,
+    model: Mutex<Option<ModelInfo>>,
+    /// Workers still running; `exited` is notified when one ends.
+    alive: Mutex<usize>,
+    exited: Condvar,
+}
+
+/// The worker pool. Cheap to share behind an `Arc`; implements [`Infer`].
+pub struct Engine {
+    shared: Arc<Shared>,
+}
+
+impl std::fmt::Debug for Engine {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Engine")
+            .field("cfg", &self.shared.cfg)
+            .finish()
+    }
+}
+
+impl Engine {
+    /// Starts the workers. Returns at once; [`Infer::health`] says when they are ready.
+    ///
+    /// # Errors
+    /// When a worker thread cannot be spawned.
+    pub fn start(
+        cfg: EngineConfig,
+        factory: Factory,
+        hooks: Hooks,
+        metrics: EngineMetrics,
+    ) -> std::io::Result<Arc<Self>> {
+        let workers = cfg.workers.max(1);
+        let shared = Arc::new(Shared {
+            queue: Arc::new(Queue::new(cfg.queue_capacity, metrics.clone())),
+            ready: (0..workers).map(|_| AtomicBool::new(false)).collect(),
+            cfg: EngineConfig { workers, ..cfg },
+            factory,
+            hooks,
+            metrics,
+            restarts: AtomicU64::new(0),
+            stopping: AtomicBool::new(false),
+            model: Mutex::new(None),
+            alive: Mutex::new(workers),
+            exited: Condvar::new(),
+        });
+        for i in 0..workers {
+            let s = Arc::clone(&shared);
+            std::thread::Builder::new()
+                .name(format!("drsc-worker-{i}"))
+                .spawn(move || {
+                    worker_main(i, &s);
+                    let mut alive = s.alive.lock().unwrap_or_else(|p| p.into_inner());
+                    *alive -= 1;
+                    s.exited.notify_all();
+                })?;
+        }
+        Ok(Arc::new(Self { shared }))
+    }
+
+    fn workers_ready(&self) -> usize {
+        self.shared
+            .ready
+            .iter()
+            .filter(|r| r.load(Ordering::SeqCst))
+            .count()
+    }
+}
+
+impl Infer for Engine {
+    fn submit(&self, job: Job) -> Result<Ticket, EngineError> {
+        if self.shared.queue.is_closed() {
+            return Err(EngineError::ShuttingDown);
+        }
+        // Accept once any replica has warmed up: a worker being rebuilt after a failure takes
+        // queued work when it is back, so the server keeps serving through restarts.
+        if self
+            .shared
+            .model
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .is_none()
+        {
+            return Err(EngineError::NotReady);
+        }
+        let key = batch_key(job.t2b.height, job.t2b.width);
+        let calls = job.schedule.calls.len();
+        self.shared.queue.push(key, calls, job)
+    }
+
+    fn health(&self) -> Health {
+        let workers_ready = self.workers_ready();
+        let warmed = self
+            .shared
+            .model
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .is_some();
+        Health {
+            ready: workers_ready == self.shared.cfg.workers && !self.shared.queue.is_closed(),
+            accepting: warmed && !self.shared.queue.is_closed(),
+            workers: self.shared.cfg.workers,
+            workers_ready,
+            queue_depth: self.shared.queue.len(),
+            queue_capacity: self.shared.queue.capacity,
+            restarts: self.shared.restarts.load(Ordering::SeqCst),
+            closed: self.shared.queue.is_closed(),
+        }
+    }
+
+    fn info(&self) -> EngineInfo {
+        let c = &self.shared.cfg;
+        EngineInfo {
+            model: self
+                .shared
+                .model
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .clone(),
+            workers: c.workers,
+            threads_per_worker: c.threads,
+            max_batch: c.max_batch,
+            batch_delay_ms: c.batch_delay.as_secs_f64() * 1e3,
+            queue_capacity: c.queue_capacity,
+        }
+    }
+
+    fn close(&self) {
+        self.shared.queue.close();
+    }
+
+    fn drain(&self, timeout: Duration) -> bool {
+        self.shared.queue.close();
+        let deadline = Instant::now() + timeout;
+        let mut alive = self.shared.alive.lock().unwrap_or_else(|p| p.into_inner());
+        while *alive > 0 {
+            let now = Instant::now();
+            if now >= deadline {
+                break;
+            }
+            alive = self
+                .shared
+                .exited
+                .wait_timeout(alive, deadline - now)
+                .map(|(g, _)| g)
+                .unwrap_or_else(|p| p.into_inner().0);
+        }
+        let drained = *alive == 0;
+        drop(alive);
+        self.shared.stopping.store(true, Ordering::SeqCst);
+        self.shared.queue.fail_all(EngineError::ShuttingDown);
+        drained
+    }
+}
+
+fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
+    p.downcast_ref::<String>()
+        .cloned()
+        .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+        .unwrap_or_else(|| "panic".into())
+}
+
+/// Builds the replica and runs the warm-up pair.
+fn build_replica(idx: usize, s: &Shared) -> std::result::Result<Corrector, String> {
+    if let Some(t) = s.cfg.threads {
+        tch::set_num_threads(t.max(1) as i32);
+    }
+    let built = catch_unwind(AssertUnwindSafe(|| -> Result<Corrector> {
+        let c = (s.factory)(idx)?;
+        let (h, w) = s.cfg.warmup_size;
+        let img = RgbImage {
+            width: w,
+            height: h,
+            data: (0..3 * h * w).map(|i| (i % 97) as f32 / 96.0).collect(),
+            source_bits: 8,
+        };
+        let pair = crate::infer::RsPair::from_images(&img, &img)?;
+        let _warm = c.correct(&pair, &Schedule::uniform(3)?)?;
+        Ok(c)
+    }));
+    match built {
+        Ok(Ok(c)) => Ok(c),
+        Ok(Err(e)) => Err(e.to_string()),
+        Err(p) => Err(panic_message(p.as_ref())),
+    }
+}
+
+fn worker_main(idx: usize, s: &Shared) {
+    let mut backoff = Duration::from_millis(100);
+    'replica: loop {
+        if s.stopping.load(Ordering::SeqCst) || (s.queue.is_closed() && s.queue.len() == 0) {
+            return;
+        }
+        let corrector = match build_replica(idx, s) {
+            Ok(c) => c,
+            Err(e) => {
+                tracing::error!(worker = idx, error = %e, "model load/warm-up failed; retrying");
+                std::thread::sleep(backoff);
+                backoff = (backoff * 2).min(Duration::from_secs(5));
+                continue 'replica;
+            }
+        };
+        backoff = Duration::from_millis(100);
+        s.ready[idx].store(true, Ordering::SeqCst);
+        {
+            let mut m = s.model.lock().unwrap_or_else(|p| p.into_inner());
+            if m.is_none() {
+                *m = Some(corrector.model().info.clone());
+            }
+        }
+        s.metrics.workers_ready.inc();
+        tracing::info!(worker = idx, "worker ready");
+        loop {
+            let Some(batch) = s.queue.next_batch(s.cfg.max_batch, s.cfg.batch_delay) else {
+                s.ready[idx].store(false, Ordering::SeqCst);
+                s.metrics.workers_ready.dec();
+                return;
+            };
+            let picked = Instant::now();
+            for e in &batch {
+                s.metrics
+                    .queue_wait
+                    .observe(picked.saturating_duration_since(e.enqueued).as_secs_f64());
+            }
+            let outcome = catch_unwind(AssertUnwindSafe(|| {
+                if let Some(h) = &s.hooks.before_batch {
+                    if h(idx, batch.len()) == HookAction::Panic {
+                        panic!("injected worker failure");
+                    }
+                }
+                run_batch(&corrector, &batch, s.cfg.max_batch, &s.metrics)
+            }));
+            let failure = match outcome {
+                Ok(Ok(results)) => {
+                    for (e, r) in batch.into_iter().zip(results) {
+                        let _ = e.reply.send(r);
+                    }
+                    continue;
+                }
+                Ok(Err(e)) => e.to_string(),
+                Err(p) => panic_message(p.as_ref()),
+            };
+            tracing::error!(worker = idx, error = %failure, jobs = batch.len(),
+                "batch failed; rebuilding the worker");
+            for e in batch {
+                let _ = e
+                    .reply
+                    .send(Err(EngineError::WorkerFailed(failure.clone())));
+            }
+            s.ready[idx].store(false, Ordering::SeqCst);
+            s.metrics.workers_ready.dec();
+            s.restarts.fetch_add(1, Ordering::SeqCst);
+            s.metrics.worker_restarts.inc();
+            drop(corrector);
+            continue 'replica;
+        }
+    }
+}
