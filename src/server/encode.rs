@@ -1,0 +1,295 @@
+//! Response formats of `POST /v1/correct`: zip (default), multipart/mixed, APNG, GIF, JSON.
+
+use crate::engine::Output;
+use crate::timing::{FrameEntry, FramesJson};
+use crate::{Error, Result};
+use base64::Engine as _;
+use serde::Serialize;
+use std::io::{Cursor, Write};
+
+/// What the client asked for (`format` parameter or `Accept`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Format {
+    /// `application/zip`: `frame_000.png…` + `frames.json`.
+    Zip,
+    /// `multipart/mixed`: one PNG part per frame, its index and time in headers.
+    Multipart,
+    /// `image/apng`: an animated PNG preview.
+    Apng,
+    /// `image/gif`: an animated GIF preview (256 colours).
+    Gif,
+    /// `application/json`: the manifest with base64 PNGs.
+    Json,
+}
+
+impl Format {
+    /// From the `format` parameter.
+    ///
+    /// # Errors
+    /// [`Error::InvalidArgument`] for an unknown name.
+    pub fn from_param(s: &str) -> Result<Self> {
+        Ok(match s.trim().to_ascii_lowercase().as_str() {
+            "zip" => Self::Zip,
+            "multipart" | "mixed" => Self::Multipart,
+            "apng" | "png" => Self::Apng,
+            "gif" => Self::Gif,
+            "json" => Self::Json,
+            other => {
+                return Err(Error::InvalidArgument(format!(
+                    "unknown format {other:?} (expected zip, multipart, apng, gif or json)"
+                )))
+            }
+        })
+    }
+
+    /// The first media type of an `Accept` header that drsc produces; zip otherwise.
+    pub fn from_accept(accept: &str) -> Self {
+        for item in accept.split(',') {
+            let mt = item
+                .split(';')
+                .next()
+                .unwrap_or("")
+                .trim()
+                .to_ascii_lowercase();
+            match mt.as_str() {
+                "application/zip" => return Self::Zip,
+                "multipart/mixed" => return Self::Multipart,
+                "image/apng" => return Self::Apng,
+                "image/gif" => return Self::Gif,
+                "application/json" => return Self::Json,
+                _ => {}
+            }
+        }
+        Self::Zip
+    }
+
+    pub fn content_type(self) -> &'static str {
+        match self {
+            Self::Zip => "application/zip",
+            Self::Multipart => "multipart/mixed",
+            Self::Apng => "image/apng",
+            Self::Gif => "image/gif",
+            Self::Json => "application/json",
+        }
+    }
+}
+
+/// An encoded response body.
+#[derive(Debug)]
+pub struct Encoded {
+    /// Full `Content-Type` (with the boundary for multipart).
+    pub content_type: String,
+    pub body: Vec<u8>,
+}
+
+fn enc_err(what: &str, e: impl std::fmt::Display) -> Error {
+    Error::Decode {
+        what: what.into(),
+        reason: e.to_string(),
+    }
+}
+
+/// One frame (interleaved RGB8) as PNG, fast compression.
+pub fn png_frame(rgb: &[u8], w: usize, h: usize) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    let mut enc = png::Encoder::new(&mut out, w as u32, h as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.set_compression(png::Compression::Fast);
+    let mut wr = enc.write_header().map_err(|e| enc_err("png encoder", e))?;
+    wr.write_image_data(rgb)
+        .map_err(|e| enc_err("png encoder", e))?;
+    wr.finish().map_err(|e| enc_err("png encoder", e))?;
+    Ok(out)
+}
+
+/// One frame as JPEG (quality 90).
+pub fn jpeg_frame(rgb: &[u8], w: usize, h: usize) -> Result<Vec<u8>> {
+    let mut out = Vec::new();
+    let enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90);
+    image::ImageEncoder::write_image(enc, rgb, w as u32, h as u32, image::ExtendedColorType::Rgb8)
+        .map_err(|e| enc_err("jpeg encoder", e))?;
+    Ok(out)
+}
+
+/// Encodes `out` in `format`; `manifest` describes the frames.
+///
+/// # Errors
+/// Encoder failures (not expected for valid frames).
+pub fn encode(out: &Output, manifest: &FramesJson, format: Format) -> Result<Encoded> {
+    let (w, h) = (out.width, out.height);
+    let body = match format {
+        Format::Zip => zip_body(out, manifest)?,
+        Format::Multipart => {
+            let boundary = format!("drsc-frames-{:016x}", rand_u64());
+            let body = multipart_body(out, manifest, &boundary)?;
+            return Ok(Encoded {
+                content_type: format!("multipart/mixed; boundary={boundary}"),
+                body,
+            });
+        }
+        Format::Apng => apng_body(out)?,
+        Format::Gif => gif_body(out)?,
+        Format::Json => {
+            #[derive(Serialize)]
+            struct JsonFrame<'a> {
+                #[serde(flatten)]
+                entry: &'a FrameEntry,
+                png_base64: String,
+            }
+            #[derive(Serialize)]
+            struct JsonBody<'a> {
+                width: usize,
+                height: usize,
+                #[serde(skip_serializing_if = "Option::is_none")]
+                readout_us: Option<f64>,
+                model: &'a crate::infer::ModelInfo,
+                frames: Vec<JsonFrame<'a>>,
+            }
+            let b64 = base64::engine::general_purpose::STANDARD;
+            let frames = manifest
+                .frames
+                .iter()
+                .zip(&out.frames)
+                .map(|(entry, rgb)| {
+                    Ok(JsonFrame {
+                        entry,
+                        png_base64: b64.encode(png_frame(rgb, w, h)?),
+                    })
+                })
+                .collect::<Result<Vec<_>>>()?;
+            serde_json::to_vec(&JsonBody {
+                width: w,
+                height: h,
+                readout_us: manifest.readout_us,
+                model: &manifest.model,
+                frames,
+            })
+            .map_err(|e| enc_err("json", e))?
+        }
+    };
+    Ok(Encoded {
+        content_type: format.content_type().into(),
+        body,
+    })
+}
+
+fn zip_body(out: &Output, manifest: &FramesJson) -> Result<Vec<u8>> {
+    use zip::write::FileOptions;
+    let mut z = zip::ZipWriter::new(Cursor::new(Vec::new()));
+    let stored = FileOptions::default().compression_method(zip::CompressionMethod::Stored);
+    for (entry, rgb) in manifest.frames.iter().zip(&out.frames) {
+        z.start_file(entry.file.as_str(), stored)
+            .map_err(|e| enc_err("zip", e))?;
+        z.write_all(&png_frame(rgb, out.width, out.height)?)
+            .map_err(|e| enc_err("zip", e))?;
+    }
+    z.start_file(
+        "frames.json",
+        FileOptions::default().compression_method(zip::CompressionMethod::Deflated),
+    )
+    .map_err(|e| enc_err("zip", e))?;
+    z.write_all(manifest.to_json().as_bytes())
+        .map_err(|e| enc_err("zip", e))?;
+    Ok(z.finish().map_err(|e| enc_err("zip", e))?.into_inner())
+}
+
+fn multipart_body(out: &Output, manifest: &FramesJson, boundary: &str) -> Result<Vec<u8>> {
+    let mut body = Vec::new();
+    for (entry, rgb) in manifest.frames.iter().zip(&out.frames) {
+        let png = png_frame(rgb, out.width, out.height)?;
+        let mut head = format!(
+            "--{boundary}\r\nContent-Type: image/png\r\nContent-Disposition: attachment; \
+             filename=\"{}\"\r\nContent-Length: {}\r\nX-Frame-Index: {}\r\nX-Frame-Time: {}\r\n",
+            entry.file,
+            png.len(),
+            entry.index,
+            entry.time
+        );
+        if let Some(us) = entry.offset_us {
+            head.push_str(&format!("X-Frame-Offset-Us: {us}\r\n"));
+        }
+        head.push_str("\r\n");
+        body.extend_from_slice(head.as_bytes());
+        body.extend_from_slice(&png);
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    Ok(body)
+}
+
+/// Preview frame delay: 10 frames per second.
+const PREVIEW_DELAY_MS: u16 = 100;
+
+fn apng_body(out: &Output) -> Result<Vec<u8>> {
+    let mut buf = Vec::new();
+    let mut enc = png::Encoder::new(&mut buf, out.width as u32, out.height as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.set_compression(png::Compression::Fast);
+    let n = out.frames.len() as u32;
+    enc.set_animated(n, 0).map_err(|e| enc_err("apng", e))?;
+    enc.set_frame_delay(PREVIEW_DELAY_MS, 1000)
+        .map_err(|e| enc_err("apng", e))?;
+    let mut wr = enc.write_header().map_err(|e| enc_err("apng", e))?;
+    for f in &out.frames {
+        wr.write_image_data(f).map_err(|e| enc_err("apng", e))?;
+    }
+    wr.finish().map_err(|e| enc_err("apng", e))?;
+    Ok(buf)
+}
+
+fn gif_body(out: &Output) -> Result<Vec<u8>> {
+    use image::codecs::gif::{GifEncoder, Repeat};
+    let mut buf = Vec::new();
+    {
+        let mut enc = GifEncoder::new_with_speed(&mut buf, 10);
+        enc.set_repeat(Repeat::Infinite)
+            .map_err(|e| enc_err("gif", e))?;
+        for f in &out.frames {
+            let rgba: Vec<u8> = f
+                .chunks_exact(3)
+                .flat_map(|p| [p[0], p[1], p[2], 255])
+                .collect();
+            let img = image::RgbaImage::from_raw(out.width as u32, out.height as u32, rgba)
+                .ok_or_else(|| enc_err("gif", "frame buffer size"))?;
+            let frame = image::Frame::from_parts(
+                img,
+                0,
+                0,
+                image::Delay::from_numer_denom_ms(u32::from(PREVIEW_DELAY_MS), 1),
+            );
+            enc.encode_frame(frame).map_err(|e| enc_err("gif", e))?;
+        }
+    }
+    Ok(buf)
+}
+
+/// A boundary salt; uniqueness per response is all that is needed.
+fn rand_u64() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u64(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos() as u64),
+    );
+    h.finish()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Format;
+
+    #[test]
+    fn accept_negotiation() {
+        assert_eq!(Format::from_accept("*/*"), Format::Zip);
+        assert_eq!(
+            Format::from_accept("text/html, application/json;q=0.9"),
+            Format::Json
+        );
+        assert_eq!(Format::from_accept("image/gif"), Format::Gif);
+        assert_eq!(Format::from_param("MIXED").unwrap(), Format::Multipart);
+        assert!(Format::from_param("tiff").is_err());
+    }
+}

@@ -1,0 +1,301 @@
+//! The HTTP/WebSocket server: `app(state) -> Router` and [`serve`] with graceful shutdown.
+//!
+//! # Layout
+//! * [`rest`]: `POST /v1/correct`, `GET /v1/models`; [`encode`]: response formats.
+//! * [`ws`]: `GET /v1/stream`, live correction over protobuf messages ([`crate::proto`]).
+//! * [`health`]: KServe v2 liveness/readiness. [`metrics`]: Prometheus text and the HTTP
+//!   metrics middleware. [`web`]: the embedded web page. [`openapi`]: `GET /openapi.json`.
+//! * [`error`]: [`ApiError`], the JSON error every route returns.
+//!
+//! The server sees the engine only as [`Infer`]; it never touches `tch` types.
+
+pub mod encode;
+pub mod error;
+pub mod health;
+pub mod metrics;
+pub mod openapi;
+pub mod rest;
+pub mod web;
+pub mod ws;
+
+pub use error::ApiError;
+
+use crate::engine::Infer;
+use axum::extract::DefaultBodyLimit;
+use axum::http::{HeaderName, Request};
+use axum::Router;
+use std::future::Future;
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+use tokio::sync::{watch, Notify};
+use tower::ServiceBuilder;
+use tower_http::request_id::{
+    MakeRequestId, PropagateRequestIdLayer, RequestId, SetRequestIdLayer,
+};
+use tower_http::trace::TraceLayer;
+
+/// Request limits (`--max-body-mb`, `--max-pixels`, `--max-frames`).
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    pub max_body_bytes: usize,
+    /// Pixels per input image (W·H).
+    pub max_pixels: usize,
+    /// Output frames per pair.
+    pub max_frames: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self {
+            max_body_bytes: 64 << 20,
+            max_pixels: 4096 * 4096,
+            max_frames: 64,
+        }
+    }
+}
+
+/// WebSocket session settings.
+#[derive(Debug, Clone, Copy)]
+pub struct WsConfig {
+    /// Credits granted when the client asks for 0.
+    pub default_window: u32,
+    /// Largest window a client may ask for.
+    pub max_window: u32,
+    /// Server pings this often.
+    pub ping_interval: Duration,
+    /// A session with no message from the client for this long and nothing in flight closes.
+    pub idle_timeout: Duration,
+}
+
+impl Default for WsConfig {
+    fn default() -> Self {
+        Self {
+            default_window: 4,
+            max_window: 32,
+            ping_interval: Duration::from_secs(15),
+            idle_timeout: Duration::from_secs(60),
+        }
+    }
+}
+
+/// Server settings.
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    pub limits: Limits,
+    /// Deadline of one request (`--request-timeout`): 504 after it.
+    pub request_timeout: Duration,
+    /// Bound on finishing in-flight work at shutdown (`--drain-timeout`).
+    pub drain_timeout: Duration,
+    /// Concurrent `POST /v1/correct` requests being handled (uploads included); more get 429.
+    pub max_concurrent_requests: usize,
+    pub ws: WsConfig,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            limits: Limits::default(),
+            request_timeout: Duration::from_secs(30),
+            drain_timeout: Duration::from_secs(30),
+            max_concurrent_requests: 256,
+            ws: WsConfig::default(),
+        }
+    }
+}
+
+/// Shared state of every handler. Cheap to clone.
+#[derive(Clone)]
+pub struct AppState {
+    pub engine: Arc<dyn Infer>,
+    pub cfg: Arc<ServerConfig>,
+    pub metrics: metrics::Metrics,
+    /// True once shutdown began: readiness fails, WebSocket sessions wind down.
+    shutting_down: Arc<AtomicBool>,
+    shutdown_tx: Arc<watch::Sender<bool>>,
+    shutdown_at: Arc<OnceLock<std::time::Instant>>,
+    /// Open WebSocket sessions; `serve` waits for them at shutdown.
+    sessions: Arc<Sessions>,
+}
+
+/// Counts open WebSocket sessions (each holds a [`SessionGuard`]).
+#[derive(Debug, Default)]
+pub struct Sessions {
+    open: AtomicUsize,
+    closed: Notify,
+}
+
+/// Held by a session while it runs.
+#[derive(Debug)]
+pub struct SessionGuard(Arc<Sessions>);
+
+impl Drop for SessionGuard {
+    fn drop(&mut self) {
+        self.0.open.fetch_sub(1, Ordering::SeqCst);
+        self.0.closed.notify_waiters();
+    }
+}
+
+impl Sessions {
+    /// Open sessions now.
+    pub fn open(&self) -> usize {
+        self.open.load(Ordering::SeqCst)
+    }
+
+    async fn all_closed(&self) {
+        loop {
+            let n = self.closed.notified();
+            if self.open() == 0 {
+                return;
+            }
+            n.await;
+        }
+    }
+}
+
+impl AppState {
+    /// State over an engine; `metrics` should hold the engine's metrics registry.
+    pub fn new(engine: Arc<dyn Infer>, cfg: ServerConfig, metrics: metrics::Metrics) -> Self {
+        let (shutdown_tx, _) = watch::channel(false);
+        Self {
+            engine,
+            cfg: Arc::new(cfg),
+            metrics,
+            shutting_down: Arc::new(AtomicBool::new(false)),
+            shutdown_tx: Arc::new(shutdown_tx),
+            shutdown_at: Arc::default(),
+            sessions: Arc::default(),
+        }
+    }
+
+    pub fn is_shutting_down(&self) -> bool {
+        self.shutting_down.load(Ordering::SeqCst)
+    }
+
+    /// A receiver that changes to `true` when shutdown begins.
+    pub fn shutdown_signal(&self) -> watch::Receiver<bool> {
+        self.shutdown_tx.subscribe()
+    }
+
+    /// Starts shutting down: readiness fails, no new engine work, sessions are told.
+    pub fn begin_shutdown(&self) {
+        if !self.shutting_down.swap(true, Ordering::SeqCst) {
+            let _ = self.shutdown_at.set(std::time::Instant::now());
+            self.engine.close();
+            let _ = self.shutdown_tx.send(true);
+        }
+    }
+
+    /// A guard that keeps [`serve`] waiting while a session is open.
+    pub fn session_guard(&self) -> SessionGuard {
+        self.sessions.open.fetch_add(1, Ordering::SeqCst);
+        SessionGuard(Arc::clone(&self.sessions))
+    }
+
+    /// Open WebSocket sessions.
+    pub fn open_sessions(&self) -> usize {
+        self.sessions.open()
+    }
+}
+
+/// `x-request-id`: taken from the client if present, else `drsc-<n>`.
+#[derive(Clone, Default)]
+struct Counter(Arc<AtomicU64>);
+
+impl MakeRequestId for Counter {
+    fn make_request_id<B>(&mut self, _: &Request<B>) -> Option<RequestId> {
+        let n = self.0.fetch_add(1, Ordering::Relaxed);
+        format!("drsc-{n}").parse().ok().map(RequestId::new)
+    }
+}
+
+/// The whole application: every route, with request ids, tracing and HTTP metrics.
+pub fn app(state: AppState) -> Router {
+    let request_id = HeaderName::from_static("x-request-id");
+    let body_limit = state.cfg.limits.max_body_bytes;
+    Router::new()
+        .merge(rest::routes(&state))
+        .merge(ws::routes())
+        .merge(health::routes())
+        .merge(metrics::routes())
+        .merge(openapi::routes())
+        .merge(web::routes())
+        .fallback(|| async { ApiError::new(axum::http::StatusCode::NOT_FOUND, "not_found", "no such route") })
+        .layer(DefaultBodyLimit::max(body_limit))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            metrics::track_http,
+        ))
+        .layer(
+            ServiceBuilder::new()
+                .layer(SetRequestIdLayer::new(request_id.clone(), Counter::default()))
+                .layer(TraceLayer::new_for_http().make_span_with(|req: &Request<axum::body::Body>| {
+                    let id = req
+                        .headers()
+                        .get("x-request-id")
+                        .and_then(|v| v.to_str().ok())
+                        .unwrap_or("-");
+                    tracing::info_span!("request", id = %id, method = %req.method(), uri = %req.uri())
+                }))
+                .layer(PropagateRequestIdLayer::new(request_id)),
+        )
+        .with_state(state)
+}
+
+/// Serves `state` on `listener` until `shutdown` completes, then shuts down gracefully: stops
+/// accepting, fails readiness, lets in-flight requests and WebSocket sessions finish (sessions
+/// close with 1001), drains the engine — all within `drain_timeout`.
+///
+/// # Errors
+/// I/O errors of the listener.
+pub async fn serve(
+    listener: tokio::net::TcpListener,
+    state: AppState,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    let drain = state.cfg.drain_timeout;
+    let mut signal = state.shutdown_signal();
+    let st = state.clone();
+    let app = app(state.clone());
+    let trigger = async move {
+        tokio::select! {
+            _ = shutdown => {}
+            _ = signal.wait_for(|v| *v) => {}
+        }
+        tracing::info!("shutdown: no new connections; draining in-flight work");
+        st.begin_shutdown();
+    };
+    let server = axum::serve(listener, app).with_graceful_shutdown(trigger);
+    let mut started = state.shutdown_signal();
+    let deadline = async move {
+        let _ = started.wait_for(|v| *v).await;
+        tokio::time::sleep(drain).await;
+    };
+    tokio::select! {
+        r = server => r?,
+        _ = deadline => tracing::warn!("drain timeout: closing with HTTP work still in flight"),
+    }
+    let t0 = state
+        .shutdown_at
+        .get()
+        .copied()
+        .unwrap_or_else(std::time::Instant::now);
+    // WebSocket connections are upgraded out of axum's connection tracking: wait for them.
+    let left = drain.saturating_sub(t0.elapsed());
+    if tokio::time::timeout(left, state.sessions.all_closed())
+        .await
+        .is_err()
+    {
+        tracing::warn!(
+            open = state.open_sessions(),
+            "drain timeout: WebSocket sessions still open"
+        );
+    }
+    let engine = Arc::clone(&state.engine);
+    let left = drain.saturating_sub(t0.elapsed());
+    let drained = tokio::task::spawn_blocking(move || engine.drain(left))
+        .await
+        .unwrap_or(false);
+    tracing::info!(drained, "shutdown complete");
+    Ok(())
+}

@@ -1,0 +1,364 @@
+//! `POST /v1/correct` (one pair in, GS frames out) and `GET /v1/models`.
+
+use super::encode::{self, Format};
+use super::{ApiError, AppState};
+use crate::engine::{EngineError, Job};
+use crate::imageio;
+use crate::infer::{check_size, ModelInfo};
+use crate::timing::{FramesJson, TimingSpec};
+use axum::error_handling::HandleErrorLayer;
+use axum::extract::multipart::{Multipart, MultipartError, MultipartRejection};
+use axum::extract::{Query, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{BoxError, Json, Router};
+use serde::Serialize;
+use std::time::{Duration, Instant};
+use tower::ServiceBuilder;
+
+/// Extra time the tower timeout allows beyond `--request-timeout` (the handler answers 504
+/// itself at the deadline; the layer is a backstop for stuck uploads).
+const BACKSTOP: Duration = Duration::from_secs(5);
+
+pub fn routes(state: &AppState) -> Router<AppState> {
+    let cfg = &state.cfg;
+    let limits = ServiceBuilder::new()
+        .layer(HandleErrorLayer::new(layer_error))
+        .timeout(cfg.request_timeout + BACKSTOP)
+        .load_shed()
+        .concurrency_limit(cfg.max_concurrent_requests.max(1));
+    Router::new()
+        .route("/v1/correct", post(correct).route_layer(limits))
+        .route("/v1/models", get(models))
+}
+
+async fn layer_error(err: BoxError) -> ApiError {
+    if err.is::<tower::timeout::error::Elapsed>() {
+        ApiError::new(
+            StatusCode::GATEWAY_TIMEOUT,
+            "timeout",
+            "the request took longer than the server allows",
+        )
+    } else if err.is::<tower::load_shed::error::Overloaded>() {
+        ApiError::new(
+            StatusCode::TOO_MANY_REQUESTS,
+            "overloaded",
+            "too many requests in progress; retry later",
+        )
+        .with_retry_after(1)
+    } else {
+        ApiError::internal(err.to_string())
+    }
+}
+
+/// The parameters of `POST /v1/correct`, as query parameters or form fields.
+#[derive(Debug, Default, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
+#[allow(dead_code)]
+pub struct CorrectParams {
+    /// N frames at times k/(N−1) (default 9).
+    frames: Option<usize>,
+    /// Explicit normalised times in [0, 1], comma-separated.
+    times: Option<String>,
+    /// Output framerate; needs readout_us.
+    fps: Option<f64>,
+    /// Per-row readout time in microseconds.
+    readout_us: Option<f64>,
+    /// zip | multipart | apng | gif | json (overrides Accept).
+    format: Option<String>,
+}
+
+/// Parameters as given, before validation.
+#[derive(Debug, Default)]
+struct RawParams {
+    timing: TimingSpec,
+    format: Option<String>,
+}
+
+fn parse_num<T: std::str::FromStr>(name: &str, v: &str) -> Result<T, ApiError> {
+    v.trim()
+        .parse()
+        .map_err(|_| ApiError::bad_request(format!("{name}: cannot parse {v:?} as a number")))
+}
+
+impl RawParams {
+    fn set(&mut self, name: &str, value: &str) -> Result<(), ApiError> {
+        let dup = || ApiError::bad_request(format!("parameter {name} given twice"));
+        let t = &mut self.timing;
+        match name {
+            "frames" if t.frames.is_none() => t.frames = Some(parse_num(name, value)?),
+            "times" if t.times.is_none() => {
+                t.times = Some(
+                    value
+                        .split(',')
+                        .filter(|s| !s.trim().is_empty())
+                        .map(|s| parse_num(name, s))
+                        .collect::<Result<_, _>>()?,
+                )
+            }
+            "fps" if t.fps.is_none() => t.fps = Some(parse_num(name, value)?),
+            "readout_us" if t.readout_us.is_none() => t.readout_us = Some(parse_num(name, value)?),
+            "format" if self.format.is_none() => self.format = Some(value.to_string()),
+            "frames" | "times" | "fps" | "readout_us" | "format" => return Err(dup()),
+            other => {
+                return Err(ApiError::bad_request(format!(
+                    "unknown parameter {other:?} (expected t2b, b2t, frames, times, fps, \
+                     readout_us, format)"
+                )))
+            }
+        }
+        Ok(())
+    }
+}
+
+fn multipart_error(e: MultipartError) -> ApiError {
+    if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+        ApiError::too_large(format!("request body too large: {}", e.body_text()))
+    } else {
+        ApiError::bad_request(format!("malformed multipart body: {}", e.body_text()))
+    }
+}
+
+/// Format check, dimensions from the header only (no decode), pixel limit.
+fn probe(bytes: &[u8], what: &str, max_pixels: usize) -> Result<(usize, usize), ApiError> {
+    let format = imageio::sniff_format(bytes).map_err(|e| match e {
+        crate::Error::UnsupportedFormat(m) => {
+            crate::Error::UnsupportedFormat(format!("{what}: {m}"))
+        }
+        other => other,
+    })?;
+    let (w, h) = image::ImageReader::with_format(std::io::Cursor::new(bytes), format)
+        .into_dimensions()
+        .map_err(|e| crate::Error::Decode {
+            what: what.into(),
+            reason: e.to_string(),
+        })?;
+    let (w, h) = (w as usize, h as usize);
+    if w.saturating_mul(h) > max_pixels {
+        return Err(ApiError::too_large(format!(
+            "{what} is {w}x{h} = {} pixels; this server accepts at most {max_pixels}",
+            w * h
+        )));
+    }
+    Ok((w, h))
+}
+
+fn ms(d: Duration) -> String {
+    format!("{:.3}", d.as_secs_f64() * 1e3)
+}
+
+/// Corrects one dual RS pair.
+///
+/// Multipart parts `t2b` and `b2t` (PNG or JPEG, same size); frame times as query parameters
+/// or form fields. Timing headers: `X-Drsc-Engine-Ms`, `X-Drsc-Queue-Ms`, `X-Drsc-Decode-Ms`,
+/// `X-Drsc-Encode-Ms`.
+#[utoipa::path(post, path = "/v1/correct", tag = "correction", params(CorrectParams),
+    request_body(content_type = "multipart/form-data",
+        description = "parts t2b and b2t (PNG or JPEG), optional form fields as the parameters"),
+    responses(
+        (status = 200, description = "GS frames: application/zip (frame_000.png… + frames.json), \
+            multipart/mixed, image/apng, image/gif or application/json"),
+        (status = 400, description = "bad parameters or image size mismatch", body = super::error::ErrorBody),
+        (status = 413, description = "body, pixels or frames over the limits", body = super::error::ErrorBody),
+        (status = 415, description = "unsupported image format", body = super::error::ErrorBody),
+        (status = 422, description = "undecodable image", body = super::error::ErrorBody),
+        (status = 429, description = "overloaded (Retry-After)", body = super::error::ErrorBody),
+        (status = 503, description = "not ready or shutting down", body = super::error::ErrorBody),
+        (status = 504, description = "deadline passed", body = super::error::ErrorBody)))]
+pub async fn correct(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
+    multipart: Result<Multipart, MultipartRejection>,
+) -> Result<Response, ApiError> {
+    let started = Instant::now();
+    let deadline = started + state.cfg.request_timeout;
+    match tokio::time::timeout_at(
+        deadline.into(),
+        handle(&state, &headers, query, multipart, started, deadline),
+    )
+    .await
+    {
+        Ok(r) => r,
+        Err(_) => Err(EngineError::DeadlineExceeded.into()),
+    }
+}
+
+async fn handle(
+    state: &AppState,
+    headers: &HeaderMap,
+    query: Result<Query<Vec<(String, String)>>, axum::extract::rejection::QueryRejection>,
+    multipart: Result<Multipart, MultipartRejection>,
+    started: Instant,
+    deadline: Instant,
+) -> Result<Response, ApiError> {
+    let limits = state.cfg.limits;
+    if state.is_shutting_down() {
+        return Err(EngineError::ShuttingDown.into());
+    }
+    if !state.engine.health().accepting {
+        return Err(EngineError::NotReady.into());
+    }
+    let too_long = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<usize>().ok())
+        .is_some_and(|n| n > limits.max_body_bytes);
+    if too_long {
+        return Err(ApiError::too_large(format!(
+            "request body over the {} byte limit",
+            limits.max_body_bytes
+        )));
+    }
+    let mut params = RawParams::default();
+    let Query(pairs) = query.map_err(|e| ApiError::bad_request(e.body_text()))?;
+    for (k, v) in &pairs {
+        params.set(k, v)?;
+    }
+    let mut mp = multipart.map_err(|e| ApiError::bad_request(e.body_text()))?;
+    let (mut t2b, mut b2t) = (None, None);
+    while let Some(field) = mp.next_field().await.map_err(multipart_error)? {
+        let name = field.name().unwrap_or("").to_string();
+        let bytes = field.bytes().await.map_err(multipart_error)?;
+        match name.as_str() {
+            "t2b" if t2b.is_none() => t2b = Some(bytes),
+            "b2t" if b2t.is_none() => b2t = Some(bytes),
+            "t2b" | "b2t" => return Err(ApiError::bad_request(format!("part {name} given twice"))),
+            _ => {
+                let v = std::str::from_utf8(&bytes)
+                    .map_err(|_| ApiError::bad_request(format!("field {name} is not text")))?;
+                params.set(&name, v)?;
+            }
+        }
+    }
+    let t2b = t2b.ok_or_else(|| {
+        ApiError::bad_request("missing part t2b (the top-to-bottom rolling-shutter image)")
+    })?;
+    let b2t = b2t.ok_or_else(|| {
+        ApiError::bad_request("missing part b2t (the bottom-to-top rolling-shutter image)")
+    })?;
+    let format = match &params.format {
+        Some(f) => Format::from_param(f)?,
+        None => Format::from_accept(
+            headers
+                .get(header::ACCEPT)
+                .and_then(|v| v.to_str().ok())
+                .unwrap_or("*/*"),
+        ),
+    };
+    let (w, h) = probe(&t2b, "t2b", limits.max_pixels)?;
+    let (w2, h2) = probe(&b2t, "b2t", limits.max_pixels)?;
+    if (w, h) != (w2, h2) {
+        return Err(crate::Error::InvalidImage(format!(
+            "t2b is {w}x{h} but b2t is {w2}x{h2}: the two images of a pair must have the same size"
+        ))
+        .into());
+    }
+    check_size(h, w)?;
+    let schedule = params.timing.schedule(h)?;
+    if schedule.len() > limits.max_frames {
+        return Err(ApiError::too_large(format!(
+            "{} frames requested; this server returns at most {} per pair",
+            schedule.len(),
+            limits.max_frames
+        )));
+    }
+    let t = Instant::now();
+    let (t2b, b2t) = tokio::task::spawn_blocking(move || {
+        Ok::<_, crate::Error>((imageio::decode(&t2b, "t2b")?, imageio::decode(&b2t, "b2t")?))
+    })
+    .await
+    .map_err(|e| ApiError::internal(e.to_string()))??;
+    let decode_time = t.elapsed();
+    let ticket = state.engine.submit(Job {
+        t2b,
+        b2t,
+        schedule,
+        deadline: Some(deadline),
+    })?;
+    // Dropping this future (client gone, deadline) drops the ticket: queued work is freed.
+    let out = ticket.await?;
+    let model = state
+        .engine
+        .info()
+        .model
+        .ok_or_else(|| ApiError::internal("engine reports no model"))?;
+    let manifest = FramesJson::new((out.width, out.height), &params.timing, model, &out.times);
+    let t = Instant::now();
+    let (out, encoded) = tokio::task::spawn_blocking(move || {
+        let e = encode::encode(&out, &manifest, format);
+        (out, e)
+    })
+    .await
+    .map_err(|e| ApiError::internal(e.to_string()))?;
+    let encoded = encoded?;
+    let encode_time = t.elapsed();
+    let mut resp = (StatusCode::OK, encoded.body).into_response();
+    let hs = resp.headers_mut();
+    let mut put = |k: &'static str, v: String| {
+        if let Ok(v) = HeaderValue::from_str(&v) {
+            hs.insert(k, v);
+        }
+    };
+    put("content-type", encoded.content_type);
+    if format == Format::Zip {
+        put(
+            "content-disposition",
+            "attachment; filename=\"frames.zip\"".into(),
+        );
+    }
+    put("x-drsc-frames", out.frames.len().to_string());
+    put("x-drsc-engine-ms", ms(out.timing.engine));
+    put("x-drsc-queue-ms", ms(out.timing.queue_wait));
+    put("x-drsc-decode-ms", ms(decode_time));
+    put("x-drsc-encode-ms", ms(encode_time));
+    put("x-drsc-batch-jobs", out.timing.batch_jobs.to_string());
+    put(
+        "server-timing",
+        format!(
+            "decode;dur={}, queue;dur={}, engine;dur={}, encode;dur={}, total;dur={}",
+            ms(decode_time),
+            ms(out.timing.queue_wait),
+            ms(out.timing.engine),
+            ms(encode_time),
+            ms(started.elapsed())
+        ),
+    );
+    Ok(resp)
+}
+
+/// `GET /v1/models`.
+#[derive(Debug, Serialize, utoipa::ToSchema)]
+pub struct ModelsBody {
+    /// The loaded model: preset, config, parameter count, source file, device.
+    #[schema(value_type = Object)]
+    pub model: Option<ModelInfo>,
+    pub workers: usize,
+    pub threads_per_worker: Option<usize>,
+    pub max_batch: usize,
+    pub batch_delay_ms: f64,
+    pub queue_capacity: usize,
+    pub max_frames: usize,
+    pub max_pixels: usize,
+    pub max_body_bytes: usize,
+}
+
+/// The loaded model and how it is served.
+#[utoipa::path(get, path = "/v1/models", tag = "correction",
+    responses((status = 200, body = ModelsBody)))]
+pub async fn models(State(state): State<AppState>) -> Json<ModelsBody> {
+    let i = state.engine.info();
+    let l = state.cfg.limits;
+    Json(ModelsBody {
+        model: i.model,
+        workers: i.workers,
+        threads_per_worker: i.threads_per_worker,
+        max_batch: i.max_batch,
+        batch_delay_ms: i.batch_delay_ms,
+        queue_capacity: i.queue_capacity,
+        max_frames: l.max_frames,
+        max_pixels: l.max_pixels,
+        max_body_bytes: l.max_body_bytes,
+    })
+}
