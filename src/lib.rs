@@ -12,15 +12,26 @@
 //!   network calls, image conversion.
 //! * [`imageio`]: decoding (8/16-bit PNG, JPEG, gray or RGB) and encoding frames.
 //! * [`device`]: run-time CPU/CUDA selection.
+//! * [`timing`]: frame-time requests (`frames | times | fps + readout_us`) and `frames.json`.
+//! * [`engine`]: the worker pool behind the server — one model replica per OS thread, a bounded
+//!   queue with cancellation, dynamic batching of same-size calls.
+//! * [`server`]: REST, WebSocket, health, metrics and the web page (axum); sees only
+//!   [`engine::Infer`]. [`proto`]: the WebSocket protobuf schema. [`client`]: the stream client
+//!   and the load generator behind `drsc stream` and `drsc loadtest`.
 //! * [`cli`]: the `drsc` command line (thin; all logic lives in the modules above).
 
 pub mod cli;
+pub mod client;
 pub mod device;
+pub mod engine;
 pub mod error;
 pub mod geometry;
 pub mod imageio;
 pub mod infer;
 pub mod net;
+pub mod proto;
+pub mod server;
+pub mod timing;
 pub mod warp;
 pub mod weights;
 

@@ -4,7 +4,10 @@
 pub mod bench;
 pub mod convert;
 pub mod correct;
+pub mod loadtest;
 pub mod model_args;
+pub mod serve;
+pub mod stream;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -40,6 +43,12 @@ pub enum Command {
     Convert(convert::ConvertArgs),
     /// Measure network speed for both presets (ms per call, ms per GS frame, frames/s).
     Bench(bench::BenchArgs),
+    /// Serve the REST API, the WebSocket stream and the web page (see README "Server").
+    Serve(serve::ServeArgs),
+    /// Stream a folder of pairs (N_t2b.png / N_b2t.png) to a server over WebSocket.
+    Stream(stream::StreamArgs),
+    /// Load-test a local server: throughput, latency percentiles, server overhead.
+    Loadtest(loadtest::LoadtestArgs),
 }
 
 /// Sets up `tracing` on stderr (RUST_LOG filters; default `info`).
@@ -63,6 +72,9 @@ pub fn main() -> ExitCode {
         Command::Correct(a) => correct::run(a),
         Command::Convert(a) => convert::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Serve(a) => serve::run(a),
+        Command::Stream(a) => stream::run(a),
+        Command::Loadtest(a) => loadtest::run(a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

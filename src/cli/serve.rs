@@ -1,0 +1,205 @@
+//! `drsc serve`: flags → engine and server configs, then [`crate::server::serve`] until SIGINT
+//! or SIGTERM.
+
+use super::model_args::ModelArgs;
+use crate::engine::{Engine, EngineConfig, Factory, Hooks};
+use crate::infer::{Corrector, Model};
+use crate::net::Preset;
+use crate::server::{self, metrics::Metrics, AppState, Limits, ServerConfig, WsConfig};
+use crate::{Error, Result};
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::time::Duration;
+
+#[derive(Debug, clap::Args)]
+pub struct ServeArgs {
+    /// Address to listen on.
+    #[arg(long, env = "DRSC_LISTEN", default_value = "127.0.0.1:8080")]
+    pub listen: SocketAddr,
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// Serve UNTRAINED deterministic weights of this preset instead of a model file: only to
+    /// try the API and measure speed (the frames are not corrected images).
+    #[arg(long, value_enum, env = "DRSC_DEMO_WEIGHTS", conflicts_with = "model")]
+    pub demo_weights: Option<Preset>,
+    /// Model workers (each a dedicated thread with its own model replica).
+    #[arg(long, env = "DRSC_WORKERS", default_value_t = 1)]
+    pub workers: usize,
+    /// Queued requests beyond which new ones are refused at once (429).
+    #[arg(long, env = "DRSC_QUEUE_CAPACITY", default_value_t = 64)]
+    pub queue_capacity: usize,
+    /// Network calls per forward batch (calls of same-size requests are batched together).
+    #[arg(long, env = "DRSC_MAX_BATCH", default_value_t = 4)]
+    pub max_batch: usize,
+    /// How long the oldest queued request may wait for a fuller batch, ms.
+    #[arg(long, env = "DRSC_BATCH_DELAY_MS", default_value_t = 2.0)]
+    pub batch_delay_ms: f64,
+    /// Deadline of one request, seconds (504 after it).
+    #[arg(long, env = "DRSC_REQUEST_TIMEOUT", default_value_t = 30.0)]
+    pub request_timeout: f64,
+    /// On SIGTERM/SIGINT, time allowed to finish in-flight work, seconds.
+    #[arg(long, env = "DRSC_DRAIN_TIMEOUT", default_value_t = 30.0)]
+    pub drain_timeout: f64,
+    /// Largest request body (a multipart upload or a WebSocket message), MiB.
+    #[arg(long, env = "DRSC_MAX_BODY_MB", default_value_t = 64)]
+    pub max_body_mb: usize,
+    /// Largest input image, pixels (W·H).
+    #[arg(long, env = "DRSC_MAX_PIXELS", default_value_t = 4096 * 4096)]
+    pub max_pixels: usize,
+    /// Most GS frames per pair.
+    #[arg(long, env = "DRSC_MAX_FRAMES", default_value_t = 64)]
+    pub max_frames: usize,
+    /// Concurrent POST /v1/correct requests in progress (uploads included); more get 429.
+    #[arg(long, env = "DRSC_MAX_CONCURRENT_REQUESTS", default_value_t = 256)]
+    pub max_concurrent_requests: usize,
+    /// WebSocket: pairs in flight granted by default (clients may ask up to --ws-max-window).
+    #[arg(long, env = "DRSC_WS_WINDOW", default_value_t = 4)]
+    pub ws_window: u32,
+    #[arg(long, env = "DRSC_WS_MAX_WINDOW", default_value_t = 32)]
+    pub ws_max_window: u32,
+    /// WebSocket: close sessions silent this long with nothing in flight, seconds.
+    #[arg(long, env = "DRSC_WS_IDLE_TIMEOUT", default_value_t = 60.0)]
+    pub ws_idle_timeout: f64,
+    /// WebSocket: server ping interval, seconds.
+    #[arg(long, env = "DRSC_WS_PING_INTERVAL", default_value_t = 15.0)]
+    pub ws_ping_interval: f64,
+}
+
+fn secs(name: &str, v: f64) -> Result<Duration> {
+    Duration::try_from_secs_f64(v)
+        .ok()
+        .filter(|d| !d.is_zero())
+        .ok_or_else(|| Error::InvalidArgument(format!("--{name} must be > 0 seconds, got {v}")))
+}
+
+impl ServeArgs {
+    /// The validated engine and server settings.
+    pub fn configs(&self) -> Result<(EngineConfig, ServerConfig)> {
+        if self.workers == 0 || self.queue_capacity == 0 || self.max_batch == 0 {
+            return Err(Error::InvalidArgument(
+                "--workers, --queue-capacity and --max-batch must be at least 1".into(),
+            ));
+        }
+        if self.model.threads == Some(0) {
+            return Err(Error::InvalidArgument(
+                "--threads must be at least 1".into(),
+            ));
+        }
+        let batch_delay = Duration::try_from_secs_f64(self.batch_delay_ms / 1e3).map_err(|_| {
+            Error::InvalidArgument(format!(
+                "--batch-delay-ms must be ≥ 0, got {}",
+                self.batch_delay_ms
+            ))
+        })?;
+        let engine = EngineConfig {
+            workers: self.workers,
+            threads: self.model.threads,
+            queue_capacity: self.queue_capacity,
+            max_batch: self.max_batch,
+            batch_delay,
+            ..EngineConfig::default()
+        };
+        let server = ServerConfig {
+            limits: Limits {
+                max_body_bytes: self.max_body_mb.saturating_mul(1 << 20),
+                max_pixels: self.max_pixels,
+                max_frames: self.max_frames,
+            },
+            request_timeout: secs("request-timeout", self.request_timeout)?,
+            drain_timeout: secs("drain-timeout", self.drain_timeout)?,
+            max_concurrent_requests: self.max_concurrent_requests,
+            ws: WsConfig {
+                default_window: self.ws_window.max(1),
+                max_window: self.ws_max_window.max(self.ws_window).max(1),
+                ping_interval: secs("ws-ping-interval", self.ws_ping_interval)?,
+                idle_timeout: secs("ws-idle-timeout", self.ws_idle_timeout)?,
+            },
+        };
+        Ok((engine, server))
+    }
+
+    /// Builds one replica; the factory every worker calls.
+    pub fn factory(&self) -> Factory {
+        let args = self.model.clone();
+        let demo = self.demo_weights;
+        let max_batch = self.max_batch;
+        Arc::new(move |worker| {
+            let mut device = args.device.resolve()?;
+            if let tch::Device::Cuda(_) = device {
+                let n = tch::Cuda::device_count().max(1) as usize;
+                device = tch::Device::Cuda(worker % n);
+            }
+            let model = match (&args.model, demo) {
+                (_, Some(p)) => {
+                    let mut m = Model::deterministic(p.config(), 1.0, device);
+                    m.info.source = "deterministic (UNTRAINED demo weights)".into();
+                    m
+                }
+                (Some(path), None) => Model::load(path, args.preset, device)?,
+                (None, None) => Model::embedded_default(args.preset, device)?,
+            };
+            Ok(Corrector::new(model)
+                .with_precision(args.precision)
+                .with_max_batch(max_batch))
+        })
+    }
+}
+
+pub fn run(a: ServeArgs) -> Result<()> {
+    let (engine_cfg, server_cfg) = a.configs()?;
+    let factory = a.factory();
+    // Fail fast, with the loader's message, before binding anything (no model, bad file).
+    drop(factory(0)?);
+    if a.demo_weights.is_some() {
+        tracing::warn!("serving UNTRAINED demo weights: output frames are not real corrections");
+    }
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| Error::io("tokio runtime", e))?;
+    rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(a.listen)
+            .await
+            .map_err(|e| Error::io(a.listen.to_string(), e))?;
+        let metrics = Metrics::new().map_err(|e| Error::InvalidArgument(e.to_string()))?;
+        let engine = Engine::start(
+            engine_cfg,
+            factory,
+            Hooks::default(),
+            metrics.engine.clone(),
+        )
+        .map_err(|e| Error::io("worker threads", e))?;
+        let state = AppState::new(engine, server_cfg, metrics);
+        tracing::info!(
+            addr = %a.listen,
+            workers = a.workers,
+            "listening on http://{} (web page at /, readiness at /v2/health/ready)",
+            a.listen
+        );
+        server::serve(listener, state, shutdown_signal())
+            .await
+            .map_err(|e| Error::io(a.listen.to_string(), e))
+    })
+}
+
+/// SIGINT (Ctrl-C) or SIGTERM.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => tracing::info!("SIGINT received"),
+        _ = term => tracing::info!("SIGTERM received"),
+    }
+}

@@ -1,0 +1,117 @@
+//! `drsc stream`: streams a folder of pairs to a server's `GET /v1/stream` and writes the
+//! frames (`OUT/N_frame_KKK.png` …) and `OUT/stream.json`.
+
+use super::correct::TimingArgs;
+use crate::client::{self, stream};
+use crate::proto::v1;
+use crate::{Error, Result};
+use std::path::PathBuf;
+use std::time::Duration;
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum EncodingArg {
+    Png,
+    Jpeg,
+    Raw,
+}
+
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum PolicyArg {
+    Block,
+    DropOldest,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct StreamArgs {
+    /// Server stream URL.
+    #[arg(long, default_value = "ws://127.0.0.1:8080/v1/stream")]
+    pub url: String,
+    /// Folder of pairs `N_t2b.png` / `N_b2t.png` (or .jpg).
+    #[arg(long)]
+    pub pairs: PathBuf,
+    /// Output folder (created).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub timing: TimingArgs,
+    /// Frame encoding the server sends.
+    #[arg(long, value_enum, default_value = "png")]
+    pub encoding: EncodingArg,
+    /// Flow control: wait for credits (block) or let the server drop stale pairs.
+    #[arg(long, value_enum, default_value = "block")]
+    pub policy: PolicyArg,
+    /// Pairs in flight to ask for (0: server default).
+    #[arg(long, default_value_t = 0)]
+    pub window: u32,
+    /// Capture interval between pairs, µs (capture timestamp of pair N = N × interval).
+    #[arg(long, default_value_t = 33_333.0)]
+    pub capture_interval_us: f64,
+    /// Pace sending like a live camera (one pair per capture interval).
+    #[arg(long)]
+    pub live: bool,
+}
+
+pub fn run(a: StreamArgs) -> Result<()> {
+    client::require_loopback(&a.url)?;
+    let files = client::pair_files(&a.pairs)?;
+    let mut pairs = Vec::new();
+    for (n, t2b, b2t) in &files {
+        pairs.push(stream::PairBytes {
+            seq: *n,
+            capture_ts_ns: (*n as f64 * a.capture_interval_us * 1e3).round() as i64,
+            t2b: std::fs::read(t2b).map_err(|e| Error::io(t2b, e))?,
+            b2t: std::fs::read(b2t).map_err(|e| Error::io(b2t, e))?,
+        });
+    }
+    let (encoding, ext) = match a.encoding {
+        EncodingArg::Png => (v1::Encoding::Png, "png"),
+        EncodingArg::Jpeg => (v1::Encoding::Jpeg, "jpg"),
+        EncodingArg::Raw => (v1::Encoding::RawRgb8, "rgb"),
+    };
+    let opts = stream::StreamOptions {
+        timing: a.timing.spec(),
+        encoding,
+        policy: match a.policy {
+            PolicyArg::Block => v1::DropPolicy::Block,
+            PolicyArg::DropOldest => v1::DropPolicy::DropOldest,
+        },
+        window: a.window,
+        pace: a
+            .live
+            .then(|| Duration::from_secs_f64(a.capture_interval_us / 1e6)),
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| Error::io("tokio runtime", e))?;
+    let report = rt.block_on(stream::run(&a.url, pairs, &opts))?;
+    std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
+    let mut written = 0;
+    for p in &report.pairs {
+        for f in &p.frames {
+            let path = a.out.join(format!("{}_frame_{:03}.{ext}", p.seq, f.index));
+            std::fs::write(&path, &f.image).map_err(|e| Error::io(&path, e))?;
+            written += 1;
+        }
+    }
+    let path = a.out.join("stream.json");
+    let text =
+        serde_json::to_string_pretty(&report).map_err(|e| Error::InvalidArgument(e.to_string()))?;
+    std::fs::write(&path, text + "\n").map_err(|e| Error::io(&path, e))?;
+    let done = report
+        .pairs
+        .iter()
+        .filter(|p| matches!(p.outcome, stream::Outcome::Done { .. }))
+        .count();
+    println!(
+        "{} pairs: {done} corrected, {} dropped or failed; {written} frames written to {} in {:.2} s",
+        files.len(),
+        report.pairs.len() - done,
+        a.out.display(),
+        report.wall_s
+    );
+    for e in &report.errors {
+        eprintln!("drsc stream: {e}");
+    }
+    Ok(())
+}

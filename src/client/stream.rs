@@ -1,0 +1,266 @@
+//! The WebSocket stream client: Config → Ready, pairs sent within the granted credits (policy
+//! `block`) or paced freely (`drop-oldest`), frames collected per pair, End, close.
+
+use crate::proto::v1::{self, client_message, server_message, ClientMessage, ServerMessage};
+use crate::proto::SUBPROTOCOL_V1;
+use crate::timing::TimingSpec;
+use crate::{Error, Result};
+use futures_util::{SinkExt, StreamExt};
+use prost::Message as _;
+use serde::Serialize;
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tokio_tungstenite::tungstenite::Message;
+
+/// One pair to send.
+#[derive(Debug, Clone)]
+pub struct PairBytes {
+    pub seq: u64,
+    pub capture_ts_ns: i64,
+    pub t2b: Vec<u8>,
+    pub b2t: Vec<u8>,
+}
+
+/// Stream settings.
+#[derive(Debug, Clone)]
+pub struct StreamOptions {
+    pub timing: TimingSpec,
+    pub encoding: v1::Encoding,
+    pub policy: v1::DropPolicy,
+    /// Window asked for (0: server default).
+    pub window: u32,
+    /// Pause between pairs (a live source); `None` sends as fast as credits allow.
+    pub pace: Option<Duration>,
+}
+
+/// A received frame.
+#[derive(Debug, Clone, Serialize)]
+pub struct FrameOut {
+    pub index: u32,
+    pub time: f64,
+    pub timestamp_ns: i64,
+    pub offset_us: f64,
+    pub width: u32,
+    pub height: u32,
+    #[serde(skip)]
+    pub image: Vec<u8>,
+}
+
+/// How one pair ended.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+#[serde(rename_all = "snake_case", tag = "outcome")]
+pub enum Outcome {
+    Done { engine_ms: f64 },
+    Dropped { reason: String },
+    Error { code: String, message: String },
+}
+
+/// Everything about one pair.
+#[derive(Debug, Clone, Serialize)]
+pub struct PairResult {
+    pub seq: u64,
+    #[serde(flatten)]
+    pub outcome: Outcome,
+    pub frames: Vec<FrameOut>,
+    /// Sent → answered, ms.
+    pub latency_ms: f64,
+}
+
+/// The whole stream.
+#[derive(Debug, Clone, Serialize)]
+pub struct StreamReport {
+    pub window: u32,
+    /// Pairs in the order their answers completed.
+    pub pairs: Vec<PairResult>,
+    /// Connection-level errors (no seq).
+    pub errors: Vec<String>,
+    /// Every message kind in arrival order, for ordering checks (`frame:seq:index`,
+    /// `done:seq`, `dropped:seq`, `error:seq`).
+    #[serde(skip)]
+    pub events: Vec<String>,
+    pub close_code: Option<u16>,
+    pub wall_s: f64,
+}
+
+fn encode(m: client_message::Msg) -> Message {
+    Message::Binary(ClientMessage { msg: Some(m) }.encode_to_vec().into())
+}
+
+/// Streams `pairs` to `url` (`ws://host:port/v1/stream`) and collects every answer.
+///
+/// # Errors
+/// Connection failures, protocol violations by the server, a refused config.
+pub async fn run(url: &str, pairs: Vec<PairBytes>, opts: &StreamOptions) -> Result<StreamReport> {
+    let net =
+        |e: tokio_tungstenite::tungstenite::Error| Error::InvalidArgument(format!("{url}: {e}"));
+    let mut req = url.into_client_request().map_err(net)?;
+    req.headers_mut().insert(
+        "sec-websocket-protocol",
+        SUBPROTOCOL_V1
+            .parse()
+            .map_err(|_| Error::InvalidArgument("subprotocol".into()))?,
+    );
+    let (mut ws, _) = tokio_tungstenite::connect_async(req).await.map_err(net)?;
+    let t0 = Instant::now();
+    let t = &opts.timing;
+    let timing = if let Some(times) = &t.times {
+        Some(v1::config::Timing::Times(v1::Times {
+            times: times.clone(),
+        }))
+    } else if let Some(fps) = t.fps {
+        Some(v1::config::Timing::Fps(fps))
+    } else {
+        t.frames.map(|n| v1::config::Timing::Frames(n as u32))
+    };
+    ws.send(encode(client_message::Msg::Config(v1::Config {
+        timing,
+        readout_us: t.readout_us.unwrap_or(0.0),
+        encoding: opts.encoding as i32,
+        drop_policy: opts.policy as i32,
+        window: opts.window,
+    })))
+    .await
+    .map_err(net)?;
+    let mut report = StreamReport {
+        window: 0,
+        pairs: Vec::new(),
+        errors: Vec::new(),
+        events: Vec::new(),
+        close_code: None,
+        wall_s: 0.0,
+    };
+    // Wait for Ready.
+    let mut credits: i64 = loop {
+        match ws.next().await {
+            Some(Ok(Message::Binary(b))) => {
+                let m = ServerMessage::decode(b.as_ref())
+                    .map_err(|e| Error::InvalidArgument(format!("bad server message: {e}")))?;
+                match m.msg {
+                    Some(server_message::Msg::Ready(r)) => {
+                        report.window = r.window;
+                        break i64::from(r.window);
+                    }
+                    Some(server_message::Msg::Error(e)) => {
+                        return Err(Error::InvalidArgument(format!(
+                            "server refused the config: {} ({})",
+                            e.message, e.code
+                        )))
+                    }
+                    _ => continue,
+                }
+            }
+            Some(Ok(_)) => continue,
+            Some(Err(e)) => return Err(net(e)),
+            None => return Err(Error::InvalidArgument("server closed before Ready".into())),
+        }
+    };
+    let total = pairs.len();
+    let mut queue = pairs.into_iter();
+    let mut sent_at: BTreeMap<u64, Instant> = BTreeMap::new();
+    let mut frames: BTreeMap<u64, Vec<FrameOut>> = BTreeMap::new();
+    let mut answered = 0usize;
+    let mut ended = false;
+    let mut next_send = tokio::time::Instant::now();
+    loop {
+        let may_send = !ended
+            && (opts.policy == v1::DropPolicy::DropOldest || credits > 0)
+            && !queue.as_slice().is_empty();
+        if !ended && queue.as_slice().is_empty() {
+            ws.send(encode(client_message::Msg::End(v1::End {})))
+                .await
+                .map_err(net)?;
+            ended = true;
+        }
+        tokio::select! {
+            _ = tokio::time::sleep_until(next_send), if may_send => {
+                if let Some(p) = queue.next() {
+                    sent_at.insert(p.seq, Instant::now());
+                    credits -= 1;
+                    ws.send(encode(client_message::Msg::Pair(v1::Pair {
+                        seq: p.seq,
+                        capture_ts_ns: p.capture_ts_ns,
+                        t2b: p.t2b,
+                        b2t: p.b2t,
+                    })))
+                    .await
+                    .map_err(net)?;
+                    next_send = tokio::time::Instant::now() + opts.pace.unwrap_or_default();
+                }
+            }
+            m = ws.next() => {
+                let msg = match m {
+                    None => break,
+                    Some(Err(e)) => return Err(net(e)),
+                    Some(Ok(Message::Close(f))) => {
+                        report.close_code = f.map(|f| u16::from(f.code));
+                        break;
+                    }
+                    Some(Ok(Message::Binary(b))) => ServerMessage::decode(b.as_ref())
+                        .map_err(|e| Error::InvalidArgument(format!("bad server message: {e}")))?,
+                    Some(Ok(_)) => continue,
+                };
+                let latency = |seq: u64, sent_at: &BTreeMap<u64, Instant>| {
+                    sent_at.get(&seq).map_or(0.0, |t| t.elapsed().as_secs_f64() * 1e3)
+                };
+                match msg.msg {
+                    Some(server_message::Msg::Frame(f)) => {
+                        report.events.push(format!("frame:{}:{}", f.seq, f.index));
+                        frames.entry(f.seq).or_default().push(FrameOut {
+                            index: f.index,
+                            time: f.time,
+                            timestamp_ns: f.timestamp_ns,
+                            offset_us: f.offset_us,
+                            width: f.width,
+                            height: f.height,
+                            image: f.image,
+                        });
+                    }
+                    Some(server_message::Msg::PairDone(d)) => {
+                        report.events.push(format!("done:{}", d.seq));
+                        answered += 1;
+                        report.pairs.push(PairResult {
+                            seq: d.seq,
+                            outcome: Outcome::Done { engine_ms: d.engine_ms },
+                            frames: frames.remove(&d.seq).unwrap_or_default(),
+                            latency_ms: latency(d.seq, &sent_at),
+                        });
+                    }
+                    Some(server_message::Msg::Dropped(d)) => {
+                        report.events.push(format!("dropped:{}", d.seq));
+                        answered += 1;
+                        report.pairs.push(PairResult {
+                            seq: d.seq,
+                            outcome: Outcome::Dropped { reason: d.reason },
+                            frames: vec![],
+                            latency_ms: latency(d.seq, &sent_at),
+                        });
+                    }
+                    Some(server_message::Msg::Error(e)) => match e.seq {
+                        Some(seq) => {
+                            report.events.push(format!("error:{seq}"));
+                            answered += 1;
+                            report.pairs.push(PairResult {
+                                seq,
+                                outcome: Outcome::Error { code: e.code, message: e.message },
+                                frames: frames.remove(&seq).unwrap_or_default(),
+                                latency_ms: latency(seq, &sent_at),
+                            });
+                        }
+                        None => report.errors.push(format!("{}: {}", e.code, e.message)),
+                    },
+                    Some(server_message::Msg::Credit(c)) => credits += i64::from(c.credits),
+                    Some(server_message::Msg::Ready(_)) | None => {}
+                }
+            }
+        }
+    }
+    if answered < total {
+        report.errors.push(format!(
+            "{} of {total} pairs got no answer before the connection closed",
+            total - answered
+        ));
+    }
+    report.wall_s = t0.elapsed().as_secs_f64();
+    Ok(report)
+}
