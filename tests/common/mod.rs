@@ -1,6 +1,8 @@
 //! Helpers shared by the integration tests: fixture loading and the fixtures' tolerances.
 #![allow(dead_code)]
 
+pub mod server;
+
 use std::collections::HashMap;
 use std::path::PathBuf;
 use tch::{Kind, Tensor};

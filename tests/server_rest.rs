@@ -1,0 +1,603 @@
+//! REST API over a real listener with the real engine (tiny deterministic weights).
+
+use crate::common::server::*;
+use drsc::engine::Infer;
+use drsc::infer::Schedule;
+use std::io::Read;
+use std::time::Duration;
+
+fn client() -> reqwest::Client {
+    reqwest::Client::builder()
+        .timeout(Duration::from_secs(60))
+        .build()
+        .unwrap()
+}
+
+async fn json_error(resp: reqwest::Response) -> (u16, String, String) {
+    let status = resp.status().as_u16();
+    let v: serde_json::Value = resp.json().await.expect("error body is JSON");
+    let code = v["error"]["code"].as_str().expect("error.code").to_string();
+    let msg = v["error"]["message"]
+        .as_str()
+        .expect("error.message")
+        .to_string();
+    assert!(!msg.is_empty());
+    (status, code, msg)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn round_trip_zip_and_other_formats() {
+    let s = TestServer::ready(Opts::default()).await;
+    let (w, h) = (48u32, 40u32);
+    let (t2b, b2t) = (png(w, h, 1), png(w, h, 2));
+    let want = expected_frames(&t2b, &b2t, &Schedule::uniform(5).unwrap());
+    let resp = client()
+        .post(s.url("/v1/correct?frames=5&readout_us=10"))
+        .multipart(form(t2b.clone(), b2t.clone()))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 200);
+    assert_eq!(resp.headers()["content-type"], "application/zip");
+    assert!(resp.headers().contains_key("x-drsc-engine-ms"));
+    assert!(resp.headers().contains_key("x-request-id"));
+    let body = resp.bytes().await.unwrap();
+    let mut zip = zip::ZipArchive::new(std::io::Cursor::new(body.to_vec())).unwrap();
+    assert_eq!(zip.len(), 6);
+    let mut manifest = String::new();
+    zip.by_name("frames.json")
+        .unwrap()
+        .read_to_string(&mut manifest)
+        .unwrap();
+    let m: serde_json::Value = serde_json::from_str(&manifest).unwrap();
+    assert_eq!(
+        (m["width"].as_u64(), m["height"].as_u64()),
+        (Some(48), Some(40))
+    );
+    assert_eq!(m["model"]["preset"], "custom");
+    let frames = m["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 5);
+    for (k, f) in frames.iter().enumerate() {
+        let t = k as f64 / 4.0;
+        assert_eq!(f["index"].as_u64(), Some(k as u64));
+        assert_eq!(f["file"], format!("frame_{k:03}.png"));
+        assert!((f["time"].as_f64().unwrap() - t).abs() < 1e-12);
+        // offset = t · (H − 1) · readout_us
+        assert!((f["offset_us"].as_f64().unwrap() - t * 39.0 * 10.0).abs() < 1e-9);
+        let mut png_bytes = Vec::new();
+        zip.by_name(&format!("frame_{k:03}.png"))
+            .unwrap()
+            .read_to_end(&mut png_bytes)
+            .unwrap();
+        let (fw, fh, rgb) = decode_rgb8(&png_bytes);
+        assert_eq!((fw, fh), (w, h));
+        assert!(
+            max_u8_diff(&rgb, &want[k]) <= 1,
+            "frame {k} differs from the corrector"
+        );
+    }
+
+    // JSON: times + base64 PNGs; fps mode.
+    let resp = client()
+        .post(s.url("/v1/correct"))
+        .header("accept", "application/json")
+        .multipart(
+            form(t2b.clone(), b2t.clone())
+                .text("fps", "10000")
+                .text("readout_us", "25"),
+        )
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 200);
+    let v: serde_json::Value = resp.json().await.unwrap();
+    let n = Schedule::from_fps(10000.0, 25.0, 40).unwrap().len();
+    assert_eq!(v["frames"].as_array().unwrap().len(), n);
+    assert!(v["frames"][1]["png_base64"].as_str().unwrap().len() > 100);
+
+    // multipart/mixed: one PNG part per frame with its time.
+    let resp = client()
+        .post(s.url("/v1/correct?times=0,0.5,1&format=multipart"))
+        .multipart(form(t2b.clone(), b2t.clone()))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 200);
+    let ct = resp.headers()["content-type"].to_str().unwrap().to_string();
+    assert!(ct.starts_with("multipart/mixed; boundary="));
+    let text = String::from_utf8_lossy(&resp.bytes().await.unwrap()).to_string();
+    assert_eq!(text.matches("Content-Type: image/png").count(), 3);
+    assert!(text.contains("X-Frame-Time: 0.5"));
+
+    // APNG: an animated PNG with every frame.
+    let resp = client()
+        .post(s.url("/v1/correct?frames=4"))
+        .header("accept", "image/apng")
+        .multipart(form(t2b.clone(), b2t.clone()))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.headers()["content-type"], "image/apng");
+    let bytes = resp.bytes().await.unwrap();
+    let reader = png::Decoder::new(std::io::Cursor::new(bytes.to_vec()))
+        .read_info()
+        .unwrap();
+    assert_eq!(reader.info().animation_control().unwrap().num_frames, 4);
+
+    // GIF.
+    let resp = client()
+        .post(s.url("/v1/correct?frames=3&format=gif"))
+        .multipart(form(t2b, b2t))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.headers()["content-type"], "image/gif");
+    let bytes = resp.bytes().await.unwrap();
+    let dec = image::codecs::gif::GifDecoder::new(std::io::Cursor::new(bytes.to_vec())).unwrap();
+    use image::AnimationDecoder;
+    assert_eq!(dec.into_frames().count(), 3);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_error_status_is_json() {
+    let mut opts = Opts::default();
+    opts.server.limits.max_body_bytes = 64 * 1024;
+    opts.server.limits.max_pixels = 48 * 40;
+    opts.server.limits.max_frames = 8;
+    let s = TestServer::ready(opts).await;
+    let c = client();
+    let (a, b) = (png(48, 40, 1), png(48, 40, 2));
+    let post = |q: &str, f: reqwest::multipart::Form| {
+        c.post(s.url(&format!("/v1/correct{q}")))
+            .multipart(f)
+            .send()
+    };
+    let cases: Vec<(&str, reqwest::multipart::Form, u16, &str)> = vec![
+        (
+            "",
+            reqwest::multipart::Form::new().part("t2b", reqwest::multipart::Part::bytes(a.clone())),
+            400,
+            "bad_request",
+        ),
+        ("", form(a.clone(), png(40, 40, 2)), 400, "invalid_image"),
+        ("?frames=1", form(a.clone(), b.clone()), 400, "bad_request"),
+        (
+            "?frames=3&times=0,1",
+            form(a.clone(), b.clone()),
+            400,
+            "bad_request",
+        ),
+        ("?fps=100", form(a.clone(), b.clone()), 400, "bad_request"),
+        (
+            "?frames=abc",
+            form(a.clone(), b.clone()),
+            400,
+            "bad_request",
+        ),
+        (
+            "?times=0,1.5",
+            form(a.clone(), b.clone()),
+            400,
+            "bad_request",
+        ),
+        (
+            "?format=tiff",
+            form(a.clone(), b.clone()),
+            400,
+            "bad_request",
+        ),
+        (
+            "?colour=red",
+            form(a.clone(), b.clone()),
+            400,
+            "bad_request",
+        ),
+        ("", form(vec![7u8; 100 * 1024], b.clone()), 413, "too_large"),
+        ("", form(png(64, 48, 1), png(64, 48, 2)), 413, "too_large"),
+        ("?frames=9", form(a.clone(), b.clone()), 413, "too_large"),
+        (
+            "",
+            form(b"GIF89a\x01\x00\x01\x00\x00\x00\x00;".to_vec(), b.clone()),
+            415,
+            "unsupported_format",
+        ),
+        (
+            "?frames=3",
+            form(a[..a.len() / 2].to_vec(), b.clone()),
+            422,
+            "decode",
+        ),
+    ];
+    for (q, f, status, code) in cases {
+        let (st, cd, msg) = json_error(post(q, f).await.unwrap()).await;
+        assert_eq!((st, cd.as_str()), (status, code), "{q}: {msg}");
+    }
+    let (st, code, msg) =
+        json_error(post("?fps=100", form(a.clone(), b.clone())).await.unwrap()).await;
+    assert!(
+        msg.contains("--fps needs --readout-us"),
+        "{st} {code} {msg}"
+    );
+    let r = c.get(s.url("/nope")).send().await.unwrap();
+    assert_eq!(json_error(r).await.0, 404);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn deadline_gives_504_and_the_server_keeps_serving() {
+    let mut opts = Opts::default();
+    opts.server.request_timeout = Duration::from_millis(400);
+    let s = TestServer::ready(opts).await;
+    s.gate.close();
+    let (a, b) = (png(32, 32, 1), png(32, 32, 2));
+    let r = client()
+        .post(s.url("/v1/correct?frames=3"))
+        .multipart(form(a.clone(), b.clone()))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(
+        json_error(r).await,
+        (
+            504,
+            "timeout".into(),
+            "the request deadline passed before the work finished".into()
+        )
+    );
+    s.gate.open();
+    let r = client()
+        .post(s.url("/v1/correct?frames=3"))
+        .multipart(form(a, b))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn overload_is_429_and_accepted_requests_all_complete() {
+    let mut opts = Opts::default();
+    opts.engine.queue_capacity = 2;
+    let s = TestServer::ready(opts).await;
+    s.gate.close();
+    let (a, b) = (png(32, 32, 3), png(32, 32, 4));
+    let send = |q: &'static str| {
+        let (c, url, f) = (client(), s.url(q), form(a.clone(), b.clone()));
+        tokio::spawn(async move { c.post(url).multipart(f).send().await.unwrap() })
+    };
+    // One request is taken by the worker (held at the gate), two fill the queue...
+    let first = send("/v1/correct?frames=3");
+    s.gate.wait_entered(1).await;
+    let queued: Vec<_> = (0..2).map(|_| send("/v1/correct?frames=4")).collect();
+    let e = s.engine.clone();
+    wait_until(|| e.health().queue_depth == 2, "two queued requests").await;
+    // ...and the rest are refused at once.
+    for _ in 0..3 {
+        let r = client()
+            .post(s.url("/v1/correct?frames=3"))
+            .multipart(form(a.clone(), b.clone()))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.headers()["retry-after"], "1");
+        assert_eq!(json_error(r).await.0, 429);
+    }
+    s.gate.open();
+    let r = first.await.unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(r.headers()["x-drsc-frames"], "3");
+    for q in queued {
+        let r = q.await.unwrap();
+        assert_eq!(r.status(), 200);
+        assert_eq!(r.headers()["x-drsc-frames"], "4");
+    }
+    let m = client()
+        .get(s.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert_eq!(
+        metric(
+            &m,
+            "drsc_http_requests_total{route=\"/v1/correct\",status=\"429\"}"
+        ),
+        Some(3.0)
+    );
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fifty_concurrent_requests_are_all_answered_correctly() {
+    let mut opts = Opts::default();
+    opts.engine.workers = 2;
+    opts.engine.queue_capacity = 64;
+    let s = TestServer::ready(opts).await;
+    let inputs: Vec<(Vec<u8>, Vec<u8>)> = (0..2)
+        .map(|i| (png(32, 32, 10 + i), png(32, 32, 20 + i)))
+        .collect();
+    let want: Vec<Vec<Vec<u8>>> = inputs
+        .iter()
+        .map(|(a, b)| expected_frames(a, b, &Schedule::uniform(3).unwrap()))
+        .collect();
+    let mut tasks = Vec::new();
+    for i in 0..50 {
+        let (a, b) = inputs[i % 2].clone();
+        let url = s.url("/v1/correct?frames=3&format=json");
+        tasks.push(tokio::spawn(async move {
+            let r = client()
+                .post(url)
+                .multipart(form(a, b))
+                .send()
+                .await
+                .unwrap();
+            assert_eq!(r.status(), 200);
+            (i, r.json::<serde_json::Value>().await.unwrap())
+        }));
+    }
+    use base64::Engine as _;
+    for t in tasks {
+        let (i, v) = t.await.unwrap();
+        let frames = v["frames"].as_array().unwrap();
+        assert_eq!(frames.len(), 3);
+        for (k, f) in frames.iter().enumerate() {
+            let png = base64::engine::general_purpose::STANDARD
+                .decode(f["png_base64"].as_str().unwrap())
+                .unwrap();
+            let (_, _, rgb) = decode_rgb8(&png);
+            assert!(
+                max_u8_diff(&rgb, &want[i % 2][k]) <= 1,
+                "request {i} frame {k}"
+            );
+        }
+    }
+    let m = client()
+        .get(s.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert_eq!(metric(&m, "drsc_gs_frames_total"), Some(150.0));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn client_disconnect_frees_queued_work() {
+    use tokio::io::AsyncWriteExt;
+    let s = TestServer::ready(Opts::default()).await;
+    s.gate.close();
+    let (a, b) = (png(32, 32, 5), png(32, 32, 6));
+    let c = client();
+    let (url, f) = (s.url("/v1/correct?frames=3"), form(a.clone(), b.clone()));
+    let running = tokio::spawn(async move { c.post(url).multipart(f).send().await.unwrap() });
+    s.gate.wait_entered(1).await;
+    // A raw HTTP/1.1 upload that we abandon once it is queued.
+    let boundary = "xBOUNDARYx";
+    let mut body = Vec::new();
+    for (name, bytes) in [("t2b", &a), ("b2t", &b)] {
+        body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"; filename=\"{name}.png\"\r\nContent-Type: image/png\r\n\r\n").as_bytes());
+        body.extend_from_slice(bytes);
+        body.extend_from_slice(b"\r\n");
+    }
+    body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
+    let mut tcp = tokio::net::TcpStream::connect(s.addr).await.unwrap();
+    let head = format!("POST /v1/correct?frames=3 HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary={boundary}\r\nContent-Length: {}\r\n\r\n", body.len());
+    tcp.write_all(head.as_bytes()).await.unwrap();
+    tcp.write_all(&body).await.unwrap();
+    let e = s.engine.clone();
+    wait_until(
+        || e.health().queue_depth == 1,
+        "the abandoned request to be queued",
+    )
+    .await;
+    drop(tcp);
+    let e = s.engine.clone();
+    wait_until(
+        || e.health().queue_depth == 0,
+        "the queued work to be freed",
+    )
+    .await;
+    // The batch count proves the freed job never ran: only the first batch passes the gate.
+    s.gate.open();
+    assert_eq!(running.await.unwrap().status(), 200);
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    assert_eq!(s.gate.entered(), 1);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn failed_worker_answers_500_is_rebuilt_and_serving_continues() {
+    let opts = Opts {
+        fail_batches: 1,
+        ..Opts::default()
+    };
+    let s = TestServer::ready(opts).await;
+    let (a, b) = (png(32, 32, 1), png(32, 32, 2));
+    let r = client()
+        .post(s.url("/v1/correct?frames=3"))
+        .multipart(form(a.clone(), b.clone()))
+        .send()
+        .await
+        .unwrap();
+    let (st, code, _) = json_error(r).await;
+    assert_eq!((st, code.as_str()), (500, "internal"));
+    let r = client()
+        .post(s.url("/v1/correct?frames=3"))
+        .multipart(form(a, b))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert_eq!(s.engine.health().restarts, 1);
+    let m = client()
+        .get(s.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert_eq!(metric(&m, "drsc_worker_restarts_total"), Some(1.0));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn readiness_only_after_warm_up() {
+    let hold = Gate::default();
+    hold.close();
+    let opts = Opts {
+        hold_warmup: Some(hold.clone()),
+        ..Opts::default()
+    };
+    let s = TestServer::start(opts).await;
+    let c = client();
+    let r = c.get(s.url("/v2/health/live")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    let r = c.get(s.url("/v2/health/ready")).send().await.unwrap();
+    assert_eq!(json_error(r).await.1, "not_ready");
+    let r = c
+        .post(s.url("/v1/correct"))
+        .multipart(form(png(32, 32, 1), png(32, 32, 2)))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(json_error(r).await.0, 503);
+    let m = c
+        .get(s.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert_eq!(metric(&m, "drsc_ready"), Some(0.0));
+    hold.open();
+    let e = s.engine.clone();
+    wait_until(|| e.health().ready, "warm-up").await;
+    let r = c.get(s.url("/v2/health/ready")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    let m = c
+        .get(s.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert_eq!(metric(&m, "drsc_ready"), Some(1.0));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn graceful_shutdown_finishes_work_in_flight() {
+    let mut s = TestServer::ready(Opts::default()).await;
+    s.gate.close();
+    let (a, b) = (png(32, 32, 7), png(32, 32, 8));
+    let mut tasks = Vec::new();
+    for i in 0..3 {
+        let (c, url, f) = (
+            client(),
+            s.url("/v1/correct?frames=3"),
+            form(a.clone(), b.clone()),
+        );
+        tasks.push(tokio::spawn(async move {
+            c.post(url).multipart(f).send().await.unwrap()
+        }));
+        if i == 0 {
+            s.gate.wait_entered(1).await; // one running, two queued behind it
+        }
+    }
+    let e = s.engine.clone();
+    wait_until(|| e.health().queue_depth == 2, "queued work").await;
+    s.trigger_shutdown();
+    let st = s.state.clone();
+    wait_until(|| st.is_shutting_down(), "shutdown to begin").await;
+    // New connections are refused (or, if accepted before the listener closed, refused with 503).
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    match client().get(s.url("/v2/health/ready")).send().await {
+        Err(_) => {}
+        Ok(r) => assert_eq!(r.status(), 503),
+    }
+    s.gate.open();
+    for t in tasks {
+        let r = t.await.unwrap();
+        assert_eq!(r.status(), 200, "work in flight at shutdown must complete");
+    }
+    let h = s.handle.take().unwrap();
+    tokio::time::timeout(Duration::from_secs(20), h)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+    assert!(s.engine.health().closed);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn models_metrics_and_openapi() {
+    let s = TestServer::ready(Opts::default()).await;
+    let c = client();
+    let v: serde_json::Value = c
+        .get(s.url("/v1/models"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(v["workers"], 1);
+    assert_eq!(v["model"]["source"], "deterministic");
+    assert!(v["model"]["parameters"].as_i64().unwrap() > 0);
+    c.post(s.url("/v1/correct?frames=3"))
+        .multipart(form(png(32, 32, 1), png(32, 32, 2)))
+        .send()
+        .await
+        .unwrap();
+    let m = c
+        .get(s.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    for name in [
+        "drsc_http_requests_total{route=\"/v1/correct\",status=\"200\"}",
+        "drsc_http_request_duration_seconds_bucket",
+        "drsc_queue_depth",
+        "drsc_queue_wait_seconds_count",
+        "drsc_batch_size_count",
+        "drsc_network_call_seconds_count",
+        "drsc_gs_frames_total",
+        "drsc_worker_restarts_total",
+        "drsc_ready",
+    ] {
+        assert!(metric(&m, name).is_some(), "metric {name} missing:\n{m}");
+    }
+    let api: serde_json::Value = c
+        .get(s.url("/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert!(api["openapi"].as_str().unwrap().starts_with("3."));
+    assert!(api["paths"]["/v1/correct"]["post"].is_object());
+    assert!(api["paths"]["/v2/health/ready"]["get"].is_object());
+    let page = c
+        .get(s.url("/"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert!(page.contains("id=\"t2b\"") && page.contains("/app.js"));
+    s.stop().await;
+}

@@ -1,0 +1,393 @@
+//! WebSocket live correction (`GET /v1/stream`) over a real listener with the real engine.
+
+use crate::common::server::*;
+use drsc::client::stream::{self, Outcome, PairBytes, StreamOptions};
+use drsc::engine::Infer;
+use drsc::proto::v1::{self, client_message, server_message, ServerMessage};
+use drsc::timing::TimingSpec;
+use futures_util::{SinkExt, StreamExt};
+use prost::Message as _;
+use std::time::Duration;
+use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+use tokio_tungstenite::tungstenite::Message;
+
+type Ws =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+/// A hand-driven protocol client, for flows the library client would not produce.
+struct Raw {
+    ws: Ws,
+}
+
+impl Raw {
+    async fn connect(url: &str) -> Self {
+        let mut req = url.into_client_request().unwrap();
+        req.headers_mut()
+            .insert("sec-websocket-protocol", "drsc.v1".parse().unwrap());
+        let (ws, resp) = tokio_tungstenite::connect_async(req).await.unwrap();
+        assert_eq!(resp.headers()["sec-websocket-protocol"], "drsc.v1");
+        Self { ws }
+    }
+
+    async fn send(&mut self, m: client_message::Msg) {
+        let bytes = v1::ClientMessage { msg: Some(m) }.encode_to_vec();
+        self.ws.send(Message::Binary(bytes.into())).await.unwrap();
+    }
+
+    async fn config(&mut self, frames: u32, window: u32, policy: v1::DropPolicy) -> v1::Ready {
+        self.send(client_message::Msg::Config(v1::Config {
+            timing: Some(v1::config::Timing::Frames(frames)),
+            readout_us: 10.0,
+            encoding: v1::Encoding::RawRgb8 as i32,
+            drop_policy: policy as i32,
+            window,
+        }))
+        .await;
+        match self.recv().await {
+            server_message::Msg::Ready(r) => r,
+            other => panic!("expected Ready, got {other:?}"),
+        }
+    }
+
+    async fn pair(&mut self, seq: u64, t2b: Vec<u8>, b2t: Vec<u8>) {
+        self.send(client_message::Msg::Pair(v1::Pair {
+            seq,
+            capture_ts_ns: seq as i64 * 1_000_000,
+            t2b,
+            b2t,
+        }))
+        .await;
+    }
+
+    /// The next protobuf message (pings skipped); panics after 20 s or on close.
+    async fn recv(&mut self) -> server_message::Msg {
+        loop {
+            let m = tokio::time::timeout(Duration::from_secs(20), self.ws.next())
+                .await
+                .expect("no message within 20 s")
+                .expect("connection closed")
+                .unwrap();
+            match m {
+                Message::Binary(b) => {
+                    return ServerMessage::decode(b.as_ref()).unwrap().msg.unwrap()
+                }
+                Message::Close(f) => panic!("closed: {f:?}"),
+                _ => continue,
+            }
+        }
+    }
+
+    /// Messages until the answer of `seq` (PairDone / Error / Dropped) and its Credit.
+    async fn answer(&mut self, seq: u64) -> (Vec<v1::Frame>, server_message::Msg) {
+        let mut frames = Vec::new();
+        loop {
+            match self.recv().await {
+                server_message::Msg::Frame(f) => {
+                    assert_eq!(f.seq, seq, "frames arrive in pair order");
+                    frames.push(f);
+                }
+                server_message::Msg::Credit(_) => {}
+                m @ server_message::Msg::PairDone(_) => {
+                    return (frames, self.credit_after(m).await)
+                }
+                server_message::Msg::Error(e) if e.seq == Some(seq) => {
+                    return (
+                        frames,
+                        self.credit_after(server_message::Msg::Error(e)).await,
+                    )
+                }
+                server_message::Msg::Dropped(d) if d.seq == seq => {
+                    return (
+                        frames,
+                        self.credit_after(server_message::Msg::Dropped(d)).await,
+                    )
+                }
+                other => panic!("waiting for pair {seq}: unexpected {other:?}"),
+            }
+        }
+    }
+
+    async fn credit_after(&mut self, m: server_message::Msg) -> server_message::Msg {
+        match self.recv().await {
+            server_message::Msg::Credit(c) => assert_eq!(c.credits, 1),
+            other => panic!("expected a Credit after {m:?}, got {other:?}"),
+        }
+        m
+    }
+
+    /// Waits for the close frame; returns its code.
+    async fn close_code(&mut self) -> u16 {
+        loop {
+            match tokio::time::timeout(Duration::from_secs(20), self.ws.next())
+                .await
+                .expect("close within 20 s")
+            {
+                Some(Ok(Message::Close(f))) => return f.map_or(0, |f| u16::from(f.code)),
+                Some(Ok(_)) => continue,
+                other => panic!("expected a close frame, got {other:?}"),
+            }
+        }
+    }
+}
+
+fn done_seq(m: &server_message::Msg) -> Option<u64> {
+    match m {
+        server_message::Msg::PairDone(d) => Some(d.seq),
+        _ => None,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn frames_come_in_order_with_absolute_timestamps() {
+    let s = TestServer::ready(Opts::default()).await;
+    let (w, h) = (32u32, 32u32);
+    let pairs: Vec<PairBytes> = (0..24u64)
+        .map(|i| PairBytes {
+            seq: 100 + i,
+            capture_ts_ns: 5_000_000_000 + i as i64 * 33_333_000,
+            t2b: png(w, h, i as u32),
+            b2t: png(w, h, i as u32 + 50),
+        })
+        .collect();
+    let opts = StreamOptions {
+        timing: TimingSpec {
+            frames: Some(3),
+            readout_us: Some(10.0),
+            ..Default::default()
+        },
+        encoding: v1::Encoding::Png,
+        policy: v1::DropPolicy::Block,
+        window: 3,
+        pace: None,
+    };
+    let r = stream::run(&s.ws_url(), pairs.clone(), &opts)
+        .await
+        .unwrap();
+    assert_eq!(r.window, 3);
+    assert!(r.errors.is_empty(), "{:?}", r.errors);
+    assert_eq!(r.close_code, Some(1000));
+    assert_eq!(r.pairs.len(), 24);
+    let mut expected_events = Vec::new();
+    for (i, p) in r.pairs.iter().enumerate() {
+        let sent = &pairs[i];
+        assert_eq!(p.seq, sent.seq, "pairs answered in order");
+        assert!(matches!(p.outcome, Outcome::Done { .. }));
+        assert_eq!(p.frames.len(), 3);
+        for (k, f) in p.frames.iter().enumerate() {
+            let t = k as f64 / 2.0;
+            assert_eq!(f.index, k as u32);
+            assert_eq!((f.width, f.height), (w, h));
+            assert!((f.time - t).abs() < 1e-12);
+            // capture + t · (H − 1) · readout_us, in ns
+            let want = sent.capture_ts_ns + (t * 31.0 * 10.0 * 1e3).round() as i64;
+            assert_eq!(f.timestamp_ns, want);
+            let (fw, fh, _) = decode_rgb8(&f.image);
+            assert_eq!((fw, fh), (w, h));
+            expected_events.push(format!("frame:{}:{k}", sent.seq));
+        }
+        expected_events.push(format!("done:{}", sent.seq));
+    }
+    assert_eq!(r.events, expected_events);
+    // Content: the first pair's middle frame equals the corrector's.
+    let want = expected_frames(
+        &pairs[0].t2b,
+        &pairs[0].b2t,
+        &drsc::infer::Schedule::uniform(3).unwrap(),
+    );
+    let (_, _, rgb) = decode_rgb8(&r.pairs[0].frames[1].image);
+    assert!(max_u8_diff(&rgb, &want[1]) <= 1);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn block_policy_refuses_pairs_beyond_the_window() {
+    let s = TestServer::ready(Opts::default()).await;
+    s.gate.close();
+    let mut c = Raw::connect(&s.ws_url()).await;
+    let ready = c.config(3, 2, v1::DropPolicy::Block).await;
+    assert_eq!(ready.window, 2);
+    let (a, b) = (png(32, 32, 1), png(32, 32, 2));
+    c.pair(0, a.clone(), b.clone()).await;
+    c.pair(1, a.clone(), b.clone()).await;
+    c.pair(2, a.clone(), b.clone()).await;
+    match c.recv().await {
+        server_message::Msg::Error(e) => {
+            assert_eq!((e.seq, e.code.as_str()), (Some(2), "window_exceeded"))
+        }
+        other => panic!("expected window_exceeded, got {other:?}"),
+    }
+    s.gate.open();
+    assert!(matches!(c.recv().await, server_message::Msg::Credit(_)));
+    for seq in 0..2 {
+        let (frames, m) = c.answer(seq).await;
+        assert_eq!(done_seq(&m), Some(seq));
+        assert_eq!(frames.len(), 3);
+        assert_eq!(frames[0].image.len(), 32 * 32 * 3, "raw rgb8");
+    }
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn drop_oldest_discards_stale_queued_pairs_and_reports_them() {
+    let s = TestServer::ready(Opts::default()).await;
+    s.gate.close();
+    let mut c = Raw::connect(&s.ws_url()).await;
+    c.config(3, 2, v1::DropPolicy::DropOldest).await;
+    let (a, b) = (png(32, 32, 1), png(32, 32, 2));
+    c.pair(0, a.clone(), b.clone()).await;
+    s.gate.wait_entered(1).await; // pair 0 is running
+    c.pair(1, a.clone(), b.clone()).await;
+    let e = s.engine.clone();
+    wait_until(|| e.health().queue_depth == 1, "pair 1 queued").await;
+    for seq in 2..5u64 {
+        c.pair(seq, a.clone(), b.clone()).await;
+        // The oldest pair not yet started (seq − 1) makes room for the new one.
+        let (_, m) = c.answer(seq - 1).await;
+        match m {
+            server_message::Msg::Dropped(d) => assert_eq!(d.seq, seq - 1),
+            other => panic!("expected Dropped({}), got {other:?}", seq - 1),
+        }
+    }
+    s.gate.open();
+    for seq in [0, 4] {
+        let (frames, m) = c.answer(seq).await;
+        assert_eq!(done_seq(&m), Some(seq));
+        assert_eq!(frames.len(), 3);
+    }
+    // Only pairs 0 and 4 ran: the dropped ones were freed before a worker took them.
+    assert_eq!(s.gate.entered(), 2);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bad_pair_mid_stream_is_reported_and_the_stream_goes_on() {
+    let s = TestServer::ready(Opts::default()).await;
+    let mut c = Raw::connect(&s.ws_url()).await;
+    c.config(3, 4, v1::DropPolicy::Block).await;
+    let good = || (png(32, 32, 1), png(32, 32, 2));
+    let (a, b) = good();
+    c.pair(0, a, b).await;
+    assert_eq!(done_seq(&c.answer(0).await.1), Some(0));
+    let cases: Vec<(u64, Vec<u8>, Vec<u8>, &str)> = vec![
+        (1, png(32, 32, 1)[..60].to_vec(), png(32, 32, 2), "decode"),
+        (
+            2,
+            b"GIF89a\x01\x00\x01\x00\x00\x00\x00;".to_vec(),
+            png(32, 32, 2),
+            "unsupported_format",
+        ),
+        (3, png(40, 32, 1), png(40, 32, 2), "size_changed"),
+        (4, png(32, 32, 1), png(40, 32, 2), "invalid_image"),
+    ];
+    for (seq, t2b, b2t, code) in cases {
+        c.pair(seq, t2b, b2t).await;
+        match c.answer(seq).await.1 {
+            server_message::Msg::Error(e) => assert_eq!(e.code, code, "pair {seq}: {}", e.message),
+            other => panic!("pair {seq}: expected error {code}, got {other:?}"),
+        }
+    }
+    let (a, b) = good();
+    c.pair(5, a, b).await;
+    let (frames, m) = c.answer(5).await;
+    assert_eq!((done_seq(&m), frames.len()), (Some(5), 3));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn config_errors_subprotocol_and_idle_timeout() {
+    let mut opts = Opts::default();
+    opts.server.ws.idle_timeout = Duration::from_millis(300);
+    let s = TestServer::ready(opts).await;
+    // Without the subprotocol the upgrade is refused.
+    let err = tokio_tungstenite::connect_async(s.ws_url())
+        .await
+        .unwrap_err();
+    assert!(err.to_string().contains("400"), "{err}");
+    let mut c = Raw::connect(&s.ws_url()).await;
+    c.pair(0, png(32, 32, 1), png(32, 32, 2)).await;
+    match c.answer(0).await.1 {
+        server_message::Msg::Error(e) => assert_eq!(e.code, "no_config"),
+        other => panic!("{other:?}"),
+    }
+    c.send(client_message::Msg::Config(v1::Config {
+        timing: Some(v1::config::Timing::Frames(1)),
+        ..Default::default()
+    }))
+    .await;
+    match c.recv().await {
+        server_message::Msg::Error(e) => assert_eq!((e.seq, e.code.as_str()), (None, "bad_config")),
+        other => panic!("{other:?}"),
+    }
+    c.send(client_message::Msg::Config(v1::Config {
+        timing: Some(v1::config::Timing::Fps(100.0)),
+        ..Default::default()
+    }))
+    .await;
+    match c.recv().await {
+        server_message::Msg::Error(e) => {
+            assert!(e.message.contains("--readout-us"), "{}", e.message)
+        }
+        other => panic!("{other:?}"),
+    }
+    // A valid config after errors is accepted; then silence closes the session (1000).
+    c.config(3, 0, v1::DropPolicy::Block).await;
+    assert_eq!(c.close_code().await, 1000);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn client_disconnect_mid_stream_frees_its_queued_pairs() {
+    let s = TestServer::ready(Opts::default()).await;
+    s.gate.close();
+    let mut c = Raw::connect(&s.ws_url()).await;
+    c.config(3, 4, v1::DropPolicy::Block).await;
+    for seq in 0..3 {
+        c.pair(seq, png(32, 32, 1), png(32, 32, 2)).await;
+    }
+    s.gate.wait_entered(1).await;
+    let e = s.engine.clone();
+    wait_until(|| e.health().queue_depth == 2, "two queued pairs").await;
+    drop(c);
+    let (e, st) = (s.engine.clone(), s.state.clone());
+    wait_until(
+        || e.health().queue_depth == 0 && st.open_sessions() == 0,
+        "the session to end and its queued pairs to be freed",
+    )
+    .await;
+    s.gate.open();
+    // A new session is served; the freed pairs never ran (one batch each: first + new).
+    let mut c = Raw::connect(&s.ws_url()).await;
+    c.config(3, 4, v1::DropPolicy::Block).await;
+    c.pair(7, png(32, 32, 1), png(32, 32, 2)).await;
+    assert_eq!(done_seq(&c.answer(7).await.1), Some(7));
+    assert_eq!(s.gate.entered(), 2);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_finishes_outstanding_pairs_then_closes_1001() {
+    let mut s = TestServer::ready(Opts::default()).await;
+    s.gate.close();
+    let mut c = Raw::connect(&s.ws_url()).await;
+    c.config(3, 4, v1::DropPolicy::Block).await;
+    c.pair(0, png(32, 32, 1), png(32, 32, 2)).await;
+    c.pair(1, png(32, 32, 1), png(32, 32, 2)).await;
+    s.gate.wait_entered(1).await;
+    let e = s.engine.clone();
+    wait_until(|| e.health().queue_depth == 1, "pair 1 queued").await;
+    s.trigger_shutdown();
+    let st = s.state.clone();
+    wait_until(|| st.is_shutting_down(), "shutdown").await;
+    s.gate.open();
+    for seq in 0..2 {
+        let (frames, m) = c.answer(seq).await;
+        assert_eq!((done_seq(&m), frames.len()), (Some(seq), 3));
+    }
+    assert_eq!(c.close_code().await, 1001);
+    let h = s.handle.take().unwrap();
+    tokio::time::timeout(Duration::from_secs(20), h)
+        .await
+        .unwrap()
+        .unwrap()
+        .unwrap();
+}
