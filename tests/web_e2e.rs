@@ -265,5 +265,16 @@ async fn web_page_uploads_a_pair_and_plays_the_frames() {
         .eval("document.getElementById('frame').src === document.querySelectorAll('#frames img')[4].src")
         .await;
     assert_eq!(shown, json!(true));
+    // DRSC_WEB_SCREENSHOT=FILE.png keeps a picture of the page, for a human look.
+    if let Ok(path) = std::env::var("DRSC_WEB_SCREENSHOT") {
+        use base64::Engine as _;
+        let shot = cdp
+            .call("Page.captureScreenshot", json!({"format": "png"}))
+            .await;
+        let bytes = base64::engine::general_purpose::STANDARD
+            .decode(shot["data"].as_str().unwrap())
+            .unwrap();
+        std::fs::write(path, bytes).unwrap();
+    }
     s.stop().await;
 }

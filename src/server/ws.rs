@@ -394,13 +394,15 @@ impl Session {
         check_size(h, w).map_err(|e| ("invalid_image", e.to_string()))?;
         let schedule = match &self.geometry {
             Some((size, sched)) if *size == (h, w) => sched.clone(),
-            Some((size, _)) => return Err((
-                "size_changed",
-                format!(
+            Some((size, _)) => {
+                return Err((
+                    "size_changed",
+                    format!(
                     "pair is {w}x{h} but the stream started at {}x{}; the size must stay the same",
                     size.1, size.0
                 ),
-            )),
+                ))
+            }
             None => {
                 let sched = cfg
                     .timing
