@@ -1,6 +1,9 @@
 //! `GET /v1/stream`: live correction over WebSocket (subprotocol `drsc.v1`, binary protobuf
 //! messages of [`crate::proto::v1`]).
 //!
+//! Keepalive: pongs (and any message) prove the peer alive; a peer silent for two and a half
+//! ping intervals is dropped. The idle timeout counts application messages only.
+//!
 //! A session: Config → Ready; then pairs in, frames out in pair order, each pair closed by
 //! PairDone (or an Error with its seq, or Dropped) and one Credit. At most `window` pairs are
 //! outstanding: policy `block` refuses a pair beyond it (`window_exceeded`), `drop-oldest`
@@ -138,7 +141,9 @@ where
         tokio::time::Instant::now() + ws.ping_interval,
         ws.ping_interval,
     );
-    let mut last_seen = Instant::now();
+    // Application messages (idle timeout) and anything at all, pongs included (liveness).
+    let mut last_active = Instant::now();
+    let mut last_heard = Instant::now();
     let mut closing: Option<(u16, &'static str)> =
         (*shutdown.borrow()).then_some((CLOSE_GOING_AWAY, "server shutting down"));
     loop {
@@ -152,7 +157,7 @@ where
                 return;
             }
         }
-        let idle_at = tokio::time::Instant::from_std(last_seen + ws.idle_timeout);
+        let idle_at = tokio::time::Instant::from_std(last_active + ws.idle_timeout);
         let out: Vec<ServerMessage> = tokio::select! {
             biased;
             r = front(&mut s.outstanding), if !s.outstanding.is_empty() => {
@@ -166,9 +171,12 @@ where
                     return;
                 }
                 Some(Ok(msg)) => {
-                    last_seen = Instant::now();
+                    last_heard = Instant::now();
                     match msg {
-                        Message::Binary(b) => s.on_message(&b, &mut closing).await,
+                        Message::Binary(b) => {
+                            last_active = last_heard;
+                            s.on_message(&b, &mut closing).await
+                        }
                         Message::Text(_) => vec![err_msg(None, "bad_message",
                             "send binary protobuf messages (drsc.v1 ClientMessage)")],
                         Message::Close(_) => return,
@@ -182,6 +190,11 @@ where
                 vec![]
             }
             _ = ping.tick() => {
+                // A peer that answered none of the last two pings is gone.
+                if last_heard.elapsed() > 2 * ws.ping_interval + ws.ping_interval / 2 {
+                    tracing::info!("websocket peer stopped answering pings; ending session");
+                    return;
+                }
                 if sink.send(Message::Ping(Default::default())).await.is_err() {
                     return;
                 }
