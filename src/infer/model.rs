@@ -11,13 +11,31 @@ use tch::{nn, Device};
 /// Where a model's weights came from.
 #[derive(Debug, Clone, Serialize)]
 pub struct ModelInfo {
-    /// Preset name, or `custom`.
+    /// `network` (the learned DRSC model) or `geometric` (training-free, no weights).
+    pub method: String,
+    /// Preset name, `custom`, or `none` for the geometric corrector.
     pub preset: String,
-    pub config: NetConfig,
+    /// The network's widths (absent for the geometric corrector).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub config: Option<NetConfig>,
     pub parameters: i64,
     /// File path, `embedded:<name>`, or `deterministic` (untrained test weights).
     pub source: String,
     pub device: String,
+}
+
+impl ModelInfo {
+    /// The description of the training-free geometric corrector.
+    pub fn geometric(device: Device) -> Self {
+        Self {
+            method: "geometric".into(),
+            preset: "none".into(),
+            config: None,
+            parameters: 0,
+            source: "training-free".into(),
+            device: device_name(device),
+        }
+    }
 }
 
 /// A network and the var store that owns its weights.
@@ -33,8 +51,9 @@ impl Model {
         let vs = nn::VarStore::new(device);
         let net = Drsc::new(&vs.root(), cfg);
         let info = ModelInfo {
+            method: "network".into(),
             preset: Preset::of(&cfg).map_or("custom".into(), |p| p.to_string()),
-            config: cfg,
+            config: Some(cfg),
             parameters: net::parameter_count(&vs),
             source,
             device: device_name(device),

@@ -2,6 +2,7 @@
 #![allow(dead_code)]
 
 pub mod scene;
+pub mod server;
 
 use std::collections::HashMap;
 use std::path::PathBuf;
