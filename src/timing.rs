@@ -30,6 +30,20 @@ impl TimingSpec {
     /// [`Error::InvalidArgument`] for conflicting or out-of-range values (messages name the
     /// `drsc correct` flags, which are also the REST parameter names).
     pub fn schedule(&self, h: usize) -> Result<Schedule> {
+        self.check()?;
+        if let Some(t) = &self.times {
+            return Schedule::from_times(t);
+        }
+        if let Some(fps) = self.fps {
+            let r = self
+                .readout_us
+                .ok_or_else(|| Error::InvalidArgument("--fps needs --readout-us".into()))?;
+            return Schedule::from_fps(fps, r, h);
+        }
+        Schedule::uniform(self.frames.unwrap_or(DEFAULT_FRAMES))
+    }
+
+    fn check(&self) -> Result<()> {
         let given = [
             self.frames.is_some(),
             self.times.is_some(),
@@ -47,16 +61,31 @@ impl TimingSpec {
                 )));
             }
         }
+        Ok(())
+    }
+
+    /// How many frames [`TimingSpec::schedule`] makes for height `h`, without building the
+    /// schedule (limit checks come first).
+    ///
+    /// # Errors
+    /// The same as [`TimingSpec::schedule`].
+    pub fn frame_count(&self, h: usize) -> Result<usize> {
+        self.check()?;
         if let Some(t) = &self.times {
-            return Schedule::from_times(t);
+            return Ok(t.len());
         }
         if let Some(fps) = self.fps {
             let r = self
                 .readout_us
                 .ok_or_else(|| Error::InvalidArgument("--fps needs --readout-us".into()))?;
-            return Schedule::from_fps(fps, r, h);
+            return Schedule::fps_frame_count(fps, r, h);
         }
-        Schedule::uniform(self.frames.unwrap_or(DEFAULT_FRAMES))
+        match self.frames.unwrap_or(DEFAULT_FRAMES) {
+            n @ 0..=1 => Err(Error::InvalidArgument(format!(
+                "need at least 2 frames, got {n}"
+            ))),
+            n => Ok(n),
+        }
     }
 
     /// The readout window `(H−1)·readout_us` in µs, when the readout is known.
@@ -157,5 +186,23 @@ mod tests {
         };
         assert_eq!(s.schedule(32).unwrap().len(), 2);
         assert_eq!(s.window_us(33), Some(64.0));
+        // Counts come before schedules, so absurd requests cost nothing.
+        let huge = TimingSpec {
+            frames: Some(1 << 40),
+            ..Default::default()
+        };
+        assert_eq!(huge.frame_count(32).unwrap(), 1 << 40);
+        assert!(huge.schedule(32).is_err());
+        let fast = TimingSpec {
+            fps: Some(1e300),
+            readout_us: Some(10.0),
+            ..Default::default()
+        };
+        assert!(fast.frame_count(32).is_err());
+        let one = TimingSpec {
+            frames: Some(1),
+            ..Default::default()
+        };
+        assert!(one.frame_count(32).is_err());
     }
 }

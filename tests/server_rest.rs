@@ -197,6 +197,18 @@ async fn every_error_status_is_json() {
         ("", form(png(64, 48, 1), png(64, 48, 2)), 413, "too_large"),
         ("?frames=9", form(a.clone(), b.clone()), 413, "too_large"),
         (
+            "?frames=1000000000000",
+            form(a.clone(), b.clone()),
+            413,
+            "too_large",
+        ),
+        (
+            "?fps=1e300&readout_us=10",
+            form(a.clone(), b.clone()),
+            400,
+            "bad_request",
+        ),
+        (
             "",
             form(b"GIF89a\x01\x00\x01\x00\x00\x00\x00;".to_vec(), b.clone()),
             415,

@@ -278,6 +278,7 @@ async fn a_bad_pair_mid_stream_is_reported_and_the_stream_goes_on() {
         ),
         (3, png(40, 32, 1), png(40, 32, 2), "size_changed"),
         (4, png(32, 32, 1), png(40, 32, 2), "invalid_image"),
+        (5, png(80, 64, 1), png(80, 64, 2), "too_large"),
     ];
     for (seq, t2b, b2t, code) in cases {
         c.pair(seq, t2b, b2t).await;
@@ -287,9 +288,9 @@ async fn a_bad_pair_mid_stream_is_reported_and_the_stream_goes_on() {
         }
     }
     let (a, b) = good();
-    c.pair(5, a, b).await;
-    let (frames, m) = c.answer(5).await;
-    assert_eq!((done_seq(&m), frames.len()), (Some(5), 3));
+    c.pair(6, a, b).await;
+    let (frames, m) = c.answer(6).await;
+    assert_eq!((done_seq(&m), frames.len()), (Some(6), 3));
     s.stop().await;
 }
 

@@ -38,6 +38,16 @@ impl MidTime {
     }
 }
 
+/// The most frames any schedule may have (a sanity bound against absurd requests; servers
+/// impose their own, lower `--max-frames`).
+pub const MAX_SCHEDULE_FRAMES: usize = 10_000;
+
+fn too_many(n: f64) -> Error {
+    Error::InvalidArgument(format!(
+        "{n} frames requested; drsc makes at most {MAX_SCHEDULE_FRAMES} per pair"
+    ))
+}
+
 /// One network call and the outputs it feeds.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Call {
@@ -57,6 +67,9 @@ pub struct Schedule {
 impl Schedule {
     /// `n` frames at times `k/(n−1)` (the official loop for n ≥ 4; one call for n = 2, 3).
     pub fn uniform(n: usize) -> Result<Self> {
+        if n > MAX_SCHEDULE_FRAMES {
+            return Err(too_many(n as f64));
+        }
         if n < 2 {
             return Err(Error::InvalidArgument(format!(
                 "need at least 2 frames, got {n}"
@@ -74,6 +87,9 @@ impl Schedule {
         if times.is_empty() {
             return Err(Error::InvalidArgument("no frame times given".into()));
         }
+        if times.len() > MAX_SCHEDULE_FRAMES {
+            return Err(too_many(times.len() as f64));
+        }
         for &t in times {
             if !(0.0..=1.0).contains(&t) {
                 return Err(Error::InvalidArgument(format!(
@@ -90,6 +106,18 @@ impl Schedule {
 
     /// Frames spaced `1/fps` seconds across the readout window `(H−1)·readout_us` µs, from 0.
     pub fn from_fps(fps: f64, readout_us: f64, h: usize) -> Result<Self> {
+        let n = Self::fps_frame_count(fps, readout_us, h)?;
+        let window_us = (h as f64 - 1.0) * readout_us;
+        let step_us = 1e6 / fps;
+        let times: Vec<f64> = (0..n)
+            .map(|k| (k as f64 * step_us / window_us).min(1.0))
+            .collect();
+        Self::from_times(&times)
+    }
+
+    /// How many frames [`Schedule::from_fps`] makes, computed without building them (servers
+    /// check their frame limit first).
+    pub fn fps_frame_count(fps: f64, readout_us: f64, h: usize) -> Result<usize> {
         if !(fps.is_finite() && fps > 0.0) {
             return Err(Error::InvalidArgument(format!(
                 "--fps must be > 0, got {fps}"
@@ -103,7 +131,11 @@ impl Schedule {
         let window_us = (h as f64 - 1.0) * readout_us;
         let step_us = 1e6 / fps;
         // A tolerance of 1e-9 of a step lets the last frame land exactly on the window's end.
-        let n = (window_us / step_us * (1.0 + 1e-9)).floor() as usize + 1;
+        let n = (window_us / step_us * (1.0 + 1e-9)).floor() + 1.0;
+        if n > MAX_SCHEDULE_FRAMES as f64 {
+            return Err(too_many(n));
+        }
+        let n = n as usize;
         if n < 2 {
             return Err(Error::InvalidArgument(format!(
                 "{fps} fps gives fewer than 2 frames in the {:.1} µs readout window \
@@ -112,10 +144,7 @@ impl Schedule {
                 1e6 / window_us
             )));
         }
-        let times: Vec<f64> = (0..n)
-            .map(|k| (k as f64 * step_us / window_us).min(1.0))
-            .collect();
-        Self::from_times(&times)
+        Ok(n)
     }
 
     /// Groups frames into calls: one call per distinct interior time; times 0 and 1 come from

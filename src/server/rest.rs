@@ -121,7 +121,11 @@ fn multipart_error(e: MultipartError) -> ApiError {
 }
 
 /// Format check, dimensions from the header only (no decode), pixel limit.
-fn probe(bytes: &[u8], what: &str, max_pixels: usize) -> Result<(usize, usize), ApiError> {
+pub(crate) fn probe(
+    bytes: &[u8],
+    what: &str,
+    max_pixels: usize,
+) -> Result<(usize, usize), ApiError> {
     let format = imageio::sniff_format(bytes).map_err(|e| match e {
         crate::Error::UnsupportedFormat(m) => {
             crate::Error::UnsupportedFormat(format!("{what}: {m}"))
@@ -256,14 +260,14 @@ async fn handle(
         .into());
     }
     check_size(h, w)?;
-    let schedule = params.timing.schedule(h)?;
-    if schedule.len() > limits.max_frames {
+    let n = params.timing.frame_count(h)?;
+    if n > limits.max_frames {
         return Err(ApiError::too_large(format!(
-            "{} frames requested; this server returns at most {} per pair",
-            schedule.len(),
+            "{n} frames requested; this server returns at most {} per pair",
             limits.max_frames
         )));
     }
+    let schedule = params.timing.schedule(h)?;
     let t = Instant::now();
     let (t2b, b2t) = tokio::task::spawn_blocking(move || {
         Ok::<_, crate::Error>((imageio::decode(&t2b, "t2b")?, imageio::decode(&b2t, "b2t")?))

@@ -298,12 +298,15 @@ impl Session {
         }
         // Height-independent checks now; fps spacing is checked against the first pair.
         let probe_h = 1 << 12;
-        let n = timing.schedule(probe_h).map_err(|e| e.to_string())?.len();
+        let n = timing.frame_count(probe_h).map_err(|e| e.to_string())?;
         if timing.fps.is_none() && n > self.state.cfg.limits.max_frames {
             return Err(format!(
                 "{n} frames requested; this server returns at most {} per pair",
                 self.state.cfg.limits.max_frames
             ));
+        }
+        if timing.fps.is_none() {
+            timing.schedule(probe_h).map_err(|e| e.to_string())?;
         }
         let encoding = v1::Encoding::try_from(c.encoding)
             .map_err(|_| format!("unknown encoding {}", c.encoding))?;
@@ -379,6 +382,12 @@ impl Session {
     ) -> Result<Pending, (&'static str, String)> {
         let limits = self.state.cfg.limits;
         let (seq, capture_ts_ns) = (p.seq, p.capture_ts_ns);
+        // Header checks before decoding (format, pixel limit: no decompression bombs).
+        for (bytes, what) in [(&p.t2b, "t2b"), (&p.b2t, "b2t")] {
+            if let Err(e) = super::rest::probe(bytes, what, limits.max_pixels) {
+                return Err((e.code, e.message));
+            }
+        }
         let decoded = tokio::task::spawn_blocking(move || {
             Ok::<_, crate::Error>((
                 imageio::decode(&p.t2b, "t2b")?,
@@ -398,12 +407,6 @@ impl Session {
                 ),
             ));
         }
-        if w * h > limits.max_pixels {
-            return Err((
-                "too_large",
-                format!("{w}x{h} is over the {} pixel limit", limits.max_pixels),
-            ));
-        }
         check_size(h, w).map_err(|e| ("invalid_image", e.to_string()))?;
         let schedule = match &self.geometry {
             Some((size, sched)) if *size == (h, w) => sched.clone(),
@@ -417,20 +420,23 @@ impl Session {
                 ))
             }
             None => {
-                let sched = cfg
+                let n = cfg
                     .timing
-                    .schedule(h)
+                    .frame_count(h)
                     .map_err(|e| ("bad_config", e.to_string()))?;
-                if sched.len() > limits.max_frames {
+                if n > limits.max_frames {
                     return Err((
                         "too_large",
                         format!(
-                            "{} frames per pair; this server returns at most {}",
-                            sched.len(),
+                            "{n} frames per pair; this server returns at most {}",
                             limits.max_frames
                         ),
                     ));
                 }
+                let sched = cfg
+                    .timing
+                    .schedule(h)
+                    .map_err(|e| ("bad_config", e.to_string()))?;
                 self.geometry = Some(((h, w), sched.clone()));
                 sched
             }
