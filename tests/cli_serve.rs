@@ -76,5 +76,48 @@ async fn stream_command_writes_the_frames_of_a_folder_of_pairs() {
             .unwrap();
     assert_eq!(report["pairs"].as_array().unwrap().len(), 3);
     assert_eq!(report["pairs"][2]["outcome"], "done");
+
+    // JPEG frames, paced like a live camera, with drop-oldest.
+    let jpg = tempfile::tempdir().unwrap();
+    let (url, p, o) = (
+        s.ws_url(),
+        pairs.path().to_path_buf(),
+        jpg.path().to_path_buf(),
+    );
+    let res = tokio::task::spawn_blocking(move || {
+        Command::new(env!("CARGO_BIN_EXE_drsc"))
+            .args([
+                "stream",
+                "--url",
+                &url,
+                "--frames",
+                "2",
+                "--encoding",
+                "jpeg",
+            ])
+            .args([
+                "--policy",
+                "drop-oldest",
+                "--live",
+                "--capture-interval-us",
+                "20000",
+            ])
+            .arg("--pairs")
+            .arg(&p)
+            .arg("--out")
+            .arg(&o)
+            .output()
+            .unwrap()
+    })
+    .await
+    .unwrap();
+    assert!(
+        res.status.success(),
+        "{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    let f = std::fs::read(jpg.path().join("2_frame_001.jpg")).unwrap();
+    assert_eq!(image::guess_format(&f).unwrap(), image::ImageFormat::Jpeg);
+    assert_eq!(decode_rgb8(&f).0, 32);
     s.stop().await;
 }

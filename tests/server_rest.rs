@@ -613,3 +613,67 @@ async fn models_metrics_and_openapi() {
     assert!(page.contains("id=\"t2b\"") && page.contains("/app.js"));
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn calls_of_different_requests_share_a_batch_and_split_back_correctly() {
+    let mut opts = Opts::default();
+    opts.engine.max_batch = 8;
+    let s = TestServer::ready(opts).await;
+    s.gate.close();
+    // Hold the worker on a first request so that three others queue up behind it.
+    let (c, url, f) = (
+        client(),
+        s.url("/v1/correct?frames=3"),
+        form(png(32, 32, 0), png(32, 32, 1)),
+    );
+    let first = tokio::spawn(async move { c.post(url).multipart(f).send().await.unwrap() });
+    s.gate.wait_entered(1).await;
+    let inputs: Vec<(Vec<u8>, Vec<u8>)> = (0..3)
+        .map(|i| (png(32, 32, 30 + i), png(32, 32, 40 + i)))
+        .collect();
+    let mut tasks = Vec::new();
+    for (a, b) in inputs.clone() {
+        let (c, url) = (client(), s.url("/v1/correct?frames=4&format=json"));
+        tasks.push(tokio::spawn(async move {
+            c.post(url).multipart(form(a, b)).send().await.unwrap()
+        }));
+    }
+    let e = s.engine.clone();
+    wait_until(|| e.health().queue_depth == 3, "three queued requests").await;
+    s.gate.open();
+    assert_eq!(first.await.unwrap().status(), 200);
+    use base64::Engine as _;
+    for (t, (a, b)) in tasks.into_iter().zip(&inputs) {
+        let r = t.await.unwrap();
+        assert_eq!(r.status(), 200);
+        // 3 requests × 2 calls ran as one forward batch of 6.
+        assert_eq!(r.headers()["x-drsc-batch-jobs"], "3");
+        let v: serde_json::Value = r.json().await.unwrap();
+        let want = expected_frames(a, b, &Schedule::uniform(4).unwrap());
+        for (k, f) in v["frames"].as_array().unwrap().iter().enumerate() {
+            let png = base64::engine::general_purpose::STANDARD
+                .decode(f["png_base64"].as_str().unwrap())
+                .unwrap();
+            assert!(
+                max_u8_diff(&decode_rgb8(&png).2, &want[k]) <= 1,
+                "frame {k} went to the wrong request"
+            );
+        }
+    }
+    assert_eq!(
+        s.gate.entered(),
+        2,
+        "one batch for the first request, one for the other three"
+    );
+    let m = client()
+        .get(s.url("/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert_eq!(metric(&m, "drsc_batch_size_bucket{le=\"6\"}"), Some(2.0));
+    assert_eq!(metric(&m, "drsc_batch_size_bucket{le=\"4\"}"), Some(1.0));
+    s.stop().await;
+}
