@@ -677,3 +677,40 @@ async fn calls_of_different_requests_share_a_batch_and_split_back_correctly() {
     assert_eq!(metric(&m, "drsc_batch_size_bucket{le=\"4\"}"), Some(1.0));
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrency_limit_sheds_excess_requests_with_429() {
+    let mut opts = Opts::default();
+    opts.server.max_concurrent_requests = 1;
+    let s = TestServer::ready(opts).await;
+    s.gate.close();
+    let (c, url, f) = (
+        client(),
+        s.url("/v1/correct?frames=3"),
+        form(png(32, 32, 0), png(32, 32, 1)),
+    );
+    let first = tokio::spawn(async move { c.post(url).multipart(f).send().await.unwrap() });
+    s.gate.wait_entered(1).await;
+    let r = client()
+        .post(s.url("/v1/correct?frames=3"))
+        .multipart(form(png(32, 32, 0), png(32, 32, 1)))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.headers()["retry-after"], "1");
+    let (st, code, _) = json_error(r).await;
+    assert_eq!((st, code.as_str()), (429, "overloaded"));
+    // Other routes are not limited.
+    assert_eq!(
+        client()
+            .get(s.url("/v2/health/live"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    s.gate.open();
+    assert_eq!(first.await.unwrap().status(), 200);
+    s.stop().await;
+}
