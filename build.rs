@@ -1,7 +1,8 @@
 //! Build script:
 //! * embeds an rpath to libtorch so that binaries, tests and doctests run without
 //!   LD_LIBRARY_PATH (the directory comes from torch-sys as `DEP_TCH_LIBTORCH_LIB`);
-//! * enables the embedded default model when `models/default.safetensors` exists.
+//! * enables the embedded default model when `models/default.safetensors` exists;
+//! * with the `cuda` feature, links libtorch_cuda.so for real (see `link_cuda`).
 fn main() {
     println!("cargo:rerun-if-env-changed=DEP_TCH_LIBTORCH_LIB");
     if let Ok(dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
@@ -12,4 +13,29 @@ fn main() {
     if std::path::Path::new("models/default.safetensors").exists() {
         println!("cargo:rustc-cfg=drsc_default_model");
     }
+    if std::env::var_os("CARGO_FEATURE_CUDA").is_some() {
+        link_cuda();
+    }
+}
+
+/// `--features cuda`: torch-sys passes `-ltorch_cuda` when libtorch_cuda.so exists, but rustc
+/// links with `--as-needed`, and nothing in tch references a libtorch_cuda symbol directly (the
+/// CUDA backend registers itself from the library's static initialisers), so the linker drops it
+/// and `tch::Cuda::is_available()` is false even on a GPU machine. Link it `--no-as-needed`.
+/// The CUDA libraries it needs (cuBLAS, cuDNN, ...) are found through its own RUNPATH
+/// (`$ORIGIN/../../nvidia/...`, the wheel layout kept by scripts/setup-libtorch-cuda.sh).
+fn link_cuda() {
+    let Ok(dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") else {
+        panic!("feature `cuda`: torch-sys did not report its libtorch lib directory");
+    };
+    if !std::path::Path::new(&dir).join("libtorch_cuda.so").exists() {
+        panic!(
+            "feature `cuda` needs a CUDA libtorch, but {dir} has no libtorch_cuda.so: run \
+             scripts/setup-libtorch-cuda.sh and build with LIBTORCH=$(scripts/setup-libtorch-cuda.sh \
+             --print-libtorch) (or `make build-cuda`)"
+        );
+    }
+    println!("cargo:rustc-link-arg=-Wl,--no-as-needed");
+    println!("cargo:rustc-link-arg=-ltorch_cuda");
+    println!("cargo:rustc-link-arg=-Wl,--as-needed");
 }
