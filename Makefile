@@ -4,7 +4,7 @@
 CARGO ?= cargo
 ARGS ?=
 
-.PHONY: setup build serve test fmt lint bench clean-libtorch
+.PHONY: setup build serve test fmt lint bench clean-libtorch setup-cuda build-cuda deploy-check
 
 setup:
 	@bash scripts/setup-libtorch.sh
@@ -19,6 +19,7 @@ test: setup
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --locked --all-targets -- -D warnings
 	$(CARGO) test --locked
+	@bash deploy/check/run.sh
 
 bench: build
 	./target/release/drsc bench $(ARGS)
@@ -28,3 +29,18 @@ fmt:
 
 clean-libtorch:
 	rm -rf .libtorch
+
+# CUDA build (deploy/Dockerfile.cuda runs this): the full CUDA libtorch from PyPI in
+# .libtorch-cuda/ (about 4 GB), its own target dir so the CPU build stays cached.
+# The binary is target/cuda/release/drsc.
+setup-cuda:
+	@bash scripts/setup-libtorch-cuda.sh
+
+build-cuda: setup-cuda
+	LIBTORCH=$$(bash scripts/setup-libtorch-cuda.sh --print-libtorch) CARGO_TARGET_DIR=target/cuda \
+	  $(CARGO) build --release --locked --features cuda
+
+# Validates deploy/ (Dockerfiles, compose, Kubernetes, Prometheus, Grafana) without a Docker
+# engine or a cluster; `make test` runs it. Tools are installed into .deploy-tools/.
+deploy-check:
+	@bash deploy/check/run.sh
