@@ -121,10 +121,19 @@ def dockerfile(name: str) -> list[tuple[str, str]]:
 
 
 def dockerignored(path: str) -> bool:
+    """Docker's .dockerignore rule: the last pattern matching the path or one of its parent
+    directories decides; `!PATTERN` re-includes."""
     pats = [l.strip() for l in (ROOT / ".dockerignore").read_text().splitlines()
             if l.strip() and not l.startswith("#")]
     parts = Path(path).parts
-    return any(fnmatch.fnmatch("/".join(parts[: i + 1]), p.rstrip("/")) for p in pats for i in range(len(parts)))
+    prefixes = ["/".join(parts[: i + 1]) for i in range(len(parts))]
+    ignored = False
+    for pat in pats:
+        neg = pat.startswith("!")
+        pat = pat.lstrip("!").strip("/")
+        if any(fnmatch.fnmatchcase(p, pat) for p in prefixes):
+            ignored = not neg
+    return ignored
 
 
 @check("hadolint: deploy/Dockerfile.cpu, deploy/Dockerfile.cuda (any finding fails)")
@@ -178,7 +187,7 @@ for _variant, _setup, _make in (("cpu", "scripts/setup-libtorch.sh", "make build
 
 @check(".dockerignore keeps build outputs and local libtorch out of the build context")
 def _():
-    for p in ("target", ".libtorch", ".libtorch-cuda", ".deploy-tools", ".git"):
+    for p in ("target", ".libtorch", ".libtorch-cuda", ".deploy-tools", ".git", "deploy/k8s/base/hpa.yaml"):
         expect(dockerignored(p), f"{p} is sent to the Docker daemon")
     for p in ("src", "Cargo.toml", "Cargo.lock", "build.rs", "Makefile", "scripts/setup-libtorch.sh",
               "scripts/setup-libtorch-cuda.sh", "deploy/healthcheck.sh", "models/default.safetensors"):
@@ -197,9 +206,18 @@ def ldd(binary: Path) -> dict[str, str]:
     return libs
 
 
-# Libraries of debian:bookworm-slim itself (packages libc6, libgcc-s1, libstdc++6).
-BASE_LIBS = {"libc.so.6", "libm.so.6", "libdl.so.2", "libpthread.so.0", "librt.so.1", "libgcc_s.so.1",
-             "libstdc++.so.6"}
+# Packages of debian:bookworm-slim that the binary may take libraries from: glibc, libgcc, and
+# libstdc++ (apt depends on it, so every Debian image has it).
+SLIM_PACKAGES = {"libc6", "libgcc-s1", "libstdc++6"}
+
+
+def from_slim(path: str) -> bool:
+    """Whether the library at `path` belongs to one of SLIM_PACKAGES (dpkg -S)."""
+    for p in (path, str(Path(path).resolve())):
+        r = subprocess.run(["dpkg", "-S", p], capture_output=True, text=True)
+        if r.returncode == 0:
+            return r.stdout.split(":")[0] in SLIM_PACKAGES
+    return False
 
 
 @check("CPU runtime image: every library the binary loads is in libtorch's lib dir or in Debian slim")
@@ -209,12 +227,14 @@ def _():
     expect(binary, "no target/{release,debug}/drsc: run after `cargo test` (make test does)")
     libdir = (ROOT / ".libtorch/lib").resolve()
     libs = ldd(binary)
+    need = []
     for name, path in libs.items():
         expect(path != "not found", f"{name} not found")
-        if name in BASE_LIBS:
-            continue
-        expect(Path(path).resolve().parent == libdir, f"{name} comes from {path}, not {libdir}")
-    need = sorted(n for n in libs if n not in BASE_LIBS)
+        if Path(path).resolve().parent == libdir:
+            need.append(name)
+        else:
+            expect(from_slim(path), f"{name} comes from {path}: neither libtorch's nor Debian slim's")
+    need.sort()
     have = sorted(p.name for p in libdir.iterdir() if p.name != "libtorch.so")
     expect(need == have, f"libtorch lib dir {have} != what the binary loads {need}")
     return f"{binary.relative_to(ROOT)}: {', '.join(need)}"
@@ -230,7 +250,12 @@ def _():
     libs = ldd(binary)
     missing = [n for n, p in libs.items() if p == "not found"]
     expect(not missing, f"unresolved: {missing}")
-    return f"{len(libs)} libraries, libtorch_cuda.so among them"
+    # The image copies DIR/torch/lib and DIR/nvidia: everything else must be Debian slim's.
+    top = (ROOT / ".libtorch-cuda").resolve()
+    for name, path in libs.items():
+        inside = Path(path).resolve().is_relative_to(top)
+        expect(inside or from_slim(path), f"{name} comes from {path}: not in the CUDA image")
+    return f"{len(libs)} libraries, libtorch_cuda.so among them, all from .libtorch-cuda or Debian slim"
 
 
 @check(f"healthcheck.sh: 0 on HTTP 200 from {HEALTH_LIVE}, 1 on 503 and when nothing listens (127.0.0.1)")
