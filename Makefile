@@ -19,7 +19,7 @@ test: setup
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --locked --all-targets -- -D warnings
 	$(CARGO) test --locked
-	@bash deploy/check/run.sh
+	@DRSC_DEPLOY_CHECK_REQUIRE_BINARY=1 bash deploy/check/run.sh
 
 bench: build
 	./target/release/drsc bench $(ARGS)

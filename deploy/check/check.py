@@ -39,6 +39,8 @@ CONTRACT_ENV = {
     "DRSC_LISTEN", "DRSC_WORKERS", "DRSC_THREADS", "DRSC_DEVICE", "DRSC_MODEL", "DRSC_PRESET",
     "DRSC_QUEUE_CAPACITY", "DRSC_MAX_BATCH", "DRSC_BATCH_DELAY_MS", "DRSC_REQUEST_TIMEOUT",
     "DRSC_DRAIN_TIMEOUT", "DRSC_LOG_FORMAT",
+    # request limits of issue 3 (--max-body-mb, --max-pixels, --max-frames)
+    "DRSC_MAX_BODY_MB", "DRSC_MAX_PIXELS", "DRSC_MAX_FRAMES",
 }
 COUNTERS = {"drsc_http_requests_total", "drsc_gs_frames_total", "drsc_worker_restarts_total"}
 GAUGES = {"drsc_queue_depth", "drsc_ready"}
@@ -224,7 +226,9 @@ def from_slim(path: str) -> bool:
 def _():
     cands = [ROOT / "target/release/drsc", ROOT / "target/debug/drsc"]
     binary = next((c for c in cands if c.exists()), None)
-    expect(binary, "no target/{release,debug}/drsc: run after `cargo test` (make test does)")
+    if not binary and not os.environ.get("DRSC_DEPLOY_CHECK_REQUIRE_BINARY"):
+        return "skipped: no target/{release,debug}/drsc yet (make test builds it first)"
+    expect(binary, "no target/{release,debug}/drsc: `cargo test` should have built it")
     libdir = (ROOT / ".libtorch/lib").resolve()
     libs = ldd(binary)
     need = []
@@ -263,10 +267,13 @@ def _():
     class H(http.server.BaseHTTPRequestHandler):
         def do_GET(self):
             code = 200 if self.path == HEALTH_LIVE else 503
-            self.send_response(code)
-            self.send_header("Content-Length", "2")
-            self.end_headers()
-            self.wfile.write(b"{}")
+            try:
+                self.send_response(code)
+                self.send_header("Content-Length", "2")
+                self.end_headers()
+                self.wfile.write(b"{}")
+            except OSError:  # the probe hangs up once it has the status line
+                pass
 
         def log_message(self, *a):
             pass
