@@ -25,7 +25,7 @@ spec:
       # Shutdown: the pod leaves the Service endpoints, preStop waits 5 s so that every proxy
       # has stopped sending it new requests, then SIGTERM: drsc stops accepting, finishes
       # in-flight work within DRSC_DRAIN_TIMEOUT (30 s, drsc.env) and closes WebSockets with
-      # 1001. 5 + 30 + 10 s of margin = 45 s before the kubelet's SIGKILL.
+      # a close code. 5 + 30 + 10 s of margin = 45 s before the kubelet's SIGKILL.
       terminationGracePeriodSeconds: 45
       securityContext:
         runAsNonRoot: true
@@ -67,8 +67,8 @@ spec:
             periodSeconds: 10
             timeoutSeconds: 3
             failureThreshold: 3
-          # Ready once every worker has loaded the model and run its warm-up; not ready while
-          # draining, so no new traffic reaches a pod that is shutting down.
+          # Ready once every worker has loaded the model and run its warm-up. (A terminating pod
+          # leaves the Service endpoints whatever it answers here; preStop covers the lag.)
           readinessProbe:
             httpGet:
               path: /v2/health/ready
