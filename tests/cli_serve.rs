@@ -4,9 +4,9 @@ use crate::common::server::*;
 use std::process::Command;
 
 #[test]
-fn serve_without_a_model_says_how_to_pass_one() {
+fn serve_network_without_a_model_says_how_to_pass_one() {
     let out = Command::new(env!("CARGO_BIN_EXE_drsc"))
-        .args(["serve", "--listen", "127.0.0.1:0"])
+        .args(["serve", "--listen", "127.0.0.1:0", "--method", "network"])
         .env_remove("DRSC_MODEL")
         .env_remove("DRSC_DEMO_WEIGHTS")
         .output()

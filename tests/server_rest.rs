@@ -714,3 +714,31 @@ async fn concurrency_limit_sheds_excess_requests_with_429() {
     assert_eq!(first.await.unwrap().status(), 200);
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn geometric_backend_serves_without_weights() {
+    let s = TestServer::ready(Opts {
+        geometric: true,
+        ..Opts::default()
+    })
+    .await;
+    let (w, h) = (48u32, 40u32);
+    let resp = client()
+        .post(s.url("/v1/correct?frames=3&format=json"))
+        .multipart(form(png(w, h, 1), png(w, h, 2)))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(resp.status(), 200);
+    let v: serde_json::Value = resp.json().await.unwrap();
+    assert_eq!(v["frames"].as_array().map(Vec::len), Some(3), "{v}");
+    let models: serde_json::Value = client()
+        .get(s.url("/v1/models"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(models["model"]["method"], "geometric", "{models}");
+}

@@ -1,6 +1,6 @@
 //! `drsc correct`: one pair in, PNG frames + `frames.json` out.
 
-use super::model_args::ModelArgs;
+use super::model_args::{Method, ModelArgs};
 use crate::geometric::GeometricCorrector;
 use crate::imageio;
 use crate::infer::{Corrector, RsPair, Schedule};
@@ -22,18 +22,12 @@ pub struct CorrectArgs {
     pub out: PathBuf,
     #[command(flatten)]
     pub timing: TimingArgs,
-    /// `network`: the learned DRSC model; `geometric`: the training-free corrector (no weights).
-    #[arg(long, value_enum, default_value = "network")]
+    /// `network`: the learned DRSC model; `geometric`: the training-free corrector (no
+    /// weights); `auto`: the network when a model is available, else geometric.
+    #[arg(long, value_enum, default_value = "network", env = "DRSC_METHOD")]
     pub method: Method,
     #[command(flatten)]
     pub model: ModelArgs,
-}
-
-/// Which corrector to run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Method {
-    Network,
-    Geometric,
 }
 
 /// How many frames, at which times. Exactly one of `--frames`, `--times`, `--fps`.
@@ -77,8 +71,9 @@ pub fn run(a: CorrectArgs) -> Result<()> {
     let (h, w) = pair.size();
     let schedule = a.timing.schedule(h)?;
     let started = std::time::Instant::now();
-    let (frames, info) = match a.method {
-        Method::Network => {
+    let available = a.model.model.is_some() || crate::infer::model::EMBEDDED_DEFAULT.is_some();
+    let (frames, info) = match a.method.resolve(available) {
+        Method::Network | Method::Auto => {
             let model = a.model.load()?;
             let info = model.info.clone();
             let corrector = Corrector::new(model).with_precision(a.model.precision);

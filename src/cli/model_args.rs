@@ -44,3 +44,26 @@ impl ModelArgs {
         }
     }
 }
+
+/// Which corrector runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Method {
+    /// The learned network when a model is available (`--model`, demo weights or the embedded
+    /// default), else the geometric corrector.
+    Auto,
+    /// The learned DRSC network (an error without a model).
+    Network,
+    /// The training-free geometric corrector (no weights).
+    Geometric,
+}
+
+impl Method {
+    /// Resolves `Auto` given whether a model is available.
+    pub fn resolve(self, model_available: bool) -> Method {
+        match self {
+            Method::Auto if model_available => Method::Network,
+            Method::Auto => Method::Geometric,
+            m => m,
+        }
+    }
+}

@@ -1,8 +1,9 @@
 //! `drsc serve`: flags → engine and server configs, then [`crate::server::serve`] until SIGINT
 //! or SIGTERM.
 
-use super::model_args::ModelArgs;
-use crate::engine::{Engine, EngineConfig, Factory, Hooks};
+use super::model_args::{Method, ModelArgs};
+use crate::engine::{Backend, Engine, EngineConfig, Factory, Hooks};
+use crate::geometric::GeometricCorrector;
 use crate::infer::{Corrector, Model};
 use crate::net::Preset;
 use crate::server::{self, metrics::Metrics, AppState, Limits, ServerConfig, WsConfig};
@@ -18,6 +19,11 @@ pub struct ServeArgs {
     pub listen: SocketAddr,
     #[command(flatten)]
     pub model: ModelArgs,
+    /// `auto` (default): the network when a model is available (`--model`, `--demo-weights` or
+    /// the embedded default), else the training-free geometric corrector; `network`: require a
+    /// model; `geometric`: always the geometric corrector.
+    #[arg(long, value_enum, env = "DRSC_METHOD", default_value = "auto")]
+    pub method: Method,
     /// Serve UNTRAINED deterministic weights of this preset instead of a model file: only to
     /// try the API and measure speed (the frames are not corrected images).
     #[arg(long, value_enum, env = "DRSC_DEMO_WEIGHTS", conflicts_with = "model")]
@@ -123,7 +129,11 @@ impl ServeArgs {
         let args = self.model.clone();
         let demo = self.demo_weights;
         let max_batch = self.max_batch;
+        let method = self.resolved_method();
         Arc::new(move |worker| {
+            if method == Method::Geometric {
+                return Ok(Backend::Geometric(GeometricCorrector::default()));
+            }
             let mut device = args.device.resolve()?;
             if let tch::Device::Cuda(_) = device {
                 let n = tch::Cuda::device_count().max(1) as usize;
@@ -140,8 +150,17 @@ impl ServeArgs {
             };
             Ok(Corrector::new(model)
                 .with_precision(args.precision)
-                .with_max_batch(max_batch))
+                .with_max_batch(max_batch)
+                .into())
         })
+    }
+
+    /// `--method` with `auto` resolved.
+    pub fn resolved_method(&self) -> Method {
+        let available = self.model.model.is_some()
+            || self.demo_weights.is_some()
+            || crate::infer::model::EMBEDDED_DEFAULT.is_some();
+        self.method.resolve(available)
     }
 }
 
@@ -150,6 +169,12 @@ pub fn run(a: ServeArgs) -> Result<()> {
     let factory = a.factory();
     // Fail fast, with the loader's message, before binding anything (no model, bad file).
     drop(factory(0)?);
+    if a.method == Method::Auto && a.resolved_method() == Method::Geometric {
+        tracing::warn!(
+            "no model given and none embedded in this build: serving the training-free geometric \
+             corrector (pass --model FILE.safetensors for the learned network)"
+        );
+    }
     if a.demo_weights.is_some() {
         tracing::warn!("serving UNTRAINED demo weights: output frames are not real corrections");
     }

@@ -13,11 +13,13 @@
 //! The async side sees only [`Infer`] and the plain data types of this module (no `tch`
 //! types): requests carry decoded images, outputs carry 8-bit frames.
 
+pub mod backend;
 pub mod batching;
 pub mod pool;
 pub mod queue;
 pub mod stats;
 
+pub use backend::Backend;
 pub use pool::{Engine, EngineConfig, Factory, HookAction, Hooks};
 pub use queue::Ticket;
 pub use stats::EngineMetrics;

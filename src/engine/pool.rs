@@ -1,25 +1,26 @@
 //! [`Engine`]: `workers` OS threads, each owning one model replica, fed by one bounded queue.
 //!
-//! Each worker: builds its [`Corrector`] with the factory (on its own thread, with its own
+//! Each worker: builds its [`Backend`] (network or geometric corrector) with the factory (on its own thread, with its own
 //! intra-op thread count), runs a warm-up pair, reports ready, then loops taking batches. A
 //! batch that fails (libtorch error or panic) answers its jobs with
 //! [`EngineError::WorkerFailed`]; the worker drops its replica, counts a restart and builds a
 //! new one. On [`Infer::close`] the workers finish the queue and exit.
 
-use super::batching::{batch_key, run_batch};
+use super::backend::Backend;
+use super::batching::batch_key;
 use super::queue::Queue;
 use super::stats::EngineMetrics;
 use super::{EngineError, EngineInfo, Health, Infer, Job, Ticket};
 use crate::imageio::RgbImage;
-use crate::infer::{Corrector, ModelInfo, Schedule};
+use crate::infer::{ModelInfo, Schedule};
 use crate::Result;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-/// Builds a worker's model replica; called on the worker thread with the worker index.
-pub type Factory = Arc<dyn Fn(usize) -> Result<Corrector> + Send + Sync>;
+/// Builds a worker's replica; called on the worker thread with the worker index.
+pub type Factory = Arc<dyn Fn(usize) -> Result<Backend> + Send + Sync>;
 
 /// What a [`Hooks::before_batch`] hook tells the worker.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -243,11 +244,11 @@ fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
 }
 
 /// Builds the replica and runs the warm-up pair.
-fn build_replica(idx: usize, s: &Shared) -> std::result::Result<Corrector, String> {
+fn build_replica(idx: usize, s: &Shared) -> std::result::Result<Backend, String> {
     if let Some(t) = s.cfg.threads {
         tch::set_num_threads(t.max(1) as i32);
     }
-    let built = catch_unwind(AssertUnwindSafe(|| -> Result<Corrector> {
+    let built = catch_unwind(AssertUnwindSafe(|| -> Result<Backend> {
         let c = (s.factory)(idx)?;
         let (h, w) = s.cfg.warmup_size;
         let img = RgbImage {
@@ -287,7 +288,7 @@ fn worker_main(idx: usize, s: &Shared) {
         {
             let mut m = s.model.lock().unwrap_or_else(|p| p.into_inner());
             if m.is_none() {
-                *m = Some(corrector.model().info.clone());
+                *m = Some(corrector.info());
             }
         }
         s.metrics.workers_ready.inc();
@@ -310,7 +311,7 @@ fn worker_main(idx: usize, s: &Shared) {
                         panic!("injected worker failure");
                     }
                 }
-                run_batch(&corrector, &batch, s.cfg.max_batch, &s.metrics)
+                corrector.run_batch(&batch, s.cfg.max_batch, &s.metrics)
             }));
             let failure = match outcome {
                 Ok(Ok(results)) => {

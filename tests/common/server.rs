@@ -75,6 +75,8 @@ pub struct Opts {
     pub fail_batches: usize,
     /// Warm-up waits for this gate to open (readiness tests).
     pub hold_warmup: Option<Gate>,
+    /// Workers run the training-free geometric corrector instead of the network.
+    pub geometric: bool,
 }
 
 impl Default for Opts {
@@ -106,6 +108,7 @@ impl Default for Opts {
             },
             fail_batches: 0,
             hold_warmup: None,
+            geometric: false,
         }
     }
 }
@@ -137,11 +140,15 @@ impl TestServer {
         };
         let max_batch = opts.engine.max_batch;
         let hold = opts.hold_warmup.clone();
+        let geometric = opts.geometric;
         let factory: Factory = Arc::new(move |_| {
             if let Some(h) = &hold {
                 h.pass();
             }
-            Ok(tiny_corrector(max_batch))
+            if geometric {
+                return Ok(drsc::engine::Backend::Geometric(Default::default()));
+            }
+            Ok(tiny_corrector(max_batch).into())
         });
         let metrics = Metrics::new().unwrap();
         let engine = Engine::start(opts.engine, factory, hooks, metrics.engine.clone()).unwrap();
