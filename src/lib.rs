@@ -7,6 +7,10 @@
 //! * [`geometry`]: scan-time conventions, distortion/time maps, padding to the size grid.
 //! * [`net`]: the DRSC network with the official parameter names, presets, deterministic init.
 //! * [`warp`]: backward warps (each official variant under its own name).
+//! * [`data`]: dataset readers (RS-GOPRO, real rig), training patches, synthetic data.
+//! * [`eval`]: PSNR/SSIM with the official protocol, baselines, reports.
+//! * [`flow`]: optical flow estimators for the training losses (PWC-Net, weights-free).
+//! * [`train`]: self-supervised training (BDWarping, losses, distillation, the loop).
 //! * [`weights`]: safetensors load/save with self-describing metadata; `.pth` conversion.
 //! * [`infer`]: the public inference API ([`infer::Corrector`]): frame schedules, batching of
 //!   network calls, image conversion.
@@ -15,12 +19,16 @@
 //! * [`cli`]: the `drsc` command line (thin; all logic lives in the modules above).
 
 pub mod cli;
+pub mod data;
 pub mod device;
 pub mod error;
+pub mod eval;
+pub mod flow;
 pub mod geometry;
 pub mod imageio;
 pub mod infer;
 pub mod net;
+pub mod train;
 pub mod warp;
 pub mod weights;
 

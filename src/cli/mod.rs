@@ -4,7 +4,9 @@
 pub mod bench;
 pub mod convert;
 pub mod correct;
+pub mod eval;
 pub mod model_args;
+pub mod train;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -40,6 +42,10 @@ pub enum Command {
     Convert(convert::ConvertArgs),
     /// Measure network speed for both presets (ms per call, ms per GS frame, frames/s).
     Bench(bench::BenchArgs),
+    /// Train the network self-supervised (stage 1) or by self-distillation (stage 2).
+    Train(train::TrainArgs),
+    /// Score a model on GT data (PSNR/SSIM, official protocol) next to naive baselines.
+    Eval(eval::EvalArgs),
 }
 
 /// Sets up `tracing` on stderr (RUST_LOG filters; default `info`).
@@ -63,6 +69,8 @@ pub fn main() -> ExitCode {
         Command::Correct(a) => correct::run(a),
         Command::Convert(a) => convert::run(a),
         Command::Bench(a) => bench::run(a),
+        Command::Train(a) => train::run(a),
+        Command::Eval(a) => eval::run(a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

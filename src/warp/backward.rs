@@ -54,6 +54,53 @@ pub fn multi_warp_clamped(img: &Tensor, flows: &Tensor) -> Tensor {
     warp_clamped(&imgs, &f).reshape([n, k * c, fh, fw])
 }
 
+/// `(flow_x/((W−1)/2), flow_y/((H−1)/2))` as an `[N, H, W, 2]` grid offset.
+fn normalised_offset(flow: &Tensor, h: i64, w: i64) -> Tensor {
+    let fx = flow.narrow(1, 0, 1) / ((w as f64 - 1.0) / 2.0);
+    let fy = flow.narrow(1, 1, 1) / ((h as f64 - 1.0) / 2.0);
+    Tensor::cat(&[fx, fy], 1).permute([0, 2, 3, 1])
+}
+
+/// 1 where `sampled_ones` exceeds 0.999, else 0 (no gradient: the official code overwrites every
+/// entry with a constant).
+fn validity(sampled_ones: &Tensor) -> Tensor {
+    sampled_ones.detach().gt(0.999).to_kind(sampled_ones.kind())
+}
+
+/// The BDWarping backward warp `B(img, flow)` of the training losses (`ModelSRSCRSG.warp`,
+/// SELFDRSC.md §5.4). It differs from [`warp_clamped`]:
+///
+/// * grid `2(p + flow)/(size − 1) − 1` sampled with `align_corners=false` and **border**
+///   padding, i.e. at `(p + flow)·size/(size − 1) − 0.5` in pixels (a slight zoom, a quirk);
+/// * times a validity mask: a ones image sampled the same way with zeros padding, thresholded at
+///   0.999, so samples that fall (essentially) outside the image become 0.
+///
+/// * `img`: `[N, C, H, W]`, `flow`: `[N, 2, H, W]` pixels → `[N, C, H, W]`
+pub fn warp_border_masked(img: &Tensor, flow: &Tensor) -> Tensor {
+    let s = flow.size();
+    let (n, h, w) = (s[0], s[2], s[3]);
+    let grid = base_grid(n, h, w, flow) + normalised_offset(flow, h, w);
+    let out = img.grid_sampler(&grid, 0, 1, false);
+    let ones = Tensor::ones([n, 1, h, w], (img.kind(), img.device()));
+    let mask = tch::no_grad(|| validity(&ones.grid_sampler(&grid.detach(), 0, 0, false)));
+    out * mask
+}
+
+/// PWC-Net's internal backward warp (`Backward` of sniklaus' pytorch-pwc, SELFDRSC.md §5.2):
+/// `linspace(−1, 1)` grid plus the normalised flow, bilinear, **zeros** padding,
+/// `align_corners=false`; a ones channel warped alongside gives the validity mask (> 0.999).
+///
+/// * `img`: `[N, C, h, w]`, `flow`: `[N, 2, h, w]` pixels of this level → `[N, C, h, w]`
+pub fn warp_zeros_masked(img: &Tensor, flow: &Tensor) -> Tensor {
+    let s = img.size();
+    let (n, c, h, w) = (s[0], s[1], s[2], s[3]);
+    let grid = base_grid(n, h, w, flow) + normalised_offset(flow, h, w);
+    let ones = Tensor::ones([n, 1, h, w], (img.kind(), img.device()));
+    let out = Tensor::cat(&[img, &ones], 1).grid_sampler(&grid, 0, 0, false);
+    let mask = validity(&out.narrow(1, c, 1));
+    out.narrow(1, 0, c) * mask
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

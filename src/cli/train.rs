@@ -1,0 +1,72 @@
+//! `drsc train`: stage 1 or 2 from a TOML config (see `configs/`).
+
+use crate::train::{TrainConfig, Trainer};
+use crate::{Error, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+
+#[derive(Debug, clap::Args)]
+pub struct TrainArgs {
+    /// Training configuration (TOML; see configs/).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Output folder: log.jsonl, last.safetensors, best.safetensors, state files.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Continue the run in --out exactly (weights, optimiser state, step, sampler RNG).
+    #[arg(long)]
+    pub resume: bool,
+    /// Dataset root (overrides the config's data.path).
+    #[arg(long)]
+    pub data: Option<PathBuf>,
+    /// Stop after this many steps of this invocation (the schedule still runs to `steps`).
+    #[arg(long)]
+    pub max_steps: Option<u64>,
+    /// VGG19 weights for the perceptual loss (overrides the config; without any, census is used).
+    #[arg(long)]
+    pub vgg_weights: Option<PathBuf>,
+    /// No progress bar (logs only).
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+pub fn run(a: TrainArgs) -> Result<()> {
+    let mut cfg = TrainConfig::read(&a.config)?;
+    if let Some(d) = a.data {
+        cfg.data.path = d;
+    }
+    if let Some(v) = a.vgg_weights {
+        cfg.vgg_weights = Some(v);
+    }
+    cfg.validate()?;
+    let mut t = Trainer::new(cfg, &a.out, a.resume)?;
+    let total = t.cfg.steps;
+    let bar = if a.quiet {
+        ProgressBar::hidden()
+    } else {
+        ProgressBar::new(total)
+    };
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]",
+        )
+        .map_err(|e| Error::InvalidArgument(e.to_string()))?,
+    );
+    bar.set_position(t.step);
+    t.run(a.max_steps, |log| {
+        bar.set_position(log.step);
+        let total = log.losses.get("total").copied().unwrap_or(f64::NAN);
+        bar.set_message(format!(
+            "loss {total:.4}  lr {:.2e}  {:.2} s/step",
+            log.lr, log.secs
+        ));
+    })?;
+    bar.finish();
+    println!(
+        "stopped at step {} of {}; weights in {}",
+        t.step,
+        total,
+        a.out.join("last.safetensors").display()
+    );
+    Ok(())
+}

@@ -1,0 +1,194 @@
+//! A weights-free flow estimator: coarse-to-fine Horn–Schunck with iterative warping, written in
+//! tensor ops (CPU and CUDA), differentiable with respect to both images so that, as with the
+//! original's frozen PWC-Net, the BDWarping gradients reach the predicted GS frames.
+//!
+//! Per pyramid level (coarse to fine, factor 2): the second image is warped by the current flow,
+//! the brightness-constancy equation is linearised around it, and Jacobi iterations of the
+//! Horn–Schunck normal equations update the flow with a smoothness weight `alpha²`.
+
+use super::FlowEstimator;
+use serde::{Deserialize, Serialize};
+use tch::{Device, Kind, Tensor};
+
+/// Parameters of [`Classical`] (defaults chosen by EPE on held-out synthetic scenes).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ClassicalConfig {
+    /// Smoothness weight on intensities in [0, 1].
+    pub alpha: f64,
+    /// Warps (re-linearisations) per level.
+    pub warps: usize,
+    /// Jacobi iterations per warp.
+    pub iterations: usize,
+    /// Coarsest level side in pixels (the pyramid stops above it).
+    pub min_side: i64,
+    /// Gaussian pre-smoothing σ in pixels (0: none).
+    pub sigma: f64,
+}
+
+impl Default for ClassicalConfig {
+    fn default() -> Self {
+        Self {
+            alpha: 0.03,
+            warps: 3,
+            iterations: 25,
+            min_side: 12,
+            sigma: 1.0,
+        }
+    }
+}
+
+/// Coarse-to-fine Horn–Schunck.
+#[derive(Debug, Clone, Default)]
+pub struct Classical {
+    pub cfg: ClassicalConfig,
+}
+
+/// `[N, 3, H, W]` BGR → `[N, 1, H, W]` luma.
+fn luma(x: &Tensor) -> Tensor {
+    let w = Tensor::from_slice(&[0.114f32, 0.587, 0.299])
+        .to_device(x.device())
+        .to_kind(x.kind())
+        .view([1, 3, 1, 1]);
+    (x * w).sum_dim_intlist(1, true, x.kind())
+}
+
+/// Separable Gaussian blur with replicate padding, `[N, 1, H, W]`.
+fn blur(x: &Tensor, sigma: f64) -> Tensor {
+    if sigma <= 0.0 {
+        return x.shallow_clone();
+    }
+    let r = (2.0 * sigma).ceil() as i64;
+    let k: Vec<f32> = (-r..=r)
+        .map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp() as f32)
+        .collect();
+    let s: f32 = k.iter().sum();
+    let k: Vec<f32> = k.iter().map(|v| v / s).collect();
+    let n = k.len() as i64;
+    let kt = Tensor::from_slice(&k)
+        .to_device(x.device())
+        .to_kind(x.kind());
+    let p = x.pad([r, r, r, r], "replicate", None);
+    let y = p.conv2d(
+        &kt.view([1, 1, 1, n]),
+        None::<Tensor>,
+        [1, 1],
+        [0, 0],
+        [1, 1],
+        1,
+    );
+    y.conv2d(
+        &kt.view([1, 1, n, 1]),
+        None::<Tensor>,
+        [1, 1],
+        [0, 0],
+        [1, 1],
+        1,
+    )
+}
+
+/// 3×3 convolution with a fixed kernel and replicate padding, on `[N, C, H, W]` per channel.
+fn filter3(x: &Tensor, k: [f32; 9]) -> Tensor {
+    let c = x.size()[1];
+    let kt = Tensor::from_slice(&k)
+        .to_device(x.device())
+        .to_kind(x.kind())
+        .view([1, 1, 3, 3])
+        .repeat([c, 1, 1, 1]);
+    x.pad([1, 1, 1, 1], "replicate", None)
+        .conv2d(&kt, None::<Tensor>, [1, 1], [0, 0], [1, 1], c)
+}
+
+const HS_AVG: [f32; 9] = [
+    1.0 / 12.0,
+    1.0 / 6.0,
+    1.0 / 12.0,
+    1.0 / 6.0,
+    0.0,
+    1.0 / 6.0,
+    1.0 / 12.0,
+    1.0 / 6.0,
+    1.0 / 12.0,
+];
+const DX: [f32; 9] = [0.0, 0.0, 0.0, -0.5, 0.0, 0.5, 0.0, 0.0, 0.0];
+const DY: [f32; 9] = [0.0, -0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5, 0.0];
+
+/// Bilinear backward warp in absolute pixels with border clamping, `[N, C, H, W]`.
+fn warp_px(img: &Tensor, flow: &Tensor) -> Tensor {
+    crate::warp::warp_clamped(img, flow)
+}
+
+impl Classical {
+    pub fn new(cfg: ClassicalConfig) -> Self {
+        Self { cfg }
+    }
+
+    /// One level: refine `flow` `[N, 2, h, w]` for `a`, `b` `[N, 1, h, w]`.
+    fn refine(&self, a: &Tensor, b: &Tensor, mut flow: Tensor) -> Tensor {
+        let a2 = self.cfg.alpha * self.cfg.alpha;
+        for _ in 0..self.cfg.warps {
+            let bw = warp_px(b, &flow);
+            let avg = (&bw + a) * 0.5;
+            let ix = filter3(&avg, DX);
+            let iy = filter3(&avg, DY);
+            let it = &bw - a;
+            let den = (&ix * &ix + &iy * &iy) + a2;
+            let u0 = flow.narrow(1, 0, 1);
+            let v0 = flow.narrow(1, 1, 1);
+            let (mut u, mut v) = (u0.shallow_clone(), v0.shallow_clone());
+            for _ in 0..self.cfg.iterations {
+                let ub = filter3(&u, HS_AVG);
+                let vb = filter3(&v, HS_AVG);
+                let t = (&ix * (&ub - &u0) + &iy * (&vb - &v0) + &it) / &den;
+                u = &ub - &ix * &t;
+                v = &vb - &iy * &t;
+            }
+            flow = Tensor::cat(&[u, v], 1);
+        }
+        flow
+    }
+}
+
+impl FlowEstimator for Classical {
+    fn name(&self) -> &str {
+        "classical"
+    }
+
+    fn flow(&self, first: &Tensor, second: &Tensor) -> Tensor {
+        let kind = first.kind();
+        let a = blur(&luma(&first.to_kind(Kind::Float)), self.cfg.sigma);
+        let b = blur(&luma(&second.to_kind(Kind::Float)), self.cfg.sigma);
+        let mut pyr = vec![(a, b)];
+        loop {
+            let (a, b) = &pyr[pyr.len() - 1];
+            let s = a.size();
+            if s[2].min(s[3]) / 2 < self.cfg.min_side {
+                break;
+            }
+            let down = |x: &Tensor| {
+                let (h, w) = (s[2] / 2, s[3] / 2);
+                x.upsample_bilinear2d([h, w], false, None, None)
+            };
+            let next = (down(a), down(b));
+            pyr.push(next);
+        }
+        let mut flow: Option<Tensor> = None;
+        for (a, b) in pyr.iter().rev() {
+            let s = a.size();
+            let init = match flow {
+                None => Tensor::zeros([s[0], 2, s[2], s[3]], (Kind::Float, a.device())),
+                Some(f) => {
+                    let fs = f.size();
+                    let up = f.upsample_bilinear2d([s[2], s[3]], false, None, None);
+                    let sx = s[3] as f64 / fs[3] as f64;
+                    let sy = s[2] as f64 / fs[2] as f64;
+                    Tensor::cat(&[up.narrow(1, 0, 1) * sx, up.narrow(1, 1, 1) * sy], 1)
+                }
+            };
+            flow = Some(self.refine(a, b, init));
+        }
+        let s = first.size();
+        flow.unwrap_or_else(|| Tensor::zeros([s[0], 2, s[2], s[3]], (Kind::Float, Device::Cpu)))
+            .to_kind(kind)
+    }
+}

@@ -1,0 +1,305 @@
+//! The training configuration (TOML), with the original values (SELFDRSC.md §8) as defaults.
+//!
+//! Every field has a default, so a config names only what it changes; unknown keys are errors
+//! (a typo must not silently train with a default).
+
+use super::objective::LossWeights;
+use super::optim::AdamWConfig;
+use crate::device::DeviceChoice;
+use crate::flow::FlowKind;
+use crate::net::Preset;
+use crate::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// Training stage.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Stage {
+    /// Self-supervised BDWarping losses from scratch.
+    #[serde(rename = "1")]
+    One,
+    /// Self-distillation from a stage-1 teacher.
+    #[serde(rename = "2")]
+    Two,
+}
+
+impl Stage {
+    pub fn number(self) -> u8 {
+        match self {
+            Stage::One => 1,
+            Stage::Two => 2,
+        }
+    }
+}
+
+/// Numeric precision of the training forward/backward pass.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TrainPrecision {
+    #[default]
+    F32,
+    /// bf16 autocast on CUDA (master weights and optimiser state stay f32).
+    Bf16,
+}
+
+/// `[data]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DataConfig {
+    /// Dataset root: RS-GOPRO with `train/` and `valid/` splits, a folder of sequences, or one
+    /// sequence (`--data` overrides it).
+    pub path: PathBuf,
+    /// Training patch side: 256 in stage 1, 320 in stage 2 (the student then sees P − 2·crop).
+    pub patch: usize,
+    /// Samples per step (the original: 48 in stage 1, 32 in stage 2, over 8 GPUs).
+    pub batch: usize,
+    /// Keep decoded frames in memory (for small datasets).
+    pub cache: bool,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self {
+            path: PathBuf::from("data/rsgopro"),
+            patch: 256,
+            batch: 48,
+            cache: false,
+        }
+    }
+}
+
+/// `[optim]`: AdamW, clipping and the cosine schedule.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OptimConfig {
+    /// Initial learning rate (1e-4 in stage 1, 5e-5 in stage 2).
+    pub lr: f64,
+    /// Cosine floor (1e-7 in stage 1, 1e-6 in stage 2).
+    pub eta_min: f64,
+    /// Cosine period `T0` in steps (300000; the original stops before it ends).
+    pub period: u64,
+    /// Global L2 gradient-norm clip.
+    pub clip: f64,
+    #[serde(flatten)]
+    pub adamw: AdamWConfig,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        Self {
+            lr: 1e-4,
+            eta_min: 1e-7,
+            period: 300_000,
+            clip: 20.0,
+            adamw: AdamWConfig::default(),
+        }
+    }
+}
+
+/// `[flow]`: the frozen flow estimator of the BDWarping losses.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FlowConfig {
+    pub estimator: FlowKind,
+    /// PWC-Net weights (safetensors converted from `network-default.pytorch`).
+    pub pwc_weights: Option<PathBuf>,
+}
+
+impl Default for FlowConfig {
+    fn default() -> Self {
+        Self {
+            estimator: FlowKind::default_estimator(),
+            pwc_weights: None,
+        }
+    }
+}
+
+/// `[distill]`: stage 2 only.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DistillConfig {
+    /// The stage-1 checkpoint: teacher and student start from it.
+    pub teacher: Option<PathBuf>,
+    /// Border `p` cropped from each side for the student (`diff_patch_size / 2` = 32).
+    pub crop: usize,
+    /// Teacher momentum `c`: `θ_E ← c·θ_E + (1−c)·θ_G` after each step; 1 keeps it frozen (the
+    /// published setting).
+    pub momentum: f64,
+}
+
+impl Default for DistillConfig {
+    fn default() -> Self {
+        Self {
+            teacher: None,
+            crop: 32,
+            momentum: 1.0,
+        }
+    }
+}
+
+/// The whole training configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct TrainConfig {
+    pub stage: Stage,
+    /// Network preset of the trained model.
+    pub preset: Preset,
+    /// Total optimiser steps (205000 in stage 1, 110000 in stage 2).
+    pub steps: u64,
+    /// Seed of the data sampler and of the initial weights.
+    pub seed: u64,
+    pub device: DeviceChoice,
+    pub precision: TrainPrecision,
+    /// libtorch intra-op threads (default: all cores).
+    pub threads: Option<usize>,
+    /// Write `log.jsonl` every this many steps.
+    pub log_every: u64,
+    /// Write `last.safetensors` (and the optimiser state) every this many steps.
+    pub checkpoint_every: u64,
+    /// Validate every this many steps (0: never).
+    pub validate_every: u64,
+    /// At most this many validation samples (0: all of the first valid sequence).
+    pub validate_samples: usize,
+    /// VGG19 weights for the perceptual loss (torchvision `features.N.*` in safetensors);
+    /// without them the census substitute is used.
+    pub vgg_weights: Option<PathBuf>,
+    pub data: DataConfig,
+    pub optim: OptimConfig,
+    pub loss: LossWeights,
+    pub flow: FlowConfig,
+    pub distill: DistillConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            stage: Stage::One,
+            preset: Preset::Official,
+            steps: 205_000,
+            seed: 0,
+            device: DeviceChoice::Auto,
+            precision: TrainPrecision::F32,
+            threads: None,
+            log_every: 10,
+            checkpoint_every: 1000,
+            validate_every: 5000,
+            validate_samples: 0,
+            vgg_weights: None,
+            data: DataConfig::default(),
+            optim: OptimConfig::default(),
+            loss: LossWeights::default(),
+            flow: FlowConfig::default(),
+            distill: DistillConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Parses TOML. Relative paths are resolved against `base` (the config file's folder).
+    pub fn from_toml(text: &str, base: &Path) -> Result<Self> {
+        let mut c: Self = toml::from_str(text)
+            .map_err(|e| Error::InvalidArgument(format!("bad training config: {e}")))?;
+        let fix = |p: &mut PathBuf| {
+            if p.is_relative() && !p.as_os_str().is_empty() {
+                *p = base.join(&*p);
+            }
+        };
+        fix(&mut c.data.path);
+        for p in [
+            c.vgg_weights.as_mut(),
+            c.flow.pwc_weights.as_mut(),
+            c.distill.teacher.as_mut(),
+        ]
+        .into_iter()
+        .flatten()
+        {
+            fix(p);
+        }
+        c.validate()?;
+        Ok(c)
+    }
+
+    /// Reads a TOML file; relative paths inside are relative to the current directory (the
+    /// configs in `configs/` are written for running from the repository root).
+    pub fn read(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+        Self::from_toml(&text, Path::new(""))
+    }
+
+    /// Consistency checks.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(Error::InvalidArgument(m));
+        if self.data.patch < 32 || self.data.patch % 32 != 0 {
+            return bad(format!(
+                "data.patch = {}: must be a multiple of 32",
+                self.data.patch
+            ));
+        }
+        if self.data.batch == 0 || self.steps == 0 {
+            return bad("data.batch and steps must be at least 1".into());
+        }
+        if self.stage == Stage::Two {
+            let inner = self.data.patch as i64 - 2 * self.distill.crop as i64;
+            if inner < 32 || inner % 32 != 0 {
+                return bad(format!(
+                    "stage 2: patch − 2·crop = {inner} must be a positive multiple of 32"
+                ));
+            }
+            if self.distill.teacher.is_none() {
+                return bad("stage 2 needs distill.teacher (the stage-1 checkpoint)".into());
+            }
+            if !(0.0..=1.0).contains(&self.distill.momentum) {
+                return bad("distill.momentum must lie in [0, 1]".into());
+            }
+        }
+        if self.flow.estimator == FlowKind::Pwc && self.flow.pwc_weights.is_none() {
+            return bad(
+                "flow.estimator = \"pwc\" needs flow.pwc_weights (convert network-default.pytorch \
+                 with scripts/convert-weights.py), or use estimator = \"classical\""
+                    .into(),
+            );
+        }
+        Ok(())
+    }
+
+    /// The side of the patch the trained network sees.
+    pub fn student_patch(&self) -> usize {
+        match self.stage {
+            Stage::One => self.data.patch,
+            Stage::Two => self.data.patch - 2 * self.distill.crop,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_original_stage1() {
+        let c =
+            TrainConfig::from_toml("[flow]\nestimator = \"classical\"\n", Path::new("")).unwrap();
+        assert_eq!(c.optim.lr, 1e-4);
+        assert_eq!(c.optim.eta_min, 1e-7);
+        assert_eq!(c.optim.adamw.weight_decay, 0.01);
+        assert_eq!(c.optim.clip, 20.0);
+        assert_eq!(c.data.patch, 256);
+        assert_eq!(c.loss.perceptual, 0.1);
+        assert_eq!(c.steps, 205_000);
+    }
+
+    #[test]
+    fn unknown_keys_and_bad_values_are_errors() {
+        assert!(TrainConfig::from_toml("stepz = 3\n", Path::new("")).is_err());
+        let e = TrainConfig::from_toml(
+            "[flow]\nestimator = \"classical\"\n[data]\npatch = 100\n",
+            Path::new(""),
+        );
+        assert!(e.is_err());
+        let e = TrainConfig::from_toml(
+            "stage = \"2\"\n[flow]\nestimator = \"classical\"\n",
+            Path::new(""),
+        );
+        assert!(e.is_err(), "stage 2 without a teacher");
+    }
+}

@@ -1,0 +1,21 @@
+//! Self-supervised training of the DRSC network (SELFDRSC.md §5–§8).
+//!
+//! * [`config`]: the TOML training configuration with the original defaults.
+//! * [`bdwarp`]: the four RS reconstructions (bidirectional distortion warping).
+//! * [`losses`]: Charbonnier, perceptual (VGG19) or census, flow smoothness.
+//! * [`objective`]: one step's forward pass and weighted loss terms (stage 1).
+//! * [`optim`]: AdamW, gradient clipping, the cosine schedule.
+//! * [`distill`]: stage 2 (self-distillation with a frozen or momentum teacher).
+//! * [`trainer`]: the loop, logs, checkpoints, validation and exact resumption.
+
+pub mod bdwarp;
+pub mod config;
+pub mod distill;
+pub mod losses;
+pub mod objective;
+pub mod optim;
+pub mod trainer;
+
+pub use config::{Stage, TrainConfig};
+pub use objective::{Batch, LossTerms, LossWeights, Objective, StepTrace};
+pub use trainer::Trainer;

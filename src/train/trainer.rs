@@ -1,0 +1,503 @@
+//! The training loop: batches of random patches, one optimiser step each, logs, checkpoints,
+//! validation and exact resumption.
+//!
+//! Files in the output folder:
+//! * `log.jsonl`: one JSON object per logged step (`step`, `stage`, every loss term, `lr`,
+//!   `grad_norm`, `secs`) and per validation (`valid_psnr`/`valid_ssim` or `valid_loss`);
+//! * `last.safetensors`: the model (config in the metadata), written atomically every
+//!   `checkpoint_every` steps and at the end, with `last.optim.safetensors` (AdamW moments) and
+//!   `state.json` (step, sampler RNG position, best score);
+//! * `best.safetensors`: the model with the best validation PSNR (GT data only);
+//! * `config.toml`: the configuration the run uses.
+
+use super::config::{Stage, TrainConfig, TrainPrecision};
+use super::distill;
+use super::losses::StructureLoss;
+use super::objective::{Batch, LossTerms, Objective};
+use super::optim::{clip_grad_norm, cosine_lr, AdamW};
+use crate::data::patches::{patch_at, random_patch};
+use crate::data::readers::{self, Dataset};
+use crate::eval::{correct_bgr, score_frames};
+use crate::flow::classical::Classical;
+use crate::flow::pwc::Pwc;
+use crate::flow::{FlowEstimator, FlowKind};
+use crate::geometry::PadMode;
+use crate::infer::Schedule;
+use crate::net::Drsc;
+use crate::weights::{self, write_atomic, WeightsFile};
+use crate::{Error, Result};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use std::collections::{BTreeMap, HashMap};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+use tch::{nn, Device, Tensor};
+
+/// What `state.json` holds (besides the two safetensors files) to resume exactly.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TrainState {
+    pub step: u64,
+    pub stage: u8,
+    pub seed: u64,
+    /// ChaCha8 word position of the sampler (decimal string: it is a u128).
+    pub rng_word_pos: String,
+    pub best_psnr: Option<f64>,
+}
+
+/// One logged step.
+#[derive(Debug, Clone, Serialize)]
+pub struct StepLog {
+    pub step: u64,
+    pub stage: u8,
+    #[serde(flatten)]
+    pub losses: BTreeMap<String, f64>,
+    pub grad_norm: f64,
+    pub lr: f64,
+    /// Wall time of this step.
+    pub secs: f64,
+}
+
+/// One validation.
+#[derive(Debug, Clone, Serialize)]
+pub struct ValidLog {
+    pub step: u64,
+    pub stage: u8,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub valid_psnr: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub valid_ssim: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub valid_loss: Option<f64>,
+    pub samples: usize,
+}
+
+/// The flow estimator a config asks for.
+pub fn flow_estimator(cfg: &TrainConfig, device: Device) -> Result<Box<dyn FlowEstimator>> {
+    Ok(match cfg.flow.estimator {
+        FlowKind::Classical => Box::new(Classical::default()),
+        FlowKind::Pwc => {
+            let path = cfg.flow.pwc_weights.as_ref().ok_or_else(|| {
+                Error::InvalidArgument("flow.estimator = \"pwc\" needs flow.pwc_weights".into())
+            })?;
+            Box::new(Pwc::load(path, device)?.1)
+        }
+    })
+}
+
+/// A network and its var store.
+#[derive(Debug)]
+pub struct Net {
+    pub vs: nn::VarStore,
+    pub net: Drsc,
+}
+
+impl Net {
+    fn new(cfg: crate::net::NetConfig, device: Device) -> Self {
+        let vs = nn::VarStore::new(device);
+        let net = Drsc::new(&vs.root(), cfg);
+        Self { vs, net }
+    }
+
+    fn params(&self) -> BTreeMap<String, Tensor> {
+        self.vs.variables().into_iter().collect()
+    }
+}
+
+/// The trainer. See the module docs for the files it writes.
+#[derive(Debug)]
+pub struct Trainer {
+    pub cfg: TrainConfig,
+    out: PathBuf,
+    device: Device,
+    pub model: Net,
+    teacher: Option<Net>,
+    obj: Objective,
+    opt: AdamW,
+    rng: ChaCha8Rng,
+    pub step: u64,
+    best_psnr: Option<f64>,
+    train: Dataset,
+    valid: Option<Dataset>,
+    cache: HashMap<usize, Tensor>,
+}
+
+fn find_data(root: &Path) -> Result<(Dataset, Option<Dataset>)> {
+    match readers::open_split(root, "train") {
+        Some(train) => {
+            let valid = readers::open_split(root, "valid").transpose()?;
+            Ok((train?, valid))
+        }
+        None => Ok((readers::open(root)?, None)),
+    }
+}
+
+impl Trainer {
+    /// Sets up a run in `out` (created). With `resume`, continues from `out/last.safetensors`,
+    /// `out/last.optim.safetensors` and `out/state.json` exactly.
+    pub fn new(cfg: TrainConfig, out: &Path, resume: bool) -> Result<Self> {
+        cfg.validate()?;
+        if let Some(t) = cfg.threads {
+            tch::set_num_threads(t.max(1) as i32);
+        }
+        let device = cfg.device.resolve()?;
+        std::fs::create_dir_all(out).map_err(|e| Error::io(out, e))?;
+        let (train, mut valid) = find_data(&cfg.data.path)?;
+        if let Some(v) = &valid {
+            let mut v = v.first_sequence();
+            if cfg.validate_samples > 0 {
+                v.samples.truncate(cfg.validate_samples);
+            }
+            valid = Some(v);
+        }
+        tch::manual_seed(cfg.seed as i64);
+        let mut model = Net::new(cfg.preset.config(), device);
+        let mut teacher = None;
+        if cfg.stage == Stage::Two {
+            let path =
+                cfg.distill.teacher.as_ref().ok_or_else(|| {
+                    Error::InvalidArgument("stage 2 needs distill.teacher".into())
+                })?;
+            let w = WeightsFile::read(path)?;
+            let tcfg = w.resolve_config(Some(cfg.preset))?;
+            let mut t = Net::new(tcfg, device);
+            w.apply(&t.vs)?;
+            t.vs.freeze();
+            if !resume {
+                model = Net::new(tcfg, device);
+                w.apply(&model.vs)?;
+            }
+            teacher = Some(t);
+        }
+        let obj = Objective {
+            flow: flow_estimator(&cfg, device)?,
+            structure: StructureLoss::new(cfg.vgg_weights.as_deref(), device)?,
+            weights: cfg.loss,
+        };
+        let mut t = Self {
+            opt: AdamW::new(cfg.optim.adamw),
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed),
+            cfg,
+            out: out.to_path_buf(),
+            device,
+            model,
+            teacher,
+            obj,
+            step: 0,
+            best_psnr: None,
+            train,
+            valid,
+            cache: HashMap::new(),
+        };
+        if resume {
+            t.resume()?;
+        }
+        let text = toml::to_string_pretty(&t.cfg)
+            .map_err(|e| Error::InvalidArgument(format!("cannot write config: {e}")))?;
+        write_atomic(&t.out.join("config.toml"), text.as_bytes())?;
+        tracing::info!(
+            stage = t.cfg.stage.number(),
+            preset = %t.cfg.preset,
+            train_pairs = t.train.len(),
+            valid_pairs = t.valid.as_ref().map_or(0, |v| v.len()),
+            flow = t.obj.flow.name(),
+            structure = t.obj.structure.name(),
+            device = %crate::device::device_name(device),
+            "training set up"
+        );
+        Ok(t)
+    }
+
+    fn resume(&mut self) -> Result<()> {
+        let sp = self.out.join("state.json");
+        let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
+        let st: TrainState = serde_json::from_str(&text)
+            .map_err(|e| Error::InvalidArgument(format!("{}: {e}", sp.display())))?;
+        if st.stage != self.cfg.stage.number() || st.seed != self.cfg.seed {
+            return Err(Error::InvalidArgument(format!(
+                "{} is from stage {} seed {}, the config says stage {} seed {}",
+                sp.display(),
+                st.stage,
+                st.seed,
+                self.cfg.stage.number(),
+                self.cfg.seed
+            )));
+        }
+        let w = WeightsFile::read(&self.out.join("last.safetensors"))?;
+        let cfg = w.resolve_config(None)?;
+        if cfg != self.model.net.config() {
+            self.model = Net::new(cfg, self.device);
+        }
+        w.apply(&self.model.vs)?;
+        if let (Some(t), true) = (&self.teacher, self.cfg.distill.momentum < 1.0) {
+            WeightsFile::read(&self.out.join("last.teacher.safetensors"))?.apply(&t.vs)?;
+        }
+        let o = WeightsFile::read(&self.out.join("last.optim.safetensors"))?;
+        let opt_step: i64 = o
+            .metadata
+            .get("drsc.optim_step")
+            .and_then(|s| s.parse().ok())
+            .unwrap_or(st.step as i64);
+        self.opt.load_state(opt_step, o.tensors, self.device);
+        let pos: u128 = st
+            .rng_word_pos
+            .parse()
+            .map_err(|_| Error::InvalidArgument(format!("{}: bad rng_word_pos", sp.display())))?;
+        self.rng.set_word_pos(pos);
+        self.step = st.step;
+        self.best_psnr = st.best_psnr;
+        tracing::info!(step = self.step, "resumed");
+        Ok(())
+    }
+
+    /// The full-frame pair of training sample `i` (`[2, 3, H, W]` BGR, on the device).
+    fn frames(&mut self, i: usize) -> Result<Tensor> {
+        if let Some(t) = self.cache.get(&i) {
+            return Ok(t.shallow_clone());
+        }
+        let x = readers::load(&self.train.samples[i], false)?
+            .x
+            .to_device(self.device);
+        if self.cfg.data.cache {
+            self.cache.insert(i, x.shallow_clone());
+        }
+        Ok(x)
+    }
+
+    /// Draws one batch of random patches (sample uniformly with replacement, then `m`, `top`,
+    /// `left`).
+    pub fn sample_batch(&mut self) -> Result<Batch> {
+        let (mut xs, mut es, mut ps) = (vec![], vec![], vec![]);
+        for _ in 0..self.cfg.data.batch {
+            let i = self.rng.gen_range(0..self.train.len());
+            let x = self.frames(i)?;
+            let p = random_patch(&x, self.cfg.data.patch, &mut self.rng)?;
+            xs.push(p.x);
+            es.push(p.enc);
+            ps.push(p.prior);
+        }
+        Ok(Batch {
+            x: Tensor::stack(&xs, 0),
+            enc: Tensor::stack(&es, 0).to_device(self.device),
+            prior: Tensor::stack(&ps, 0).to_device(self.device),
+        })
+    }
+
+    /// The loss terms on `b` (stage 2: teacher targets and the student crop included).
+    pub fn losses(&self, b: &Batch) -> LossTerms {
+        let run = || match (&self.teacher, self.cfg.stage) {
+            (Some(t), Stage::Two) => {
+                distill::step(
+                    &self.obj,
+                    &self.model.net,
+                    &t.net,
+                    b,
+                    self.cfg.distill.crop as i64,
+                )
+                .losses
+            }
+            _ => self.obj.step(&self.model.net, b, None).losses,
+        };
+        let bf16 = self.cfg.precision == TrainPrecision::Bf16 && self.device.is_cuda();
+        if bf16 {
+            tch::autocast(true, run)
+        } else {
+            run()
+        }
+    }
+
+    /// One optimiser step; returns its log entry.
+    pub fn train_step(&mut self) -> Result<StepLog> {
+        let t0 = Instant::now();
+        self.step += 1;
+        let o = &self.cfg.optim;
+        let lr = cosine_lr(o.lr, o.eta_min, o.period, self.step);
+        let b = self.sample_batch()?;
+        let params = self.model.params();
+        for p in params.values() {
+            let mut g = p.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+        }
+        let l = self.losses(&b);
+        l.total.backward();
+        let gn = clip_grad_norm(&params, self.cfg.optim.clip);
+        self.opt.step(&params, lr);
+        if let (Some(t), Stage::Two) = (&self.teacher, self.cfg.stage) {
+            distill::momentum_update(&t.vs, &self.model.vs, self.cfg.distill.momentum);
+        }
+        let losses = l
+            .values()
+            .into_iter()
+            .map(|(k, v)| (k.to_string(), v))
+            .collect();
+        Ok(StepLog {
+            step: self.step,
+            stage: self.cfg.stage.number(),
+            losses,
+            grad_norm: gn,
+            lr,
+            secs: t0.elapsed().as_secs_f64(),
+        })
+    }
+
+    /// Validation: PSNR/SSIM (border 1, as the original's training-time validation) of the N = 9
+    /// frames when the valid data has GT, else the mean self-supervised loss on central patches
+    /// at `m = 4`.
+    pub fn validate(&mut self) -> Result<Option<ValidLog>> {
+        let Some(v) = self.valid.clone() else {
+            return Ok(None);
+        };
+        let stage = self.cfg.stage.number();
+        if v.has_gt() {
+            let sched = Schedule::uniform(9)?;
+            let (mut p, mut s) = (0.0, 0.0);
+            for smp in &v.samples {
+                let l = readers::load(smp, true)?;
+                let gt =
+                    l.gs.ok_or_else(|| Error::InvalidArgument("missing GT".into()))?;
+                let x = l.x.to_device(self.device);
+                let pred = correct_bgr(&self.model.net, &x, &sched, PadMode::Circular, 7)
+                    .to_device(Device::Cpu);
+                let (a, b) = score_frames(&pred, &gt, 1);
+                p += a;
+                s += b;
+            }
+            let n = v.len() as f64;
+            Ok(Some(ValidLog {
+                step: self.step,
+                stage,
+                valid_psnr: Some(p / n),
+                valid_ssim: Some(s / n),
+                valid_loss: None,
+                samples: v.len(),
+            }))
+        } else {
+            let size = self.cfg.data.patch;
+            let mut total = 0.0;
+            for smp in &v.samples {
+                let x = readers::load(smp, false)?.x.to_device(self.device);
+                let sz = x.size();
+                let (h, w) = (sz[2] as usize, sz[3] as usize);
+                if h < size || w < size {
+                    continue;
+                }
+                let p = patch_at(&x, size, 4, (h - size) / 2, (w - size) / 2);
+                let b = Batch {
+                    x: p.x.unsqueeze(0),
+                    enc: p.enc.unsqueeze(0),
+                    prior: p.prior.unsqueeze(0),
+                };
+                let l = tch::no_grad(|| self.losses(&b));
+                total += f64::try_from(l.total).unwrap_or(f64::NAN);
+            }
+            Ok(Some(ValidLog {
+                step: self.step,
+                stage,
+                valid_psnr: None,
+                valid_ssim: None,
+                valid_loss: Some(total / v.len().max(1) as f64),
+                samples: v.len(),
+            }))
+        }
+    }
+
+    fn metadata(&self) -> HashMap<String, String> {
+        let mut m = weights::config_metadata(&self.model.net.config());
+        m.insert("drsc.step".into(), self.step.to_string());
+        m.insert("drsc.stage".into(), self.cfg.stage.number().to_string());
+        m
+    }
+
+    /// Writes `name` (model weights with their config), atomically.
+    pub fn save_model(&self, name: &str) -> Result<()> {
+        weights::save_var_store(
+            &self.model.vs,
+            &self.out.join(name),
+            &self.metadata(),
+            false,
+        )
+    }
+
+    /// Writes `last.safetensors`, the optimiser state and `state.json` (each atomically; the
+    /// state last, so a crash in between leaves the previous consistent triple's state behind
+    /// the newer weights at worst).
+    pub fn checkpoint(&self) -> Result<()> {
+        let (opt_step, tensors) = self.opt.state();
+        let mut meta = HashMap::new();
+        meta.insert("drsc.optim_step".to_string(), opt_step.to_string());
+        let bytes = weights::to_bytes(&tensors, &meta, false)?;
+        write_atomic(&self.out.join("last.optim.safetensors"), &bytes)?;
+        self.save_model("last.safetensors")?;
+        if let (Some(t), true) = (&self.teacher, self.cfg.distill.momentum < 1.0) {
+            // A momentum teacher changes: keep it for --resume.
+            let meta = weights::config_metadata(&t.net.config());
+            weights::save_var_store(
+                &t.vs,
+                &self.out.join("last.teacher.safetensors"),
+                &meta,
+                false,
+            )?;
+        }
+        let st = TrainState {
+            step: self.step,
+            stage: self.cfg.stage.number(),
+            seed: self.cfg.seed,
+            rng_word_pos: self.rng.get_word_pos().to_string(),
+            best_psnr: self.best_psnr,
+        };
+        let text =
+            serde_json::to_string_pretty(&st).map_err(|e| Error::InvalidArgument(e.to_string()))?;
+        write_atomic(&self.out.join("state.json"), text.as_bytes())
+    }
+
+    fn append_log(&self, line: &impl Serialize) -> Result<()> {
+        let path = self.out.join("log.jsonl");
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| Error::io(&path, e))?;
+        let text =
+            serde_json::to_string(line).map_err(|e| Error::InvalidArgument(e.to_string()))?;
+        writeln!(f, "{text}").map_err(|e| Error::io(&path, e))
+    }
+
+    /// Trains until `cfg.steps` (or `max_steps` more steps, whichever is first), logging,
+    /// validating and checkpointing on the way. `on_step` sees every step (progress bars).
+    pub fn run(&mut self, max_steps: Option<u64>, mut on_step: impl FnMut(&StepLog)) -> Result<()> {
+        let end = max_steps.map_or(self.cfg.steps, |m| (self.step + m).min(self.cfg.steps));
+        while self.step < end {
+            let log = self.train_step()?;
+            if !log.losses.get("total").is_some_and(|v| v.is_finite()) {
+                return Err(Error::InvalidArgument(format!(
+                    "step {}: the loss is not finite ({:?}); lower optim.lr",
+                    log.step, log.losses
+                )));
+            }
+            if self.step % self.cfg.log_every.max(1) == 0 || self.step == end {
+                self.append_log(&log)?;
+            }
+            on_step(&log);
+            let ve = self.cfg.validate_every;
+            if ve > 0 && (self.step % ve == 0 || self.step == end) {
+                if let Some(v) = self.validate()? {
+                    tracing::info!(step = self.step, psnr = ?v.valid_psnr, ssim = ?v.valid_ssim, loss = ?v.valid_loss, "validation");
+                    self.append_log(&v)?;
+                    if let Some(p) = v.valid_psnr {
+                        if self.best_psnr.is_none_or(|b| p > b) {
+                            self.best_psnr = Some(p);
+                            self.save_model("best.safetensors")?;
+                        }
+                    }
+                }
+            }
+            if self.step % self.cfg.checkpoint_every.max(1) == 0 || self.step == end {
+                self.checkpoint()?;
+            }
+        }
+        Ok(())
+    }
+}
