@@ -171,3 +171,31 @@ fn stage2_step_matches_reference() {
     // Stage-2 gradients are noise-dominated at G = E (fixtures README §8.10): 2e-2 rule.
     check_grads(&vs, &f, 2e-2);
 }
+
+/// The training patch's maps equal what the official loader delivered for index 3 (crop at the
+/// origin), and a crop elsewhere is a crop of the full-frame maps (never rebuilt per patch).
+#[test]
+fn training_patch_maps_match_the_loader() {
+    use drsc::data::patches::{patch_at, prior_crop};
+    for (file, h) in [
+        ("train_step_stage1.safetensors", 64usize),
+        ("train_step_stage2.safetensors", 128),
+    ] {
+        let f = fixture(file);
+        let p = patch_at(&f.t("in.L").get(0), h, 3, 0, 0);
+        let hh = h as i64;
+        assert_close(
+            &p.enc,
+            &f.t("in.time_rsc").view([6, hh, hh]),
+            0.0,
+            "time_rsc",
+        );
+        assert_close(&p.prior, &f.t("in.dis_encodings").get(0), 0.0, "prior");
+    }
+    let e = fixture("encodings.safetensors");
+    let te = e.t("h50_w70.time_encoding");
+    let rows = Tensor::from_slice(&[3i64, 8, 12, 17]);
+    let want = te.index_select(0, &rows).narrow(3, 10, 20);
+    let got = prior_crop(50, 3, 10, 20, 70, Device::Cpu);
+    assert_close(&got, &want, 0.0, "cropped prior");
+}

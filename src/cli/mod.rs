@@ -6,6 +6,7 @@ pub mod convert;
 pub mod correct;
 pub mod eval;
 pub mod model_args;
+pub mod synth;
 pub mod train;
 
 use clap::{Parser, Subcommand};
@@ -46,6 +47,8 @@ pub enum Command {
     Train(train::TrainArgs),
     /// Score a model on GT data (PSNR/SSIM, official protocol) next to naive baselines.
     Eval(eval::EvalArgs),
+    /// Render synthetic dual RS pairs with exact GT (RS-GOPRO layout) from photos or high-fps video.
+    Synth(synth::SynthArgs),
 }
 
 /// Sets up `tracing` on stderr (RUST_LOG filters; default `info`).
@@ -71,6 +74,7 @@ pub fn main() -> ExitCode {
         Command::Bench(a) => bench::run(a),
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
+        Command::Synth(a) => synth::run(a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

@@ -6,5 +6,6 @@
 
 pub mod patches;
 pub mod readers;
+pub mod synth;
 
 pub use readers::{open, open_split, Dataset, Sample};

@@ -1,0 +1,119 @@
+//! `drsc synth`: synthetic dual reversed RS data with exact GT, in the RS-GOPRO layout.
+
+use crate::data::synth::{
+    list_images, synth_from_images, synth_from_video, SynthConfig, VideoSynthConfig,
+};
+use crate::{Error, Result};
+use indicatif::ProgressBar;
+use std::path::PathBuf;
+
+#[derive(Debug, clap::Args)]
+pub struct SynthArgs {
+    /// Folder of photos (PNG/JPEG, searched recursively) to render scenes from.
+    #[arg(long, required_unless_present = "video", conflicts_with = "video")]
+    pub images: Option<PathBuf>,
+    /// Instead: a high-fps GS video, as a folder of frames or a folder of such folders (one per
+    /// sequence); uses the original row-averaging synthesis.
+    #[arg(long)]
+    pub video: Option<PathBuf>,
+    /// Output root (train/, valid/, test/ are created below it).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Sequences in total (split 80/10/10).
+    #[arg(long, default_value_t = 10)]
+    pub sequences: usize,
+    /// RS pairs per sequence.
+    #[arg(long, default_value_t = 8)]
+    pub pairs_per_seq: usize,
+    /// Frame size as HxW.
+    #[arg(long, default_value = "256x256")]
+    pub size: String,
+    /// Largest displacement of any pixel during one readout, in pixels.
+    #[arg(long, default_value_t = 16.0)]
+    pub max_motion: f64,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Do not write the exact GS→GS flows (FL/).
+    #[arg(long)]
+    pub no_flows: bool,
+    /// Video: source framerate.
+    #[arg(long, default_value_t = 15360.0)]
+    pub src_fps: f64,
+    /// Video: RS framerate.
+    #[arg(long, default_value_t = 24.0)]
+    pub dst_fps: f64,
+    /// Video: row exposure S in source frames.
+    #[arg(long, default_value_t = 10)]
+    pub row_syn: usize,
+    /// Video: row readout gap G in source frames.
+    #[arg(long, default_value_t = 1)]
+    pub row_gap: usize,
+    /// Video: the split the sequences go to.
+    #[arg(long, default_value = "train")]
+    pub split: String,
+}
+
+fn parse_hw(s: &str) -> Result<(usize, usize)> {
+    let bad = || Error::InvalidArgument(format!("bad --size {s:?} (expected HxW, e.g. 256x256)"));
+    let (h, w) = s.split_once('x').ok_or_else(bad)?;
+    Ok((h.parse().map_err(|_| bad())?, w.parse().map_err(|_| bad())?))
+}
+
+pub fn run(a: SynthArgs) -> Result<()> {
+    if let Some(video) = &a.video {
+        let cfg = VideoSynthConfig {
+            src_fps: a.src_fps,
+            dst_fps: a.dst_fps,
+            row_syn_frames: a.row_syn,
+            row_gap_frames: a.row_gap,
+        };
+        let subdirs: Vec<PathBuf> = {
+            let mut v: Vec<PathBuf> = std::fs::read_dir(video)
+                .map_err(|e| Error::io(video, e))?
+                .flatten()
+                .map(|e| e.path())
+                .filter(|p| p.is_dir())
+                .collect();
+            v.sort();
+            if v.is_empty() {
+                vec![video.clone()]
+            } else {
+                v
+            }
+        };
+        for d in subdirs {
+            let frames = list_images(&d)?;
+            let name = d
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let n = synth_from_video(&frames, &a.out.join(&a.split).join(&name), &cfg)?;
+            println!("{name}: {n} pairs from {} frames", frames.len());
+        }
+        return Ok(());
+    }
+    let images = a
+        .images
+        .as_ref()
+        .ok_or_else(|| Error::InvalidArgument("--images or --video is required".into()))?;
+    let (height, width) = parse_hw(&a.size)?;
+    let cfg = SynthConfig {
+        sequences: a.sequences,
+        pairs_per_seq: a.pairs_per_seq,
+        height,
+        width,
+        max_motion: a.max_motion,
+        seed: a.seed,
+        flows: !a.no_flows,
+    };
+    let bar = ProgressBar::new(0);
+    let s = synth_from_images(images, &a.out, &cfg, |i, n| {
+        bar.set_length(n as u64);
+        bar.set_position(i as u64);
+    })?;
+    bar.finish_and_clear();
+    for (split, seqs, pairs, photos) in &s.splits {
+        println!("{split}: {seqs} sequences, {pairs} pairs, from {photos} photos");
+    }
+    Ok(())
+}
