@@ -8,3 +8,4 @@ mod parity_loss;
 mod parity_pwc;
 mod parity_train;
 mod state_dict;
+mod train_smoke;

@@ -2,6 +2,7 @@
 //! own lives here.
 
 pub mod bench;
+pub mod bench_train;
 pub mod convert;
 pub mod correct;
 pub mod eval;
@@ -49,6 +50,8 @@ pub enum Command {
     Eval(eval::EvalArgs),
     /// Render synthetic dual RS pairs with exact GT (RS-GOPRO layout) from photos or high-fps video.
     Synth(synth::SynthArgs),
+    /// Measure training-step speed (ms/step, images/s) with a breakdown of the step.
+    BenchTrain(bench_train::BenchTrainArgs),
 }
 
 /// Sets up `tracing` on stderr (RUST_LOG filters; default `info`).
@@ -75,6 +78,7 @@ pub fn main() -> ExitCode {
         Command::Train(a) => train::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Synth(a) => synth::run(a),
+        Command::BenchTrain(a) => bench_train::run(a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

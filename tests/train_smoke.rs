@@ -1,0 +1,142 @@
+//! End-to-end training on tiny synthetic data: `configs/smoke.toml` trains and its loss falls;
+//! logs and checkpoints are written; `--resume` continues bit for bit; `eval` scores the result.
+
+use drsc::data::synth::{synth_from_images, SynthConfig};
+use drsc::imageio::{write_png, RgbImage};
+use drsc::infer::Model;
+use drsc::train::{TrainConfig, Trainer};
+use std::path::{Path, PathBuf};
+use tch::{Device, Kind, Tensor};
+
+/// A few smooth random "photos" and a synthetic RS-GOPRO dataset rendered from them.
+fn dataset(dir: &Path) -> PathBuf {
+    let photos = dir.join("photos");
+    std::fs::create_dir_all(&photos).unwrap();
+    tch::manual_seed(11);
+    for i in 0..4 {
+        let t = Tensor::rand([1, 3, 9, 9], (Kind::Float, Device::Cpu))
+            .upsample_bicubic2d([160, 160], false, None, None)
+            .clamp(0.0, 1.0)
+            .squeeze_dim(0);
+        let noise = Tensor::rand([3, 160, 160], (Kind::Float, Device::Cpu)) * 0.15;
+        let img = RgbImage::from_tensor(&((t * 0.85) + noise)).unwrap();
+        write_png(&img, &photos.join(format!("p{i}.png"))).unwrap();
+    }
+    let out = dir.join("synth");
+    let cfg = SynthConfig {
+        sequences: 3,
+        pairs_per_seq: 2,
+        height: 72,
+        width: 80,
+        max_motion: 4.0,
+        seed: 5,
+        flows: false,
+    };
+    synth_from_images(&photos, &out, &cfg, |_, _| {}).unwrap();
+    out
+}
+
+fn smoke_config(data: &Path) -> TrainConfig {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/smoke.toml");
+    let mut cfg = TrainConfig::read(&path).unwrap();
+    cfg.data.path = data.to_path_buf();
+    cfg.threads = Some(1);
+    cfg
+}
+
+fn totals(log: &Path) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(log)
+        .unwrap()
+        .lines()
+        .filter_map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            Some((v["step"].as_u64()?, v.get("total")?.as_f64()?))
+        })
+        .collect()
+}
+
+#[test]
+fn smoke_config_trains_and_resumes_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = dataset(tmp.path());
+
+    // 10 steps in one go: the loss falls, logs and checkpoints exist.
+    let a = tmp.path().join("a");
+    let mut cfg = smoke_config(&data);
+    cfg.validate_every = 10;
+    cfg.checkpoint_every = 5;
+    let mut t = Trainer::new(cfg.clone(), &a, false).unwrap();
+    t.run(Some(10), |_| {}).unwrap();
+    let log = totals(&a.join("log.jsonl"));
+    assert_eq!(log.len(), 10);
+    let first = (log[0].1 + log[1].1) / 2.0;
+    let last = (log[8].1 + log[9].1) / 2.0;
+    assert!(last < 0.8 * first, "loss did not fall: {first} -> {last}");
+    let text = std::fs::read_to_string(a.join("log.jsonl")).unwrap();
+    let line: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+    for key in [
+        "step",
+        "stage",
+        "charbonnier",
+        "perceptual",
+        "variation",
+        "total",
+        "lr",
+        "secs",
+    ] {
+        assert!(line.get(key).is_some(), "log.jsonl lacks {key}");
+    }
+    assert!(text.contains("valid_psnr"), "no validation line");
+    for f in [
+        "last.safetensors",
+        "best.safetensors",
+        "state.json",
+        "last.optim.safetensors",
+    ] {
+        assert!(a.join(f).exists(), "{f} missing");
+    }
+    // Self-describing checkpoint: loads without a preset.
+    let m = Model::load(&a.join("last.safetensors"), None, Device::Cpu).unwrap();
+    assert_eq!(m.info.preset, "lite");
+
+    // 6 steps, then resume for 4 more: the same losses and weights as the 10-step run.
+    let b = tmp.path().join("b");
+    let mut t = Trainer::new(cfg.clone(), &b, false).unwrap();
+    t.run(Some(6), |_| {}).unwrap();
+    drop(t);
+    let mut t = Trainer::new(cfg, &b, true).unwrap();
+    assert_eq!(t.step, 6);
+    t.run(Some(4), |_| {}).unwrap();
+    let lb = totals(&b.join("log.jsonl"));
+    assert_eq!(lb.len(), 10);
+    for (x, y) in log.iter().zip(lb.iter()) {
+        assert_eq!(x.0, y.0);
+        assert!(
+            (x.1 - y.1).abs() <= 1e-6 * x.1.abs(),
+            "step {}: {} vs {}",
+            x.0,
+            x.1,
+            y.1
+        );
+    }
+    let wa = drsc::weights::WeightsFile::read(&a.join("last.safetensors")).unwrap();
+    let wb = drsc::weights::WeightsFile::read(&b.join("last.safetensors")).unwrap();
+    for ((na, ta), (nb, tb)) in wa.tensors.iter().zip(wb.tensors.iter()) {
+        assert_eq!(na, nb);
+        let d = f64::try_from((ta - tb).abs().max()).unwrap();
+        assert!(d <= 1e-6, "{na} differs by {d} after resume");
+    }
+
+    // The trained model evaluates with the official protocol next to the baselines.
+    let test = drsc::data::open(&data.join("test")).unwrap();
+    let rep = drsc::eval::report::evaluate(&m.net, &test, Device::Cpu, 4, 7, |_, _| {}).unwrap();
+    assert_eq!(rep.pairs, 2);
+    for k in ["model", "t2b", "b2t", "mean"] {
+        let s = &rep.mean[k];
+        assert!(
+            s.psnr.is_finite() && s.psnr > 5.0 && s.ssim > 0.0,
+            "{k}: {s:?}"
+        );
+    }
+    assert!(rep.markdown().contains("**mean**"));
+}
