@@ -1,6 +1,7 @@
 //! drsc's integration tests, compiled as one binary (see Cargo.toml `autotests = false`).
 
 mod common;
+mod convert_aux;
 mod parity_bdwarp;
 mod parity_drsc;
 mod parity_encodings;

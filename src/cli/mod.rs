@@ -6,6 +6,7 @@ pub mod bench_train;
 pub mod convert;
 pub mod correct;
 pub mod eval;
+pub mod flow_eval;
 pub mod model_args;
 pub mod synth;
 pub mod train;
@@ -52,6 +53,8 @@ pub enum Command {
     Synth(synth::SynthArgs),
     /// Measure training-step speed (ms/step, images/s) with a breakdown of the step.
     BenchTrain(bench_train::BenchTrainArgs),
+    /// End-point error and speed of the flow estimators on synthetic scenes with exact flows.
+    FlowEval(flow_eval::FlowEvalArgs),
 }
 
 /// Sets up `tracing` on stderr (RUST_LOG filters; default `info`).
@@ -79,6 +82,7 @@ pub fn main() -> ExitCode {
         Command::Eval(a) => eval::run(a),
         Command::Synth(a) => synth::run(a),
         Command::BenchTrain(a) => bench_train::run(a),
+        Command::FlowEval(a) => flow_eval::run(a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,

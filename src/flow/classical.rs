@@ -10,7 +10,8 @@ use super::FlowEstimator;
 use serde::{Deserialize, Serialize};
 use tch::{Device, Kind, Tensor};
 
-/// Parameters of [`Classical`] (defaults chosen by EPE on held-out synthetic scenes).
+/// Parameters of [`Classical`]. The defaults were chosen by EPE on the `valid` split of a
+/// `drsc synth` set (README, "Flow estimators"); smaller `alpha` or more warps diverge there.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ClassicalConfig {
@@ -29,9 +30,9 @@ pub struct ClassicalConfig {
 impl Default for ClassicalConfig {
     fn default() -> Self {
         Self {
-            alpha: 0.03,
-            warps: 3,
-            iterations: 25,
+            alpha: 0.05,
+            warps: 2,
+            iterations: 40,
             min_side: 12,
             sigma: 1.0,
         }
@@ -87,31 +88,33 @@ fn blur(x: &Tensor, sigma: f64) -> Tensor {
     )
 }
 
-/// 3×3 convolution with a fixed kernel and replicate padding, on `[N, C, H, W]` per channel.
-fn filter3(x: &Tensor, k: [f32; 9]) -> Tensor {
-    let c = x.size()[1];
-    let kt = Tensor::from_slice(&k)
-        .to_device(x.device())
-        .to_kind(x.kind())
-        .view([1, 1, 3, 3])
-        .repeat([c, 1, 1, 1]);
-    x.pad([1, 1, 1, 1], "replicate", None)
-        .conv2d(&kt, None::<Tensor>, [1, 1], [0, 0], [1, 1], c)
+/// The 3×3 neighbours of every pixel (replicate border) as nine shifted views, row-major
+/// (`[0]` = up-left, `[4]` = the pixel itself), each `[N, C, H, W]`.
+fn neighbours(x: &Tensor) -> Vec<Tensor> {
+    let s = x.size();
+    let (h, w) = (s[2], s[3]);
+    let p = x.pad([1, 1, 1, 1], "replicate", None);
+    let mut v = Vec::with_capacity(9);
+    for dy in 0..3 {
+        let rows = p.narrow(2, dy, h);
+        for dx in 0..3 {
+            v.push(rows.narrow(3, dx, w));
+        }
+    }
+    v
 }
 
-const HS_AVG: [f32; 9] = [
-    1.0 / 12.0,
-    1.0 / 6.0,
-    1.0 / 12.0,
-    1.0 / 6.0,
-    0.0,
-    1.0 / 6.0,
-    1.0 / 12.0,
-    1.0 / 6.0,
-    1.0 / 12.0,
-];
-const DX: [f32; 9] = [0.0, 0.0, 0.0, -0.5, 0.0, 0.5, 0.0, 0.0, 0.0];
-const DY: [f32; 9] = [0.0, -0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5, 0.0];
+/// Horn–Schunck's neighbourhood average (1/6 on the edges, 1/12 on the corners), per channel.
+fn hs_average(x: &Tensor) -> Tensor {
+    let n = neighbours(x);
+    (&n[1] + &n[3] + &n[5] + &n[7]) * (1.0 / 6.0) + (&n[0] + &n[2] + &n[6] + &n[8]) * (1.0 / 12.0)
+}
+
+/// Central differences `(∂x, ∂y)` with replicate borders.
+fn gradients(x: &Tensor) -> (Tensor, Tensor) {
+    let n = neighbours(x);
+    ((&n[5] - &n[3]) * 0.5, (&n[7] - &n[1]) * 0.5)
+}
 
 /// Bilinear backward warp in absolute pixels with border clamping, `[N, C, H, W]`.
 fn warp_px(img: &Tensor, flow: &Tensor) -> Tensor {
@@ -129,21 +132,19 @@ impl Classical {
         for _ in 0..self.cfg.warps {
             let bw = warp_px(b, &flow);
             let avg = (&bw + a) * 0.5;
-            let ix = filter3(&avg, DX);
-            let iy = filter3(&avg, DY);
+            let (ix, iy) = gradients(&avg);
             let it = &bw - a;
             let den = (&ix * &ix + &iy * &iy) + a2;
-            let u0 = flow.narrow(1, 0, 1);
-            let v0 = flow.narrow(1, 1, 1);
-            let (mut u, mut v) = (u0.shallow_clone(), v0.shallow_clone());
+            let grad = Tensor::cat(&[&ix, &iy], 1);
+            let f0 = flow.shallow_clone();
+            let mut f = flow.shallow_clone();
             for _ in 0..self.cfg.iterations {
-                let ub = filter3(&u, HS_AVG);
-                let vb = filter3(&v, HS_AVG);
-                let t = (&ix * (&ub - &u0) + &iy * (&vb - &v0) + &it) / &den;
-                u = &ub - &ix * &t;
-                v = &vb - &iy * &t;
+                let fb = hs_average(&f);
+                // t = (∇I·(f̄ − f0) + I_t)/(α² + |∇I|²); f = f̄ − ∇I·t
+                let t = ((&grad * (&fb - &f0)).sum_dim_intlist(1, true, Kind::Float) + &it) / &den;
+                f = fb - &grad * t;
             }
-            flow = Tensor::cat(&[u, v], 1);
+            flow = f;
         }
         flow
     }
@@ -190,5 +191,37 @@ impl FlowEstimator for Classical {
         let s = first.size();
         flow.unwrap_or_else(|| Tensor::zeros([s[0], 2, s[2], s[3]], (Kind::Float, Device::Cpu)))
             .to_kind(kind)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A smooth texture shifted by a known sub-pixel amount is recovered (interior pixels).
+    #[test]
+    fn recovers_a_translation() {
+        tch::manual_seed(1);
+        let base = Tensor::rand([1, 3, 12, 12], (Kind::Float, Device::Cpu)).upsample_bicubic2d(
+            [96, 96],
+            false,
+            None,
+            None,
+        );
+        let truth = Tensor::from_slice(&[2.5f32, -1.25])
+            .view([1, 2, 1, 1])
+            .expand([1, 2, 96, 96], true);
+        // first(x) = second(x + F): sample `base` at x − F to build `second`... i.e. first is
+        // `second` warped by F.
+        let second = base.shallow_clone();
+        let first = crate::warp::warp_clamped(&second, &truth);
+        let f = Classical::default().flow(&first, &second);
+        let err = (f - &truth)
+            .narrow(2, 16, 64)
+            .narrow(3, 16, 64)
+            .abs()
+            .mean(Kind::Float);
+        let e = f64::try_from(err).unwrap();
+        assert!(e < 0.2, "mean error {e}");
     }
 }
