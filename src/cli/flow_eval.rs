@@ -23,7 +23,8 @@ pub struct FlowEvalArgs {
     /// Also evaluate PWC-Net with the untrained deterministic weights (a sanity floor).
     #[arg(long)]
     pub pwc_untrained: bool,
-    /// Classical variants to compare, as alpha:warps:iterations (the default config first).
+    /// Classical variants to compare, as alpha:warps:iterations[:max_update] (the default
+    /// config is always first).
     #[arg(long, value_delimiter = ',')]
     pub classical: Vec<String>,
     /// At most this many pairs (0: all).
@@ -51,14 +52,19 @@ struct Row {
 fn parse_classical(s: &str) -> Result<ClassicalConfig> {
     let bad = || Error::InvalidArgument(format!("bad --classical {s:?} (alpha:warps:iterations)"));
     let v: Vec<&str> = s.split(':').collect();
-    if v.len() != 3 {
+    if v.len() != 3 && v.len() != 4 {
         return Err(bad());
     }
+    let d = ClassicalConfig::default();
     Ok(ClassicalConfig {
         alpha: v[0].parse().map_err(|_| bad())?,
         warps: v[1].parse().map_err(|_| bad())?,
         iterations: v[2].parse().map_err(|_| bad())?,
-        ..ClassicalConfig::default()
+        max_update: match v.get(3) {
+            Some(m) => m.parse().map_err(|_| bad())?,
+            None => d.max_update,
+        },
+        ..d
     })
 }
 

@@ -25,6 +25,9 @@ pub struct ClassicalConfig {
     pub min_side: i64,
     /// Gaussian pre-smoothing σ in pixels (0: none).
     pub sigma: f64,
+    /// Largest change of the flow at one level, in that level's pixels (the coarser levels
+    /// carry larger motions); keeps the iteration from running away on occlusions.
+    pub max_update: f64,
 }
 
 impl Default for ClassicalConfig {
@@ -35,6 +38,7 @@ impl Default for ClassicalConfig {
             iterations: 40,
             min_side: 12,
             sigma: 1.0,
+            max_update: 2.0,
         }
     }
 }
@@ -127,8 +131,10 @@ impl Classical {
     }
 
     /// One level: refine `flow` `[N, 2, h, w]` for `a`, `b` `[N, 1, h, w]`.
-    fn refine(&self, a: &Tensor, b: &Tensor, mut flow: Tensor) -> Tensor {
+    fn refine(&self, a: &Tensor, b: &Tensor, init: Tensor) -> Tensor {
         let a2 = self.cfg.alpha * self.cfg.alpha;
+        let c = self.cfg.max_update;
+        let mut flow = init.shallow_clone();
         for _ in 0..self.cfg.warps {
             let bw = warp_px(b, &flow);
             let avg = (&bw + a) * 0.5;
@@ -144,7 +150,7 @@ impl Classical {
                 let t = ((&grad * (&fb - &f0)).sum_dim_intlist(1, true, Kind::Float) + &it) / &den;
                 f = fb - &grad * t;
             }
-            flow = f;
+            flow = if c > 0.0 { &init + (f - &init).clamp(-c, c) } else { f };
         }
         flow
     }
