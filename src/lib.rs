@@ -7,6 +7,11 @@
 //! * [`geometry`]: scan-time conventions, distortion/time maps, padding to the size grid.
 //! * [`net`]: the DRSC network with the official parameter names, presets, deterministic init.
 //! * [`warp`]: backward warps (each official variant under its own name).
+//! * [`data`]: dataset readers (RS-GOPRO, real rig), training patches, synthetic data.
+//! * [`eval`]: PSNR/SSIM with the official protocol, baselines, reports.
+//! * [`flow`]: optical flow estimators for the training losses (PWC-Net, weights-free).
+//! * [`train`]: self-supervised training (BDWarping, losses, distillation, the loop).
+//! * [`geometric`]: the training-free geometric corrector (baseline and weights-free fallback).
 //! * [`weights`]: safetensors load/save with self-describing metadata; `.pth` conversion.
 //! * [`infer`]: the public inference API ([`infer::Corrector`]): frame schedules, batching of
 //!   network calls, image conversion.
@@ -22,9 +27,12 @@
 
 pub mod cli;
 pub mod client;
+pub mod data;
 pub mod device;
 pub mod engine;
 pub mod error;
+pub mod eval;
+pub mod flow;
 pub mod geometric;
 pub mod geometry;
 pub mod imageio;
@@ -33,6 +41,7 @@ pub mod net;
 pub mod proto;
 pub mod server;
 pub mod timing;
+pub mod train;
 pub mod warp;
 pub mod weights;
 

@@ -3,10 +3,16 @@
 mod cli;
 mod cli_serve;
 mod common;
+mod convert_aux;
 mod geometric;
+mod parity_bdwarp;
 mod parity_drsc;
 mod parity_encodings;
+mod parity_loss;
+mod parity_pwc;
+mod parity_train;
 mod server_rest;
 mod server_ws;
 mod state_dict;
+mod train_smoke;
 mod web_e2e;

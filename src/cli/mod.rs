@@ -2,12 +2,17 @@
 //! own lives here.
 
 pub mod bench;
+pub mod bench_train;
 pub mod convert;
 pub mod correct;
+pub mod eval;
+pub mod flow_eval;
 pub mod loadtest;
 pub mod model_args;
 pub mod serve;
 pub mod stream;
+pub mod synth;
+pub mod train;
 
 use clap::{Parser, Subcommand};
 use std::process::ExitCode;
@@ -49,6 +54,16 @@ pub enum Command {
     Stream(stream::StreamArgs),
     /// Load-test a local server: throughput, latency percentiles, server overhead.
     Loadtest(loadtest::LoadtestArgs),
+    /// Train the network self-supervised (stage 1) or by self-distillation (stage 2).
+    Train(train::TrainArgs),
+    /// Score a model on GT data (PSNR/SSIM, official protocol) next to naive baselines.
+    Eval(eval::EvalArgs),
+    /// Render synthetic dual RS pairs with exact GT (RS-GOPRO layout) from photos or high-fps video.
+    Synth(synth::SynthArgs),
+    /// Measure training-step speed (ms/step, images/s) with a breakdown of the step.
+    BenchTrain(bench_train::BenchTrainArgs),
+    /// End-point error and speed of the flow estimators on synthetic scenes with exact flows.
+    FlowEval(flow_eval::FlowEvalArgs),
 }
 
 /// Sets up `tracing` on stderr (RUST_LOG filters; default `info`).
@@ -75,6 +90,11 @@ pub fn main() -> ExitCode {
         Command::Serve(a) => serve::run(a),
         Command::Stream(a) => stream::run(a),
         Command::Loadtest(a) => loadtest::run(a),
+        Command::Train(a) => train::run(a),
+        Command::Eval(a) => eval::run(a),
+        Command::Synth(a) => synth::run(a),
+        Command::BenchTrain(a) => bench_train::run(a),
+        Command::FlowEval(a) => flow_eval::run(a),
     };
     match res {
         Ok(()) => ExitCode::SUCCESS,
