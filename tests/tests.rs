@@ -11,6 +11,7 @@ mod parity_encodings;
 mod parity_loss;
 mod parity_pwc;
 mod parity_train;
+mod precision;
 mod server_rest;
 mod server_ws;
 mod state_dict;

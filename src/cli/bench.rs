@@ -96,6 +96,9 @@ fn synthetic_pair(h: i64, w: i64) -> RsPair {
 
 fn psnr(a: &Tensor, b: &Tensor) -> f64 {
     let mse = f64::try_from((a - b).square().mean(Kind::Double)).unwrap_or(f64::NAN);
+    if mse.is_nan() {
+        return f64::NAN; // never report a broken path as a perfect match
+    }
     10.0 * (1.0 / mse.max(1e-20)).log10()
 }
 

@@ -24,6 +24,11 @@ pub fn base_grid(n: i64, h: i64, w: i64, like: &Tensor) -> Tensor {
 /// Exactly `warplayer.warp`: grid = linspace(−1,1) + flow/((size−1)/2), clamped to [−1, 1],
 /// `grid_sample(bilinear, zeros, align_corners=True)`.
 pub fn warp_clamped(img: &Tensor, flow: &Tensor) -> Tensor {
+    if img.kind() != Kind::Float && img.kind() != Kind::Double {
+        // Reduced precision (bf16/f16): sample in f32; the grid needs the resolution.
+        return warp_clamped(&img.to_kind(Kind::Float), &flow.to_kind(Kind::Float))
+            .to_kind(img.kind());
+    }
     let s = img.size();
     let (n, h, w) = (flow.size()[0], flow.size()[2], flow.size()[3]);
     let fx = flow.narrow(1, 0, 1) / ((s[3] as f64 - 1.0) / 2.0);
