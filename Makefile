@@ -4,7 +4,7 @@
 CARGO ?= cargo
 ARGS ?=
 
-.PHONY: setup build serve test fmt lint bench clean-libtorch
+.PHONY: setup build serve test fmt lint bench data clean-libtorch
 
 setup:
 	@bash scripts/setup-libtorch.sh
@@ -22,6 +22,11 @@ test: setup
 
 bench: build
 	./target/release/drsc bench $(ARGS)
+
+# Photos (Debian gnome-backgrounds, scikit-image samples) and a synthetic training set in .data/.
+data: build
+	bash scripts/fetch-photos.sh
+	./target/release/drsc synth --images .data/photos --out .data/synth $(ARGS)
 
 fmt:
 	$(CARGO) fmt --all

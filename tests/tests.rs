@@ -2,6 +2,7 @@
 
 mod common;
 mod convert_aux;
+mod data_layouts;
 mod parity_bdwarp;
 mod parity_drsc;
 mod parity_encodings;

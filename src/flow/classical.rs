@@ -28,6 +28,10 @@ pub struct ClassicalConfig {
     /// Largest change of the flow at one level, in that level's pixels (the coarser levels
     /// carry larger motions); keeps the iteration from running away on occlusions.
     pub max_update: f64,
+    /// Jacobi iterations of the final, differentiable re-linearisation at full resolution. The
+    /// pyramid itself runs without autograd; gradients reach the images through this last step
+    /// (a truncated implicit gradient), which keeps the backward pass cheap.
+    pub grad_iterations: usize,
 }
 
 impl Default for ClassicalConfig {
@@ -39,6 +43,7 @@ impl Default for ClassicalConfig {
             min_side: 12,
             sigma: 1.0,
             max_update: 2.0,
+            grad_iterations: 10,
         }
     }
 }
@@ -130,12 +135,20 @@ impl Classical {
         Self { cfg }
     }
 
-    /// One level: refine `flow` `[N, 2, h, w]` for `a`, `b` `[N, 1, h, w]`.
-    fn refine(&self, a: &Tensor, b: &Tensor, init: Tensor) -> Tensor {
+    /// One level: refine `flow` `[N, 2, h, w]` for `a`, `b` `[N, 1, h, w]` with `warps`
+    /// re-linearisations of `iterations` Jacobi steps each.
+    fn refine(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        init: Tensor,
+        warps: usize,
+        iterations: usize,
+    ) -> Tensor {
         let a2 = self.cfg.alpha * self.cfg.alpha;
         let c = self.cfg.max_update;
         let mut flow = init.shallow_clone();
-        for _ in 0..self.cfg.warps {
+        for _ in 0..warps {
             let bw = warp_px(b, &flow);
             let avg = (&bw + a) * 0.5;
             let (ix, iy) = gradients(&avg);
@@ -144,13 +157,17 @@ impl Classical {
             let grad = Tensor::cat(&[&ix, &iy], 1);
             let f0 = flow.shallow_clone();
             let mut f = flow.shallow_clone();
-            for _ in 0..self.cfg.iterations {
+            for _ in 0..iterations {
                 let fb = hs_average(&f);
                 // t = (∇I·(f̄ − f0) + I_t)/(α² + |∇I|²); f = f̄ − ∇I·t
                 let t = ((&grad * (&fb - &f0)).sum_dim_intlist(1, true, Kind::Float) + &it) / &den;
                 f = fb - &grad * t;
             }
-            flow = if c > 0.0 { &init + (f - &init).clamp(-c, c) } else { f };
+            flow = if c > 0.0 {
+                &init + (f - &init).clamp(-c, c)
+            } else {
+                f
+            };
         }
         flow
     }
@@ -180,20 +197,28 @@ impl FlowEstimator for Classical {
             pyr.push(next);
         }
         let mut flow: Option<Tensor> = None;
-        for (a, b) in pyr.iter().rev() {
-            let s = a.size();
-            let init = match flow {
-                None => Tensor::zeros([s[0], 2, s[2], s[3]], (Kind::Float, a.device())),
-                Some(f) => {
-                    let fs = f.size();
-                    let up = f.upsample_bilinear2d([s[2], s[3]], false, None, None);
-                    let sx = s[3] as f64 / fs[3] as f64;
-                    let sy = s[2] as f64 / fs[2] as f64;
-                    Tensor::cat(&[up.narrow(1, 0, 1) * sx, up.narrow(1, 1, 1) * sy], 1)
-                }
-            };
-            flow = Some(self.refine(a, b, init));
-        }
+        tch::no_grad(|| {
+            for (a, b) in pyr.iter().rev() {
+                let s = a.size();
+                let init = match flow.take() {
+                    None => Tensor::zeros([s[0], 2, s[2], s[3]], (Kind::Float, a.device())),
+                    Some(f) => {
+                        let fs = f.size();
+                        let up = f.upsample_bilinear2d([s[2], s[3]], false, None, None);
+                        let sx = s[3] as f64 / fs[3] as f64;
+                        let sy = s[2] as f64 / fs[2] as f64;
+                        Tensor::cat(&[up.narrow(1, 0, 1) * sx, up.narrow(1, 1, 1) * sy], 1)
+                    }
+                };
+                flow = Some(self.refine(a, b, init, self.cfg.warps, self.cfg.iterations));
+            }
+        });
+        // The final differentiable step at full resolution (also run without autograd, so the
+        // value does not depend on the mode).
+        let flow = flow.map(|f| {
+            let (a, b) = &pyr[0];
+            self.refine(a, b, f.detach(), 1, self.cfg.grad_iterations)
+        });
         let s = first.size();
         flow.unwrap_or_else(|| Tensor::zeros([s[0], 2, s[2], s[3]], (Kind::Float, Device::Cpu)))
             .to_kind(kind)
@@ -229,5 +254,21 @@ mod tests {
             .mean(Kind::Float);
         let e = f64::try_from(err).unwrap();
         assert!(e < 0.2, "mean error {e}");
+    }
+
+    /// Gradients reach both images (through the final differentiable step), and the value does
+    /// not depend on whether autograd is on.
+    #[test]
+    fn differentiable_and_mode_independent() {
+        let a = Tensor::rand([1, 3, 40, 48], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let b = Tensor::rand([1, 3, 40, 48], (Kind::Float, Device::Cpu)).set_requires_grad(true);
+        let est = Classical::default();
+        let f = est.flow(&a, &b);
+        let g = tch::no_grad(|| est.flow(&a, &b));
+        assert!(f.detach().allclose(&g, 1e-6, 1e-6, false));
+        f.square().sum(Kind::Float).backward();
+        for t in [&a, &b] {
+            assert!(f64::try_from(t.grad().abs().sum(Kind::Float)).unwrap() > 0.0);
+        }
     }
 }
