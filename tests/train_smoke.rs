@@ -26,8 +26,8 @@ fn dataset(dir: &Path) -> PathBuf {
     let cfg = SynthConfig {
         sequences: 3,
         pairs_per_seq: 2,
-        height: 72,
-        width: 80,
+        height: 96,
+        width: 104,
         max_motion: 4.0,
         seed: 5,
         flows: false,
@@ -126,6 +126,23 @@ fn smoke_config_trains_and_resumes_exactly() {
         let d = f64::try_from((ta - tb).abs().max()).unwrap();
         assert!(d <= 1e-6, "{na} differs by {d} after resume");
     }
+
+    // Stage 2 from that checkpoint: distillation terms appear in the log, a momentum teacher
+    // (c < 1) is saved for --resume.
+    let c2 = tmp.path().join("c");
+    let mut cfg2 = smoke_config(&data);
+    cfg2.stage = drsc::train::Stage::Two;
+    cfg2.distill.teacher = Some(a.join("last.safetensors"));
+    cfg2.data.patch = 96;
+    cfg2.distill.crop = 16;
+    cfg2.distill.momentum = 0.5;
+    cfg2.validate_every = 0;
+    let mut t = Trainer::new(cfg2, &c2, false).unwrap();
+    t.run(Some(2), |l| assert!(l.losses["distill"].is_finite()))
+        .unwrap();
+    assert!(c2.join("last.teacher.safetensors").exists());
+    let text = std::fs::read_to_string(c2.join("log.jsonl")).unwrap();
+    assert!(text.contains("\"distill\"") && text.contains("\"stage\":2"));
 
     // The trained model evaluates with the official protocol next to the baselines.
     let test = drsc::data::open(&data.join("test")).unwrap();

@@ -252,6 +252,14 @@ impl TrainConfig {
                 return bad("distill.momentum must lie in [0, 1]".into());
             }
         }
+        if self.student_patch() < 64 {
+            return bad(format!(
+                "the network's training patch is {} px; it must be at least 64: at 32 px the \
+                 deepest (H/32) maps are 1 px wide and the network's warp divides by (W−1) = 0, \
+                 which makes every gradient NaN (as in the original code)",
+                self.student_patch()
+            ));
+        }
         if self.flow.estimator == FlowKind::Pwc && self.flow.pwc_weights.is_none() {
             return bad(
                 "flow.estimator = \"pwc\" needs flow.pwc_weights (convert network-default.pytorch \
@@ -301,5 +309,10 @@ mod tests {
             Path::new(""),
         );
         assert!(e.is_err(), "stage 2 without a teacher");
+        let e = TrainConfig::from_toml(
+            "[flow]\nestimator = \"classical\"\n[data]\npatch = 32\n",
+            Path::new(""),
+        );
+        assert!(e.is_err(), "a 32-px patch gives NaN gradients");
     }
 }
