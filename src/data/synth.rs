@@ -751,6 +751,54 @@ mod tests {
         assert!(median < 0.02, "median warp error {median}");
     }
 
+    /// Row averaging (§1.3) on frames whose value encodes their index: t2b row r averages
+    /// frames r·G … r·G+S−1, b2t row r frames (H−1−r)·G …, GT j frames ⌊j(H−1)G/8⌋ ….
+    #[test]
+    fn video_row_averaging_follows_the_original() {
+        let dir = std::env::temp_dir().join(format!("drsc-video-{}", std::process::id()));
+        let (h, w, s_len) = (9usize, 5usize, 2usize);
+        let nv = (h - 1) + s_len; // G = 1
+        let frames: Vec<PathBuf> = (0..2 * nv)
+            .map(|f| {
+                let v = (f % nv) as f64 * 20.0 / 255.0;
+                let t = Tensor::full([3, h as i64, w as i64], v, (Kind::Float, Device::Cpu));
+                let p = dir.join(format!("src/{f:04}.png"));
+                std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+                imageio::write_png(&RgbImage::from_tensor(&t).unwrap(), &p).unwrap();
+                p
+            })
+            .collect();
+        let cfg = VideoSynthConfig {
+            src_fps: nv as f64 * 10.0,
+            dst_fps: 10.0,
+            row_syn_frames: s_len,
+            row_gap_frames: 1,
+        };
+        let out = dir.join("seq");
+        assert_eq!(synth_from_video(&frames, &out, &cfg).unwrap(), 2);
+        let level = |p: &str, row: i64| -> f64 {
+            let t = imageio::read(&out.join(p)).unwrap().to_tensor();
+            f64::try_from(t.get(0).get(row).get(0)).unwrap() * 255.0 / 20.0
+        };
+        for r in [0i64, 3, 8] {
+            let t2b = (r as f64) + 0.5;
+            let b2t = (h as f64 - 1.0 - r as f64) + 0.5;
+            assert!(
+                (level("RS/00000001_rs_t2b.png", r) - t2b).abs() < 0.05,
+                "t2b row {r}"
+            );
+            assert!(
+                (level("RS/00000001_rs_b2t.png", r) - b2t).abs() < 0.05,
+                "b2t row {r}"
+            );
+        }
+        for j in [0usize, 3, 8] {
+            let sj = (j * (h - 1) / 8) as f64;
+            assert!((level(&format!("GS/00000000_gs_{j:03}.png"), 4) - (sj + 0.5)).abs() < 0.05);
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
     #[test]
     fn flo_round_trip() {
         let dir = std::env::temp_dir().join(format!("drsc-flo-{}", std::process::id()));
