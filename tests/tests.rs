@@ -4,6 +4,7 @@ mod cli;
 mod cli_serve;
 mod common;
 mod convert_aux;
+mod data_layouts;
 mod geometric;
 mod parity_bdwarp;
 mod parity_drsc;

@@ -51,6 +51,52 @@ pub fn deterministic_values(name: &str, kind: ParamKind, shape: &[i64], gain: f6
         .collect()
 }
 
+/// Fills every variable of `vs` with tch's default initialisation distribution (what a fresh
+/// `nn::VarStore` gets): conv weights Kaiming-uniform for ReLU, `U(−√(6/fan_in), √(6/fan_in))`,
+/// biases `U(−1/√fan_in, 1/√fan_in)`, `fan_in = shape[1]·kh·kw` of the weight, PReLU 0.25;
+/// drawn from SplitMix64 streams seeded by `seed` and the parameter name.
+/// Unlike libtorch's global generator this does not depend on what other threads draw, so a
+/// training run's initialisation is reproducible from its seed alone.
+pub fn fill_seeded(vs: &nn::VarStore, seed: u64, kind_of: impl Fn(&str, &[i64]) -> ParamKind) {
+    let vars = vs.variables();
+    tch::no_grad(|| {
+        for (name, t) in vars.iter() {
+            let shape = t.size();
+            let kind = kind_of(name, &shape);
+            let weight_shape = match kind {
+                ParamKind::Bias => name
+                    .strip_suffix("bias")
+                    .and_then(|stem| vars.get(&format!("{stem}weight")))
+                    .map(|w| w.size()),
+                _ => Some(shape.clone()),
+            };
+            let fan_in = weight_shape
+                .filter(|s| s.len() == 4)
+                .map_or(1, |s| s[1] * s[2] * s[3]) as f64;
+            let n: i64 = shape.iter().product();
+            let vals: Vec<f32> = if kind == ParamKind::Prelu {
+                vec![0.25; n as usize]
+            } else {
+                let mut state = crc32fast::hash(format!("{name}#seed={seed}").as_bytes()) as u64
+                    ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15);
+                let gain = if kind == ParamKind::Bias {
+                    1.0
+                } else {
+                    6f64.sqrt()
+                };
+                (0..n)
+                    .map(|_| (gain * unit(splitmix64_next(&mut state)) / fan_in.sqrt()) as f32)
+                    .collect()
+            };
+            let src = Tensor::from_slice(&vals)
+                .view(shape.as_slice())
+                .to_device(t.device());
+            let mut t = t.shallow_clone();
+            t.copy_(&src.to_kind(t.kind()));
+        }
+    });
+}
+
 /// Fills every variable of `vs` deterministically. `kind_of` classifies parameter names.
 pub fn fill_deterministic(
     vs: &nn::VarStore,

@@ -153,6 +153,9 @@ impl Trainer {
         }
         tch::manual_seed(cfg.seed as i64);
         let mut model = Net::new(cfg.preset.config(), device);
+        // Seeded per-parameter streams, independent of libtorch's global generator (which any
+        // other thread of the process may draw from).
+        crate::net::init::fill_seeded(&model.vs, cfg.seed, crate::net::init::drsc_param_kind);
         let mut teacher = None;
         if cfg.stage == Stage::Two {
             let path =
