@@ -2,6 +2,8 @@
 //! logs and checkpoints are written; `--resume` continues bit for bit; `eval` scores the result.
 
 use drsc::data::synth::{synth_from_images, SynthConfig};
+use drsc::eval::report::{evaluate, Subject};
+use drsc::geometric::GeometricCorrector;
 use drsc::imageio::{write_png, RgbImage};
 use drsc::infer::Model;
 use drsc::train::{TrainConfig, Trainer};
@@ -31,6 +33,7 @@ fn dataset(dir: &Path) -> PathBuf {
         max_motion: 4.0,
         seed: 5,
         flows: false,
+        objects: 1.0,
     };
     synth_from_images(&photos, &out, &cfg, |_, _| {}).unwrap();
     out
@@ -146,9 +149,20 @@ fn smoke_config_trains_and_resumes_exactly() {
 
     // The trained model evaluates with the official protocol next to the baselines.
     let test = drsc::data::open(&data.join("test")).unwrap();
-    let rep = drsc::eval::report::evaluate(&m.net, &test, Device::Cpu, 4, 7, |_, _| {}).unwrap();
+    let subjects = [
+        Subject::Network {
+            name: "model".into(),
+            net: &m.net,
+            max_batch: 7,
+        },
+        Subject::Geometric(GeometricCorrector::default()),
+    ];
+    let rep = evaluate(&subjects, &test, Device::Cpu, 4, |_, _| {}).unwrap();
     assert_eq!(rep.pairs, 2);
-    for k in ["model", "t2b", "b2t", "mean"] {
+    assert_eq!(rep.methods, ["model", "geometric", "t2b", "b2t", "mean"]);
+    // Every synthetic sequence here has moving objects: one group, the same pairs as the mean.
+    assert_eq!(rep.per_group["geometric"]["objects"].pairs, 2);
+    for k in ["model", "geometric", "t2b", "b2t", "mean"] {
         let s = &rep.mean[k];
         assert!(
             s.psnr.is_finite() && s.psnr > 5.0 && s.ssim > 0.0,

@@ -36,6 +36,10 @@ pub struct SynthArgs {
     /// Do not write the exact GS→GS flows (FL/).
     #[arg(long)]
     pub no_flows: bool,
+    /// Share of sequences (in every split) with independently moving, occluding objects; the
+    /// others move the camera only. `drsc eval` reports the two groups separately.
+    #[arg(long, default_value_t = 1.0)]
+    pub objects: f64,
     /// Video: source framerate.
     #[arg(long, default_value_t = 15360.0)]
     pub src_fps: f64,
@@ -97,6 +101,12 @@ pub fn run(a: SynthArgs) -> Result<()> {
         .as_ref()
         .ok_or_else(|| Error::InvalidArgument("--images or --video is required".into()))?;
     let (height, width) = parse_hw(&a.size)?;
+    if !(0.0..=1.0).contains(&a.objects) {
+        return Err(Error::InvalidArgument(format!(
+            "--objects {} must lie in [0, 1] (the share of sequences with moving objects)",
+            a.objects
+        )));
+    }
     let cfg = SynthConfig {
         sequences: a.sequences,
         pairs_per_seq: a.pairs_per_seq,
@@ -105,6 +115,7 @@ pub fn run(a: SynthArgs) -> Result<()> {
         max_motion: a.max_motion,
         seed: a.seed,
         flows: !a.no_flows,
+        objects: a.objects,
     };
     let bar = ProgressBar::new(0);
     let s = synth_from_images(images, &a.out, &cfg, |i, n| {

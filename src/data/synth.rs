@@ -41,6 +41,10 @@ pub struct SynthConfig {
     pub seed: u64,
     /// Write the exact GS→GS flows.
     pub flows: bool,
+    /// Share of the sequences of every split that have independently moving, occluding objects
+    /// (the others move the camera only). Striped exactly: of any `n` consecutive sequences of a
+    /// split, `⌊n·f⌋` or `⌈n·f⌉` have objects.
+    pub objects: f64,
 }
 
 impl Default for SynthConfig {
@@ -53,6 +57,7 @@ impl Default for SynthConfig {
             max_motion: 16.0,
             seed: 0,
             flows: true,
+            objects: 1.0,
         }
     }
 }
@@ -463,6 +468,27 @@ fn rs_times(h: usize, w: usize, t0: f64, reverse: bool) -> Tensor {
     (r + t0).view([hl, 1]).expand([hl, w as i64], true)
 }
 
+/// The per-sequence description [`synth_from_images`] writes as `<seq>/scene.json`; `drsc eval`
+/// reports scores per `group`.
+#[derive(Debug, Clone, Serialize, serde::Deserialize)]
+pub struct SceneInfo {
+    /// `camera` (camera motion only) or `objects` (independently moving, occluding objects too).
+    pub group: String,
+    /// Number of moving objects.
+    pub objects: usize,
+    /// The background photo's file name.
+    pub photo: String,
+}
+
+/// File name of [`SceneInfo`] in a sequence folder.
+pub const SCENE_FILE: &str = "scene.json";
+
+/// Reads `<seq_dir>/scene.json` when present (sequences from other sources have none).
+pub fn read_scene_info(seq_dir: &Path) -> Option<SceneInfo> {
+    let text = std::fs::read_to_string(seq_dir.join(SCENE_FILE)).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
 /// What [`synth_from_images`] wrote.
 #[derive(Debug, Clone, Serialize)]
 pub struct SynthSummary {
@@ -528,9 +554,13 @@ pub fn synth_from_images(
                 .filter(|(i, _)| *i != bg || photos.len() == 1)
                 .map(|(_, p)| p.shallow_clone())
                 .collect();
+            let f = cfg.objects.clamp(0.0, 1.0);
+            let with_objects = ((s + 1) as f64 * f).floor() > (s as f64 * f).floor();
+            // Camera-only sequences get no sprite sources.
+            let sprite_src: &[Tensor] = if with_objects { &others } else { &[] };
             let scene = random_scene(
                 photos[bg].shallow_clone(),
-                &others,
+                sprite_src,
                 cfg.height,
                 cfg.width,
                 cfg.max_motion,
@@ -544,6 +574,22 @@ pub fn synth_from_images(
                 }
                 std::fs::create_dir_all(dir.join(sub)).map_err(|e| Error::io(dir.join(sub), e))?;
             }
+            let info = SceneInfo {
+                group: if scene.sprites.is_empty() {
+                    "camera".into()
+                } else {
+                    "objects".into()
+                },
+                objects: scene.sprites.len(),
+                photo: srcs[bg]
+                    .file_name()
+                    .map(|n| n.to_string_lossy().into_owned())
+                    .unwrap_or_default(),
+            };
+            let text = serde_json::to_string_pretty(&info)
+                .map_err(|e| Error::InvalidArgument(e.to_string()))?;
+            std::fs::write(dir.join(SCENE_FILE), text)
+                .map_err(|e| Error::io(dir.join(SCENE_FILE), e))?;
             for i in 0..cfg.pairs_per_seq {
                 let t0 = i as f64 * PAIR_PERIOD;
                 let (h, w) = (cfg.height, cfg.width);
