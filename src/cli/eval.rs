@@ -1,11 +1,23 @@
-//! `drsc eval`: PSNR/SSIM with the official protocol, next to the naive baselines.
+//! `drsc eval`: PSNR/SSIM with the official protocol, for the learned model and the geometric
+//! corrector, next to the naive baselines, per group (camera-only / moving objects) and sequence.
 
 use super::model_args::ModelArgs;
 use crate::data::readers;
-use crate::eval::report::evaluate;
+use crate::eval::report::{evaluate, Subject};
+use crate::geometric::GeometricCorrector;
+use crate::infer::Model;
 use crate::{Error, Result};
 use indicatif::ProgressBar;
 use std::path::PathBuf;
+
+/// A corrector `drsc eval` can score.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EvalMethod {
+    /// The learned network: `--model`, else the embedded default model.
+    Model,
+    /// The training-free geometric corrector.
+    Geometric,
+}
 
 #[derive(Debug, clap::Args)]
 pub struct EvalArgs {
@@ -15,29 +27,86 @@ pub struct EvalArgs {
     /// Write the report as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Write the markdown report here too (it is always printed).
+    #[arg(long)]
+    pub markdown: Option<PathBuf>,
     /// Border cropped before scoring (the official test uses 20).
     #[arg(long, default_value_t = crate::eval::metrics::TEST_BORDER)]
     pub border: i64,
     /// Network calls per forward pass.
     #[arg(long, default_value_t = 1)]
     pub batch: usize,
+    /// Correctors to score (the naive baselines are always included).
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "model,geometric"
+    )]
+    pub methods: Vec<EvalMethod>,
+    /// More networks to score beside the model, as NAME=WEIGHTS (repeatable), e.g.
+    /// `stage1=runs/lite-stage1/best.safetensors`.
+    #[arg(long, value_name = "NAME=WEIGHTS")]
+    pub compare: Vec<String>,
+    /// Score only the first N pairs.
+    #[arg(long)]
+    pub limit: Option<usize>,
     #[command(flatten)]
     pub model: ModelArgs,
 }
 
 pub fn run(a: EvalArgs) -> Result<()> {
-    let data = match readers::open_split(&a.data, "test") {
+    let mut data = match readers::open_split(&a.data, "test") {
         Some(d) => d?,
         None => readers::open(&a.data)?,
     };
-    let model = a.model.load()?;
-    let device = model.vs.device();
+    if let Some(n) = a.limit {
+        data.samples.truncate(n);
+    }
+    let main = if a.methods.contains(&EvalMethod::Model) {
+        Some(a.model.load()?)
+    } else {
+        None
+    };
+    let device = a.model.device.resolve()?;
+    let mut extra: Vec<(String, Model)> = Vec::new();
+    for c in &a.compare {
+        let (name, path) = c.split_once('=').ok_or_else(|| {
+            Error::InvalidArgument(format!("--compare {c:?}: expected NAME=WEIGHTS"))
+        })?;
+        extra.push((
+            name.to_string(),
+            Model::load(std::path::Path::new(path), a.model.preset, device)?,
+        ));
+    }
+    let mut subjects = Vec::new();
+    if let Some(m) = &main {
+        subjects.push(Subject::Network {
+            name: "model".into(),
+            net: &m.net,
+            max_batch: a.batch,
+        });
+    }
+    for (name, m) in &extra {
+        subjects.push(Subject::Network {
+            name: name.clone(),
+            net: &m.net,
+            max_batch: a.batch,
+        });
+    }
+    if a.methods.contains(&EvalMethod::Geometric) {
+        subjects.push(Subject::Geometric(GeometricCorrector::default()));
+    }
     let bar = ProgressBar::new(data.len() as u64);
-    let rep = evaluate(&model.net, &data, device, a.border, a.batch, |i, _| {
+    let rep = evaluate(&subjects, &data, device, a.border, |i, _| {
         bar.set_position(i as u64)
     })?;
     bar.finish_and_clear();
-    print!("{}", rep.markdown());
+    let md = rep.markdown();
+    print!("{md}");
+    if let Some(p) = &a.markdown {
+        std::fs::write(p, &md).map_err(|e| Error::io(p, e))?;
+    }
     if let Some(p) = &a.json {
         let text = serde_json::to_string_pretty(&rep)
             .map_err(|e| Error::InvalidArgument(e.to_string()))?;

@@ -4,6 +4,7 @@
 pub mod metrics;
 pub mod report;
 
+use crate::geometric::GeometricCorrector;
 use crate::geometry::{self, PadMode, SIZE_MULTIPLE};
 use crate::infer::{assemble, Schedule};
 use crate::net::Drsc;
@@ -53,6 +54,20 @@ pub fn correct_bgr(
         // `assemble` returns RGB; flip back to BGR.
         assemble(&Tensor::cat(&outs, 0), schedule, (h, w)).flip([1])
     })
+}
+
+/// The geometric corrector on one pair `x` `[2, 3, H, W]` (BGR) at the schedule's times →
+/// `[N, 3, H, W]` **BGR** (the corrector itself works in RGB).
+pub fn geometric_bgr(g: &GeometricCorrector, x: &Tensor, schedule: &Schedule) -> Tensor {
+    let rgb = x.to_kind(Kind::Float).flip([1]);
+    let (a, b) = (rgb.narrow(0, 0, 1), rgb.narrow(0, 1, 1));
+    let v = g.velocities(&a, &b);
+    let frames: Vec<Tensor> = schedule
+        .times
+        .iter()
+        .map(|&t| g.frame(&a, &b, &v, t))
+        .collect();
+    Tensor::cat(&frames, 0).flip([1])
 }
 
 /// PSNR/SSIM of 9 predicted frames against 9 GT frames (both `[9, 3, H, W]`), averaged over the

@@ -1,8 +1,11 @@
-//! `drsc eval`: per-sequence and mean PSNR/SSIM over the 9 GT frames of every pair, for the model
-//! and the naive baselines (t2b as is, b2t as is, the mean of the pair), with timing.
+//! `drsc eval`: per-sequence, per-group and mean PSNR/SSIM over the 9 GT frames of every pair,
+//! for the corrected methods (learned models, the geometric corrector) and the naive baselines
+//! (t2b as is, b2t as is, the mean of the pair), with timing.
 
-use super::{correct_bgr, score_frames};
-use crate::data::readers::{load, Dataset};
+use super::{correct_bgr, geometric_bgr, score_frames};
+use crate::data::readers::{load, Dataset, Sample};
+use crate::data::synth::read_scene_info;
+use crate::geometric::GeometricCorrector;
 use crate::geometry::PadMode;
 use crate::infer::Schedule;
 use crate::net::Drsc;
@@ -12,8 +15,42 @@ use std::collections::BTreeMap;
 use std::time::Instant;
 use tch::{Device, Tensor};
 
-/// Methods compared, in table order.
-pub const METHODS: [&str; 4] = ["model", "t2b", "b2t", "mean"];
+/// The naive baselines, scored after the subjects, in table order.
+pub const BASELINES: [&str; 3] = ["t2b", "b2t", "mean"];
+
+/// Group of sequences without a `scene.json` (data from other sources than `drsc synth`).
+pub const UNGROUPED: &str = "all";
+
+/// A corrector under evaluation.
+pub enum Subject<'a> {
+    /// A DRSC network; `max_batch` calls share one forward pass.
+    Network {
+        name: String,
+        net: &'a Drsc,
+        max_batch: usize,
+    },
+    /// The training-free geometric corrector.
+    Geometric(GeometricCorrector),
+}
+
+impl Subject<'_> {
+    pub fn name(&self) -> &str {
+        match self {
+            Subject::Network { name, .. } => name,
+            Subject::Geometric(_) => "geometric",
+        }
+    }
+
+    /// The 9 frames at times k/8 of pair `x` `[2, 3, H, W]` (BGR) → `[9, 3, H, W]` BGR, CPU.
+    fn correct(&self, x: &Tensor, sched: &Schedule) -> Tensor {
+        match self {
+            Subject::Network { net, max_batch, .. } => {
+                correct_bgr(net, x, sched, PadMode::Circular, *max_batch).to_device(Device::Cpu)
+            }
+            Subject::Geometric(g) => geometric_bgr(g, x, sched).to_device(Device::Cpu),
+        }
+    }
+}
 
 /// Mean scores of one method over a set of pairs.
 #[derive(Debug, Clone, Default, Serialize)]
@@ -39,27 +76,41 @@ impl Score {
     }
 }
 
+type Table = BTreeMap<String, BTreeMap<String, Score>>;
+
 /// The evaluation result.
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalReport {
     /// Border cropped before scoring.
     pub border: i64,
+    /// Methods in table order: the subjects, then [`BASELINES`].
+    pub methods: Vec<String>,
     /// Method → sequence → score.
-    pub per_sequence: BTreeMap<String, BTreeMap<String, Score>>,
+    pub per_sequence: Table,
+    /// Method → group (`camera`, `objects` from `scene.json`, else [`UNGROUPED`]) → score.
+    pub per_group: Table,
     /// Method → mean over all pairs.
     pub mean: BTreeMap<String, Score>,
-    /// Mean model time per pair (9 frames, 7 calls), seconds.
-    pub secs_per_pair: f64,
+    /// Subject → mean time per pair (9 frames), seconds.
+    pub secs_per_pair: BTreeMap<String, f64>,
     pub pairs: usize,
 }
 
-/// Evaluates `net` on every pair of `data` (which must have GT).
+/// The group of a sample: its sequence's `scene.json` group, else [`UNGROUPED`].
+fn group_of(s: &Sample) -> String {
+    s.t2b
+        .parent()
+        .and_then(|rs| rs.parent())
+        .and_then(read_scene_info)
+        .map_or_else(|| UNGROUPED.to_string(), |i| i.group)
+}
+
+/// Evaluates every subject on every pair of `data` (which must have GT), with the baselines.
 pub fn evaluate(
-    net: &Drsc,
+    subjects: &[Subject<'_>],
     data: &Dataset,
     device: Device,
     border: i64,
-    max_batch: usize,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<EvalReport> {
     if !data.has_gt() {
@@ -68,92 +119,121 @@ pub fn evaluate(
             data.root.display()
         )));
     }
+    let mut names: Vec<String> = subjects.iter().map(|s| s.name().to_string()).collect();
+    for (i, n) in names.iter().enumerate() {
+        if names[..i].contains(n) || BASELINES.contains(&n.as_str()) {
+            return Err(Error::InvalidArgument(format!(
+                "method name {n:?} is used twice"
+            )));
+        }
+    }
+    names.extend(BASELINES.iter().map(|s| s.to_string()));
     let sched = Schedule::uniform(9)?;
-    let mut acc: BTreeMap<String, BTreeMap<String, Score>> = BTreeMap::new();
+    let (mut seqs, mut groups) = (Table::new(), Table::new());
     let mut total: BTreeMap<String, Score> = BTreeMap::new();
-    let mut secs = 0.0;
+    let mut secs: BTreeMap<String, f64> = BTreeMap::new();
     for (i, s) in data.samples.iter().enumerate() {
         let l = load(s, true)?;
         let gt =
             l.gs.ok_or_else(|| Error::InvalidArgument("missing GT".into()))?;
+        let group = group_of(s);
         let x = l.x.to_device(device);
-        let t = Instant::now();
-        let pred =
-            correct_bgr(net, &x, &sched, PadMode::Circular, max_batch).to_device(Device::Cpu);
-        secs += t.elapsed().as_secs_f64();
+        let mut outs = Vec::new();
+        for sub in subjects {
+            let t = Instant::now();
+            outs.push(sub.correct(&x, &sched));
+            *secs.entry(sub.name().to_string()).or_default() += t.elapsed().as_secs_f64();
+        }
         let x = x.to_device(Device::Cpu);
         let rep = |img: Tensor| img.unsqueeze(0).expand_as(&gt);
-        let outs = [
-            pred,
-            rep(x.get(0)),
-            rep(x.get(1)),
-            rep((x.get(0) + x.get(1)) * 0.5),
-        ];
-        for (m, o) in METHODS.iter().zip(outs.iter()) {
+        outs.push(rep(x.get(0)));
+        outs.push(rep(x.get(1)));
+        outs.push(rep((x.get(0) + x.get(1)) * 0.5));
+        for (m, o) in names.iter().zip(outs.iter()) {
             let (p, q) = score_frames(o, &gt, border);
-            acc.entry(m.to_string())
-                .or_default()
-                .entry(s.seq.clone())
-                .or_default()
-                .add(p, q);
-            total.entry(m.to_string()).or_default().add(p, q);
+            let add = |t: &mut Table, key: &str| {
+                t.entry(m.clone())
+                    .or_default()
+                    .entry(key.to_string())
+                    .or_default()
+                    .add(p, q)
+            };
+            add(&mut seqs, &s.seq);
+            add(&mut groups, &group);
+            total.entry(m.clone()).or_default().add(p, q);
         }
         progress(i + 1, data.len());
     }
-    let per_sequence = acc
-        .into_iter()
-        .map(|(m, seqs)| (m, seqs.into_iter().map(|(k, v)| (k, v.finish())).collect()))
-        .collect();
+    let finish = |t: Table| -> Table {
+        t.into_iter()
+            .map(|(m, v)| (m, v.into_iter().map(|(k, s)| (k, s.finish())).collect()))
+            .collect()
+    };
+    let n = data.len().max(1) as f64;
     Ok(EvalReport {
         border,
-        per_sequence,
+        methods: names,
+        per_sequence: finish(seqs),
+        per_group: finish(groups),
         mean: total.into_iter().map(|(k, v)| (k, v.finish())).collect(),
-        secs_per_pair: secs / data.len().max(1) as f64,
+        secs_per_pair: secs.into_iter().map(|(k, v)| (k, v / n)).collect(),
         pairs: data.len(),
     })
 }
 
 impl EvalReport {
-    /// A markdown table: one row per sequence and the mean, PSNR/SSIM per method.
-    pub fn markdown(&self) -> String {
-        let mut s = String::new();
-        s.push_str("| sequence | pairs |");
-        for m in METHODS {
+    fn table(&self, first: &str, rows: &[(String, BTreeMap<String, Score>)]) -> String {
+        let mut s = format!("| {first} | pairs |");
+        for m in &self.methods {
             s.push_str(&format!(" {m} PSNR | {m} SSIM |"));
         }
-        s.push('\n');
-        s.push_str("|---|---|");
-        for _ in METHODS {
+        s.push_str("\n|---|---|");
+        for _ in &self.methods {
             s.push_str("---|---|");
         }
         s.push('\n');
-        let seqs: Vec<&String> = self
-            .per_sequence
-            .get("model")
-            .map(|m| m.keys().collect())
-            .unwrap_or_default();
-        let row = |name: &str, get: &dyn Fn(&str) -> Option<Score>| {
-            let n = get("model").map_or(0, |x| x.pairs);
-            let mut r = format!("| {name} | {n} |");
-            for m in METHODS {
-                match get(m) {
-                    Some(x) => r.push_str(&format!(" {:.2} | {:.4} |", x.psnr, x.ssim)),
-                    None => r.push_str(" - | - |"),
+        for (name, by_method) in rows {
+            let n = by_method.values().next().map_or(0, |x| x.pairs);
+            s.push_str(&format!("| {name} | {n} |"));
+            for m in &self.methods {
+                match by_method.get(m) {
+                    Some(x) => s.push_str(&format!(" {:.2} | {:.4} |", x.psnr, x.ssim)),
+                    None => s.push_str(" - | - |"),
                 }
             }
-            r.push('\n');
-            r
-        };
-        for q in seqs {
-            s.push_str(&row(q, &|m| {
-                self.per_sequence.get(m).and_then(|x| x.get(q)).cloned()
-            }));
+            s.push('\n');
         }
-        s.push_str(&row("**mean**", &|m| self.mean.get(m).cloned()));
+        s
+    }
+
+    /// Rows of `t` (method → key → score) turned into key → method → score.
+    fn rows(&self, t: &Table) -> Vec<(String, BTreeMap<String, Score>)> {
+        let mut out: BTreeMap<String, BTreeMap<String, Score>> = BTreeMap::new();
+        for (m, by_key) in t {
+            for (k, s) in by_key {
+                out.entry(k.clone())
+                    .or_default()
+                    .insert(m.clone(), s.clone());
+            }
+        }
+        out.into_iter().collect()
+    }
+
+    /// Markdown: the summary table (one row per group and the mean), then the per-sequence one.
+    pub fn markdown(&self) -> String {
+        let mut summary = self.rows(&self.per_group);
+        summary.push(("**mean**".into(), self.mean.clone()));
+        let mut s = self.table("group", &summary);
         s.push_str(&format!(
-            "\nborder {} px, 8-bit, MATLAB SSIM; model time {:.3} s per pair (9 frames)\n",
-            self.border, self.secs_per_pair
+            "\nborder {} px, 8-bit, MATLAB SSIM; time per pair (9 frames):",
+            self.border
         ));
+        for (m, t) in &self.secs_per_pair {
+            s.push_str(&format!(" {m} {t:.3} s;"));
+        }
+        s.pop();
+        s.push_str("\n\n");
+        s.push_str(&self.table("sequence", &self.rows(&self.per_sequence)));
         s
     }
 }

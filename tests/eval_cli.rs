@@ -1,0 +1,130 @@
+//! `drsc synth --objects` writes the camera-only / moving-objects groups, and `drsc eval` scores
+//! the geometric corrector per group next to the naive baselines (JSON and markdown).
+
+use drsc::data::synth::read_scene_info;
+use drsc::imageio::{write_png, RgbImage};
+use std::path::Path;
+use std::process::Command;
+use tch::{Device, Kind, Tensor};
+
+fn photos(dir: &Path) {
+    std::fs::create_dir_all(dir).unwrap();
+    tch::manual_seed(3);
+    for i in 0..6 {
+        let t = Tensor::rand([1, 3, 12, 12], (Kind::Float, Device::Cpu))
+            .upsample_bicubic2d([150, 170], false, None, None)
+            .clamp(0.0, 1.0)
+            .squeeze_dim(0);
+        write_png(
+            &RgbImage::from_tensor(&t).unwrap(),
+            &dir.join(format!("p{i}.png")),
+        )
+        .unwrap();
+    }
+}
+
+fn drsc(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_drsc"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn synth_groups_and_eval_reports_them() {
+    let dir = tempfile::tempdir().unwrap();
+    let (ph, data) = (dir.path().join("photos"), dir.path().join("synth"));
+    photos(&ph);
+    let r = drsc(&[
+        "synth",
+        "--images",
+        ph.to_str().unwrap(),
+        "--out",
+        data.to_str().unwrap(),
+        "--sequences",
+        "20",
+        "--pairs-per-seq",
+        "1",
+        "--size",
+        "64x72",
+        "--max-motion",
+        "5",
+        "--objects",
+        "0.5",
+        "--no-flows",
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    // Striped: half of the 16 training sequences and one of the two test ones have objects.
+    let groups = |split: &str| -> Vec<(String, usize)> {
+        let mut v: Vec<_> = std::fs::read_dir(data.join(split))
+            .unwrap()
+            .flatten()
+            .filter(|e| e.path().is_dir())
+            .map(|e| {
+                let i = read_scene_info(&e.path()).expect("scene.json");
+                (i.group, i.objects)
+            })
+            .collect();
+        v.sort();
+        v
+    };
+    let train = groups("train");
+    assert_eq!(train.len(), 16);
+    assert_eq!(train.iter().filter(|g| g.0 == "objects").count(), 8);
+    assert!(train
+        .iter()
+        .all(|(g, n)| (g == "camera") == (*n == 0) && *n <= 3));
+    let test = groups("test");
+    assert_eq!(test.len(), 2);
+    assert_eq!(
+        (test[0].0.as_str(), test[1].0.as_str()),
+        ("camera", "objects")
+    );
+
+    let json = dir.path().join("eval.json");
+    let md = dir.path().join("eval.md");
+    let r = drsc(&[
+        "eval",
+        "--data",
+        data.to_str().unwrap(),
+        "--methods",
+        "geometric",
+        "--border",
+        "4",
+        "--json",
+        json.to_str().unwrap(),
+        "--markdown",
+        md.to_str().unwrap(),
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let rep: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(
+        rep["methods"],
+        serde_json::json!(["geometric", "t2b", "b2t", "mean"])
+    );
+    assert_eq!(rep["pairs"], 2);
+    for g in ["camera", "objects"] {
+        assert_eq!(rep["per_group"]["geometric"][g]["pairs"], 1, "{g}");
+    }
+    // On this gentle motion the geometric corrector beats every naive baseline.
+    let psnr = |m: &str| rep["mean"][m]["psnr"].as_f64().unwrap();
+    for m in ["t2b", "b2t", "mean"] {
+        assert!(psnr("geometric") > psnr(m), "geometric vs {m}: {rep}");
+    }
+    let text = std::fs::read_to_string(&md).unwrap();
+    assert!(text.contains("| camera | 1 |") && text.contains("| objects | 1 |"));
+    assert!(text.contains("| **mean** | 2 |"), "{text}");
+    assert_eq!(String::from_utf8_lossy(&r.stdout), text);
+
+    // No GT: a clear error naming the folder.
+    let r = drsc(&[
+        "eval",
+        "--data",
+        ph.to_str().unwrap(),
+        "--methods",
+        "geometric",
+    ]);
+    assert_eq!(r.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("drsc: error:"));
+}
