@@ -53,3 +53,54 @@ fn torchvision_vgg19_keeps_features_0_to_14() {
     let x = Tensor::rand([1, 3, 32, 32], (Kind::Float, Device::Cpu));
     assert!(tch::no_grad(|| vgg.forward(&x).equal(&loaded.forward(&x))));
 }
+
+#[test]
+fn training_checkpoint_resaves_as_float16_keeping_its_metadata() {
+    let tmp = tempfile::tempdir().unwrap();
+    let m = drsc::infer::Model::deterministic(drsc::net::Preset::Lite.config(), 1.0, Device::Cpu);
+    let mut meta = drsc::weights::config_metadata(&m.net.config());
+    meta.insert("drsc.step".into(), "1234".into());
+    let (full, half) = (
+        tmp.path().join("last.safetensors"),
+        tmp.path().join("half.safetensors"),
+    );
+    save_var_store(&m.vs, &full, &meta, false).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_drsc"))
+        .arg("convert")
+        .arg(&full)
+        .arg(&half)
+        .arg("--half")
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (a, b) = (
+        std::fs::metadata(&full).unwrap().len(),
+        std::fs::metadata(&half).unwrap().len(),
+    );
+    assert!(b * 10 < a * 6, "{b} vs {a} bytes");
+    let w = drsc::weights::WeightsFile::read(&half).unwrap();
+    assert_eq!(w.metadata["drsc.step"], "1234");
+    let back = drsc::infer::Model::from_weights(&w, None, Device::Cpu).unwrap();
+    assert_eq!(back.info.preset, "lite");
+    let loaded = back.vs.variables();
+    for (n, x) in m.vs.variables() {
+        let y = &loaded[&n];
+        let d = f64::try_from((&x - y).abs().max()).unwrap();
+        let scale = f64::try_from(x.abs().max()).unwrap().max(1e-3);
+        assert!(d <= scale * 1e-3, "{n}: {d}");
+    }
+    // A preset that contradicts the file is refused.
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_drsc"))
+        .arg("convert")
+        .arg(&full)
+        .arg(tmp.path().join("x.safetensors"))
+        .args(["--preset", "official"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("drop --preset"));
+}

@@ -26,13 +26,15 @@ pub enum Network {
 #[derive(Debug, clap::Args)]
 pub struct ConvertArgs {
     /// The PyTorch checkpoint (`torch.save(state_dict)`; `params`/`state_dict` wrappers and a
-    /// `module.` prefix are accepted).
+    /// `module.` prefix are accepted), or a drsc `.safetensors` file (a training checkpoint, to
+    /// re-save, e.g. with `--half`; its metadata is kept).
     pub input: PathBuf,
     /// The safetensors file to write.
     pub output: PathBuf,
-    /// Network preset of the checkpoint (original SelfDRSC checkpoints are `official`).
-    #[arg(long, value_enum, default_value = "official")]
-    pub preset: Preset,
+    /// Network preset of the checkpoint (original SelfDRSC checkpoints are `official`, the
+    /// default for `.pth` files; drsc files describe themselves).
+    #[arg(long, value_enum)]
+    pub preset: Option<Preset>,
     /// Store weights as float16 (half the size; loading restores float32).
     #[arg(long)]
     pub half: bool,
@@ -100,19 +102,47 @@ fn convert_aux(a: &ConvertArgs, tensors: Vec<(String, tch::Tensor)>) -> Result<(
     Ok(())
 }
 
+/// Re-saves a drsc safetensors file (checked against its network), keeping its metadata.
+fn resave(a: &ConvertArgs) -> Result<()> {
+    let w = WeightsFile::read(&a.input)?;
+    let model = Model::from_weights(&w, a.preset, tch::Device::Cpu)?;
+    let cfg = w.resolve_config(a.preset)?;
+    let mut meta = w.metadata.clone();
+    meta.extend(weights::config_metadata(&cfg));
+    weights::save_var_store(&model.vs, &a.output, &meta, a.half)?;
+    println!(
+        "wrote {} ({} tensors, {} parameters, preset {}{})",
+        a.output.display(),
+        w.tensors.len(),
+        model.info.parameters,
+        model.info.preset,
+        if a.half { ", float16" } else { "" }
+    );
+    Ok(())
+}
+
 pub fn run(a: ConvertArgs) -> Result<()> {
+    if a.input.extension().and_then(|e| e.to_str()) == Some("safetensors") {
+        if a.network != Network::Drsc {
+            return Err(crate::Error::InvalidArgument(
+                "--network pwc/vgg19 converts PyTorch checkpoints (.pth) only".into(),
+            ));
+        }
+        return resave(&a);
+    }
     let tensors = pth::read_pth(&a.input)?;
     if a.network != Network::Drsc {
         return convert_aux(&a, tensors);
     }
-    let cfg = a.preset.config();
+    let preset = a.preset.unwrap_or(Preset::Official);
+    let cfg = preset.config();
     let w = WeightsFile {
         label: a.input.display().to_string(),
         tensors,
         metadata: Default::default(),
     };
     // Validate against the network before writing anything.
-    let model = Model::from_weights(&w, Some(a.preset), tch::Device::Cpu)?;
+    let model = Model::from_weights(&w, Some(preset), tch::Device::Cpu)?;
     weights::save_var_store(
         &model.vs,
         &a.output,
@@ -124,7 +154,7 @@ pub fn run(a: ConvertArgs) -> Result<()> {
         a.output.display(),
         w.tensors.len(),
         model.info.parameters,
-        a.preset
+        preset
     );
     Ok(())
 }
