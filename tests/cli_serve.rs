@@ -4,10 +4,17 @@ use crate::common::server::*;
 use std::process::Command;
 
 #[test]
-fn serve_network_without_a_model_says_how_to_pass_one() {
+fn serve_with_a_missing_model_file_fails_fast_naming_it() {
     let out = Command::new(env!("CARGO_BIN_EXE_drsc"))
-        .args(["serve", "--listen", "127.0.0.1:0", "--method", "network"])
-        .env_remove("DRSC_MODEL")
+        .args([
+            "serve",
+            "--listen",
+            "127.0.0.1:0",
+            "--method",
+            "network",
+            "--model",
+            "/nonexistent/missing.safetensors",
+        ])
         .env_remove("DRSC_DEMO_WEIGHTS")
         .output()
         .unwrap();
@@ -15,7 +22,7 @@ fn serve_network_without_a_model_says_how_to_pass_one() {
     let err = String::from_utf8_lossy(&out.stderr);
     let line = err.lines().last().unwrap_or("");
     assert!(
-        line.starts_with("drsc: error:") && line.contains("--model FILE.safetensors"),
+        line.starts_with("drsc: error:") && line.contains("missing.safetensors"),
         "{err}"
     );
 }

@@ -107,7 +107,16 @@ impl Model {
     /// The embedded default model (see `models/README.md`), or a clear error if this build has
     /// none.
     pub fn embedded_default(preset: Option<Preset>, device: Device) -> Result<Self> {
-        match EMBEDDED_DEFAULT {
+        Self::from_embedded(EMBEDDED_DEFAULT, preset, device)
+    }
+
+    /// [`Model::embedded_default`] with the embedded bytes given (`None`: a build without one).
+    pub fn from_embedded(
+        bytes: Option<&[u8]>,
+        preset: Option<Preset>,
+        device: Device,
+    ) -> Result<Self> {
+        match bytes {
             Some(bytes) => {
                 let w = WeightsFile::from_bytes(bytes, "embedded:models/default.safetensors")?;
                 Self::from_weights(&w, preset, device)
@@ -118,5 +127,23 @@ impl Model {
                     .into(),
             )),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_build_without_an_embedded_model_says_how_to_pass_one() {
+        let e = Model::from_embedded(None, None, Device::Cpu).unwrap_err();
+        assert!(matches!(e, Error::NoModel(_)));
+        assert!(e.to_string().contains("--model FILE.safetensors"), "{e}");
+        let e = Model::from_embedded(Some(b"not safetensors"), None, Device::Cpu).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("embedded:models/default.safetensors"),
+            "{e}"
+        );
     }
 }

@@ -51,9 +51,10 @@ pub fn deterministic_values(name: &str, kind: ParamKind, shape: &[i64], gain: f6
         .collect()
 }
 
-/// Fills every variable of `vs` with tch's default initialisation distribution (what a fresh
-/// `nn::VarStore` gets): conv weights Kaiming-uniform for ReLU, `U(−√(6/fan_in), √(6/fan_in))`,
-/// biases `U(−1/√fan_in, 1/√fan_in)`, `fan_in = shape[1]·kh·kw` of the weight, PReLU 0.25;
+/// Fills every variable of `vs` with PyTorch's default initialisation of `nn.Conv2d` /
+/// `nn.ConvTranspose2d` / `nn.PReLU` (what the original was trained from; tch's own default is
+/// √6 wider): weights and biases `U(−1/√fan_in, 1/√fan_in)`, `fan_in = shape[1]·kh·kw` of the
+/// weight, PReLU 0.25;
 /// drawn from SplitMix64 streams seeded by `seed` and the parameter name.
 /// Unlike libtorch's global generator this does not depend on what other threads draw, so a
 /// training run's initialisation is reproducible from its seed alone.
@@ -79,13 +80,10 @@ pub fn fill_seeded(vs: &nn::VarStore, seed: u64, kind_of: impl Fn(&str, &[i64]) 
             } else {
                 let mut state = crc32fast::hash(format!("{name}#seed={seed}").as_bytes()) as u64
                     ^ seed.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-                let gain = if kind == ParamKind::Bias {
-                    1.0
-                } else {
-                    6f64.sqrt()
-                };
+                // PyTorch's default (`kaiming_uniform_(a=√5)` for weights): bound 1/√fan_in
+                // for weights and biases alike.
                 (0..n)
-                    .map(|_| (gain * unit(splitmix64_next(&mut state)) / fan_in.sqrt()) as f32)
+                    .map(|_| (unit(splitmix64_next(&mut state)) / fan_in.sqrt()) as f32)
                     .collect()
             };
             let src = Tensor::from_slice(&vals)
