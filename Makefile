@@ -4,7 +4,7 @@
 CARGO ?= cargo
 ARGS ?=
 
-.PHONY: setup build serve test fmt lint bench data clean-libtorch setup-cuda build-cuda deploy-check
+.PHONY: setup build serve test fmt lint bench data default-model clean-libtorch setup-cuda build-cuda deploy-check
 
 setup:
 	@bash scripts/setup-libtorch.sh
@@ -28,6 +28,10 @@ bench: build
 data: build
 	bash scripts/fetch-photos.sh
 	./target/release/drsc synth --images .data/photos --out .data/synth $(ARGS)
+
+# Retrains the embedded default model from scratch (models/README.md; about 1.5 h on 2 cores).
+default-model: setup
+	bash scripts/train-default-model.sh
 
 fmt:
 	$(CARGO) fmt --all
