@@ -2,26 +2,7 @@
 //! the geometric corrector per group next to the naive baselines (JSON and markdown).
 
 use drsc::data::synth::read_scene_info;
-use drsc::imageio::{write_png, RgbImage};
-use std::path::Path;
 use std::process::Command;
-use tch::{Device, Kind, Tensor};
-
-fn photos(dir: &Path) {
-    std::fs::create_dir_all(dir).unwrap();
-    tch::manual_seed(3);
-    for i in 0..6 {
-        let t = Tensor::rand([1, 3, 12, 12], (Kind::Float, Device::Cpu))
-            .upsample_bicubic2d([150, 170], false, None, None)
-            .clamp(0.0, 1.0)
-            .squeeze_dim(0);
-        write_png(
-            &RgbImage::from_tensor(&t).unwrap(),
-            &dir.join(format!("p{i}.png")),
-        )
-        .unwrap();
-    }
-}
 
 fn drsc(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_drsc"))
@@ -34,7 +15,7 @@ fn drsc(args: &[&str]) -> std::process::Output {
 fn synth_groups_and_eval_reports_them() {
     let dir = tempfile::tempdir().unwrap();
     let (ph, data) = (dir.path().join("photos"), dir.path().join("synth"));
-    photos(&ph);
+    crate::common::write_photos(&ph, 6, (150, 170), 12, 0.0, 3);
     let r = drsc(&[
         "synth",
         "--images",

@@ -4,26 +4,15 @@
 use drsc::data::synth::{synth_from_images, SynthConfig};
 use drsc::eval::report::{evaluate, Subject};
 use drsc::geometric::GeometricCorrector;
-use drsc::imageio::{write_png, RgbImage};
 use drsc::infer::Model;
 use drsc::train::{TrainConfig, Trainer};
 use std::path::{Path, PathBuf};
-use tch::{Device, Kind, Tensor};
+use tch::Device;
 
 /// A few smooth random "photos" and a synthetic RS-GOPRO dataset rendered from them.
 fn dataset(dir: &Path) -> PathBuf {
     let photos = dir.join("photos");
-    std::fs::create_dir_all(&photos).unwrap();
-    tch::manual_seed(11);
-    for i in 0..4 {
-        let t = Tensor::rand([1, 3, 9, 9], (Kind::Float, Device::Cpu))
-            .upsample_bicubic2d([160, 160], false, None, None)
-            .clamp(0.0, 1.0)
-            .squeeze_dim(0);
-        let noise = Tensor::rand([3, 160, 160], (Kind::Float, Device::Cpu)) * 0.15;
-        let img = RgbImage::from_tensor(&((t * 0.85) + noise)).unwrap();
-        write_png(&img, &photos.join(format!("p{i}.png"))).unwrap();
-    }
+    crate::common::write_photos(&photos, 4, (160, 160), 9, 0.15, 11);
     let out = dir.join("synth");
     let cfg = SynthConfig {
         sequences: 3,

@@ -60,14 +60,8 @@ pub fn correct_bgr(
 /// `[N, 3, H, W]` **BGR** (the corrector itself works in RGB).
 pub fn geometric_bgr(g: &GeometricCorrector, x: &Tensor, schedule: &Schedule) -> Tensor {
     let rgb = x.to_kind(Kind::Float).flip([1]);
-    let (a, b) = (rgb.narrow(0, 0, 1), rgb.narrow(0, 1, 1));
-    let v = g.velocities(&a, &b);
-    let frames: Vec<Tensor> = schedule
-        .times
-        .iter()
-        .map(|&t| g.frame(&a, &b, &v, t))
-        .collect();
-    Tensor::cat(&frames, 0).flip([1])
+    g.frames(&rgb.narrow(0, 0, 1), &rgb.narrow(0, 1, 1), &schedule.times)
+        .flip([1])
 }
 
 /// PSNR/SSIM of 9 predicted frames against 9 GT frames (both `[9, 3, H, W]`), averaged over the

@@ -214,12 +214,13 @@ impl GeometricCorrector {
         }
         let a = pair.t2b.to_kind(Kind::Float).unsqueeze(0);
         let b = pair.b2t.to_kind(Kind::Float).unsqueeze(0);
-        let v = self.velocities(&a, &b);
-        let frames: Vec<Tensor> = schedule
-            .times
-            .iter()
-            .map(|&t| self.frame(&a, &b, &v, t))
-            .collect();
-        Ok(Tensor::cat(&frames, 0))
+        Ok(self.frames(&a, &b, &schedule.times))
+    }
+
+    /// GS frames of the pair `t2b`, `b2t` (`[1, 3, H, W]` RGB) at `times` → `[N, 3, H, W]`.
+    pub fn frames(&self, t2b: &Tensor, b2t: &Tensor, times: &[f64]) -> Tensor {
+        let v = self.velocities(t2b, b2t);
+        let frames: Vec<Tensor> = times.iter().map(|&t| self.frame(t2b, b2t, &v, t)).collect();
+        Tensor::cat(&frames, 0)
     }
 }

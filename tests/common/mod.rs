@@ -73,3 +73,26 @@ pub fn assert_close_scaled(a: &Tensor, b: &Tensor, rel: f64, what: &str) {
     let tol = rel * max_abs(b).max(1.0);
     assert_close(a, b, tol, what);
 }
+
+/// Writes `n` smooth random "photos" `p{i}.png` of `h`×`w` into `dir` (bicubic upsampling of a
+/// `grid`×`grid` random image, plus uniform noise of amplitude `noise`), seeded by `seed`.
+pub fn write_photos(
+    dir: &std::path::Path,
+    n: usize,
+    (h, w): (i64, i64),
+    grid: i64,
+    noise: f64,
+    seed: i64,
+) {
+    std::fs::create_dir_all(dir).unwrap();
+    tch::manual_seed(seed);
+    for i in 0..n {
+        let t = Tensor::rand([1, 3, grid, grid], (Kind::Float, tch::Device::Cpu))
+            .upsample_bicubic2d([h, w], false, None, None)
+            .clamp(0.0, 1.0)
+            .squeeze_dim(0);
+        let n = Tensor::rand([3, h, w], (Kind::Float, tch::Device::Cpu)) * noise;
+        let img = drsc::imageio::RgbImage::from_tensor(&(t * (1.0 - noise) + n)).unwrap();
+        drsc::imageio::write_png(&img, &dir.join(format!("p{i}.png"))).unwrap();
+    }
+}
