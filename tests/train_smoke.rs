@@ -57,13 +57,26 @@ fn smoke_config_trains_and_resumes_exactly() {
     let mut cfg = smoke_config(&data);
     cfg.validate_every = 10;
     cfg.checkpoint_every = 5;
+    // A fixed probe batch (from another trainer, so the run's sampler is untouched): the loss
+    // on it falls.
+    let mut probe_cfg = cfg.clone();
+    probe_cfg.seed = 99;
+    let probe = Trainer::new(probe_cfg, &tmp.path().join("probe"), false)
+        .unwrap()
+        .sample_batch()
+        .unwrap();
+    let probe_loss = |t: &Trainer| f64::try_from(tch::no_grad(|| t.losses(&probe).total)).unwrap();
     let mut t = Trainer::new(cfg.clone(), &a, false).unwrap();
+    let before = probe_loss(&t);
     t.run(Some(10), |_| {}).unwrap();
+    let after = probe_loss(&t);
+    eprintln!("probe loss {before} -> {after}");
+    assert!(
+        after < 0.93 * before,
+        "loss did not fall: {before} -> {after}"
+    );
     let log = totals(&a.join("log.jsonl"));
     assert_eq!(log.len(), 10);
-    let first = (log[0].1 + log[1].1) / 2.0;
-    let last = (log[8].1 + log[9].1) / 2.0;
-    assert!(last < 0.8 * first, "loss did not fall: {first} -> {last}");
     let text = std::fs::read_to_string(a.join("log.jsonl")).unwrap();
     let line: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
     for key in [
@@ -135,6 +148,39 @@ fn smoke_config_trains_and_resumes_exactly() {
     assert!(c2.join("last.teacher.safetensors").exists());
     let text = std::fs::read_to_string(c2.join("log.jsonl")).unwrap();
     assert!(text.contains("\"distill\"") && text.contains("\"stage\":2"));
+
+    // Stage 1 from those weights with geometric pseudo-targets: the pseudo term is logged and
+    // pulls the network towards the geometric corrector's frames (its value falls).
+    let p = tmp.path().join("p");
+    let mut cfg3 = smoke_config(&data);
+    cfg3.init = Some(a.join("last.safetensors"));
+    cfg3.pseudo.weight = 1.0;
+    cfg3.pseudo.max_side = 64;
+    cfg3.validate_every = 0;
+    cfg3.optim.lr = 1e-3;
+    let mut t = Trainer::new(cfg3.clone(), &p, false).unwrap();
+    let mut pseudo = vec![];
+    t.run(Some(12), |l| pseudo.push(l.losses["distill"]))
+        .unwrap();
+    assert!(
+        pseudo.iter().all(|v| v.is_finite() && *v > 0.0),
+        "{pseudo:?}"
+    );
+    let (head, tail) = (
+        pseudo[..3].iter().sum::<f64>(),
+        pseudo[9..].iter().sum::<f64>(),
+    );
+    assert!(tail < head, "pseudo-target loss did not fall: {pseudo:?}");
+    // The init weights were used: the first step's loss differs from a fresh start's.
+    let q = tmp.path().join("q");
+    cfg3.init = None;
+    let mut t = Trainer::new(cfg3, &q, false).unwrap();
+    let mut fresh = vec![];
+    t.run(Some(1), |l| fresh.push(l.losses["distill"])).unwrap();
+    assert!(
+        (fresh[0] - pseudo[0]).abs() > 1e-6,
+        "{fresh:?} vs {pseudo:?}"
+    );
 
     // The trained model evaluates with the official protocol next to the baselines.
     let test = drsc::data::open(&data.join("test")).unwrap();

@@ -137,6 +137,30 @@ impl Default for DistillConfig {
     }
 }
 
+/// `[pseudo]`: pseudo-targets from the training-free geometric corrector. No ground truth is
+/// involved: the targets are computed from the two RS inputs alone, so training stays
+/// self-supervised. They pull a fresh network out of the trivial "blend the inputs" solution that
+/// the BDWarping losses alone leave only slowly; the BDWarping terms keep correcting the targets
+/// where the geometric model is wrong (occlusions, independent motion).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PseudoConfig {
+    /// Weight of `C(E, G) + 0.1·P(E, G)` between the network's frames `E` and the geometric
+    /// corrector's `G` at the same times (0: off, the original objective).
+    pub weight: f64,
+    /// The geometric corrector estimates flow at this longer side at most (cost vs accuracy).
+    pub max_side: i64,
+}
+
+impl Default for PseudoConfig {
+    fn default() -> Self {
+        Self {
+            weight: 0.0,
+            max_side: 128,
+        }
+    }
+}
+
 /// The whole training configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -168,6 +192,10 @@ pub struct TrainConfig {
     pub loss: LossWeights,
     pub flow: FlowConfig,
     pub distill: DistillConfig,
+    pub pseudo: PseudoConfig,
+    /// Stage 1: start from these weights instead of the seeded initialisation (ignored when
+    /// resuming).
+    pub init: Option<PathBuf>,
 }
 
 impl Default for TrainConfig {
@@ -190,6 +218,8 @@ impl Default for TrainConfig {
             loss: LossWeights::default(),
             flow: FlowConfig::default(),
             distill: DistillConfig::default(),
+            pseudo: PseudoConfig::default(),
+            init: None,
         }
     }
 }
@@ -260,6 +290,21 @@ impl TrainConfig {
                 self.student_patch()
             ));
         }
+        if !(self.pseudo.weight >= 0.0 && self.pseudo.weight.is_finite()) {
+            return bad(format!(
+                "pseudo.weight = {}: must be ≥ 0",
+                self.pseudo.weight
+            ));
+        }
+        if self.pseudo.max_side < 32 {
+            return bad(format!(
+                "pseudo.max_side = {}: must be ≥ 32",
+                self.pseudo.max_side
+            ));
+        }
+        if self.stage == Stage::Two && self.pseudo.weight > 0.0 {
+            return bad("pseudo-targets are for stage 1; stage 2 distils its own teacher".into());
+        }
         if self.flow.estimator == FlowKind::Pwc && self.flow.pwc_weights.is_none() {
             return bad(
                 "flow.estimator = \"pwc\" needs flow.pwc_weights (convert network-default.pytorch \
@@ -314,5 +359,17 @@ mod tests {
             Path::new(""),
         );
         assert!(e.is_err(), "a 32-px patch gives NaN gradients");
+        let flow = "[flow]\nestimator = \"classical\"\n";
+        let ok = TrainConfig::from_toml(&format!("{flow}[pseudo]\nweight = 0.5\n"), Path::new(""));
+        assert_eq!(ok.unwrap().pseudo.weight, 0.5);
+        let e = TrainConfig::from_toml(&format!("{flow}[pseudo]\nweight = -1\n"), Path::new(""));
+        assert!(e.is_err(), "negative pseudo weight");
+        let e = TrainConfig::from_toml(
+            &format!(
+                "stage = \"2\"\n{flow}[distill]\nteacher = \"t.safetensors\"\n[pseudo]\nweight = 1\n"
+            ),
+            Path::new(""),
+        );
+        assert!(e.unwrap_err().to_string().contains("stage 1"));
     }
 }

@@ -6,6 +6,7 @@
 //! * [`objective`]: one step's forward pass and weighted loss terms (stage 1).
 //! * [`optim`]: AdamW, gradient clipping, the cosine schedule.
 //! * [`distill`]: stage 2 (self-distillation with a frozen or momentum teacher).
+//! * [`pseudo`]: optional stage-1 pseudo-targets from the geometric corrector (no GT).
 //! * [`trainer`]: the loop, logs, checkpoints, validation and exact resumption.
 
 pub mod bdwarp;
@@ -14,6 +15,7 @@ pub mod distill;
 pub mod losses;
 pub mod objective;
 pub mod optim;
+pub mod pseudo;
 pub mod trainer;
 
 pub use config::{Stage, TrainConfig};

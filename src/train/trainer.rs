@@ -15,6 +15,7 @@ use super::distill;
 use super::losses::StructureLoss;
 use super::objective::{Batch, LossTerms, Objective};
 use super::optim::{clip_grad_norm, cosine_lr, AdamW};
+use super::pseudo::PseudoTargets;
 use crate::data::patches::{patch_at, random_patch};
 use crate::data::readers::{self, Dataset};
 use crate::eval::{correct_bgr, score_frames};
@@ -121,6 +122,8 @@ pub struct Trainer {
     train: Dataset,
     valid: Option<Dataset>,
     cache: HashMap<usize, Tensor>,
+    /// Stage-1 pseudo-targets (`[pseudo] weight > 0`).
+    pseudo: Option<PseudoTargets>,
 }
 
 fn find_data(root: &Path) -> Result<(Dataset, Option<Dataset>)> {
@@ -156,6 +159,13 @@ impl Trainer {
         // Seeded per-parameter streams, independent of libtorch's global generator (which any
         // other thread of the process may draw from).
         crate::net::init::fill_seeded(&model.vs, cfg.seed, crate::net::init::drsc_param_kind);
+        if let (Some(path), Stage::One, false) = (&cfg.init, cfg.stage, resume) {
+            let w = WeightsFile::read(path)?;
+            let icfg = w.resolve_config(Some(cfg.preset))?;
+            model = Net::new(icfg, device);
+            w.apply(&model.vs)?;
+            tracing::info!(init = %path.display(), "starting from weights");
+        }
         let mut teacher = None;
         if cfg.stage == Stage::Two {
             let path =
@@ -173,10 +183,17 @@ impl Trainer {
             }
             teacher = Some(t);
         }
+        let mut weights = cfg.loss;
+        let pseudo = (cfg.stage == Stage::One && cfg.pseudo.weight > 0.0).then(|| {
+            // The pseudo-targets enter through the distillation terms, scaled.
+            weights.distill_charbonnier *= cfg.pseudo.weight;
+            weights.distill_perceptual *= cfg.pseudo.weight;
+            PseudoTargets::new(cfg.pseudo.max_side)
+        });
         let obj = Objective {
             flow: flow_estimator(&cfg, device)?,
             structure: StructureLoss::new(cfg.vgg_weights.as_deref(), device)?,
-            weights: cfg.loss,
+            weights,
         };
         let mut t = Self {
             opt: AdamW::new(cfg.optim.adamw),
@@ -192,6 +209,7 @@ impl Trainer {
             train,
             valid,
             cache: HashMap::new(),
+            pseudo,
         };
         if resume {
             t.resume()?;
@@ -271,24 +289,41 @@ impl Trainer {
     /// Draws one batch of random patches (sample uniformly with replacement, then `m`, `top`,
     /// `left`).
     pub fn sample_batch(&mut self) -> Result<Batch> {
-        let (mut xs, mut es, mut ps) = (vec![], vec![], vec![]);
+        Ok(self.sample_batch_with_targets()?.0)
+    }
+
+    /// [`Trainer::sample_batch`] with the pseudo-targets `[B, 9, P, P]` when configured.
+    pub fn sample_batch_with_targets(&mut self) -> Result<(Batch, Option<Tensor>)> {
+        let (mut xs, mut es, mut ps, mut ts) = (vec![], vec![], vec![], vec![]);
         for _ in 0..self.cfg.data.batch {
             let i = self.rng.gen_range(0..self.train.len());
             let x = self.frames(i)?;
             let p = random_patch(&x, self.cfg.data.patch, &mut self.rng)?;
+            if let Some(pt) = self.pseudo.as_mut() {
+                ts.push(pt.targets(i, &x, &p));
+            }
             xs.push(p.x);
             es.push(p.enc);
             ps.push(p.prior);
         }
-        Ok(Batch {
-            x: Tensor::stack(&xs, 0),
-            enc: Tensor::stack(&es, 0).to_device(self.device),
-            prior: Tensor::stack(&ps, 0).to_device(self.device),
-        })
+        let targets = (!ts.is_empty()).then(|| Tensor::stack(&ts, 0).to_device(self.device));
+        Ok((
+            Batch {
+                x: Tensor::stack(&xs, 0),
+                enc: Tensor::stack(&es, 0).to_device(self.device),
+                prior: Tensor::stack(&ps, 0).to_device(self.device),
+            },
+            targets,
+        ))
     }
 
-    /// The loss terms on `b` (stage 2: teacher targets and the student crop included).
+    /// The loss terms on `b` (stage 2: teacher targets and the student crop included; stage 1:
+    /// the pseudo-targets when given).
     pub fn losses(&self, b: &Batch) -> LossTerms {
+        self.losses_with(b, None)
+    }
+
+    fn losses_with(&self, b: &Batch, pseudo: Option<&Tensor>) -> LossTerms {
         let run = || match (&self.teacher, self.cfg.stage) {
             (Some(t), Stage::Two) => {
                 distill::step(
@@ -300,7 +335,7 @@ impl Trainer {
                 )
                 .losses
             }
-            _ => self.obj.step(&self.model.net, b, None).losses,
+            _ => self.obj.step(&self.model.net, b, pseudo).losses,
         };
         let bf16 = self.cfg.precision == TrainPrecision::Bf16 && self.device.is_cuda();
         if bf16 {
@@ -316,7 +351,7 @@ impl Trainer {
         self.step += 1;
         let o = &self.cfg.optim;
         let lr = cosine_lr(o.lr, o.eta_min, o.period, self.step);
-        let b = self.sample_batch()?;
+        let (b, pseudo) = self.sample_batch_with_targets()?;
         let params = self.model.params();
         for p in params.values() {
             let mut g = p.grad();
@@ -324,7 +359,7 @@ impl Trainer {
                 let _ = g.zero_();
             }
         }
-        let l = self.losses(&b);
+        let l = self.losses_with(&b, pseudo.as_ref());
         l.total.backward();
         let gn = clip_grad_norm(&params, self.cfg.optim.clip);
         self.opt.step(&params, lr);
