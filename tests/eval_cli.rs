@@ -98,6 +98,49 @@ fn synth_groups_and_eval_reports_them() {
     assert!(text.contains("| **mean** | 2 |"), "{text}");
     assert_eq!(String::from_utf8_lossy(&r.stdout), text);
 
+    // --record writes the mean scores into the model file, where `--method auto` reads them for
+    // the embedded model: untrained weights lose to the geometric corrector.
+    let model = dir.path().join("untrained.safetensors");
+    let m = drsc::infer::Model::deterministic(
+        crate::common::server::tiny_config(),
+        1.0,
+        tch::Device::Cpu,
+    );
+    drsc::weights::save_var_store(
+        &m.vs,
+        &model,
+        &drsc::weights::config_metadata(&m.net.config()),
+        false,
+    )
+    .unwrap();
+    let r = drsc(&[
+        "eval",
+        "--data",
+        data.to_str().unwrap(),
+        "--model",
+        model.to_str().unwrap(),
+        "--border",
+        "4",
+        "--record",
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let rec = drsc::infer::RecordedEval::from_safetensors(&std::fs::read(&model).unwrap())
+        .unwrap()
+        .expect("recorded");
+    assert_eq!(rec.pairs, 2);
+    assert!((rec.psnr["geometric"] - psnr("geometric")).abs() < 1e-9);
+    assert!(rec.psnr["model"] < rec.psnr["geometric"], "{rec:?}");
+    assert!(!rec.prefers_network());
+    // The file still loads, with its weights unchanged.
+    let back = drsc::infer::Model::load(&model, None, tch::Device::Cpu).unwrap();
+    let vars = back.vs.variables();
+    for (n, t) in m.vs.variables() {
+        assert!(t.equal(&vars[&n]), "{n}");
+    }
+    // --record needs a model file.
+    let r = drsc(&["eval", "--data", data.to_str().unwrap(), "--record"]);
+    assert_eq!(r.status.code(), Some(2), "{}", String::from_utf8_lossy(&r.stderr));
+
     // No GT: a clear error naming the folder.
     let r = drsc(&[
         "eval",

@@ -71,8 +71,11 @@ pub fn run(a: CorrectArgs) -> Result<()> {
     let (h, w) = pair.size();
     let schedule = a.timing.schedule(h)?;
     let started = std::time::Instant::now();
-    let available = a.model.model.is_some() || crate::infer::model::EMBEDDED_DEFAULT.is_some();
-    let (frames, info) = match a.method.resolve(available) {
+    let explicit = a.model.model.is_some();
+    if let Some(note) = a.method.auto_note(explicit) {
+        tracing::info!("{note}");
+    }
+    let (frames, info) = match a.method.resolve(explicit) {
         Method::Network | Method::Auto => {
             let model = a.model.load()?;
             let info = model.info.clone();

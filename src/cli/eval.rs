@@ -3,9 +3,11 @@
 
 use super::model_args::ModelArgs;
 use crate::data::readers;
-use crate::eval::report::{evaluate, Subject};
+use crate::eval::report::{evaluate, EvalReport, Subject};
 use crate::geometric::GeometricCorrector;
 use crate::infer::Model;
+use crate::infer::{RecordedEval, META_EVAL};
+use crate::weights::{self, WeightsFile};
 use crate::{Error, Result};
 use indicatif::ProgressBar;
 use std::path::PathBuf;
@@ -48,6 +50,10 @@ pub struct EvalArgs {
     /// `stage1=runs/lite-stage1/best.safetensors`.
     #[arg(long, value_name = "NAME=WEIGHTS")]
     pub compare: Vec<String>,
+    /// Record the mean scores in the `--model` file's metadata (`drsc.eval`), where
+    /// `--method auto` reads them for the embedded default model.
+    #[arg(long, requires = "model")]
+    pub record: bool,
     /// Score only the first N pairs.
     #[arg(long)]
     pub limit: Option<usize>,
@@ -107,10 +113,36 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if let Some(p) = &a.markdown {
         std::fs::write(p, &md).map_err(|e| Error::io(p, e))?;
     }
+    if a.record {
+        if let Some(path) = &a.model.model {
+            record(path, &a.data, &rep)?;
+        }
+    }
     if let Some(p) = &a.json {
         let text = serde_json::to_string_pretty(&rep)
             .map_err(|e| Error::InvalidArgument(e.to_string()))?;
         std::fs::write(p, text).map_err(|e| Error::io(p, e))?;
     }
+    Ok(())
+}
+
+/// Writes the mean scores of `rep` into the metadata of the weights file at `path` (tensors kept
+/// as stored).
+fn record(path: &std::path::Path, data: &std::path::Path, rep: &EvalReport) -> Result<()> {
+    let w = WeightsFile::read(path)?;
+    let rec = RecordedEval {
+        data: data.display().to_string(),
+        pairs: rep.pairs,
+        border: rep.border,
+        psnr: rep.mean.iter().map(|(k, v)| (k.clone(), v.psnr)).collect(),
+        ssim: rep.mean.iter().map(|(k, v)| (k.clone(), v.ssim)).collect(),
+    };
+    let mut meta = w.metadata.clone();
+    meta.insert(
+        META_EVAL.to_string(),
+        serde_json::to_string(&rec).map_err(|e| Error::InvalidArgument(e.to_string()))?,
+    );
+    weights::write_atomic(path, &weights::to_bytes(&w.tensors, &meta, false)?)?;
+    println!("recorded the scores in {}", path.display());
     Ok(())
 }

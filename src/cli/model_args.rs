@@ -1,7 +1,7 @@
 //! Flags shared by every command that loads a model.
 
 use crate::device::DeviceChoice;
-use crate::infer::{Model, Precision};
+use crate::infer::{Model, Precision, RecordedEval};
 use crate::net::Preset;
 use crate::{Error, Result};
 use std::path::PathBuf;
@@ -48,22 +48,70 @@ impl ModelArgs {
 /// Which corrector runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Method {
-    /// The learned network when a model is available (`--model`, demo weights or the embedded
-    /// default), else the geometric corrector.
+    /// The network for an explicit `--model` (or demo weights); without one, the embedded default
+    /// model unless its recorded evaluation (models/README.md) scored it below the geometric
+    /// corrector, in which case the geometric corrector.
     Auto,
-    /// The learned DRSC network (an error without a model).
+    /// The learned DRSC network (`--model`, else the embedded default; an error without either).
     Network,
     /// The training-free geometric corrector (no weights).
     Geometric,
 }
 
 impl Method {
-    /// Resolves `Auto` given whether a model is available.
-    pub fn resolve(self, model_available: bool) -> Method {
+    /// Resolves `Auto`: `explicit` says a model was given; the embedded default model (if any) is
+    /// judged by its recorded evaluation.
+    pub fn resolve(self, explicit: bool) -> Method {
+        let embedded = crate::infer::model::EMBEDDED_DEFAULT
+            .is_some()
+            .then(|| RecordedEval::embedded().is_none_or(|e| e.prefers_network()));
+        self.resolve_with(explicit, embedded)
+    }
+
+    /// [`Method::resolve`] given `embedded`: `None` without an embedded model, else whether its
+    /// record prefers it to the geometric corrector.
+    pub fn resolve_with(self, explicit: bool, embedded: Option<bool>) -> Method {
         match self {
-            Method::Auto if model_available => Method::Network,
+            Method::Auto if explicit || embedded == Some(true) => Method::Network,
             Method::Auto => Method::Geometric,
             m => m,
         }
+    }
+
+    /// Why `auto` chose the geometric corrector, for the log (`None` when it did not).
+    pub fn auto_note(self, explicit: bool) -> Option<String> {
+        if self != Method::Auto || self.resolve(explicit) != Method::Geometric {
+            return None;
+        }
+        Some(match RecordedEval::embedded() {
+            Some(e) => format!(
+                "using the training-free geometric corrector: on {} ({} pairs) it scored {:.2} dB \
+                 against the embedded model's {:.2} dB (pass --method network for the model)",
+                e.data,
+                e.pairs,
+                e.psnr.get("geometric").copied().unwrap_or(f64::NAN),
+                e.psnr.get("model").copied().unwrap_or(f64::NAN)
+            ),
+            None => "no model given and none embedded in this build: using the training-free \
+                     geometric corrector (pass --model FILE.safetensors for the learned network)"
+                .into(),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn auto_prefers_an_explicit_model_then_a_recorded_better_embedded_one() {
+        use Method::*;
+        assert_eq!(Auto.resolve_with(true, None), Network);
+        assert_eq!(Auto.resolve_with(true, Some(false)), Network);
+        assert_eq!(Auto.resolve_with(false, Some(true)), Network);
+        assert_eq!(Auto.resolve_with(false, Some(false)), Geometric);
+        assert_eq!(Auto.resolve_with(false, None), Geometric);
+        assert_eq!(Network.resolve_with(false, Some(false)), Network);
+        assert_eq!(Geometric.resolve_with(true, Some(true)), Geometric);
     }
 }

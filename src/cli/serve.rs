@@ -19,9 +19,10 @@ pub struct ServeArgs {
     pub listen: SocketAddr,
     #[command(flatten)]
     pub model: ModelArgs,
-    /// `auto` (default): the network when a model is available (`--model`, `--demo-weights` or
-    /// the embedded default), else the training-free geometric corrector; `network`: require a
-    /// model; `geometric`: always the geometric corrector.
+    /// `auto` (default): the network for `--model`/`--demo-weights`; without them the embedded
+    /// default model unless its recorded evaluation scored it below the training-free geometric
+    /// corrector, which then serves; `network`: the network (`--model`, else the embedded
+    /// model); `geometric`: always the geometric corrector.
     #[arg(long, value_enum, env = "DRSC_METHOD", default_value = "auto")]
     pub method: Method,
     /// Serve UNTRAINED deterministic weights of this preset instead of a model file: only to
@@ -157,10 +158,12 @@ impl ServeArgs {
 
     /// `--method` with `auto` resolved.
     pub fn resolved_method(&self) -> Method {
-        let available = self.model.model.is_some()
-            || self.demo_weights.is_some()
-            || crate::infer::model::EMBEDDED_DEFAULT.is_some();
-        self.method.resolve(available)
+        self.method.resolve(self.explicit_model())
+    }
+
+    /// Whether a model was named (`--model` or demo weights).
+    fn explicit_model(&self) -> bool {
+        self.model.model.is_some() || self.demo_weights.is_some()
     }
 }
 
@@ -169,11 +172,8 @@ pub fn run(a: ServeArgs) -> Result<()> {
     let factory = a.factory();
     // Fail fast, with the loader's message, before binding anything (no model, bad file).
     drop(factory(0)?);
-    if a.method == Method::Auto && a.resolved_method() == Method::Geometric {
-        tracing::warn!(
-            "no model given and none embedded in this build: serving the training-free geometric \
-             corrector (pass --model FILE.safetensors for the learned network)"
-        );
+    if let Some(note) = a.method.auto_note(a.explicit_model()) {
+        tracing::warn!("{note}");
     }
     if a.demo_weights.is_some() {
         tracing::warn!("serving UNTRAINED demo weights: output frames are not real corrections");

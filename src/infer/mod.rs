@@ -5,8 +5,10 @@
 
 pub mod corrector;
 pub mod model;
+pub mod recorded;
 pub mod schedule;
 
 pub use corrector::{assemble, check_size, Corrector, Precision, Prepared, RsPair, MIN_SIDE};
 pub use model::{Model, ModelInfo};
+pub use recorded::{RecordedEval, META_EVAL};
 pub use schedule::{Call, MidTime, Schedule};
