@@ -225,9 +225,6 @@ fn correct_rejects_bad_input_with_one_line() {
     args[8] = s(&raw).into();
     args.extend(["--preset".into(), "official".into()]);
     assert_fails(&run(args), "mis-shaped");
-    let mut no_model = base(&a, &b);
-    no_model.truncate(7);
-    assert_fails(&run(no_model), "--model");
     let garbage = d.join("g.safetensors");
     std::fs::write(&garbage, b"\x08\x00\x00\x00\x00\x00\x00\x00{}").unwrap();
     let mut args = base(&a, &b);

@@ -139,7 +139,12 @@ fn synth_groups_and_eval_reports_them() {
     }
     // --record needs a model file.
     let r = drsc(&["eval", "--data", data.to_str().unwrap(), "--record"]);
-    assert_eq!(r.status.code(), Some(2), "{}", String::from_utf8_lossy(&r.stderr));
+    assert_eq!(
+        r.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&r.stderr)
+    );
 
     // No GT: a clear error naming the folder.
     let r = drsc(&[

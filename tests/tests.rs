@@ -5,6 +5,7 @@ mod cli_serve;
 mod common;
 mod convert_aux;
 mod data_layouts;
+mod default_model;
 mod eval_cli;
 mod geometric;
 mod parity_bdwarp;
