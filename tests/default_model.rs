@@ -110,16 +110,29 @@ fn correct_without_model_uses_the_default() {
         let img = drsc::imageio::RgbImage::from_tensor(&t).unwrap();
         drsc::imageio::write_png(&img, p).unwrap();
     }
-    for (method, want) in [("network", "network"), ("auto", auto_method())] {
-        let out = dir.path().join(method);
+    // No --method: the default is auto.
+    for (method, want) in [
+        ("network", "network"),
+        ("auto", auto_method()),
+        ("", auto_method()),
+    ] {
+        let out = dir.path().join(format!("out-{method}"));
+        let flag: &[&str] = if method.is_empty() {
+            &[]
+        } else {
+            &["--method", method]
+        };
         let r = Command::new(env!("CARGO_BIN_EXE_drsc"))
-            .args(["correct", "--frames", "3", "--method", method, "--t2b"])
+            .args(["correct", "--frames", "3"])
+            .args(flag)
+            .arg("--t2b")
             .arg(&a)
             .arg("--b2t")
             .arg(&b)
             .arg("--out")
             .arg(&out)
             .env_remove("DRSC_MODEL")
+            .env_remove("DRSC_METHOD")
             .output()
             .unwrap();
         assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));

@@ -22,9 +22,11 @@ pub struct CorrectArgs {
     pub out: PathBuf,
     #[command(flatten)]
     pub timing: TimingArgs,
-    /// `network`: the learned DRSC model; `geometric`: the training-free corrector (no
-    /// weights); `auto`: the network when a model is available, else geometric.
-    #[arg(long, value_enum, default_value = "network", env = "DRSC_METHOD")]
+    /// `auto` (default): the network for `--model`; without it, the embedded model or the
+    /// geometric corrector, whichever its recorded evaluation scored higher. `network`: the
+    /// learned DRSC model (`--model`, else the embedded one); `geometric`: the training-free
+    /// corrector (no weights).
+    #[arg(long, value_enum, default_value = "auto", env = "DRSC_METHOD")]
     pub method: Method,
     #[command(flatten)]
     pub model: ModelArgs,
