@@ -146,6 +146,42 @@ fn synth_groups_and_eval_reports_them() {
         String::from_utf8_lossy(&r.stderr)
     );
 
+    // Malformed --compare, and a name that collides with a method: one clear error line each.
+    let clash = format!("geometric={}", model.display());
+    for (compare, want) in [
+        ("no-equals-sign", "NAME=WEIGHTS"),
+        (clash.as_str(), "used twice"),
+    ] {
+        let all = [
+            "eval",
+            "--data",
+            data.to_str().unwrap(),
+            "--methods",
+            "geometric",
+            "--compare",
+            compare,
+        ];
+        let r = drsc(&all);
+        assert_eq!(r.status.code(), Some(1), "{all:?}");
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(
+            err.contains("drsc: error:") && err.contains(want),
+            "{all:?}: {err}"
+        );
+    }
+    // A share of object sequences outside [0, 1] is refused.
+    let r = drsc(&[
+        "synth",
+        "--images",
+        ph.to_str().unwrap(),
+        "--out",
+        dir.path().join("bad").to_str().unwrap(),
+        "--objects",
+        "1.5",
+    ]);
+    assert_eq!(r.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&r.stderr).contains("--objects 1.5"));
+
     // No GT: a clear error naming the folder.
     let r = drsc(&[
         "eval",
