@@ -171,9 +171,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         }
     }
     if let Some(path) = &a.json {
-        let text = serde_json::to_string_pretty(&rows)
-            .map_err(|e| Error::InvalidArgument(e.to_string()))?;
-        std::fs::write(path, text).map_err(|e| Error::io(path, e))?;
+        super::write_json(path, &rows)?;
     }
     Ok(())
 }

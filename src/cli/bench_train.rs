@@ -10,7 +10,7 @@ use crate::train::bdwarp::{reconstruct, GsFlows, TimeCodes};
 use crate::train::losses::{StructureLoss, Vgg19Features};
 use crate::train::optim::{clip_grad_norm, AdamW, AdamWConfig};
 use crate::train::{Batch, LossWeights, Objective};
-use crate::{Error, Result};
+use crate::Result;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -214,9 +214,7 @@ pub fn run(a: BenchTrainArgs) -> Result<()> {
         }
     }
     if let Some(path) = &a.json {
-        let text = serde_json::to_string_pretty(&rows)
-            .map_err(|e| Error::InvalidArgument(e.to_string()))?;
-        std::fs::write(path, text).map_err(|e| Error::io(path, e))?;
+        super::write_json(path, &rows)?;
     }
     Ok(())
 }

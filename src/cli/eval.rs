@@ -119,9 +119,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
         }
     }
     if let Some(p) = &a.json {
-        let text = serde_json::to_string_pretty(&rep)
-            .map_err(|e| Error::InvalidArgument(e.to_string()))?;
-        std::fs::write(p, text).map_err(|e| Error::io(p, e))?;
+        super::write_json(p, &rep)?;
     }
     Ok(())
 }

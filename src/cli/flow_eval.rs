@@ -182,9 +182,7 @@ pub fn run(a: FlowEvalArgs) -> Result<()> {
         rows.push(row);
     }
     if let Some(p) = &a.json {
-        let text = serde_json::to_string_pretty(&rows)
-            .map_err(|e| Error::InvalidArgument(e.to_string()))?;
-        std::fs::write(p, text).map_err(|e| Error::io(p, e))?;
+        super::write_json(p, &rows)?;
     }
     Ok(())
 }

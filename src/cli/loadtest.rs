@@ -103,9 +103,7 @@ pub fn run(a: LoadtestArgs) -> Result<()> {
     let reports = rt.block_on(loadtest::run(&opts))?;
     print!("{}", loadtest::table(&reports));
     if let Some(path) = &a.json {
-        let text = serde_json::to_string_pretty(&reports)
-            .map_err(|e| Error::InvalidArgument(e.to_string()))?;
-        std::fs::write(path, text + "\n").map_err(|e| Error::io(path, e))?;
+        super::write_json(path, &reports)?;
     }
     Ok(())
 }

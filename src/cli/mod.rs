@@ -15,6 +15,7 @@ pub mod synth;
 pub mod train;
 
 use clap::{Parser, Subcommand};
+use std::path::Path;
 use std::process::ExitCode;
 
 /// Dual reversed rolling-shutter correction: synchronized t2b/b2t pairs → global-shutter frames.
@@ -103,4 +104,12 @@ pub fn main() -> ExitCode {
             ExitCode::from(1)
         }
     }
+}
+
+/// Writes `value` as pretty JSON (with a final newline) to `path`: the machine-readable result
+/// file of the bench, eval, load-test and stream commands.
+pub fn write_json(path: &Path, value: &impl serde::Serialize) -> crate::Result<()> {
+    let text = serde_json::to_string_pretty(value)
+        .map_err(|e| crate::Error::InvalidArgument(e.to_string()))?;
+    std::fs::write(path, text + "\n").map_err(|e| crate::Error::io(path, e))
 }

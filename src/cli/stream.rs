@@ -95,9 +95,7 @@ pub fn run(a: StreamArgs) -> Result<()> {
         }
     }
     let path = a.out.join("stream.json");
-    let text =
-        serde_json::to_string_pretty(&report).map_err(|e| Error::InvalidArgument(e.to_string()))?;
-    std::fs::write(&path, text + "\n").map_err(|e| Error::io(&path, e))?;
+    super::write_json(&path, &report)?;
     let done = report
         .pairs
         .iter()
