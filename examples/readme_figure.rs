@@ -7,11 +7,10 @@
 //! (without WEIGHTS the embedded default model is used)
 
 use drsc::data::readers;
-use drsc::eval::{correct_bgr, geometric_bgr, metrics};
-use drsc::geometric::GeometricCorrector;
-use drsc::geometry::PadMode;
+use drsc::eval::metrics;
 use drsc::imageio::{write_png, RgbImage};
-use drsc::infer::{Model, Schedule};
+use drsc::infer::{Correct, Geometric, Model, NetworkCorrector, Schedule};
+use drsc::pair::{bgr_to_rgb, RsPair};
 use std::path::{Path, PathBuf};
 use tch::{Device, Tensor};
 
@@ -27,15 +26,21 @@ fn main() -> anyhow::Result<()> {
         .get(index)
         .ok_or_else(|| anyhow::anyhow!("{seq} has {} pairs", data.len()))?;
     let l = readers::load(sample, true)?;
-    let gt = l.gs.ok_or_else(|| anyhow::anyhow!("{seq}: no GT frames"))?;
+    let gt = bgr_to_rgb(
+        &l.gs.ok_or_else(|| anyhow::anyhow!("{seq}: no GT frames"))?,
+        1,
+    );
+    let pair = RsPair::from_bgr(&l.x)?;
     let model = match rest.first() {
         Some(p) => Model::load(&PathBuf::from(p), None, Device::Cpu)?,
         None => Model::embedded_default(None, Device::Cpu)?,
     };
     // All 9 frames (the evaluation protocol), of which 0, 4, 8 are shown.
     let sched = Schedule::uniform(9)?;
-    let learned = correct_bgr(&model.net, &l.x, &sched, PadMode::Circular, 7);
-    let geometric = geometric_bgr(&GeometricCorrector::default(), &l.x, &sched);
+    let learned = NetworkCorrector::new(model)
+        .with_max_batch(7)
+        .correct(&pair, &sched)?;
+    let geometric = Geometric::default().correct(&pair, &sched)?;
     let score = |p: &Tensor| {
         (0..9)
             .map(|k| metrics::psnr(&p.get(k), &gt.get(k), metrics::TEST_BORDER))
@@ -56,16 +61,15 @@ fn main() -> anyhow::Result<()> {
             .narrow(2, col * (w + gap), w)
             .copy_(img);
     };
-    put(&l.x.get(0), 0, 0);
-    put(&l.x.get(1), 1, 0);
+    put(&pair.t2b, 0, 0);
+    put(&pair.b2t, 1, 0);
     for (col, k) in [0i64, 4, 8].into_iter().enumerate() {
         let col = col as i64 + 1;
         put(&gt.get(k), 0, col);
         put(&learned.get(k), 1, col);
         put(&geometric.get(k), 2, col);
     }
-    // BGR → RGB for writing.
-    write_png(&RgbImage::from_tensor(&canvas.flip([0]))?, Path::new(out))?;
+    write_png(&RgbImage::from_tensor(&canvas)?, Path::new(out))?;
     println!("wrote {out}");
     Ok(())
 }

@@ -37,6 +37,16 @@ pub enum Error {
     /// No model was given and none is embedded.
     #[error("{0}")]
     NoModel(String),
+    /// An image could not be encoded (an internal failure, not the client's input).
+    #[error("cannot encode {what}: {reason}")]
+    Encode { what: String, reason: String },
+    /// The work was abandoned: its requester went away or its deadline passed.
+    #[error("cancelled: {0}")]
+    Cancelled(String),
+    /// A failure inside drsc that no input explains (serialisation, metrics registry,
+    /// non-finite training loss, a broken invariant).
+    #[error("internal error: {0}")]
+    Internal(String),
 }
 
 /// `Result` with [`Error`].

@@ -87,6 +87,119 @@ impl RgbImage {
     }
 }
 
+/// Samples of a [`Pixels`] image, interleaved RGB.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Samples {
+    U8(Vec<u8>),
+    /// 16-bit sources keep their precision until a worker converts them.
+    U16(Vec<u16>),
+}
+
+/// A decoded image in its compact source form: interleaved RGB, 8 or 16 bits per sample. What
+/// the engine queues (a quarter of the memory of [`RgbImage`]'s f32 planes for 8-bit inputs);
+/// converted to f32 only on the worker, by [`Pixels::to_tensor`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Pixels {
+    pub width: usize,
+    pub height: usize,
+    pub samples: Samples,
+}
+
+impl Pixels {
+    /// From interleaved 8-bit RGB.
+    pub fn from_rgb8(width: usize, height: usize, rgb: Vec<u8>) -> Result<Self> {
+        if rgb.len() != width * height * 3 {
+            return Err(Error::InvalidImage(format!(
+                "{width}x{height} RGB needs {} bytes, got {}",
+                width * height * 3,
+                rgb.len()
+            )));
+        }
+        Ok(Self {
+            width,
+            height,
+            samples: Samples::U8(rgb),
+        })
+    }
+
+    /// Memory held by the samples, bytes.
+    pub fn bytes(&self) -> usize {
+        match &self.samples {
+            Samples::U8(v) => v.len(),
+            Samples::U16(v) => v.len() * 2,
+        }
+    }
+
+    /// Bits per sample of the source (8 or 16).
+    pub fn source_bits(&self) -> u8 {
+        match self.samples {
+            Samples::U8(_) => 8,
+            Samples::U16(_) => 16,
+        }
+    }
+
+    /// As a `[3, H, W]` f32 RGB tensor in [0, 1] on the CPU (`v/255` or `v/65535`, exactly as
+    /// [`decode`] computes [`RgbImage`]).
+    pub fn to_tensor(&self) -> Tensor {
+        let (h, w) = (self.height as i64, self.width as i64);
+        let t = match &self.samples {
+            Samples::U8(v) => Tensor::from_slice(v).to_kind(Kind::Float) / 255.0,
+            Samples::U16(v) => {
+                // libtorch has no u16 tensors from slices here: widen to i32 first.
+                let wide: Vec<i32> = v.iter().map(|&x| x as i32).collect();
+                Tensor::from_slice(&wide).to_kind(Kind::Float) / 65535.0
+            }
+        };
+        t.view([h, w, 3]).permute([2, 0, 1]).contiguous()
+    }
+
+    /// As planar f32 ([`RgbImage`]).
+    pub fn to_rgb(&self) -> RgbImage {
+        let n = self.width * self.height;
+        let mut data = vec![0f32; 3 * n];
+        match &self.samples {
+            Samples::U8(v) => {
+                for i in 0..n {
+                    for c in 0..3 {
+                        data[c * n + i] = v[i * 3 + c] as f32 / 255.0;
+                    }
+                }
+            }
+            Samples::U16(v) => {
+                for i in 0..n {
+                    for c in 0..3 {
+                        data[c * n + i] = v[i * 3 + c] as f32 / 65535.0;
+                    }
+                }
+            }
+        }
+        RgbImage {
+            width: self.width,
+            height: self.height,
+            data,
+            source_bits: self.source_bits(),
+        }
+    }
+}
+
+/// Decodes PNG/JPEG bytes into the compact [`Pixels`] form. `what` names the input in errors.
+pub fn decode_pixels(bytes: &[u8], what: &str) -> Result<Pixels> {
+    let img = decode_dynamic(bytes, what)?;
+    let (width, height) = (img.width() as usize, img.height() as usize);
+    let samples = match img {
+        DynamicImage::ImageLuma16(_)
+        | DynamicImage::ImageLumaA16(_)
+        | DynamicImage::ImageRgb16(_)
+        | DynamicImage::ImageRgba16(_) => Samples::U16(img.to_rgb16().into_raw()),
+        _ => Samples::U8(img.to_rgb8().into_raw()),
+    };
+    Ok(Pixels {
+        width,
+        height,
+        samples,
+    })
+}
+
 /// Input formats drsc accepts.
 pub fn sniff_format(bytes: &[u8]) -> Result<ImageFormat> {
     match image::guess_format(bytes) {
@@ -102,15 +215,18 @@ pub fn sniff_format(bytes: &[u8]) -> Result<ImageFormat> {
 
 /// Decodes PNG/JPEG bytes. `what` names the input in error messages.
 pub fn decode(bytes: &[u8], what: &str) -> Result<RgbImage> {
+    Ok(from_dynamic(decode_dynamic(bytes, what)?))
+}
+
+fn decode_dynamic(bytes: &[u8], what: &str) -> Result<DynamicImage> {
     let format = sniff_format(bytes).map_err(|e| match e {
         Error::UnsupportedFormat(m) => Error::UnsupportedFormat(format!("{what}: {m}")),
         other => other,
     })?;
-    let img = image::load_from_memory_with_format(bytes, format).map_err(|e| Error::Decode {
+    image::load_from_memory_with_format(bytes, format).map_err(|e| Error::Decode {
         what: what.to_string(),
         reason: e.to_string(),
-    })?;
-    Ok(from_dynamic(img))
+    })
 }
 
 fn from_dynamic(img: DynamicImage) -> RgbImage {
@@ -247,6 +363,35 @@ mod tests {
             .sum::<f32>()
             / img.data.len() as f32;
         assert!(err < 0.1, "mean JPEG error {err}");
+    }
+
+    #[test]
+    fn pixels_convert_exactly_like_the_planar_decode() {
+        let g = image::ImageBuffer::<image::Rgb<u16>, _>::from_fn(5, 3, |x, y| {
+            image::Rgb([(x * 9000) as u16, (y * 20000) as u16, 65535])
+        });
+        let bytes = png_bytes(DynamicImage::ImageRgb16(g));
+        let px = decode_pixels(&bytes, "g16").unwrap();
+        assert_eq!(
+            (px.width, px.height, px.source_bits(), px.bytes()),
+            (5, 3, 16, 90)
+        );
+        let planar = decode(&bytes, "g16").unwrap();
+        assert_eq!(px.to_rgb(), planar);
+        assert!(px.to_tensor().equal(&planar.to_tensor()));
+        let rgb: Vec<u8> = (0..4 * 2 * 3).map(|i| (i * 11) as u8).collect();
+        let px = decode_pixels(
+            &png_bytes(DynamicImage::ImageRgb8(
+                image::RgbImage::from_raw(4, 2, rgb.clone()).unwrap(),
+            )),
+            "rgb",
+        )
+        .unwrap();
+        assert_eq!(px.samples, Samples::U8(rgb.clone()));
+        assert!(px
+            .to_tensor()
+            .equal(&RgbImage::from_rgb8(4, 2, &rgb).unwrap().to_tensor()));
+        assert!(Pixels::from_rgb8(4, 2, vec![0; 5]).is_err());
     }
 
     #[test]

@@ -13,8 +13,11 @@
 //! * [`train`]: self-supervised training (BDWarping, losses, distillation, the loop).
 //! * [`geometric`]: the training-free geometric corrector (baseline and weights-free fallback).
 //! * [`weights`]: safetensors load/save with self-describing metadata; `.pth` conversion.
-//! * [`infer`]: the public inference API ([`infer::Corrector`]): frame schedules, batching of
-//!   network calls, image conversion.
+//! * [`infer`]: the one correction path: the [`infer::Correct`] trait (prepare a pair, run
+//!   batches of units, assemble frames) implemented by the network and the geometric
+//!   corrector, and which corrector a request builds.
+//! * [`pair`], [`schedule`], [`model_info`]: plain types below `infer` — the RS pair and the
+//!   RGB/BGR convention, which calls make which frames, what a corrector reports.
 //! * [`imageio`]: decoding (8/16-bit PNG, JPEG, gray or RGB) and encoding frames.
 //! * [`device`]: run-time CPU/CUDA selection.
 //! * [`timing`]: frame-time requests (`frames | times | fps + readout_us`) and `frames.json`.
@@ -37,8 +40,11 @@ pub mod geometric;
 pub mod geometry;
 pub mod imageio;
 pub mod infer;
+pub mod model_info;
 pub mod net;
+pub mod pair;
 pub mod proto;
+pub mod schedule;
 pub mod server;
 pub mod timing;
 pub mod train;

@@ -2,7 +2,8 @@
 //! the WebSocket config: `frames` | `times` | `fps` + `readout_us`, and the `frames.json`
 //! manifest that describes the result.
 
-use crate::infer::{ModelInfo, Schedule};
+use crate::model_info::ModelInfo;
+use crate::schedule::Schedule;
 use crate::{Error, Result};
 use serde::Serialize;
 

@@ -5,9 +5,8 @@
 
 use crate::common::scene::{psnr, Scene};
 use clap::Parser;
-use drsc::geometric::GeometricCorrector;
 use drsc::infer::model::EMBEDDED_DEFAULT;
-use drsc::infer::{Corrector, Model, RecordedEval, RsPair, Schedule};
+use drsc::infer::{Correct, Geometric, Model, NetworkCorrector, RecordedEval, RsPair, Schedule};
 use std::process::Command;
 use tch::Device;
 
@@ -57,10 +56,10 @@ fn the_default_model_gives_sane_frames_and_auto_picks_the_better_corrector() {
     };
     let times = [0.0, 0.25, 0.5, 0.75, 1.0];
     let sched = Schedule::from_times(&times).unwrap();
-    let out = Corrector::new(embedded()).correct(&pair, &sched).unwrap();
-    let geo = GeometricCorrector::default()
+    let out = NetworkCorrector::new(embedded())
         .correct(&pair, &sched)
         .unwrap();
+    let geo = Geometric::default().correct(&pair, &sched).unwrap();
     let (mut ours, mut geometric, mut naive) = (0.0, 0.0, 0.0);
     let n = times.len() as f64;
     for (i, &t) in times.iter().enumerate() {

@@ -1,8 +1,7 @@
 //! The training-free geometric corrector on analytic scenes with exact ground truth.
 
 use crate::common::scene::{psnr, Scene};
-use drsc::geometric::GeometricCorrector;
-use drsc::infer::{RsPair, Schedule};
+use drsc::infer::{Correct, Geometric, RsPair, Schedule};
 
 fn gains(scene: &Scene) -> (f64, f64) {
     let pair = RsPair {
@@ -11,9 +10,7 @@ fn gains(scene: &Scene) -> (f64, f64) {
     };
     let times = [0.0, 0.25, 0.5, 0.75, 1.0];
     let sched = Schedule::from_times(&times).unwrap();
-    let out = GeometricCorrector::default()
-        .correct(&pair, &sched)
-        .unwrap();
+    let out = Geometric::default().correct(&pair, &sched).unwrap();
     let (mut ours, mut naive) = (0.0, 0.0);
     for (i, &t) in times.iter().enumerate() {
         let gt = scene.gs(t);

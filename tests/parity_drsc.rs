@@ -2,7 +2,7 @@
 
 use crate::common::{assert_close, assert_close_scaled, fixture, Get};
 use drsc::geometry::PadMode;
-use drsc::infer::{Corrector, Model, RsPair, Schedule};
+use drsc::infer::{Correct, Model, NetworkCorrector, RsPair, Schedule};
 use drsc::net::Preset;
 use tch::{Device, Kind, Tensor};
 
@@ -120,7 +120,7 @@ fn check_uint8(frames: &Tensor, want: &Tensor) {
 fn nine_frame_loop_matches_reference_64x64() {
     let f = fixture("drsc_test9_64x64.safetensors");
     let model = Model::deterministic(Preset::Official.config(), 1.0, Device::Cpu);
-    let c = Corrector::new(model);
+    let c = NetworkCorrector::new(model);
     let frames = c
         .correct(&pair_from_bgr(f.t("in.L")), &Schedule::uniform(9).unwrap())
         .unwrap();
@@ -139,22 +139,24 @@ fn nine_frame_loop_matches_reference_50x70_both_paddings() {
         (PadMode::Replicate, "out.E9_replicate"),
     ] {
         let model = Model::deterministic(Preset::Official.config(), 1.0, Device::Cpu);
-        let c = Corrector::new(model).with_padding(pad).with_max_batch(3);
+        let c = NetworkCorrector::new(model)
+            .with_padding(pad)
+            .with_max_batch(3);
         let frames = c.correct(&pair, &sched).unwrap();
         assert_eq!(frames.size(), vec![9, 3, 50, 70]);
         assert_close(&to_bgr_stack(&frames), f.t(key), 1e-5, key);
     }
     // The padded inputs themselves.
     let model = Model::deterministic(Preset::Official.config(), 1.0, Device::Cpu);
-    let c = Corrector::new(model);
-    let prep = c.prepare(&pair, &sched.calls).unwrap();
-    assert_close(&prep.x, f.t("in.L_pad_circular"), 0.0, "L_pad_circular");
+    let c = NetworkCorrector::new(model);
+    let (x, enc) = c.padded_inputs(&pair, &sched.calls).unwrap();
+    assert_close(&x, f.t("in.L_pad_circular"), 0.0, "L_pad_circular");
     let all = f.t("in.all_time_rsc_pad_circular");
     // Call idx (1..7) encodes rows [0, idx, 8, 9, 9+idx, 17] of all_time_rsc.
     for idx in 1..=7i64 {
         let rows = Tensor::from_slice(&[0, idx, 8, 9, 9 + idx, 17]);
         let want = all.get(0).index_select(0, &rows).squeeze_dim(1);
-        assert_close(&prep.enc.get(idx - 1), &want, 0.0, "padded encoding");
+        assert_close(&enc.get(idx - 1), &want, 0.0, "padded encoding");
     }
 }
 
@@ -164,7 +166,7 @@ fn explicit_interior_time_equals_the_middle_slot_of_its_call() {
     // time 3/8 directly must give the same frame as drsc_forward's out.gs[:, 3:6].
     let f = fixture("drsc_forward.safetensors");
     let model = Model::deterministic(Preset::Official.config(), 1.0, Device::Cpu);
-    let c = Corrector::new(model);
+    let c = NetworkCorrector::new(model);
     let pair = pair_from_bgr(f.t("in.x"));
     let frames = c
         .correct(&pair, &Schedule::from_times(&[0.375]).unwrap())

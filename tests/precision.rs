@@ -1,6 +1,6 @@
 //! The bf16 CPU path stays close to f32 (regression: bf16 sampling grids gave NaN frames).
 
-use drsc::infer::{Corrector, Model, Precision, RsPair, Schedule};
+use drsc::infer::{Correct, Model, NetworkCorrector, Precision, RsPair, Schedule};
 use drsc::net::Preset;
 use tch::{Device, Kind, Tensor};
 
@@ -14,8 +14,8 @@ fn bf16_frames_are_finite_and_close_to_f32() {
     };
     let s = Schedule::uniform(3).unwrap();
     let model = || Model::deterministic(Preset::Lite.config(), 1.0, Device::Cpu);
-    let a = Corrector::new(model()).correct(&pair, &s).unwrap();
-    let b = Corrector::new(model())
+    let a = NetworkCorrector::new(model()).correct(&pair, &s).unwrap();
+    let b = NetworkCorrector::new(model())
         .with_precision(Precision::Bf16)
         .correct(&pair, &s)
         .unwrap();

@@ -3,8 +3,7 @@
 
 use drsc::data::synth::{synth_from_images, SynthConfig};
 use drsc::eval::report::{evaluate, Subject};
-use drsc::geometric::GeometricCorrector;
-use drsc::infer::Model;
+use drsc::infer::{Geometric, Model, NetworkCorrector};
 use drsc::train::{TrainConfig, Trainer};
 use std::path::{Path, PathBuf};
 use tch::Device;
@@ -185,12 +184,11 @@ fn smoke_config_trains_and_resumes_exactly() {
     // The trained model evaluates with the official protocol next to the baselines.
     let test = drsc::data::open(&data.join("test")).unwrap();
     let subjects = [
-        Subject::Network {
-            name: "model".into(),
-            net: &m.net,
-            max_batch: 7,
-        },
-        Subject::Geometric(GeometricCorrector::default()),
+        Subject::new(
+            "model",
+            Box::new(NetworkCorrector::new(m).with_max_batch(7)),
+        ),
+        Subject::new("geometric", Box::new(Geometric::default())),
     ];
     let rep = evaluate(&subjects, &test, Device::Cpu, 4, |_, _| {}).unwrap();
     assert_eq!(rep.pairs, 2);

@@ -1,7 +1,10 @@
 //! `drsc bench`: network speed for both presets (not a timed test; numbers for humans and JSON).
 
-use crate::infer::{Corrector, Model, Precision, RsPair, Schedule};
+use super::values::{DeviceArg, PrecisionArg, PresetArg};
+use crate::infer::{Correct, Model, NetworkCorrector, Precision};
 use crate::net::Preset;
+use crate::pair::RsPair;
+use crate::schedule::Schedule;
 use crate::{Error, Result};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -20,10 +23,10 @@ pub struct BenchArgs {
         value_delimiter = ',',
         default_value = "official,lite"
     )]
-    pub presets: Vec<Preset>,
+    pub presets: Vec<PresetArg>,
     /// Precisions to measure (bf16 also reports its PSNR against f32).
     #[arg(long, value_enum, value_delimiter = ',', default_value = "f32,bf16")]
-    pub precisions: Vec<Precision>,
+    pub precisions: Vec<PrecisionArg>,
     /// Timed repetitions (median reported) after one warm-up.
     #[arg(long, default_value_t = 5)]
     pub runs: usize,
@@ -32,7 +35,7 @@ pub struct BenchArgs {
     pub threads: Option<usize>,
     /// Device.
     #[arg(long, value_enum, default_value = "cpu")]
-    pub device: crate::device::DeviceChoice,
+    pub device: DeviceArg,
     /// Also write the results as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -120,13 +123,15 @@ pub fn run(a: BenchArgs) -> Result<()> {
         "| preset | precision | size | threads | ms/call | ms/GS frame (N=9) | frames/s | PSNR vs f32 |"
     );
     println!("|---|---|---|---|---|---|---|---|");
-    for &preset in &a.presets {
+    for preset in a.presets.iter().map(|&p| Preset::from(p)) {
         for &(w, h) in &sizes {
             let pair = synthetic_pair(h, w);
             let mut reference: Option<Tensor> = None;
-            for &prec in &a.precisions {
+            for prec in a.precisions.iter().map(|&p| Precision::from(p)) {
                 let model = Model::deterministic(preset.config(), 1.0, device);
-                let c = Corrector::new(model).with_precision(prec).with_max_batch(1);
+                let c = NetworkCorrector::new(model)
+                    .with_precision(prec)
+                    .with_max_batch(1);
                 let call = time_ms(a.runs, || {
                     let _ = c.correct(&pair, &one);
                 });

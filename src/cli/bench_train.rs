@@ -25,7 +25,7 @@ pub struct BenchTrainArgs {
         value_delimiter = ',',
         default_value = "official,lite"
     )]
-    pub presets: Vec<Preset>,
+    pub presets: Vec<super::values::PresetArg>,
     /// Patch sides.
     #[arg(long, value_delimiter = ',', default_value = "256")]
     pub patches: Vec<i64>,
@@ -41,7 +41,7 @@ pub struct BenchTrainArgs {
     #[arg(long, default_value_t = 3)]
     pub steps: usize,
     #[arg(long, value_enum, default_value = "cpu")]
-    pub device: crate::device::DeviceChoice,
+    pub device: super::values::DeviceArg,
     /// Intra-op threads (default: libtorch's choice).
     #[arg(long)]
     pub threads: Option<usize>,
@@ -121,7 +121,7 @@ pub fn run(a: BenchTrainArgs) -> Result<()> {
     println!("| preset | patch | batch | flow | loss | ms/step | images/s | net fwd | flows | recon | bwd+AdamW |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
     let mut rows = Vec::new();
-    for &preset in &a.presets {
+    for preset in a.presets.iter().map(|&p| Preset::from(p)) {
         let vs = nn::VarStore::new(dev);
         let net = Drsc::new(&vs.root(), preset.config());
         init::fill_deterministic(&vs, 1.0, init::drsc_param_kind);

@@ -34,7 +34,7 @@ pub struct ConvertArgs {
     /// Network preset of the checkpoint (original SelfDRSC checkpoints are `official`, the
     /// default for `.pth` files; drsc files describe themselves).
     #[arg(long, value_enum)]
-    pub preset: Option<Preset>,
+    pub preset: Option<super::values::PresetArg>,
     /// Store weights as float16 (half the size; loading restores float32).
     #[arg(long)]
     pub half: bool,
@@ -105,8 +105,8 @@ fn convert_aux(a: &ConvertArgs, tensors: Vec<(String, tch::Tensor)>) -> Result<(
 /// Re-saves a drsc safetensors file (checked against its network), keeping its metadata.
 fn resave(a: &ConvertArgs) -> Result<()> {
     let w = WeightsFile::read(&a.input)?;
-    let model = Model::from_weights(&w, a.preset, tch::Device::Cpu)?;
-    let cfg = w.resolve_config(a.preset)?;
+    let model = Model::from_weights(&w, a.preset.map(Into::into), tch::Device::Cpu)?;
+    let cfg = w.resolve_config(a.preset.map(Into::into))?;
     let mut meta = w.metadata.clone();
     meta.extend(weights::config_metadata(&cfg));
     weights::save_var_store(&model.vs, &a.output, &meta, a.half)?;
@@ -134,7 +134,7 @@ pub fn run(a: ConvertArgs) -> Result<()> {
     if a.network != Network::Drsc {
         return convert_aux(&a, tensors);
     }
-    let preset = a.preset.unwrap_or(Preset::Official);
+    let preset = a.preset.map_or(Preset::Official, Preset::from);
     let cfg = preset.config();
     let w = WeightsFile {
         label: a.input.display().to_string(),

@@ -1,9 +1,11 @@
 //! `drsc correct`: one pair in, PNG frames + `frames.json` out.
 
-use super::model_args::{Method, ModelArgs};
-use crate::geometric::GeometricCorrector;
+use super::model_args::ModelArgs;
+use super::values::MethodArg;
 use crate::imageio;
-use crate::infer::{Corrector, RsPair, Schedule};
+use crate::infer::correct_all;
+use crate::pair::RsPair;
+use crate::schedule::Schedule;
 use crate::timing::TimingSpec;
 pub use crate::timing::{FrameEntry, FramesJson};
 use crate::{Error, Result};
@@ -27,7 +29,7 @@ pub struct CorrectArgs {
     /// learned DRSC model (`--model`, else the embedded one); `geometric`: the training-free
     /// corrector (no weights).
     #[arg(long, value_enum, default_value = "auto", env = "DRSC_METHOD")]
-    pub method: Method,
+    pub method: MethodArg,
     #[command(flatten)]
     pub model: ModelArgs,
 }
@@ -72,23 +74,15 @@ pub fn run(a: CorrectArgs) -> Result<()> {
     let pair = RsPair::from_images(&t2b, &b2t)?;
     let (h, w) = pair.size();
     let schedule = a.timing.schedule(h)?;
-    let started = std::time::Instant::now();
-    let explicit = a.model.model.is_some();
-    if let Some(note) = a.method.auto_note(explicit) {
+    let spec = a.model.spec(a.method);
+    if let Some(note) = spec.auto_note() {
         tracing::info!("{note}");
     }
-    let (frames, info) = match a.method.resolve(explicit) {
-        Method::Network | Method::Auto => {
-            let model = a.model.load()?;
-            let info = model.info.clone();
-            let corrector = Corrector::new(model).with_precision(a.model.precision);
-            (corrector.correct(&pair, &schedule)?, info)
-        }
-        Method::Geometric => {
-            let frames = GeometricCorrector::default().correct(&pair, &schedule)?;
-            (frames, crate::infer::ModelInfo::geometric(tch::Device::Cpu))
-        }
-    };
+    a.model.apply_threads()?;
+    let corrector = spec.build(0)?;
+    let info = corrector.info();
+    let started = std::time::Instant::now();
+    let frames = correct_all(corrector.as_ref(), &pair, &schedule)?;
     tracing::info!(
         frames = schedule.len(),
         calls = schedule.calls.len(),

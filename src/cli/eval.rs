@@ -4,9 +4,7 @@
 use super::model_args::ModelArgs;
 use crate::data::readers;
 use crate::eval::report::{evaluate, EvalReport, Subject};
-use crate::geometric::GeometricCorrector;
-use crate::infer::Model;
-use crate::infer::{RecordedEval, META_EVAL};
+use crate::infer::{Geometric, Model, NetworkCorrector, RecordedEval, META_EVAL};
 use crate::weights::{self, WeightsFile};
 use crate::{Error, Result};
 use indicatif::ProgressBar;
@@ -69,39 +67,22 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if let Some(n) = a.limit {
         data.samples.truncate(n);
     }
-    let main = if a.methods.contains(&EvalMethod::Model) {
-        Some(a.model.load()?)
-    } else {
-        None
-    };
     let device = a.model.device.resolve()?;
-    let mut extra: Vec<(String, Model)> = Vec::new();
+    let network = |m: Model| Box::new(NetworkCorrector::new(m).with_max_batch(a.batch));
+    let mut subjects = Vec::new();
+    if a.methods.contains(&EvalMethod::Model) {
+        subjects.push(Subject::new("model", network(a.model.load()?)));
+    }
     for c in &a.compare {
         let (name, path) = c.split_once('=').ok_or_else(|| {
             Error::InvalidArgument(format!("--compare {c:?}: expected NAME=WEIGHTS"))
         })?;
-        extra.push((
-            name.to_string(),
-            Model::load(std::path::Path::new(path), a.model.preset, device)?,
-        ));
-    }
-    let mut subjects = Vec::new();
-    if let Some(m) = &main {
-        subjects.push(Subject::Network {
-            name: "model".into(),
-            net: &m.net,
-            max_batch: a.batch,
-        });
-    }
-    for (name, m) in &extra {
-        subjects.push(Subject::Network {
-            name: name.clone(),
-            net: &m.net,
-            max_batch: a.batch,
-        });
+        let preset = a.model.preset.map(Into::into);
+        let m = Model::load(std::path::Path::new(path), preset, device)?;
+        subjects.push(Subject::new(name, network(m)));
     }
     if a.methods.contains(&EvalMethod::Geometric) {
-        subjects.push(Subject::Geometric(GeometricCorrector::default()));
+        subjects.push(Subject::new("geometric", Box::new(Geometric::new(device))));
     }
     let bar = ProgressBar::new(data.len() as u64);
     let rep = evaluate(&subjects, &data, device, a.border, |i, _| {
@@ -138,7 +119,7 @@ fn record(path: &std::path::Path, data: &std::path::Path, rep: &EvalReport) -> R
     let mut meta = w.metadata.clone();
     meta.insert(
         META_EVAL.to_string(),
-        serde_json::to_string(&rec).map_err(|e| Error::InvalidArgument(e.to_string()))?,
+        serde_json::to_string(&rec).map_err(|e| Error::Internal(e.to_string()))?,
     );
     weights::write_atomic(path, &weights::to_bytes(&w.tensors, &meta, false)?)?;
     println!("recorded the scores in {}", path.display());

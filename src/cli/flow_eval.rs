@@ -34,7 +34,7 @@ pub struct FlowEvalArgs {
     #[arg(long, default_value_t = 4)]
     pub border: i64,
     #[arg(long, value_enum, default_value = "cpu")]
-    pub device: crate::device::DeviceChoice,
+    pub device: super::values::DeviceArg,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }

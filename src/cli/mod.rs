@@ -13,6 +13,7 @@ pub mod serve;
 pub mod stream;
 pub mod synth;
 pub mod train;
+pub mod values;
 
 use clap::{Parser, Subcommand};
 use std::path::Path;
@@ -109,7 +110,7 @@ pub fn main() -> ExitCode {
 /// Writes `value` as pretty JSON (with a final newline) to `path`: the machine-readable result
 /// file of the bench, eval, load-test and stream commands.
 pub fn write_json(path: &Path, value: &impl serde::Serialize) -> crate::Result<()> {
-    let text = serde_json::to_string_pretty(value)
-        .map_err(|e| crate::Error::InvalidArgument(e.to_string()))?;
+    let text =
+        serde_json::to_string_pretty(value).map_err(|e| crate::Error::Internal(e.to_string()))?;
     std::fs::write(path, text + "\n").map_err(|e| crate::Error::io(path, e))
 }

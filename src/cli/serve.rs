@@ -1,11 +1,10 @@
 //! `drsc serve`: flags → engine and server configs, then [`crate::server::serve`] until SIGINT
 //! or SIGTERM.
 
-use super::model_args::{Method, ModelArgs};
-use crate::engine::{Backend, Engine, EngineConfig, Factory, Hooks};
-use crate::geometric::GeometricCorrector;
-use crate::infer::{Corrector, Model};
-use crate::net::Preset;
+use super::model_args::ModelArgs;
+use super::values::{MethodArg, PresetArg};
+use crate::engine::{Engine, EngineConfig, Factory, Hooks};
+use crate::infer::{CorrectorSpec, Method, WeightsSource};
 use crate::server::{self, metrics::Metrics, AppState, Limits, ServerConfig, WsConfig};
 use crate::{Error, Result};
 use std::net::SocketAddr;
@@ -24,11 +23,11 @@ pub struct ServeArgs {
     /// corrector, which then serves; `network`: the network (`--model`, else the embedded
     /// model); `geometric`: always the geometric corrector.
     #[arg(long, value_enum, env = "DRSC_METHOD", default_value = "auto")]
-    pub method: Method,
+    pub method: MethodArg,
     /// Serve UNTRAINED deterministic weights of this preset instead of a model file: only to
     /// try the API and measure speed (the frames are not corrected images).
     #[arg(long, value_enum, env = "DRSC_DEMO_WEIGHTS", conflicts_with = "model")]
-    pub demo_weights: Option<Preset>,
+    pub demo_weights: Option<PresetArg>,
     /// Model workers (each a dedicated thread with its own model replica).
     #[arg(long, env = "DRSC_WORKERS", default_value_t = 1)]
     pub workers: usize,
@@ -125,45 +124,25 @@ impl ServeArgs {
         Ok((engine, server))
     }
 
+    /// The corrector every worker builds.
+    pub fn spec(&self) -> CorrectorSpec {
+        let mut spec = self.model.spec(self.method);
+        if let Some(p) = self.demo_weights {
+            spec.weights = WeightsSource::Demo(p.into());
+        }
+        spec.max_batch = self.max_batch;
+        spec
+    }
+
     /// Builds one replica; the factory every worker calls.
     pub fn factory(&self) -> Factory {
-        let args = self.model.clone();
-        let demo = self.demo_weights;
-        let max_batch = self.max_batch;
-        let method = self.resolved_method();
-        Arc::new(move |worker| {
-            if method == Method::Geometric {
-                return Ok(Backend::Geometric(GeometricCorrector::default()));
-            }
-            let mut device = args.device.resolve()?;
-            if let tch::Device::Cuda(_) = device {
-                let n = tch::Cuda::device_count().max(1) as usize;
-                device = tch::Device::Cuda(worker % n);
-            }
-            let model = match (&args.model, demo) {
-                (_, Some(p)) => {
-                    let mut m = Model::deterministic(p.config(), 1.0, device);
-                    m.info.source = "deterministic (UNTRAINED demo weights)".into();
-                    m
-                }
-                (Some(path), None) => Model::load(path, args.preset, device)?,
-                (None, None) => Model::embedded_default(args.preset, device)?,
-            };
-            Ok(Corrector::new(model)
-                .with_precision(args.precision)
-                .with_max_batch(max_batch)
-                .into())
-        })
+        let spec = self.spec();
+        Arc::new(move |worker| spec.build(worker))
     }
 
     /// `--method` with `auto` resolved.
     pub fn resolved_method(&self) -> Method {
-        self.method.resolve(self.explicit_model())
-    }
-
-    /// Whether a model was named (`--model` or demo weights).
-    fn explicit_model(&self) -> bool {
-        self.model.model.is_some() || self.demo_weights.is_some()
+        self.spec().resolved_method()
     }
 }
 
@@ -172,7 +151,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
     let factory = a.factory();
     // Fail fast, with the loader's message, before binding anything (no model, bad file).
     drop(factory(0)?);
-    if let Some(note) = a.method.auto_note(a.explicit_model()) {
+    if let Some(note) = a.spec().auto_note() {
         tracing::warn!("{note}");
     }
     if a.demo_weights.is_some() {
@@ -186,7 +165,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
         let listener = tokio::net::TcpListener::bind(a.listen)
             .await
             .map_err(|e| Error::io(a.listen.to_string(), e))?;
-        let metrics = Metrics::new().map_err(|e| Error::InvalidArgument(e.to_string()))?;
+        let metrics = Metrics::new().map_err(|e| Error::Internal(e.to_string()))?;
         let engine = Engine::start(
             engine_cfg,
             factory,

@@ -586,8 +586,8 @@ pub fn synth_from_images(
                     .map(|n| n.to_string_lossy().into_owned())
                     .unwrap_or_default(),
             };
-            let text = serde_json::to_string_pretty(&info)
-                .map_err(|e| Error::InvalidArgument(e.to_string()))?;
+            let text =
+                serde_json::to_string_pretty(&info).map_err(|e| Error::Internal(e.to_string()))?;
             std::fs::write(dir.join(SCENE_FILE), text)
                 .map_err(|e| Error::io(dir.join(SCENE_FILE), e))?;
             for i in 0..cfg.pairs_per_seq {
@@ -633,8 +633,7 @@ pub fn synth_from_images(
         splits: summary,
         config: cfg.clone(),
     };
-    let text =
-        serde_json::to_string_pretty(&s).map_err(|e| Error::InvalidArgument(e.to_string()))?;
+    let text = serde_json::to_string_pretty(&s).map_err(|e| Error::Internal(e.to_string()))?;
     std::fs::write(out.join("synth.json"), text)
         .map_err(|e| Error::io(out.join("synth.json"), e))?;
     Ok(s)

@@ -1,12 +1,16 @@
-//! Running one batch: the network calls of several same-size jobs go through
-//! [`Corrector::forward_batch`] together, `max_batch` calls at a time, and the output rows are
-//! split back to their jobs.
+//! Running one batch of queued jobs through a [`Correct`] replica: each job is prepared, its
+//! units run `max_units` at a time (units of several same-size jobs share a run when the
+//! corrector batches across pairs), and its frames are assembled and turned into 8-bit RGB.
+//!
+//! Between runs, every job is checked: a job whose requester went away, whose deadline passed,
+//! or whose engine is stopping leaves the batch at once (its remaining units never run).
 
 use super::queue::Entry;
 use super::stats::EngineMetrics;
 use super::{EngineError, Output, Timing};
 use crate::geometry::{self, SIZE_MULTIPLE};
-use crate::infer::{assemble, Corrector, Prepared, RsPair};
+use crate::infer::{Correct, Prepared};
+use crate::pair::RsPair;
 use crate::{Error, Result};
 use std::time::Instant;
 use tch::{Kind, Tensor};
@@ -19,13 +23,14 @@ pub fn batch_key(h: usize, w: usize) -> (i64, i64) {
     )
 }
 
-/// One forward batch: runs of consecutive calls of one job, `(job, first call, count)`.
-pub fn plan_chunks(calls_per_job: &[usize], max_batch: usize) -> Vec<Vec<(usize, usize, usize)>> {
-    let max_batch = max_batch.max(1);
+/// One run: consecutive units of one job each, `(job, first unit, count)`, at most
+/// `max_units` in all, filled across jobs.
+pub fn plan_chunks(units_per_job: &[usize], max_units: usize) -> Vec<Vec<(usize, usize, usize)>> {
+    let max_units = max_units.max(1);
     let mut chunks = Vec::new();
     let mut cur: Vec<(usize, usize, usize)> = Vec::new();
-    let mut room = max_batch;
-    for (j, &k) in calls_per_job.iter().enumerate() {
+    let mut room = max_units;
+    for (j, &k) in units_per_job.iter().enumerate() {
         let mut start = 0;
         while start < k {
             let n = room.min(k - start);
@@ -34,7 +39,7 @@ pub fn plan_chunks(calls_per_job: &[usize], max_batch: usize) -> Vec<Vec<(usize,
             room -= n;
             if room == 0 {
                 chunks.push(std::mem::take(&mut cur));
-                room = max_batch;
+                room = max_units;
             }
         }
     }
@@ -44,67 +49,124 @@ pub fn plan_chunks(calls_per_job: &[usize], max_batch: usize) -> Vec<Vec<(usize,
     chunks
 }
 
+/// [`plan_chunks`] for a corrector that does not batch across pairs: each run holds units of
+/// one job only.
+pub fn plan_per_job(units_per_job: &[usize], max_units: usize) -> Vec<Vec<(usize, usize, usize)>> {
+    let max_units = max_units.max(1);
+    let mut chunks = Vec::new();
+    for (j, &k) in units_per_job.iter().enumerate() {
+        let mut start = 0;
+        while start < k {
+            let n = max_units.min(k - start);
+            chunks.push(vec![(j, start, n)]);
+            start += n;
+        }
+    }
+    chunks
+}
+
+fn job_error(err: Error) -> std::result::Result<EngineError, Error> {
+    match err {
+        Error::InvalidImage(_) | Error::InvalidArgument(_) => {
+            Ok(EngineError::Invalid(err.to_string()))
+        }
+        other => Err(other),
+    }
+}
+
 /// Runs the jobs of `entries` (all of the same batch key) and returns one result per entry.
+/// `stopping` is asked between runs (the engine's drain deadline passed).
 ///
 /// Errors of one job's inputs are that job's; a libtorch error fails the whole batch (`Err`),
 /// and the caller rebuilds the worker.
 pub(crate) fn run_batch(
-    corrector: &Corrector,
+    corrector: &dyn Correct,
     entries: &[Entry],
-    max_batch: usize,
+    max_units: usize,
     metrics: &EngineMetrics,
+    stopping: &dyn Fn() -> bool,
 ) -> Result<Vec<Result<Output, EngineError>>> {
     let started = Instant::now();
     let mut results: Vec<Option<Result<Output, EngineError>>> =
         entries.iter().map(|_| None).collect();
     let mut preps: Vec<Option<Prepared>> = Vec::with_capacity(entries.len());
     for (i, e) in entries.iter().enumerate() {
-        let prep = RsPair::from_images(&e.job.t2b, &e.job.b2t)
-            .and_then(|pair| corrector.prepare(&pair, &e.job.schedule.calls));
+        if let Some(why) = e.stop_reason(Instant::now()) {
+            results[i] = Some(Err(why));
+            preps.push(None);
+            continue;
+        }
+        let prep = RsPair::from_pixels(&e.job.t2b, &e.job.b2t)
+            .and_then(|pair| corrector.prepare(&pair, &e.job.schedule));
         match prep {
             Ok(p) => preps.push(Some(p)),
-            Err(err @ (Error::InvalidImage(_) | Error::InvalidArgument(_))) => {
-                results[i] = Some(Err(EngineError::Invalid(err.to_string())));
+            Err(err) => {
+                results[i] = Some(Err(job_error(err)?));
                 preps.push(None);
             }
-            Err(err) => return Err(err),
         }
     }
-    let calls: Vec<usize> = preps
+    let units: Vec<usize> = preps
         .iter()
-        .map(|p| p.as_ref().map_or(0, |p| p.enc.size()[0] as usize))
+        .map(|p| p.as_ref().map_or(0, |p| p.units))
         .collect();
-    let total_calls: usize = calls.iter().sum();
+    let batching = corrector.batching();
+    let max_units = max_units.min(batching.max_units).max(1);
+    let plan = if batching.across_pairs {
+        plan_chunks(&units, max_units)
+    } else {
+        plan_per_job(&units, max_units)
+    };
+    let total_units: usize = units.iter().sum();
     let mut rows: Vec<Vec<Tensor>> = entries.iter().map(|_| Vec::new()).collect();
-    for chunk in plan_chunks(&calls, max_batch) {
-        let mut xs = Vec::with_capacity(chunk.len());
-        let mut encs = Vec::with_capacity(chunk.len());
-        for &(j, c0, n) in &chunk {
-            // `plan_chunks` only yields jobs with calls, which all have a preparation.
-            let Some(p) = preps[j].as_ref() else { continue };
-            let s = p.x.size();
-            xs.push(p.x.expand([n as i64, s[1], s[2], s[3], s[4]], false));
-            encs.push(p.enc.narrow(0, c0 as i64, n as i64));
+    for chunk in plan {
+        let now = Instant::now();
+        let stop = stopping();
+        for &(j, _, _) in &chunk {
+            if results[j].is_some() {
+                continue;
+            }
+            let why = if stop {
+                Some(EngineError::ShuttingDown)
+            } else {
+                entries[j].stop_reason(now)
+            };
+            if let Some(why) = why {
+                metrics.jobs_cancelled.inc();
+                tracing::debug!(job = entries[j].id, reason = %why, "stopping a running job");
+                results[j] = Some(Err(why));
+                preps[j] = None;
+                rows[j].clear();
+            }
         }
-        let (x, enc) = (Tensor::f_cat(&xs, 0)?, Tensor::f_cat(&encs, 0)?);
+        let parts: Vec<(&Prepared, std::ops::Range<usize>)> = chunk
+            .iter()
+            .filter_map(|&(j, u0, n)| preps[j].as_ref().map(|p| (p, u0..u0 + n)))
+            .collect();
+        if parts.is_empty() {
+            continue;
+        }
+        let owners: Vec<usize> = chunk
+            .iter()
+            .filter(|&&(j, _, _)| preps[j].is_some())
+            .map(|&(j, _, _)| j)
+            .collect();
         let t = Instant::now();
-        let out = corrector.forward_batch(&x, &enc);
+        let outs = corrector.run(&parts)?;
         metrics.network_call.observe(t.elapsed().as_secs_f64());
-        metrics.batch_size.observe(x.size()[0] as f64);
-        let mut row = 0i64;
-        for &(j, _, n) in &chunk {
-            rows[j].push(out.narrow(0, row, n as i64));
-            row += n as i64;
+        metrics
+            .batch_size
+            .observe(parts.iter().map(|(_, r)| r.len()).sum::<usize>() as f64);
+        for (j, o) in owners.into_iter().zip(outs) {
+            rows[j].push(o);
         }
     }
-    let picked = started;
     for (i, e) in entries.iter().enumerate() {
         if results[i].is_some() {
             continue;
         }
         let Some(p) = preps[i].as_ref() else { continue };
-        let out = Tensor::f_cat(&rows[i], 0)?;
-        let frames = assemble(&out, &e.job.schedule, p.size);
+        let frames = corrector.assemble(p, &rows[i], &e.job.schedule)?;
         let (h, w) = p.size;
         let frames = to_rgb8(&frames, h, w)?;
         metrics.gs_frames.inc_by(frames.len() as u64);
@@ -114,9 +176,9 @@ pub(crate) fn run_batch(
             frames,
             times: e.job.schedule.times.clone(),
             timing: Timing {
-                queue_wait: picked.saturating_duration_since(e.enqueued),
+                queue_wait: started.saturating_duration_since(e.enqueued),
                 engine: started.elapsed(),
-                batch_calls: total_calls,
+                batch_calls: total_units,
                 batch_jobs: entries.len(),
             },
         }));
@@ -147,7 +209,7 @@ pub fn to_rgb8(frames: &Tensor, h: usize, w: usize) -> Result<Vec<Vec<u8>>> {
 
 #[cfg(test)]
 mod tests {
-    use super::plan_chunks;
+    use super::{plan_chunks, plan_per_job};
 
     #[test]
     fn chunks_fill_batches_across_jobs() {
@@ -161,5 +223,13 @@ mod tests {
         );
         assert_eq!(plan_chunks(&[0, 1], 8), vec![vec![(1, 0, 1)]]);
         assert!(plan_chunks(&[], 2).is_empty());
+    }
+
+    #[test]
+    fn per_job_chunks_never_mix_jobs() {
+        assert_eq!(
+            plan_per_job(&[3, 0, 2], 2),
+            vec![vec![(0, 0, 2)], vec![(0, 2, 1)], vec![(2, 0, 2)]]
+        );
     }
 }

@@ -2,38 +2,38 @@
 //! bounded queue with cancellation, and dynamic batching of same-size network calls.
 //!
 //! # Layout
-//! * [`pool`]: [`Engine`] — worker threads (one model replica each), restarts, readiness,
-//!   draining on shutdown.
-//! * [`queue`]: the bounded FIFO shared by the workers; [`Ticket`]s cancel their queued work
-//!   when dropped.
-//! * [`batching`]: which queued requests go into one batch, and running a batch on a
-//!   [`crate::infer::Corrector`] (concatenate calls, split outputs back).
+//! * [`pool`]: [`Engine`] — worker threads (one [`crate::infer::Correct`] replica each),
+//!   restarts, readiness, draining and joining on shutdown.
+//! * [`queue`]: the bounded FIFO shared by the workers; dropping a [`Ticket`] removes its
+//!   queued job, or stops its running job at the next unit boundary.
+//! * [`batching`]: running a batch of queued jobs through the corrector's prepare / run /
+//!   assemble steps (units of same-size jobs share a run when the corrector allows it).
 //! * [`stats`]: Prometheus metrics the engine updates.
 //!
 //! The async side sees only [`Infer`] and the plain data types of this module (no `tch`
-//! types): requests carry decoded images, outputs carry 8-bit frames.
+//! types): requests carry compact decoded images (8/16-bit), outputs carry 8-bit frames.
 
-pub mod backend;
 pub mod batching;
 pub mod pool;
 pub mod queue;
 pub mod stats;
 
-pub use backend::Backend;
 pub use pool::{Engine, EngineConfig, Factory, HookAction, Hooks};
 pub use queue::Ticket;
 pub use stats::EngineMetrics;
 
-use crate::imageio::RgbImage;
-use crate::infer::{ModelInfo, Schedule};
+use crate::imageio::Pixels;
+use crate::model_info::ModelInfo;
+use crate::schedule::Schedule;
 use serde::Serialize;
 use std::time::{Duration, Instant};
 
-/// One pair to correct: two decoded images of the same size and the frames wanted.
+/// One pair to correct: two decoded images of the same size and the frames wanted. Images stay
+/// in their compact source form (8 or 16 bits) until the worker converts them.
 #[derive(Debug, Clone)]
 pub struct Job {
-    pub t2b: RgbImage,
-    pub b2t: RgbImage,
+    pub t2b: Pixels,
+    pub b2t: Pixels,
     pub schedule: Schedule,
     /// After this instant the result is useless: queued work is skipped and answered
     /// [`EngineError::DeadlineExceeded`].
@@ -79,6 +79,9 @@ pub enum EngineError {
     /// The job's deadline passed before it ran.
     #[error("the request deadline passed before the work finished")]
     DeadlineExceeded,
+    /// The requester went away; the work was stopped.
+    #[error("the request was cancelled")]
+    Cancelled,
     /// The inputs were rejected by the network code (e.g. too small).
     #[error("{0}")]
     Invalid(String),

@@ -1,26 +1,31 @@
 //! [`Engine`]: `workers` OS threads, each owning one model replica, fed by one bounded queue.
 //!
-//! Each worker: builds its [`Backend`] (network or geometric corrector) with the factory (on its own thread, with its own
-//! intra-op thread count), runs a warm-up pair, reports ready, then loops taking batches. A
-//! batch that fails (libtorch error or panic) answers its jobs with
-//! [`EngineError::WorkerFailed`]; the worker drops its replica, counts a restart and builds a
-//! new one. On [`Infer::close`] the workers finish the queue and exit.
+//! Each worker: builds its [`Correct`] replica (network or geometric corrector) with the
+//! factory (on its own thread, with its own intra-op thread count), runs a warm-up pair, reports
+//! ready, then loops taking batches. A batch that fails (libtorch error or panic) answers its
+//! jobs with [`EngineError::WorkerFailed`]; the worker drops its replica, counts a restart and
+//! builds a new one. On [`Infer::close`] the workers finish the queue and exit; when the drain
+//! deadline passes they stop running jobs at the next unit boundary, and [`Engine::join`] (also
+//! run on drop) waits for the threads, so libtorch is never torn down under a running worker.
 
-use super::backend::Backend;
-use super::batching::batch_key;
+use super::batching::{batch_key, run_batch};
 use super::queue::Queue;
 use super::stats::EngineMetrics;
 use super::{EngineError, EngineInfo, Health, Infer, Job, Ticket};
-use crate::imageio::RgbImage;
-use crate::infer::{ModelInfo, Schedule};
+use crate::imageio::Pixels;
+use crate::infer::Correct;
+use crate::model_info::ModelInfo;
+use crate::pair::RsPair;
+use crate::schedule::Schedule;
 use crate::Result;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
+use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 /// Builds a worker's replica; called on the worker thread with the worker index.
-pub type Factory = Arc<dyn Fn(usize) -> Result<Backend> + Send + Sync>;
+pub type Factory = Arc<dyn Fn(usize) -> Result<Box<dyn Correct>> + Send + Sync>;
 
 /// What a [`Hooks::before_batch`] hook tells the worker.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -89,9 +94,12 @@ struct Shared {
     exited: Condvar,
 }
 
-/// The worker pool. Cheap to share behind an `Arc`; implements [`Infer`].
+/// The worker pool. Cheap to share behind an `Arc`; implements [`Infer`]. Dropping the last
+/// handle closes the queue, stops running jobs at their next unit boundary and joins the
+/// workers.
 pub struct Engine {
     shared: Arc<Shared>,
+    threads: Mutex<Vec<JoinHandle<()>>>,
 }
 
 impl std::fmt::Debug for Engine {
@@ -127,18 +135,53 @@ impl Engine {
             alive: Mutex::new(workers),
             exited: Condvar::new(),
         });
+        let mut threads = Vec::with_capacity(workers);
         for i in 0..workers {
             let s = Arc::clone(&shared);
-            std::thread::Builder::new()
+            let spawned = std::thread::Builder::new()
                 .name(format!("drsc-worker-{i}"))
                 .spawn(move || {
                     worker_main(i, &s);
                     let mut alive = s.alive.lock().unwrap_or_else(|p| p.into_inner());
                     *alive -= 1;
                     s.exited.notify_all();
-                })?;
+                });
+            match spawned {
+                Ok(h) => threads.push(h),
+                Err(e) => {
+                    // Stop the workers already started before reporting the failure.
+                    let engine = Self {
+                        shared,
+                        threads: Mutex::new(threads),
+                    };
+                    engine.join(Duration::from_secs(5));
+                    return Err(e);
+                }
+            }
         }
-        Ok(Arc::new(Self { shared }))
+        Ok(Arc::new(Self {
+            shared,
+            threads: Mutex::new(threads),
+        }))
+    }
+
+    /// Stops the engine: closes the queue (queued jobs are answered
+    /// [`EngineError::ShuttingDown`]), tells running jobs to stop at their next unit boundary,
+    /// and waits up to `timeout` for every worker thread to exit. True if all exited.
+    pub fn join(&self, timeout: Duration) -> bool {
+        self.shared.queue.close();
+        self.shared.stopping.store(true, Ordering::SeqCst);
+        self.shared.queue.fail_all(EngineError::ShuttingDown);
+        let deadline = Instant::now() + timeout;
+        let mut threads = self.threads.lock().unwrap_or_else(|p| p.into_inner());
+        while threads.iter().any(|t| !t.is_finished()) && Instant::now() < deadline {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let all = threads.iter().all(|t| t.is_finished());
+        for t in threads.drain(..).filter(|t| t.is_finished()) {
+            let _ = t.join();
+        }
+        all
     }
 
     fn workers_ready(&self) -> usize {
@@ -236,6 +279,14 @@ impl Infer for Engine {
     }
 }
 
+impl Drop for Engine {
+    fn drop(&mut self) {
+        if !self.join(Duration::from_secs(30)) {
+            tracing::warn!("engine dropped with a worker still inside a unit of work");
+        }
+    }
+}
+
 fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
     p.downcast_ref::<String>()
         .cloned()
@@ -244,21 +295,17 @@ fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
 }
 
 /// Builds the replica and runs the warm-up pair.
-fn build_replica(idx: usize, s: &Shared) -> std::result::Result<Backend, String> {
+fn build_replica(idx: usize, s: &Shared) -> std::result::Result<Box<dyn Correct>, String> {
     if let Some(t) = s.cfg.threads {
         tch::set_num_threads(t.max(1) as i32);
     }
-    let built = catch_unwind(AssertUnwindSafe(|| -> Result<Backend> {
+    let built = catch_unwind(AssertUnwindSafe(|| -> Result<Box<dyn Correct>> {
         let c = (s.factory)(idx)?;
         let (h, w) = s.cfg.warmup_size;
-        let img = RgbImage {
-            width: w,
-            height: h,
-            data: (0..3 * h * w).map(|i| (i % 97) as f32 / 96.0).collect(),
-            source_bits: 8,
-        };
-        let pair = crate::infer::RsPair::from_images(&img, &img)?;
-        let _warm = c.correct(&pair, &Schedule::uniform(3)?)?;
+        let rgb: Vec<u8> = (0..3 * h * w).map(|i| (i % 97) as u8).collect();
+        let img = Pixels::from_rgb8(w, h, rgb)?;
+        let pair = RsPair::from_pixels(&img, &img)?;
+        let _warm = crate::infer::correct_all(c.as_ref(), &pair, &Schedule::uniform(3)?)?;
         Ok(c)
     }));
     match built {
@@ -294,7 +341,13 @@ fn worker_main(idx: usize, s: &Shared) {
         s.metrics.workers_ready.inc();
         tracing::info!(worker = idx, "worker ready");
         loop {
-            let Some(batch) = s.queue.next_batch(s.cfg.max_batch, s.cfg.batch_delay) else {
+            // Correctors that do not batch across pairs take one job at a time.
+            let take = if corrector.batching().across_pairs {
+                s.cfg.max_batch
+            } else {
+                1
+            };
+            let Some(batch) = s.queue.next_batch(take, s.cfg.batch_delay) else {
                 s.ready[idx].store(false, Ordering::SeqCst);
                 s.metrics.workers_ready.dec();
                 return;
@@ -311,7 +364,13 @@ fn worker_main(idx: usize, s: &Shared) {
                         panic!("injected worker failure");
                     }
                 }
-                corrector.run_batch(&batch, s.cfg.max_batch, &s.metrics)
+                run_batch(
+                    corrector.as_ref(),
+                    &batch,
+                    s.cfg.max_batch,
+                    &s.metrics,
+                    &|| s.stopping.load(Ordering::SeqCst),
+                )
             }));
             let failure = match outcome {
                 Ok(Ok(results)) => {

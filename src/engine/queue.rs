@@ -29,6 +29,20 @@ pub(crate) struct Entry {
     pub enqueued: Instant,
 }
 
+impl Entry {
+    /// Why this job should stop now (`None`: keep going): its ticket was dropped (the
+    /// requester went away) or its deadline passed.
+    pub fn stop_reason(&self, now: Instant) -> Option<EngineError> {
+        if self.reply.is_closed() {
+            Some(EngineError::Cancelled)
+        } else if self.job.deadline.is_some_and(|d| d <= now) {
+            Some(EngineError::DeadlineExceeded)
+        } else {
+            None
+        }
+    }
+}
+
 #[derive(Debug, Default)]
 struct State {
     q: VecDeque<Entry>,
@@ -261,6 +275,8 @@ impl Future for Ticket {
 }
 
 impl Drop for Ticket {
+    /// A queued job is removed; a running one sees its reply channel closed and stops at its
+    /// next unit boundary ([`Entry::stop_reason`]).
     fn drop(&mut self) {
         if let Some(c) = self.cancel.take() {
             c();
@@ -271,16 +287,11 @@ impl Drop for Ticket {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::imageio::RgbImage;
-    use crate::infer::Schedule;
+    use crate::imageio::Pixels;
+    use crate::schedule::Schedule;
 
     fn job(n: usize) -> Job {
-        let img = RgbImage {
-            width: 8,
-            height: 8,
-            data: vec![0.0; 3 * 64],
-            source_bits: 8,
-        };
+        let img = Pixels::from_rgb8(8, 8, vec![0; 3 * 64]).unwrap();
         Job {
             t2b: img.clone(),
             b2t: img,
@@ -314,6 +325,19 @@ mod tests {
         assert!(q.push((32, 32), 1, job(3)).is_err());
         assert_eq!(q.next_batch(4, Duration::ZERO).unwrap()[0].key, (64, 32));
         assert!(q.next_batch(4, Duration::ZERO).is_none());
+    }
+
+    #[test]
+    fn a_dropped_ticket_flags_its_running_job() {
+        let q = Arc::new(Queue::new(2, EngineMetrics::unregistered()));
+        let t = q.push((32, 32), 1, job(3)).unwrap();
+        let batch = q.next_batch(1, Duration::ZERO).unwrap();
+        assert_eq!(batch[0].stop_reason(Instant::now()), None);
+        drop(t); // the client went away while a worker runs the job
+        assert_eq!(
+            batch[0].stop_reason(Instant::now()),
+            Some(EngineError::Cancelled)
+        );
     }
 
     #[test]

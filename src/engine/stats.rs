@@ -19,6 +19,9 @@ pub struct EngineMetrics {
     pub worker_restarts: IntCounter,
     /// `drsc_workers_ready`: workers with a loaded, warmed-up model.
     pub workers_ready: IntGauge,
+    /// `drsc_jobs_cancelled_total`: running jobs stopped at a unit boundary because their
+    /// requester went away, their deadline passed or the server stopped.
+    pub jobs_cancelled: IntCounter,
 }
 
 fn latency_buckets() -> Vec<f64> {
@@ -41,6 +44,7 @@ impl EngineMetrics {
         registry.register(Box::new(m.gs_frames.clone()))?;
         registry.register(Box::new(m.worker_restarts.clone()))?;
         registry.register(Box::new(m.workers_ready.clone()))?;
+        registry.register(Box::new(m.jobs_cancelled.clone()))?;
         Ok(m)
     }
 
@@ -77,6 +81,10 @@ impl EngineMetrics {
             workers_ready: gauge(
                 "drsc_workers_ready",
                 "Workers with a loaded and warmed-up model",
+            ),
+            jobs_cancelled: counter(
+                "drsc_jobs_cancelled_total",
+                "Running jobs stopped early: requester gone, deadline passed or shutdown",
             ),
         }
     }

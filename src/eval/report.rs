@@ -2,13 +2,12 @@
 //! for the corrected methods (learned models, the geometric corrector) and the naive baselines
 //! (t2b as is, b2t as is, the mean of the pair), with timing.
 
-use super::{correct_bgr, geometric_bgr, score_frames};
+use super::score_frames;
 use crate::data::readers::{load, Dataset, Sample};
 use crate::data::synth::read_scene_info;
-use crate::geometric::GeometricCorrector;
-use crate::geometry::PadMode;
-use crate::infer::Schedule;
-use crate::net::Drsc;
+use crate::infer::{correct_all, Correct};
+use crate::pair::{bgr_to_rgb, RsPair};
+use crate::schedule::Schedule;
 use crate::{Error, Result};
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -21,34 +20,27 @@ pub const BASELINES: [&str; 3] = ["t2b", "b2t", "mean"];
 /// Group of sequences without a `scene.json` (data from other sources than `drsc synth`).
 pub const UNGROUPED: &str = "all";
 
-/// A corrector under evaluation.
-pub enum Subject<'a> {
-    /// A DRSC network; `max_batch` calls share one forward pass.
-    Network {
-        name: String,
-        net: &'a Drsc,
-        max_batch: usize,
-    },
-    /// The training-free geometric corrector.
-    Geometric(GeometricCorrector),
+/// A corrector under evaluation, under the name its rows carry.
+pub struct Subject {
+    pub name: String,
+    pub corrector: Box<dyn Correct>,
 }
 
-impl Subject<'_> {
-    pub fn name(&self) -> &str {
-        match self {
-            Subject::Network { name, .. } => name,
-            Subject::Geometric(_) => "geometric",
+impl Subject {
+    pub fn new(name: impl Into<String>, corrector: Box<dyn Correct>) -> Self {
+        Self {
+            name: name.into(),
+            corrector,
         }
     }
 
-    /// The 9 frames at times k/8 of pair `x` `[2, 3, H, W]` (BGR) → `[9, 3, H, W]` BGR, CPU.
-    fn correct(&self, x: &Tensor, sched: &Schedule) -> Tensor {
-        match self {
-            Subject::Network { net, max_batch, .. } => {
-                correct_bgr(net, x, sched, PadMode::Circular, *max_batch).to_device(Device::Cpu)
-            }
-            Subject::Geometric(g) => geometric_bgr(g, x, sched).to_device(Device::Cpu),
-        }
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    /// The frames of `pair` at the schedule's times → `[N, 3, H, W]` RGB on the CPU.
+    fn correct(&self, pair: &RsPair, sched: &Schedule) -> Result<Tensor> {
+        Ok(correct_all(self.corrector.as_ref(), pair, sched)?.to_device(Device::Cpu))
     }
 }
 
@@ -107,7 +99,7 @@ fn group_of(s: &Sample) -> String {
 
 /// Evaluates every subject on every pair of `data` (which must have GT), with the baselines.
 pub fn evaluate(
-    subjects: &[Subject<'_>],
+    subjects: &[Subject],
     data: &Dataset,
     device: Device,
     border: i64,
@@ -134,21 +126,27 @@ pub fn evaluate(
     let mut secs: BTreeMap<String, f64> = BTreeMap::new();
     for (i, s) in data.samples.iter().enumerate() {
         let l = load(s, true)?;
-        let gt =
-            l.gs.ok_or_else(|| Error::InvalidArgument("missing GT".into()))?;
+        let gt = l.gs.ok_or_else(|| {
+            Error::InvalidArgument(format!("{}: missing GT frames", s.t2b.display()))
+        })?;
+        // Readers give BGR (the network's order); scoring is per channel, done in RGB.
+        let gt = bgr_to_rgb(&gt, 1);
         let group = group_of(s);
-        let x = l.x.to_device(device);
+        let pair = RsPair::from_bgr(&l.x)?;
+        let on_device = RsPair {
+            t2b: pair.t2b.to_device(device),
+            b2t: pair.b2t.to_device(device),
+        };
         let mut outs = Vec::new();
         for sub in subjects {
             let t = Instant::now();
-            outs.push(sub.correct(&x, &sched));
+            outs.push(sub.correct(&on_device, &sched)?);
             *secs.entry(sub.name().to_string()).or_default() += t.elapsed().as_secs_f64();
         }
-        let x = x.to_device(Device::Cpu);
         let rep = |img: Tensor| img.unsqueeze(0).expand_as(&gt);
-        outs.push(rep(x.get(0)));
-        outs.push(rep(x.get(1)));
-        outs.push(rep((x.get(0) + x.get(1)) * 0.5));
+        outs.push(rep(pair.t2b.shallow_clone()));
+        outs.push(rep(pair.b2t.shallow_clone()));
+        outs.push(rep((&pair.t2b + &pair.b2t) * 0.5));
         for (m, o) in names.iter().zip(outs.iter()) {
             let (p, q) = score_frames(o, &gt, border);
             let add = |t: &mut Table, key: &str| {

@@ -17,8 +17,6 @@
 pub mod fill;
 pub mod hs_flow;
 
-use crate::infer::{RsPair, Schedule};
-use crate::{Error, Result};
 use hs_flow::{gray, hs_flow, warp_border, HsParams};
 use tch::{Device, Kind, Tensor};
 
@@ -205,22 +203,15 @@ impl GeometricCorrector {
         })
     }
 
-    /// Corrects one pair: `[N, 3, H, W]` RGB frames in [0, 1], in the schedule's order.
-    pub fn correct(&self, pair: &RsPair, schedule: &Schedule) -> Result<Tensor> {
-        let (h, w) = pair.size();
-        crate::infer::check_size(h, w)?;
-        if schedule.is_empty() {
-            return Err(Error::InvalidArgument("no frame times given".into()));
-        }
-        let a = pair.t2b.to_kind(Kind::Float).unsqueeze(0);
-        let b = pair.b2t.to_kind(Kind::Float).unsqueeze(0);
-        Ok(self.frames(&a, &b, &schedule.times))
-    }
-
     /// GS frames of the pair `t2b`, `b2t` (`[1, 3, H, W]` RGB) at `times` → `[N, 3, H, W]`.
     pub fn frames(&self, t2b: &Tensor, b2t: &Tensor, times: &[f64]) -> Tensor {
         let v = self.velocities(t2b, b2t);
-        let frames: Vec<Tensor> = times.iter().map(|&t| self.frame(t2b, b2t, &v, t)).collect();
+        self.frames_with(t2b, b2t, &v, times)
+    }
+
+    /// GS frames at `times` given the pair's velocities → `[N, 3, H, W]`.
+    pub fn frames_with(&self, t2b: &Tensor, b2t: &Tensor, v: &Velocities, times: &[f64]) -> Tensor {
+        let frames: Vec<Tensor> = times.iter().map(|&t| self.frame(t2b, b2t, v, t)).collect();
         Tensor::cat(&frames, 0)
     }
 }

@@ -1,14 +1,31 @@
-//! Inference: turn a dual RS pair and a list of scan times into GS frames.
+//! Inference: turn a dual RS pair and a list of scan times into GS frames, through one path.
 //!
-//! [`Schedule`] decides which network calls produce which frames, [`Corrector`] prepares the
-//! padded inputs, runs the calls in batches and assembles the frames, [`Model`] loads weights.
+//! # Layout
+//! * [`correct`]: the [`Correct`] trait (prepare a pair → run batches of units → assemble
+//!   frames) and the driver [`correct()`] every caller uses: CLI, eval, training's
+//!   pseudo-targets; the engine drives the same three steps across requests.
+//! * [`network`]: [`NetworkCorrector`], the learned DRSC network (units: network calls,
+//!   batchable across pairs). [`model`]: loading weights ([`Model`]).
+//! * [`geometric`]: [`Geometric`], the training-free corrector (units: frames).
+//! * [`select`]: which corrector a `--method`/`--model` request builds ([`CorrectorSpec`]).
+//! * [`recorded`]: a model's recorded evaluation, which `auto` consults.
+//!
+//! The plain types live below this module: [`crate::pair`] (the pair, sizes, RGB/BGR),
+//! [`crate::schedule`] (which calls make which frames), [`crate::model_info`].
 
-pub mod corrector;
+pub mod correct;
+pub mod geometric;
 pub mod model;
+pub mod network;
 pub mod recorded;
-pub mod schedule;
+pub mod select;
 
-pub use corrector::{assemble, check_size, Corrector, Precision, Prepared, RsPair, MIN_SIDE};
-pub use model::{Model, ModelInfo};
+pub use crate::model_info::ModelInfo;
+pub use crate::pair::{check_size, RsPair, MIN_SIDE};
+pub use crate::schedule::{Call, MidTime, Schedule};
+pub use correct::{correct, correct_all, Batching, Correct, Prepared};
+pub use geometric::Geometric;
+pub use model::Model;
+pub use network::{assemble, NetworkCorrector, Precision};
 pub use recorded::{RecordedEval, META_EVAL};
-pub use schedule::{Call, MidTime, Schedule};
+pub use select::{CorrectorSpec, Method, WeightsSource};

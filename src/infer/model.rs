@@ -1,42 +1,12 @@
 //! A DRSC network with its weights, on a device, ready for inference.
 
 use crate::device::device_name;
+use crate::model_info::ModelInfo;
 use crate::net::{self, Drsc, NetConfig, Preset};
 use crate::weights::WeightsFile;
 use crate::{Error, Result};
-use serde::Serialize;
 use std::path::Path;
 use tch::{nn, Device};
-
-/// Where a model's weights came from.
-#[derive(Debug, Clone, Serialize)]
-pub struct ModelInfo {
-    /// `network` (the learned DRSC model) or `geometric` (training-free, no weights).
-    pub method: String,
-    /// Preset name, `custom`, or `none` for the geometric corrector.
-    pub preset: String,
-    /// The network's widths (absent for the geometric corrector).
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub config: Option<NetConfig>,
-    pub parameters: i64,
-    /// File path, `embedded:<name>`, or `deterministic` (untrained test weights).
-    pub source: String,
-    pub device: String,
-}
-
-impl ModelInfo {
-    /// The description of the training-free geometric corrector.
-    pub fn geometric(device: Device) -> Self {
-        Self {
-            method: "geometric".into(),
-            preset: "none".into(),
-            config: None,
-            parameters: 0,
-            source: "training-free".into(),
-            device: device_name(device),
-        }
-    }
-}
 
 /// A network and the var store that owns its weights.
 #[derive(Debug)]
@@ -82,6 +52,18 @@ impl Model {
             });
         }
         Self::from_weights(&WeightsFile::read(path)?, preset, device)
+    }
+
+    /// A frozen copy of the weights in `vs` (a network of config `cfg` being trained), e.g. to
+    /// validate a training run through the served correction path.
+    ///
+    /// # Errors
+    /// When `vs` does not hold the variables of a `cfg` network.
+    pub fn snapshot(vs: &nn::VarStore, cfg: NetConfig, source: &str) -> Result<Self> {
+        let mut m = Self::build(cfg, vs.device(), source.to_string());
+        m.vs.copy(vs)?;
+        m.vs.freeze();
+        Ok(m)
     }
 
     /// Untrained deterministic weights (fixtures README §3), for tests and benchmarks.

@@ -38,7 +38,7 @@ pub struct NetConfig {
 }
 
 /// Named configurations.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Preset {
     /// The original SelfDRSC network: 199 tensors, 28,759,160 parameters.

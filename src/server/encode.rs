@@ -143,7 +143,7 @@ pub fn encode(out: &Output, manifest: &FramesJson, format: Format) -> Result<Enc
                 height: usize,
                 #[serde(skip_serializing_if = "Option::is_none")]
                 readout_us: Option<f64>,
-                model: &'a crate::infer::ModelInfo,
+                model: &'a crate::model_info::ModelInfo,
                 frames: Vec<JsonFrame<'a>>,
             }
             let b64 = base64::engine::general_purpose::STANDARD;

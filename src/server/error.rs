@@ -92,6 +92,8 @@ impl From<EngineError> for ApiError {
                 Self::new(StatusCode::SERVICE_UNAVAILABLE, "shutting_down", msg)
             }
             EngineError::DeadlineExceeded => Self::new(StatusCode::GATEWAY_TIMEOUT, "timeout", msg),
+            // Only reachable when a requester is gone; a status for the log.
+            EngineError::Cancelled => Self::new(StatusCode::REQUEST_TIMEOUT, "cancelled", msg),
             EngineError::Invalid(_) => Self::new(StatusCode::BAD_REQUEST, "invalid_image", msg),
             EngineError::WorkerFailed(_) => Self::internal(msg),
         }

@@ -4,7 +4,8 @@ use super::encode::{self, Format};
 use super::{ApiError, AppState};
 use crate::engine::{EngineError, Job};
 use crate::imageio;
-use crate::infer::{check_size, ModelInfo};
+use crate::model_info::ModelInfo;
+use crate::pair::check_size;
 use crate::timing::{FramesJson, TimingSpec};
 use axum::error_handling::HandleErrorLayer;
 use axum::extract::multipart::{Multipart, MultipartError, MultipartRejection};
@@ -270,7 +271,10 @@ async fn handle(
     let schedule = params.timing.schedule(h)?;
     let t = Instant::now();
     let (t2b, b2t) = tokio::task::spawn_blocking(move || {
-        Ok::<_, crate::Error>((imageio::decode(&t2b, "t2b")?, imageio::decode(&b2t, "b2t")?))
+        Ok::<_, crate::Error>((
+            imageio::decode_pixels(&t2b, "t2b")?,
+            imageio::decode_pixels(&b2t, "b2t")?,
+        ))
     })
     .await
     .map_err(|e| ApiError::internal(e.to_string()))??;

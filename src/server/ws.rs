@@ -15,9 +15,10 @@
 use super::{ApiError, AppState};
 use crate::engine::{EngineError, Job, Ticket};
 use crate::imageio;
-use crate::infer::{check_size, Schedule};
+use crate::pair::check_size;
 use crate::proto::v1::{self, client_message, config, server_message, ServerMessage};
 use crate::proto::SUBPROTOCOL_V1;
+use crate::schedule::Schedule;
 use crate::timing::TimingSpec;
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
@@ -97,6 +98,7 @@ fn engine_code(e: &EngineError) -> &'static str {
         EngineError::NotReady => "not_ready",
         EngineError::ShuttingDown => "shutting_down",
         EngineError::DeadlineExceeded => "timeout",
+        EngineError::Cancelled => "cancelled",
         EngineError::Invalid(_) => "invalid_image",
         EngineError::WorkerFailed(_) => "internal",
     }
@@ -390,8 +392,8 @@ impl Session {
         }
         let decoded = tokio::task::spawn_blocking(move || {
             Ok::<_, crate::Error>((
-                imageio::decode(&p.t2b, "t2b")?,
-                imageio::decode(&p.b2t, "b2t")?,
+                imageio::decode_pixels(&p.t2b, "t2b")?,
+                imageio::decode_pixels(&p.b2t, "b2t")?,
             ))
         })
         .await

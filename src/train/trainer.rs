@@ -18,13 +18,14 @@ use super::optim::{clip_grad_norm, cosine_lr, AdamW};
 use super::pseudo::PseudoTargets;
 use crate::data::patches::{patch_at, random_patch};
 use crate::data::readers::{self, Dataset};
-use crate::eval::{correct_bgr, score_frames};
+use crate::eval::score_frames;
 use crate::flow::classical::Classical;
 use crate::flow::pwc::Pwc;
 use crate::flow::{FlowEstimator, FlowKind};
-use crate::geometry::PadMode;
-use crate::infer::Schedule;
+use crate::infer::{correct_all, Model, NetworkCorrector};
 use crate::net::Drsc;
+use crate::pair::{bgr_to_rgb, RsPair};
+use crate::schedule::Schedule;
 use crate::weights::{self, write_atomic, WeightsFile};
 use crate::{Error, Result};
 use rand::{Rng, SeedableRng};
@@ -300,7 +301,7 @@ impl Trainer {
             let x = self.frames(i)?;
             let p = random_patch(&x, self.cfg.data.patch, &mut self.rng)?;
             if let Some(pt) = self.pseudo.as_mut() {
-                ts.push(pt.targets(i, &x, &p));
+                ts.push(pt.targets(i, &x, &p)?);
             }
             xs.push(p.x);
             es.push(p.enc);
@@ -391,15 +392,18 @@ impl Trainer {
         let stage = self.cfg.stage.number();
         if v.has_gt() {
             let sched = Schedule::uniform(9)?;
+            // The served path (padding, batching, assembly) on a snapshot of the weights.
+            let snapshot = Model::snapshot(&self.model.vs, self.model.net.config(), "training")?;
+            let corrector = NetworkCorrector::new(snapshot).with_max_batch(7);
             let (mut p, mut s) = (0.0, 0.0);
             for smp in &v.samples {
                 let l = readers::load(smp, true)?;
-                let gt =
-                    l.gs.ok_or_else(|| Error::InvalidArgument("missing GT".into()))?;
-                let x = l.x.to_device(self.device);
-                let pred = correct_bgr(&self.model.net, &x, &sched, PadMode::Circular, 7)
-                    .to_device(Device::Cpu);
-                let (a, b) = score_frames(&pred, &gt, 1);
+                let gt = l.gs.ok_or_else(|| {
+                    Error::InvalidArgument(format!("{}: missing GT frames", smp.t2b.display()))
+                })?;
+                let pair = RsPair::from_bgr(&l.x)?;
+                let pred = correct_all(&corrector, &pair, &sched)?.to_device(Device::Cpu);
+                let (a, b) = score_frames(&pred, &bgr_to_rgb(&gt, 1), 1);
                 p += a;
                 s += b;
             }
@@ -415,6 +419,7 @@ impl Trainer {
         } else {
             let size = self.cfg.data.patch;
             let mut total = 0.0;
+            let mut used = 0usize;
             for smp in &v.samples {
                 let x = readers::load(smp, false)?.x.to_device(self.device);
                 let sz = x.size();
@@ -422,6 +427,7 @@ impl Trainer {
                 if h < size || w < size {
                     continue;
                 }
+                used += 1;
                 let p = patch_at(&x, size, 4, (h - size) / 2, (w - size) / 2);
                 let b = Batch {
                     x: p.x.unsqueeze(0),
@@ -431,13 +437,25 @@ impl Trainer {
                 let l = tch::no_grad(|| self.losses(&b));
                 total += f64::try_from(l.total).unwrap_or(f64::NAN);
             }
+            if used == 0 {
+                return Err(Error::InvalidArgument(format!(
+                    "{}: every validation pair is smaller than the {size}-px patch, so there                      is nothing to validate on (use larger pairs or a smaller data.patch)",
+                    v.root.display()
+                )));
+            }
+            if used < v.len() {
+                tracing::warn!(
+                    skipped = v.len() - used,
+                    "validation pairs smaller than the patch were skipped"
+                );
+            }
             Ok(Some(ValidLog {
                 step: self.step,
                 stage,
                 valid_psnr: None,
                 valid_ssim: None,
-                valid_loss: Some(total / v.len().max(1) as f64),
-                samples: v.len(),
+                valid_loss: Some(total / used as f64),
+                samples: used,
             }))
         }
     }
@@ -486,8 +504,7 @@ impl Trainer {
             rng_word_pos: self.rng.get_word_pos().to_string(),
             best_psnr: self.best_psnr,
         };
-        let text =
-            serde_json::to_string_pretty(&st).map_err(|e| Error::InvalidArgument(e.to_string()))?;
+        let text = serde_json::to_string_pretty(&st).map_err(|e| Error::Internal(e.to_string()))?;
         write_atomic(&self.out.join("state.json"), text.as_bytes())
     }
 
@@ -498,8 +515,7 @@ impl Trainer {
             .append(true)
             .open(&path)
             .map_err(|e| Error::io(&path, e))?;
-        let text =
-            serde_json::to_string(line).map_err(|e| Error::InvalidArgument(e.to_string()))?;
+        let text = serde_json::to_string(line).map_err(|e| Error::Internal(e.to_string()))?;
         writeln!(f, "{text}").map_err(|e| Error::io(&path, e))
     }
 
@@ -510,7 +526,7 @@ impl Trainer {
         while self.step < end {
             let log = self.train_step()?;
             if !log.losses.get("total").is_some_and(|v| v.is_finite()) {
-                return Err(Error::InvalidArgument(format!(
+                return Err(Error::Internal(format!(
                     "step {}: the loss is not finite ({:?}); lower optim.lr",
                     log.step, log.losses
                 )));

@@ -2,7 +2,7 @@
 //! seams to hold work in flight (a gate the workers wait on before each batch) or fail it.
 
 use drsc::engine::{Engine, EngineConfig, Factory, HookAction, Hooks, Infer};
-use drsc::infer::{Corrector, Model, RsPair, Schedule};
+use drsc::infer::{Correct, Model, NetworkCorrector, RsPair, Schedule};
 use drsc::net::NetConfig;
 use drsc::server::{self, metrics::Metrics, AppState, Limits, ServerConfig, WsConfig};
 use std::net::SocketAddr;
@@ -20,8 +20,9 @@ pub fn tiny_config() -> NetConfig {
     }
 }
 
-pub fn tiny_corrector(max_batch: usize) -> Corrector {
-    Corrector::new(Model::deterministic(tiny_config(), 1.0, Device::Cpu)).with_max_batch(max_batch)
+pub fn tiny_corrector(max_batch: usize) -> NetworkCorrector {
+    NetworkCorrector::new(Model::deterministic(tiny_config(), 1.0, Device::Cpu))
+        .with_max_batch(max_batch)
 }
 
 /// Workers wait here before each batch while the gate is closed.
@@ -146,9 +147,9 @@ impl TestServer {
                 h.pass();
             }
             if geometric {
-                return Ok(drsc::engine::Backend::Geometric(Default::default()));
+                return Ok(Box::new(drsc::infer::Geometric::default()));
             }
-            Ok(tiny_corrector(max_batch).into())
+            Ok(Box::new(tiny_corrector(max_batch)))
         });
         let metrics = Metrics::new().unwrap();
         let engine = Engine::start(opts.engine, factory, hooks, metrics.engine.clone()).unwrap();

@@ -1,18 +1,19 @@
-//! [`Corrector`]: one dual RS pair + frame times → GS frames.
+//! [`NetworkCorrector`]: the learned DRSC network behind [`Correct`]. A unit is one network call
+//! (three frames at scan times 0, the call's middle time and 1, SELFDRSC.md §4); calls of
+//! same-size pairs batch together.
 
+use super::correct::{one_per_part, Batching, Correct, Prepared};
 use super::model::Model;
-use super::schedule::{Call, Schedule};
 use crate::geometry::{self, PadMode, SIZE_MULTIPLE};
-use crate::imageio::RgbImage;
+use crate::model_info::ModelInfo;
+use crate::pair::{bgr_to_rgb, check_size, rgb_to_bgr, RsPair};
+use crate::schedule::{Call, Schedule};
 use crate::{Error, Result};
+use std::ops::Range;
 use tch::{Device, Kind, Tensor};
 
-/// Smallest accepted image side (the network downsamples by 32; below this there is no image
-/// content to speak of and the row-time maps degenerate).
-pub const MIN_SIDE: usize = 8;
-
 /// Numeric precision of the network on the device.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
     /// float32: matches the reference.
@@ -23,67 +24,16 @@ pub enum Precision {
     Bf16,
 }
 
-/// A synchronized dual pair: the two RS images as `[3, H, W]` RGB tensors in [0, 1].
-#[derive(Debug)]
-pub struct RsPair {
-    pub t2b: Tensor,
-    pub b2t: Tensor,
-}
-
-impl RsPair {
-    /// Checks sizes and builds the pair from decoded images.
-    pub fn from_images(t2b: &RgbImage, b2t: &RgbImage) -> Result<Self> {
-        if (t2b.width, t2b.height) != (b2t.width, b2t.height) {
-            return Err(Error::InvalidImage(format!(
-                "t2b is {}x{} but b2t is {}x{}: the two images of a pair must have the same size",
-                t2b.width, t2b.height, b2t.width, b2t.height
-            )));
-        }
-        check_size(t2b.height, t2b.width)?;
-        Ok(Self {
-            t2b: t2b.to_tensor(),
-            b2t: b2t.to_tensor(),
-        })
-    }
-
-    /// `(H, W)`.
-    pub fn size(&self) -> (usize, usize) {
-        let s = self.t2b.size();
-        (s[1] as usize, s[2] as usize)
-    }
-}
-
-/// Rejects images too small for the network.
-pub fn check_size(h: usize, w: usize) -> Result<()> {
-    if h < MIN_SIDE || w < MIN_SIDE {
-        return Err(Error::InvalidImage(format!(
-            "image is {w}x{h}; drsc needs at least {MIN_SIDE}x{MIN_SIDE} pixels"
-        )));
-    }
-    Ok(())
-}
-
-/// Inputs of the network calls of one pair, padded to the size grid.
-#[derive(Debug)]
-pub struct Prepared {
-    /// `[1, 2, 3, Hp, Wp]`: `[t2b, b2t]`, BGR.
-    pub x: Tensor,
-    /// `[K, 6, Hp, Wp]`: one encoding per call of the schedule.
-    pub enc: Tensor,
-    /// Unpadded `(H, W)`.
-    pub size: (usize, usize),
-}
-
 /// Runs the network on dual pairs. Owns its model; not `Sync` (one per worker thread).
 #[derive(Debug)]
-pub struct Corrector {
+pub struct NetworkCorrector {
     model: Model,
     pad: PadMode,
     precision: Precision,
     max_batch: usize,
 }
 
-impl Corrector {
+impl NetworkCorrector {
     /// Circular padding (the final model's test path), f32, up to 4 calls per batch.
     pub fn new(model: Model) -> Self {
         Self {
@@ -119,12 +69,9 @@ impl Corrector {
         &self.model
     }
 
-    pub fn device(&self) -> Device {
-        self.model.vs.device()
-    }
-
-    /// Builds the padded network inputs for `pair` and the calls of `schedule`.
-    pub fn prepare(&self, pair: &RsPair, calls: &[Call]) -> Result<Prepared> {
+    /// The padded network inputs of `pair`: `[1, 2, 3, Hp, Wp]` BGR, and one encoding
+    /// `[K, 6, Hp, Wp]` per call.
+    pub fn padded_inputs(&self, pair: &RsPair, calls: &[Call]) -> Result<(Tensor, Tensor)> {
         let (h, w) = pair.size();
         check_size(h, w)?;
         let dev = self.device();
@@ -132,13 +79,10 @@ impl Corrector {
             geometry::padded_size(h as i64, SIZE_MULTIPLE),
             geometry::padded_size(w as i64, SIZE_MULTIPLE),
         );
-        // RGB → BGR, stack [t2b, b2t].
-        let bgr = Tensor::from_slice(&[2i64, 1, 0]).to_device(dev);
         let x = Tensor::stack(&[&pair.t2b, &pair.b2t], 0)
             .to_device(dev)
-            .to_kind(Kind::Float)
-            .index_select(1, &bgr)
-            .unsqueeze(0);
+            .to_kind(Kind::Float);
+        let x = rgb_to_bgr(&x, 1).unsqueeze(0);
         let x = geometry::pad_hw(&x, ph, pw, self.pad);
         let last = h as f64 - 1.0;
         let encs: Vec<Tensor> = calls
@@ -148,11 +92,7 @@ impl Corrector {
                 geometry::pad_hw(&e, ph, pw, self.pad)
             })
             .collect();
-        Ok(Prepared {
-            x,
-            enc: Tensor::stack(&encs, 0),
-            size: (h, w),
-        })
+        Ok((x, Tensor::stack(&encs, 0)))
     }
 
     /// Runs the network on a batch: `x` `[B, 2, 3, Hp, Wp]` (BGR), `enc` `[B, 6, Hp, Wp]` →
@@ -166,22 +106,67 @@ impl Corrector {
             self.model.net.forward(&x, &enc).gs.to_kind(Kind::Float)
         })
     }
+}
 
-    /// Corrects one pair: `[N, 3, H, W]` RGB frames in [0, 1], in the schedule's order.
-    pub fn correct(&self, pair: &RsPair, schedule: &Schedule) -> Result<Tensor> {
-        let prep = self.prepare(pair, &schedule.calls)?;
-        let k = schedule.calls.len() as i64;
-        let mut outs = Vec::new();
-        let mut start = 0;
-        while start < k {
-            let b = (self.max_batch as i64).min(k - start);
-            let enc = prep.enc.narrow(0, start, b);
-            let s = prep.x.size();
-            let x = prep.x.expand([b, s[1], s[2], s[3], s[4]], false);
-            outs.push(self.forward_batch(&x, &enc));
-            start += b;
+impl Correct for NetworkCorrector {
+    fn info(&self) -> ModelInfo {
+        self.model.info.clone()
+    }
+
+    fn device(&self) -> Device {
+        self.model.vs.device()
+    }
+
+    fn batching(&self) -> Batching {
+        Batching {
+            max_units: self.max_batch,
+            across_pairs: true,
         }
-        let out = Tensor::cat(&outs, 0);
+    }
+
+    fn prepare(&self, pair: &RsPair, schedule: &Schedule) -> Result<Prepared> {
+        let (x, enc) = self.padded_inputs(pair, &schedule.calls)?;
+        Ok(Prepared {
+            size: pair.size(),
+            units: schedule.calls.len(),
+            tensors: vec![x, enc],
+            unit_times: schedule.calls.iter().map(|c| c.mid.time()).collect(),
+        })
+    }
+
+    fn run(&self, parts: &[(&Prepared, Range<usize>)]) -> Result<Vec<Tensor>> {
+        let mut xs = Vec::with_capacity(parts.len());
+        let mut encs = Vec::with_capacity(parts.len());
+        for (p, r) in parts {
+            let n = r.len() as i64;
+            let x = p.tensor(0)?;
+            let s = x.size();
+            xs.push(x.expand([n, s[1], s[2], s[3], s[4]], false));
+            encs.push(p.tensor(1)?.f_narrow(0, r.start as i64, n)?);
+        }
+        let out = self.forward_batch(&Tensor::f_cat(&xs, 0)?, &Tensor::f_cat(&encs, 0)?);
+        let mut row = 0;
+        let outs: Vec<Tensor> = parts
+            .iter()
+            .map(|(_, r)| {
+                let o = out.narrow(0, row, r.len() as i64);
+                row += r.len() as i64;
+                o
+            })
+            .collect();
+        one_per_part(&outs, parts.len())?;
+        Ok(outs)
+    }
+
+    fn assemble(&self, prep: &Prepared, outs: &[Tensor], schedule: &Schedule) -> Result<Tensor> {
+        let out = Tensor::f_cat(outs, 0)?;
+        if out.size()[0] as usize != schedule.calls.len() {
+            return Err(Error::Internal(format!(
+                "{} network outputs for {} calls",
+                out.size()[0],
+                schedule.calls.len()
+            )));
+        }
         Ok(assemble(&out, schedule, prep.size))
     }
 }
@@ -198,6 +183,5 @@ pub fn assemble(out: &Tensor, schedule: &Schedule, size: (usize, usize)) -> Tens
         }
     }
     let frames: Vec<Tensor> = frames.into_iter().flatten().collect();
-    let rgb = Tensor::from_slice(&[2i64, 1, 0]).to_device(out.device());
-    Tensor::stack(&frames, 0).index_select(1, &rgb).contiguous()
+    bgr_to_rgb(&Tensor::stack(&frames, 0), 1).contiguous()
 }

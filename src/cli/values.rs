@@ -1,0 +1,97 @@
+//! The command line's spellings of library choices. Library types stay free of `clap`; each
+//! flag value maps to its library type here.
+
+use crate::device::DeviceChoice;
+use crate::infer::{Method, Precision};
+use crate::net::Preset;
+
+/// `--preset`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PresetArg {
+    /// The original SelfDRSC network: 199 tensors, 28,759,160 parameters.
+    Official,
+    /// The same graph with a third of the flow widths and half the context/fusion widths,
+    /// small enough to train on a CPU.
+    Lite,
+}
+
+impl From<PresetArg> for Preset {
+    fn from(p: PresetArg) -> Self {
+        match p {
+            PresetArg::Official => Preset::Official,
+            PresetArg::Lite => Preset::Lite,
+        }
+    }
+}
+
+/// `--device`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum DeviceArg {
+    /// The CPU (default).
+    #[default]
+    Cpu,
+    /// The first CUDA device; an error if none is available.
+    Cuda,
+    /// CUDA if available, else the CPU.
+    Auto,
+}
+
+impl From<DeviceArg> for DeviceChoice {
+    fn from(d: DeviceArg) -> Self {
+        match d {
+            DeviceArg::Cpu => DeviceChoice::Cpu,
+            DeviceArg::Cuda => DeviceChoice::Cuda,
+            DeviceArg::Auto => DeviceChoice::Auto,
+        }
+    }
+}
+
+impl DeviceArg {
+    /// The device, or a clear error when CUDA was asked for and is absent.
+    pub fn resolve(self) -> crate::Result<tch::Device> {
+        DeviceChoice::from(self).resolve()
+    }
+}
+
+/// `--precision`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum PrecisionArg {
+    /// float32: matches the reference.
+    #[default]
+    F32,
+    /// bfloat16 weights and activations (warps in f32): faster on CPUs with AVX-512 BF16/AMX
+    /// and on GPUs, at a small loss of accuracy.
+    Bf16,
+}
+
+impl From<PrecisionArg> for Precision {
+    fn from(p: PrecisionArg) -> Self {
+        match p {
+            PrecisionArg::F32 => Precision::F32,
+            PrecisionArg::Bf16 => Precision::Bf16,
+        }
+    }
+}
+
+/// `--method`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MethodArg {
+    /// The network for an explicit `--model` (or demo weights); without one, the embedded
+    /// default model unless its recorded evaluation (models/README.md) scored it below the
+    /// geometric corrector, in which case the geometric corrector.
+    Auto,
+    /// The learned DRSC network (`--model`, else the embedded default; an error without either).
+    Network,
+    /// The training-free geometric corrector (no weights).
+    Geometric,
+}
+
+impl From<MethodArg> for Method {
+    fn from(m: MethodArg) -> Self {
+        match m {
+            MethodArg::Auto => Method::Auto,
+            MethodArg::Network => Method::Network,
+            MethodArg::Geometric => Method::Geometric,
+        }
+    }
+}

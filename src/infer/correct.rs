@@ -1,0 +1,129 @@
+//! [`Correct`]: the one correction path. Every corrector (the learned network, the geometric
+//! corrector) turns a pair and a [`Schedule`] into frames in three steps:
+//!
+//! 1. [`Correct::prepare`]: per-pair work (padding and encodings; flows and velocities),
+//!    giving a [`Prepared`] with a number of **units** (network calls; frames);
+//! 2. [`Correct::run`]: runs a batch of units, possibly of several pairs at once when
+//!    [`Batching::across_pairs`] says so (the engine batches same-size requests);
+//! 3. [`Correct::assemble`]: the pair's frames `[N, 3, H, W]` RGB from its units' outputs.
+//!
+//! [`correct`] drives the three steps for one pair (CLI, eval, training's pseudo-targets), with
+//! a cancellation check between batches; the engine drives them across requests.
+
+use crate::model_info::ModelInfo;
+use crate::pair::RsPair;
+use crate::schedule::Schedule;
+use crate::{Error, Result};
+use std::ops::Range;
+use tch::{Device, Tensor};
+
+/// How a corrector's units may be batched.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Batching {
+    /// Most units per [`Correct::run`] call.
+    pub max_units: usize,
+    /// Units of different pairs (of the same padded size) may share one [`Correct::run`].
+    pub across_pairs: bool,
+}
+
+/// A pair after [`Correct::prepare`]: what its units need, opaque to the caller.
+#[derive(Debug)]
+pub struct Prepared {
+    /// Unpadded `(H, W)` of the pair.
+    pub size: (usize, usize),
+    /// Units of work ([`Correct::run`] runs ranges of `0..units`).
+    pub units: usize,
+    /// The corrector's per-pair tensors (network: padded input and encodings; geometric: the
+    /// images and velocity fields).
+    pub(crate) tensors: Vec<Tensor>,
+    /// The normalised time of each unit (network: the call's middle time; geometric: the
+    /// frame's time).
+    pub(crate) unit_times: Vec<f64>,
+}
+
+impl Prepared {
+    /// The tensor at `i`, or an internal error naming the corrector's broken invariant.
+    pub(crate) fn tensor(&self, i: usize) -> Result<&Tensor> {
+        self.tensors
+            .get(i)
+            .ok_or_else(|| Error::Internal(format!("prepared pair has no tensor {i}")))
+    }
+}
+
+/// A corrector: one replica, owned by one thread (libtorch modules are `Send`, not `Sync`).
+pub trait Correct: Send {
+    /// What `/v1/models` and `frames.json` report.
+    fn info(&self) -> ModelInfo;
+
+    /// The device the work runs on.
+    fn device(&self) -> Device;
+
+    /// How units may be batched.
+    fn batching(&self) -> Batching;
+
+    /// Per-pair work for `pair` and the frames of `schedule`.
+    ///
+    /// # Errors
+    /// [`Error::InvalidImage`] / [`Error::InvalidArgument`] for inputs it cannot correct.
+    fn prepare(&self, pair: &RsPair, schedule: &Schedule) -> Result<Prepared>;
+
+    /// Runs the units `range` of each `(prepared, range)` part as one batch; returns one output
+    /// per part (rows in unit order; the layout is the corrector's own, read by `assemble`).
+    fn run(&self, parts: &[(&Prepared, Range<usize>)]) -> Result<Vec<Tensor>>;
+
+    /// The frames `[N, 3, H, W]` (RGB, f32 in [0, 1], `schedule`'s order) from the outputs of
+    /// all units of `prep`, in order (`outs` as [`Correct::run`] returned them, concatenated
+    /// along dimension 0 by the caller or given in pieces).
+    fn assemble(&self, prep: &Prepared, outs: &[Tensor], schedule: &Schedule) -> Result<Tensor>;
+
+    /// Corrects one pair ([`correct_all`]).
+    fn correct(&self, pair: &RsPair, schedule: &Schedule) -> Result<Tensor> {
+        correct_all(self, pair, schedule)
+    }
+}
+
+/// Corrects one pair: `[N, 3, H, W]` RGB frames in [0, 1], in the schedule's order.
+/// `cancelled` is asked between batches; when it says yes, [`Error::Cancelled`].
+pub fn correct<C: Correct + ?Sized>(
+    c: &C,
+    pair: &RsPair,
+    schedule: &Schedule,
+    cancelled: &dyn Fn() -> bool,
+) -> Result<Tensor> {
+    if schedule.is_empty() {
+        return Err(Error::InvalidArgument("no frame times given".into()));
+    }
+    let prep = c.prepare(pair, schedule)?;
+    let step = c.batching().max_units.max(1);
+    let mut outs = Vec::new();
+    let mut start = 0;
+    while start < prep.units {
+        if cancelled() {
+            return Err(Error::Cancelled("the request was abandoned".into()));
+        }
+        let end = (start + step).min(prep.units);
+        outs.extend(c.run(&[(&prep, start..end)])?);
+        start = end;
+    }
+    c.assemble(&prep, &outs, schedule)
+}
+
+/// [`correct`] without cancellation.
+pub fn correct_all<C: Correct + ?Sized>(
+    c: &C,
+    pair: &RsPair,
+    schedule: &Schedule,
+) -> Result<Tensor> {
+    correct(c, pair, schedule, &|| false)
+}
+
+/// Checks that a corrector returned one output per part.
+pub(crate) fn one_per_part(outs: &[Tensor], parts: usize) -> Result<()> {
+    if outs.len() != parts {
+        return Err(Error::Internal(format!(
+            "corrector returned {} outputs for {parts} parts",
+            outs.len()
+        )));
+    }
+    Ok(())
+}
