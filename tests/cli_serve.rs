@@ -128,3 +128,84 @@ async fn stream_command_writes_the_frames_of_a_folder_of_pairs() {
     assert_eq!(decode_rgb8(&f).0, 32);
     s.stop().await;
 }
+
+/// A free loopback port (bound, read, released).
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port()
+}
+
+/// Issue 13 §4: SIGTERM with a short drain while a large request runs. The request may be cut;
+/// the process must exit normally (no segfault, no libtorch assertion, no panic).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_during_a_long_request_with_a_short_drain_exits_cleanly() {
+    for round in 0..3 {
+        let port = free_port();
+        let mut child = Command::new(env!("CARGO_BIN_EXE_drsc"))
+            .args(["serve", "--demo-weights", "lite", "--workers", "1"])
+            .args([
+                "--drain-timeout",
+                "1",
+                "--threads",
+                "1",
+                "--log-format",
+                "json",
+            ])
+            .args(["--listen", &format!("127.0.0.1:{port}")])
+            .env_remove("DRSC_MODEL")
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let base = format!("http://127.0.0.1:{port}");
+        let client = reqwest::Client::new();
+        let t0 = std::time::Instant::now();
+        loop {
+            let ok = client
+                .get(format!("{base}/v2/health/ready"))
+                .send()
+                .await
+                .is_ok_and(|r| r.status().is_success());
+            if ok {
+                break;
+            }
+            assert!(t0.elapsed().as_secs() < 60, "server never became ready");
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+        // 7 network calls at 480x480: seconds of work.
+        let req = client
+            .post(format!("{base}/v1/correct?frames=9&format=json"))
+            .multipart(form(png(480, 480, 1), png(480, 480, 2)))
+            .send();
+        let pending = tokio::spawn(req);
+        tokio::time::sleep(std::time::Duration::from_millis(600)).await;
+        // SAFETY: signalling our own child process.
+        unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+        let status = tokio::task::spawn_blocking(move || {
+            let status = child.wait().unwrap();
+            let mut err = String::new();
+            use std::io::Read;
+            child
+                .stderr
+                .take()
+                .unwrap()
+                .read_to_string(&mut err)
+                .unwrap();
+            (status, err)
+        });
+        let (status, err) = tokio::time::timeout(std::time::Duration::from_secs(60), status)
+            .await
+            .expect("the server did not exit within 60 s of SIGTERM")
+            .unwrap();
+        assert!(status.success(), "round {round}: exit {status:?}\n{err}");
+        for bad in ["panic", "INTERNAL ASSERT", "Segmentation"] {
+            assert!(!err.contains(bad), "round {round}: {bad} in the log\n{err}");
+        }
+        assert!(err.contains("workers stopped"), "round {round}\n{err}");
+        // The cut request gets an answer or a closed connection, never a hang.
+        let _ = pending.await;
+    }
+}

@@ -6,6 +6,7 @@ mod common;
 mod convert_aux;
 mod data_layouts;
 mod default_model;
+mod engine;
 mod eval_cli;
 mod geometric;
 mod parity_bdwarp;

@@ -107,6 +107,9 @@ pub fn main() -> ExitCode {
     }
 }
 
+/// Exit status of an internal failure that ends the process abruptly.
+pub const EXIT_INTERNAL: i32 = 70;
+
 /// Writes `value` as pretty JSON (with a final newline) to `path`: the machine-readable result
 /// file of the bench, eval, load-test and stream commands.
 pub fn write_json(path: &Path, value: &impl serde::Serialize) -> crate::Result<()> {

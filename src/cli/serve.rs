@@ -157,33 +157,63 @@ pub fn run(a: ServeArgs) -> Result<()> {
     if a.demo_weights.is_some() {
         tracing::warn!("serving UNTRAINED demo weights: output frames are not real corrections");
     }
+    let metrics = Metrics::new().map_err(|e| Error::Internal(e.to_string()))?;
+    let engine = Engine::start(
+        engine_cfg,
+        factory,
+        Hooks::default(),
+        metrics.engine.clone(),
+    )
+    .map_err(|e| Error::io("worker threads", e))?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
         .map_err(|e| Error::io("tokio runtime", e))?;
-    rt.block_on(async move {
-        let listener = tokio::net::TcpListener::bind(a.listen)
+    let state = AppState::new(engine.clone(), server_cfg, metrics);
+    let listen = a.listen;
+    let workers = a.workers;
+    let served = rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(listen)
             .await
-            .map_err(|e| Error::io(a.listen.to_string(), e))?;
-        let metrics = Metrics::new().map_err(|e| Error::Internal(e.to_string()))?;
-        let engine = Engine::start(
-            engine_cfg,
-            factory,
-            Hooks::default(),
-            metrics.engine.clone(),
-        )
-        .map_err(|e| Error::io("worker threads", e))?;
-        let state = AppState::new(engine, server_cfg, metrics);
+            .map_err(|e| Error::io(listen.to_string(), e))?;
         tracing::info!(
-            addr = %a.listen,
-            workers = a.workers,
-            "listening on http://{} (web page at /, readiness at /v2/health/ready)",
-            a.listen
+            addr = %listen,
+            workers,
+            "listening on http://{listen} (web page at /, readiness at /v2/health/ready)"
         );
         server::serve(listener, state, shutdown_signal())
             .await
-            .map_err(|e| Error::io(a.listen.to_string(), e))
-    })
+            .map_err(|e| Error::io(listen.to_string(), e))
+    });
+    // Encodes and decodes still running on blocking threads are abandoned.
+    rt.shutdown_timeout(Duration::from_secs(1));
+    stop_workers(&engine);
+    served
+}
+
+/// How long shutdown waits for a worker to reach its next unit boundary (one network call or
+/// one geometric frame) after the drain deadline.
+const JOIN_GRACE: Duration = Duration::from_secs(20);
+
+/// Joins the workers (they stop at their next unit boundary once the drain deadline has
+/// passed), so that the process never tears libtorch down under a running worker: returning
+/// from `main` runs libtorch's static destructors, which crash a thread still inside an op.
+/// A worker stuck beyond [`JOIN_GRACE`] leaves through `_exit`, which skips them.
+fn stop_workers(engine: &Engine) {
+    if engine.join(JOIN_GRACE) {
+        tracing::info!("workers stopped");
+        return;
+    }
+    tracing::error!(
+        grace_s = JOIN_GRACE.as_secs(),
+        "a worker did not stop in time; exiting without running library destructors"
+    );
+    use std::io::Write;
+    let _ = std::io::stderr().flush();
+    let _ = std::io::stdout().flush();
+    // SAFETY: `_exit` ends the process at once; nothing runs after it, so no Rust invariant
+    // can be observed broken.
+    unsafe { libc::_exit(super::EXIT_INTERNAL) }
 }
 
 /// SIGINT (Ctrl-C) or SIGTERM.
