@@ -20,6 +20,7 @@
 //!   RGB/BGR convention, which calls make which frames, what a corrector reports.
 //! * [`imageio`]: decoding (8/16-bit PNG, JPEG, gray or RGB) and encoding frames.
 //! * [`device`]: run-time CPU/CUDA selection.
+//! * [`threads`]: thread budgets (cores from cgroup quotas, split across workers).
 //! * [`timing`]: frame-time requests (`frames | times | fps + readout_us`) and `frames.json`.
 //! * [`engine`]: the worker pool behind the server — one model replica per OS thread, a bounded
 //!   queue with cancellation, dynamic batching of same-size calls.
@@ -46,6 +47,7 @@ pub mod pair;
 pub mod proto;
 pub mod schedule;
 pub mod server;
+pub mod threads;
 pub mod timing;
 pub mod train;
 pub mod warp;

@@ -169,3 +169,28 @@ fn joining_stops_a_running_job_and_every_worker_exits() {
         Err(EngineError::ShuttingDown)
     ));
 }
+
+#[test]
+fn default_threads_split_the_available_cores_across_workers() {
+    let factory: Factory =
+        Arc::new(|_| Ok(Box::new(drsc::infer::Geometric::default()) as Box<dyn Correct>));
+    let cfg = EngineConfig {
+        workers: 2,
+        threads: None,
+        warmup_size: (16, 16),
+        ..EngineConfig::default()
+    };
+    let e = Engine::start(
+        cfg,
+        factory,
+        Hooks::default(),
+        EngineMetrics::unregistered(),
+    )
+    .unwrap();
+    let cores = drsc::threads::available_cores();
+    assert_eq!(
+        e.info().threads_per_worker,
+        Some(drsc::threads::per_worker(cores, 2))
+    );
+    assert!(e.join(Duration::from_secs(30)));
+}

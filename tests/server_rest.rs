@@ -563,6 +563,8 @@ async fn models_metrics_and_openapi() {
         .await
         .unwrap();
     assert_eq!(v["workers"], 1);
+    // The effective intra-op threads (this test server sets 1).
+    assert_eq!(v["threads_per_worker"].as_u64(), Some(1));
     assert_eq!(v["model"]["source"], "deterministic");
     assert!(v["model"]["parameters"].as_i64().unwrap() > 0);
     c.post(s.url("/v1/correct?frames=3"))

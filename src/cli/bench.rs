@@ -30,7 +30,7 @@ pub struct BenchArgs {
     /// Timed repetitions (median reported) after one warm-up.
     #[arg(long, default_value_t = 5)]
     pub runs: usize,
-    /// Intra-op threads (default: libtorch's choice).
+    /// Intra-op threads (default: the cores this process may use).
     #[arg(long)]
     pub threads: Option<usize>,
     /// Device.
@@ -106,9 +106,7 @@ fn psnr(a: &Tensor, b: &Tensor) -> f64 {
 }
 
 pub fn run(a: BenchArgs) -> Result<()> {
-    if let Some(t) = a.threads {
-        tch::set_num_threads(t.max(1) as i32);
-    }
+    crate::threads::apply(a.threads)?;
     let device = a.device.resolve()?;
     let threads = tch::get_num_threads();
     let sizes: Vec<(i64, i64)> = a

@@ -42,7 +42,7 @@ pub struct BenchTrainArgs {
     pub steps: usize,
     #[arg(long, value_enum, default_value = "cpu")]
     pub device: super::values::DeviceArg,
-    /// Intra-op threads (default: libtorch's choice).
+    /// Intra-op threads (default: the cores this process may use).
     #[arg(long)]
     pub threads: Option<usize>,
     /// bf16 autocast (CUDA only).
@@ -98,9 +98,7 @@ fn batch(b: i64, p: i64, dev: Device) -> Batch {
 }
 
 pub fn run(a: BenchTrainArgs) -> Result<()> {
-    if let Some(t) = a.threads {
-        tch::set_num_threads(t.max(1) as i32);
-    }
+    crate::threads::apply(a.threads)?;
     let dev = a.device.resolve()?;
     let threads = tch::get_num_threads();
     let flow: Box<dyn FlowEstimator> = match a.flow {

@@ -67,6 +67,7 @@ pub fn run(a: EvalArgs) -> Result<()> {
     if let Some(n) = a.limit {
         data.samples.truncate(n);
     }
+    a.model.apply_threads()?;
     let device = a.model.device.resolve()?;
     let network = |m: Model| Box::new(NetworkCorrector::new(m).with_max_batch(a.batch));
     let mut subjects = Vec::new();

@@ -2,7 +2,7 @@
 
 use super::values::{DeviceArg, MethodArg, PrecisionArg, PresetArg};
 use crate::infer::{CorrectorSpec, Method, Model, WeightsSource};
-use crate::{Error, Result};
+use crate::Result;
 use std::path::PathBuf;
 
 /// Which model to run, where, and how.
@@ -17,7 +17,7 @@ pub struct ModelArgs {
     /// Device: cpu, cuda (error if absent) or auto.
     #[arg(long, value_enum, default_value = "cpu", env = "DRSC_DEVICE")]
     pub device: DeviceArg,
-    /// Intra-op threads for libtorch (default: all cores).
+    /// Intra-op threads (default: the cores this process may use, cgroup quotas included).
     #[arg(long, env = "DRSC_THREADS")]
     pub threads: Option<usize>,
     /// Network precision (bf16 is faster on CPUs with AVX-512 BF16/AMX, slightly less exact).
@@ -26,17 +26,9 @@ pub struct ModelArgs {
 }
 
 impl ModelArgs {
-    /// Applies `--threads` (an error for 0).
-    pub fn apply_threads(&self) -> Result<()> {
-        if let Some(t) = self.threads {
-            if t == 0 {
-                return Err(Error::InvalidArgument(
-                    "--threads must be at least 1".into(),
-                ));
-            }
-            tch::set_num_threads(t as i32);
-        }
-        Ok(())
+    /// Applies `--threads`, else all available cores (an error for 0); returns the count.
+    pub fn apply_threads(&self) -> Result<usize> {
+        crate::threads::apply(self.threads)
     }
 
     /// Applies `--threads` and loads the network model on the chosen device.

@@ -28,6 +28,9 @@ pub struct TrainArgs {
     /// No progress bar (logs only).
     #[arg(long)]
     pub quiet: bool,
+    /// Intra-op threads (default: the cores this process may use, cgroup quotas included).
+    #[arg(long, env = "DRSC_THREADS")]
+    pub threads: Option<usize>,
 }
 
 pub fn run(a: TrainArgs) -> Result<()> {
@@ -39,6 +42,8 @@ pub fn run(a: TrainArgs) -> Result<()> {
         cfg.vgg_weights = Some(v);
     }
     cfg.validate()?;
+    let threads = crate::threads::apply(a.threads)?;
+    tracing::info!(threads, "intra-op threads");
     let mut t = Trainer::new(cfg, &a.out, a.resume)?;
     let total = t.cfg.steps;
     let bar = if a.quiet {
@@ -50,7 +55,7 @@ pub fn run(a: TrainArgs) -> Result<()> {
         ProgressStyle::with_template(
             "{bar:30} {pos}/{len} steps  {msg}  [{elapsed_precise} < {eta_precise}]",
         )
-        .map_err(|e| Error::InvalidArgument(e.to_string()))?,
+        .map_err(|e| Error::Internal(e.to_string()))?,
     );
     bar.set_position(t.step);
     t.run(a.max_steps, |log| {

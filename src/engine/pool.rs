@@ -55,7 +55,8 @@ impl std::fmt::Debug for Hooks {
 #[derive(Debug, Clone)]
 pub struct EngineConfig {
     pub workers: usize,
-    /// Intra-op threads per worker (libtorch default when `None`).
+    /// Intra-op threads per worker; `None`: the available cores split across the workers
+    /// ([`crate::threads::per_worker`]), so the pool never oversubscribes the CPU.
     pub threads: Option<usize>,
     pub queue_capacity: usize,
     /// Network calls per forward batch.
@@ -122,6 +123,14 @@ impl Engine {
         metrics: EngineMetrics,
     ) -> std::io::Result<Arc<Self>> {
         let workers = cfg.workers.max(1);
+        let threads = Some(
+            cfg.threads
+                .unwrap_or_else(|| {
+                    crate::threads::per_worker(crate::threads::available_cores(), workers)
+                })
+                .max(1),
+        );
+        let cfg = EngineConfig { threads, ..cfg };
         let shared = Arc::new(Shared {
             queue: Arc::new(Queue::new(cfg.queue_capacity, metrics.clone())),
             ready: (0..workers).map(|_| AtomicBool::new(false)).collect(),
@@ -296,9 +305,7 @@ fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
 
 /// Builds the replica and runs the warm-up pair.
 fn build_replica(idx: usize, s: &Shared) -> std::result::Result<Box<dyn Correct>, String> {
-    if let Some(t) = s.cfg.threads {
-        tch::set_num_threads(t.max(1) as i32);
-    }
+    tch::set_num_threads(s.cfg.threads.unwrap_or(1).max(1) as i32);
     let built = catch_unwind(AssertUnwindSafe(|| -> Result<Box<dyn Correct>> {
         let c = (s.factory)(idx)?;
         let (h, w) = s.cfg.warmup_size;
