@@ -2,7 +2,7 @@
 //!
 //! Inputs: PNG (8- or 16-bit, gray, gray+alpha, RGB, RGBA) and JPEG. Everything becomes a planar
 //! RGB `f32` image in [0, 1] (alpha is dropped, gray is replicated). Outputs are 8-bit RGB.
-//! The network works in BGR internally; that conversion lives in [`crate::infer`], not here.
+//! The network works in BGR internally; that convention lives in [`crate::pair`], not here.
 
 use crate::{Error, Result};
 use image::{DynamicImage, ImageFormat};

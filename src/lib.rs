@@ -5,6 +5,7 @@
 //!
 //! # Layout
 //! * [`geometry`]: scan-time conventions, distortion/time maps, padding to the size grid.
+//! * [`init`]: deterministic and seeded parameter initialisation shared by the networks.
 //! * [`net`]: the DRSC network with the official parameter names, presets, deterministic init.
 //! * [`warp`]: backward warps (each official variant under its own name).
 //! * [`data`]: dataset readers (RS-GOPRO, real rig), training patches, synthetic data.
@@ -41,6 +42,7 @@ pub mod geometric;
 pub mod geometry;
 pub mod imageio;
 pub mod infer;
+pub mod init;
 pub mod model_info;
 pub mod net;
 pub mod pair;

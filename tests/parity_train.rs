@@ -4,7 +4,8 @@
 
 use crate::common::{assert_close, assert_close_scaled, fixture, max_abs, Get};
 use drsc::flow::pwc::Pwc;
-use drsc::net::{init, Drsc, Preset};
+use drsc::init;
+use drsc::net::{param_kind, Drsc, Preset};
 use drsc::train::losses::{StructureLoss, Vgg19Features};
 use drsc::train::optim::grad_norm;
 use drsc::train::{distill, Batch, LossWeights, Objective, StepTrace};
@@ -25,7 +26,7 @@ fn objective() -> Objective {
 fn network() -> (nn::VarStore, Drsc) {
     let vs = nn::VarStore::new(Device::Cpu);
     let net = Drsc::new(&vs.root(), Preset::Official.config());
-    init::fill_deterministic(&vs, 1.0, init::drsc_param_kind);
+    init::fill_deterministic(&vs, 1.0, param_kind);
     (vs, net)
 }
 

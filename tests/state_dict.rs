@@ -1,7 +1,8 @@
 //! The network's parameters against `selfdrsc_state_dict.tsv` and the fixtures' checksums.
 
 use crate::common::design_dir;
-use drsc::net::{init, Drsc, Preset};
+use drsc::init;
+use drsc::net::{param_kind, Drsc, Preset};
 use tch::{nn, Device, Kind};
 
 fn tsv() -> Vec<(String, Vec<i64>)> {
@@ -47,7 +48,7 @@ fn deterministic_weights_match_the_fixture_checksums() {
     ] {
         let vs = nn::VarStore::new(Device::Cpu);
         let _net = Drsc::new(&vs.root(), Preset::Official.config());
-        init::fill_deterministic(&vs, gain, init::drsc_param_kind);
+        init::fill_deterministic(&vs, gain, param_kind);
         let (mut s, mut a) = (0f64, 0f64);
         for (_, t) in vs.variables() {
             let t = t.to_kind(Kind::Double);

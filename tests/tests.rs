@@ -9,6 +9,7 @@ mod default_model;
 mod engine;
 mod eval_cli;
 mod geometric;
+mod layering;
 mod parity_bdwarp;
 mod parity_drsc;
 mod parity_encodings;

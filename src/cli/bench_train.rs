@@ -5,7 +5,8 @@
 use crate::flow::classical::Classical;
 use crate::flow::pwc::Pwc;
 use crate::flow::{FlowEstimator, FlowKind};
-use crate::net::{init, Drsc, Preset};
+use crate::init;
+use crate::net::{Drsc, Preset};
 use crate::train::bdwarp::{reconstruct, GsFlows, TimeCodes};
 use crate::train::losses::{StructureLoss, Vgg19Features};
 use crate::train::optim::{clip_grad_norm, AdamW, AdamWConfig};
@@ -122,7 +123,7 @@ pub fn run(a: BenchTrainArgs) -> Result<()> {
     for preset in a.presets.iter().map(|&p| Preset::from(p)) {
         let vs = nn::VarStore::new(dev);
         let net = Drsc::new(&vs.root(), preset.config());
-        init::fill_deterministic(&vs, 1.0, init::drsc_param_kind);
+        init::fill_deterministic(&vs, 1.0, crate::net::param_kind);
         let params: BTreeMap<String, Tensor> = vs.variables().into_iter().collect();
         for &p in &a.patches {
             for &b in &a.batches {

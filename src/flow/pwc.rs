@@ -6,7 +6,7 @@
 
 use super::correlation::correlation;
 use super::FlowEstimator;
-use crate::net::init::{fill_deterministic, ParamKind};
+use crate::init::{fill_deterministic, ParamKind};
 use crate::warp::warp_zeros_masked;
 use crate::weights::WeightsFile;
 use crate::Result;
@@ -358,7 +358,7 @@ impl FlowEstimator for Pwc {
     }
 }
 
-/// Classifier of PWC-Net parameter names for [`crate::net::init::fill_deterministic`].
+/// Classifier of PWC-Net parameter names for [`crate::init::fill_deterministic`].
 pub fn pwc_param_kind(name: &str, _shape: &[i64]) -> ParamKind {
     if name.ends_with(".bias") {
         ParamKind::Bias

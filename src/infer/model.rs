@@ -69,7 +69,7 @@ impl Model {
     /// Untrained deterministic weights (fixtures README §3), for tests and benchmarks.
     pub fn deterministic(cfg: NetConfig, gain: f64, device: Device) -> Self {
         let mut m = Self::build(cfg, device, "deterministic".into());
-        net::init::fill_deterministic(&m.vs, gain, net::init::drsc_param_kind);
+        crate::init::fill_deterministic(&m.vs, gain, net::param_kind);
         m.vs.freeze();
         m
     }

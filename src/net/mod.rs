@@ -9,9 +9,9 @@
 pub mod context;
 pub mod flownet;
 pub mod fusion;
-pub mod init;
 pub mod layers;
 
+use crate::init::ParamKind;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::str::FromStr;
@@ -198,4 +198,17 @@ pub fn is_transposed_conv_weight(name: &str) -> bool {
     (name.starts_with("flow_net.block") && name.ends_with(".conv1.weight"))
         || (name.starts_with("ife_net.up") && name.ends_with(".0.weight"))
         || name == "ife_net.conv1.0.weight"
+}
+
+/// Classifier of the DRSC network's parameters for [`crate::init`].
+pub fn param_kind(name: &str, shape: &[i64]) -> ParamKind {
+    if name.ends_with(".bias") {
+        ParamKind::Bias
+    } else if shape.len() == 1 {
+        ParamKind::Prelu
+    } else if is_transposed_conv_weight(name) {
+        ParamKind::TransposedConv
+    } else {
+        ParamKind::Conv
+    }
 }

@@ -94,7 +94,7 @@ impl Vgg19Features {
     /// A frozen VGG with the fixtures' deterministic weights (parity tests only: not a
     /// perceptual metric).
     pub fn deterministic(device: Device) -> (nn::VarStore, Self) {
-        use crate::net::init::{fill_deterministic, ParamKind};
+        use crate::init::{fill_deterministic, ParamKind};
         let mut vs = nn::VarStore::new(device);
         let net = Self::new(&vs.root());
         fill_deterministic(&vs, 1.0, |n, _| {

@@ -159,7 +159,7 @@ impl Trainer {
         let mut model = Net::new(cfg.preset.config(), device);
         // Seeded per-parameter streams, independent of libtorch's global generator (which any
         // other thread of the process may draw from).
-        crate::net::init::fill_seeded(&model.vs, cfg.seed, crate::net::init::drsc_param_kind);
+        crate::init::fill_seeded(&model.vs, cfg.seed, crate::net::param_kind);
         if let (Some(path), Stage::One, false) = (&cfg.init, cfg.stage, resume) {
             let w = WeightsFile::read(path)?;
             let icfg = w.resolve_config(Some(cfg.preset))?;

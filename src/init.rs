@@ -1,6 +1,7 @@
-//! Deterministic weights of the fixtures (fixtures README §3): SplitMix64 streams seeded by the
-//! CRC-32 of each parameter name, scaled by module type. Used by the parity tests and for small
-//! reproducible untrained models (server tests, benchmarks).
+//! Parameter initialisation shared by every network (DRSC, PWC-Net): the deterministic weights
+//! of the fixtures (fixtures README §3) — SplitMix64 streams seeded by the CRC-32 of each
+//! parameter name, scaled by module type — used by the parity tests and for small reproducible
+//! untrained models (server tests, benchmarks), and the seeded training init.
 
 use tch::{nn, Tensor};
 
@@ -111,19 +112,6 @@ pub fn fill_deterministic(
             t.copy_(&src.to_kind(t.kind()));
         }
     });
-}
-
-/// Classifier for the DRSC network's parameters.
-pub fn drsc_param_kind(name: &str, shape: &[i64]) -> ParamKind {
-    if name.ends_with(".bias") {
-        ParamKind::Bias
-    } else if shape.len() == 1 {
-        ParamKind::Prelu
-    } else if super::is_transposed_conv_weight(name) {
-        ParamKind::TransposedConv
-    } else {
-        ParamKind::Conv
-    }
 }
 
 #[cfg(test)]
