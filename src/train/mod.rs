@@ -10,6 +10,7 @@
 //! * [`trainer`]: the loop, logs, checkpoints, validation and exact resumption.
 
 pub mod bdwarp;
+pub mod checkpoint;
 pub mod config;
 pub mod distill;
 pub mod losses;

@@ -26,27 +26,16 @@ use crate::infer::{correct_all, Model, NetworkCorrector};
 use crate::net::Drsc;
 use crate::pair::{bgr_to_rgb, RsPair};
 use crate::schedule::Schedule;
-use crate::weights::{self, write_atomic, WeightsFile};
+use crate::weights::{write_atomic, WeightsFile};
 use crate::{Error, Result};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::{Deserialize, Serialize};
+use serde::Serialize;
 use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use tch::{nn, Device, Tensor};
-
-/// What `state.json` holds (besides the two safetensors files) to resume exactly.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct TrainState {
-    pub step: u64,
-    pub stage: u8,
-    pub seed: u64,
-    /// ChaCha8 word position of the sampler (decimal string: it is a u128).
-    pub rng_word_pos: String,
-    pub best_psnr: Option<f64>,
-}
 
 /// One logged step.
 #[derive(Debug, Clone, Serialize)]
@@ -96,7 +85,7 @@ pub struct Net {
 }
 
 impl Net {
-    fn new(cfg: crate::net::NetConfig, device: Device) -> Self {
+    pub(super) fn new(cfg: crate::net::NetConfig, device: Device) -> Self {
         let vs = nn::VarStore::new(device);
         let net = Drsc::new(&vs.root(), cfg);
         Self { vs, net }
@@ -111,20 +100,20 @@ impl Net {
 #[derive(Debug)]
 pub struct Trainer {
     pub cfg: TrainConfig,
-    out: PathBuf,
-    device: Device,
+    pub(super) out: PathBuf,
+    pub(super) device: Device,
     pub model: Net,
-    teacher: Option<Net>,
-    obj: Objective,
-    opt: AdamW,
-    rng: ChaCha8Rng,
+    pub(super) teacher: Option<Net>,
+    pub(super) obj: Objective,
+    pub(super) opt: AdamW,
+    pub(super) rng: ChaCha8Rng,
     pub step: u64,
-    best_psnr: Option<f64>,
-    train: Dataset,
-    valid: Option<Dataset>,
-    cache: HashMap<usize, Tensor>,
+    pub(super) best_psnr: Option<f64>,
+    pub(super) train: Dataset,
+    pub(super) valid: Option<Dataset>,
+    pub(super) cache: HashMap<usize, Tensor>,
     /// Stage-1 pseudo-targets (`[pseudo] weight > 0`).
-    pseudo: Option<PseudoTargets>,
+    pub(super) pseudo: Option<PseudoTargets>,
 }
 
 fn find_data(root: &Path) -> Result<(Dataset, Option<Dataset>)> {
@@ -229,48 +218,6 @@ impl Trainer {
             "training set up"
         );
         Ok(t)
-    }
-
-    fn resume(&mut self) -> Result<()> {
-        let sp = self.out.join("state.json");
-        let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
-        let st: TrainState = serde_json::from_str(&text)
-            .map_err(|e| Error::InvalidArgument(format!("{}: {e}", sp.display())))?;
-        if st.stage != self.cfg.stage.number() || st.seed != self.cfg.seed {
-            return Err(Error::InvalidArgument(format!(
-                "{} is from stage {} seed {}, the config says stage {} seed {}",
-                sp.display(),
-                st.stage,
-                st.seed,
-                self.cfg.stage.number(),
-                self.cfg.seed
-            )));
-        }
-        let w = WeightsFile::read(&self.out.join("last.safetensors"))?;
-        let cfg = w.resolve_config(None)?;
-        if cfg != self.model.net.config() {
-            self.model = Net::new(cfg, self.device);
-        }
-        w.apply(&self.model.vs)?;
-        if let (Some(t), true) = (&self.teacher, self.cfg.distill.momentum < 1.0) {
-            WeightsFile::read(&self.out.join("last.teacher.safetensors"))?.apply(&t.vs)?;
-        }
-        let o = WeightsFile::read(&self.out.join("last.optim.safetensors"))?;
-        let opt_step: i64 = o
-            .metadata
-            .get("drsc.optim_step")
-            .and_then(|s| s.parse().ok())
-            .unwrap_or(st.step as i64);
-        self.opt.load_state(opt_step, o.tensors, self.device);
-        let pos: u128 = st
-            .rng_word_pos
-            .parse()
-            .map_err(|_| Error::InvalidArgument(format!("{}: bad rng_word_pos", sp.display())))?;
-        self.rng.set_word_pos(pos);
-        self.step = st.step;
-        self.best_psnr = st.best_psnr;
-        tracing::info!(step = self.step, "resumed");
-        Ok(())
     }
 
     /// The full-frame pair of training sample `i` (`[2, 3, H, W]` BGR, on the device).
@@ -458,54 +405,6 @@ impl Trainer {
                 samples: used,
             }))
         }
-    }
-
-    fn metadata(&self) -> HashMap<String, String> {
-        let mut m = weights::config_metadata(&self.model.net.config());
-        m.insert("drsc.step".into(), self.step.to_string());
-        m.insert("drsc.stage".into(), self.cfg.stage.number().to_string());
-        m
-    }
-
-    /// Writes `name` (model weights with their config), atomically.
-    pub fn save_model(&self, name: &str) -> Result<()> {
-        weights::save_var_store(
-            &self.model.vs,
-            &self.out.join(name),
-            &self.metadata(),
-            false,
-        )
-    }
-
-    /// Writes `last.safetensors`, the optimiser state and `state.json` (each atomically; the
-    /// state last, so a crash in between leaves the previous consistent triple's state behind
-    /// the newer weights at worst).
-    pub fn checkpoint(&self) -> Result<()> {
-        let (opt_step, tensors) = self.opt.state();
-        let mut meta = HashMap::new();
-        meta.insert("drsc.optim_step".to_string(), opt_step.to_string());
-        let bytes = weights::to_bytes(&tensors, &meta, false)?;
-        write_atomic(&self.out.join("last.optim.safetensors"), &bytes)?;
-        self.save_model("last.safetensors")?;
-        if let (Some(t), true) = (&self.teacher, self.cfg.distill.momentum < 1.0) {
-            // A momentum teacher changes: keep it for --resume.
-            let meta = weights::config_metadata(&t.net.config());
-            weights::save_var_store(
-                &t.vs,
-                &self.out.join("last.teacher.safetensors"),
-                &meta,
-                false,
-            )?;
-        }
-        let st = TrainState {
-            step: self.step,
-            stage: self.cfg.stage.number(),
-            seed: self.cfg.seed,
-            rng_word_pos: self.rng.get_word_pos().to_string(),
-            best_psnr: self.best_psnr,
-        };
-        let text = serde_json::to_string_pretty(&st).map_err(|e| Error::Internal(e.to_string()))?;
-        write_atomic(&self.out.join("state.json"), text.as_bytes())
     }
 
     fn append_log(&self, line: &impl Serialize) -> Result<()> {
