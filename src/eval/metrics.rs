@@ -65,6 +65,52 @@ pub fn ssim(a: &Tensor, b: &Tensor, border: i64) -> f64 {
     f64::try_from(map.mean(Kind::Double)).unwrap_or(f64::NAN)
 }
 
+/// PSNR and SSIM of every frame of `pred` against `gt` (both `[N, C, H, W]` in [0, 1]) in one
+/// pass: the same protocol as [`psnr`] and [`ssim`] (8-bit quantisation, border, MATLAB SSIM),
+/// with the SSIM convolutions batched over frames and channels in f32 (variances from data
+/// shifted by 128 so that f32 keeps them to ~1e-6 of [`ssim`]'s f64 values).
+pub fn psnr_ssim_frames(pred: &Tensor, gt: &Tensor, border: i64) -> (Vec<f64>, Vec<f64>) {
+    let s = pred.size();
+    let (n, c) = (s[0], s[1]);
+    let a = crop(&quantize(pred), border);
+    let b = crop(&quantize(gt), border);
+    let mse = (&a - &b)
+        .square()
+        .mean_dim([1i64, 2, 3].as_slice(), false, Kind::Double);
+    let mse = Vec::<f64>::try_from(mse).unwrap_or_else(|_| vec![f64::NAN; n as usize]);
+    let psnrs = mse
+        .iter()
+        .map(|&m| {
+            if m == 0.0 {
+                f64::INFINITY
+            } else {
+                20.0 * (255.0 / m.sqrt()).log10()
+            }
+        })
+        .collect();
+    let cs = a.size();
+    let (h, w) = (cs[2], cs[3]);
+    let flat = |x: &Tensor| x.to_kind(Kind::Float).reshape([n * c, 1, h, w]);
+    let (a, b) = (flat(&a), flat(&b));
+    let win = window(a.device()).to_kind(Kind::Float);
+    let f = |x: &Tensor| x.conv2d(&win, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1);
+    let (c1, c2) = ((0.01f64 * 255.0).powi(2), (0.03f64 * 255.0).powi(2));
+    let (mu1, mu2) = (f(&a), f(&b));
+    let (a0, b0) = (&a - 128.0, &b - 128.0);
+    let (m1, m2) = (&mu1 - 128.0, &mu2 - 128.0);
+    let s1 = f(&a0.square()) - m1.square();
+    let s2 = f(&b0.square()) - m2.square();
+    let s12 = f(&(&a0 * &b0)) - &m1 * &m2;
+    let map = ((&mu1 * &mu2 * 2.0 + c1) * (s12 * 2.0 + c2))
+        / ((mu1.square() + mu2.square() + c1) * (s1 + s2 + c2));
+    let per =
+        map.to_kind(Kind::Double)
+            .reshape([n, -1])
+            .mean_dim([1i64].as_slice(), false, Kind::Double);
+    let ssims = Vec::<f64>::try_from(per).unwrap_or_else(|_| vec![f64::NAN; n as usize]);
+    (psnrs, ssims)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -81,5 +127,33 @@ mod tests {
         let p = psnr(&b, &c, 0);
         assert!((p - 20.0 * (25.5f64).log10()).abs() < 1e-6, "{p}");
         assert!(ssim(&b, &c, 0) < 1.0);
+    }
+
+    #[test]
+    fn batched_scores_equal_the_per_frame_protocol() {
+        tch::manual_seed(3);
+        let gt = Tensor::rand([4, 3, 48, 40], (Kind::Float, Device::Cpu));
+        let noise = Tensor::randn([4, 3, 48, 40], (Kind::Float, Device::Cpu)) * 0.05;
+        let pred = (&gt + noise).clamp(0.0, 1.0);
+        let (p, s) = psnr_ssim_frames(&pred, &gt, 4);
+        for k in 0..4 {
+            let (pk, sk) = (
+                psnr(&pred.get(k), &gt.get(k), 4),
+                ssim(&pred.get(k), &gt.get(k), 4),
+            );
+            assert!(
+                (p[k as usize] - pk).abs() < 1e-9,
+                "psnr {} vs {pk}",
+                p[k as usize]
+            );
+            assert!(
+                (s[k as usize] - sk).abs() < 1e-5,
+                "ssim {} vs {sk}",
+                s[k as usize]
+            );
+        }
+        let (p, s) = psnr_ssim_frames(&gt, &gt, 0);
+        assert!(p.iter().all(|v| v.is_infinite()));
+        assert!(s.iter().all(|v| (v - 1.0).abs() < 1e-6));
     }
 }

@@ -6,14 +6,10 @@ pub mod report;
 
 use tch::Tensor;
 
-/// PSNR/SSIM of 9 predicted frames against 9 GT frames (both `[9, 3, H, W]`), averaged over the
-/// frames.
+/// PSNR/SSIM of predicted frames against GT frames (both `[N, 3, H, W]`), averaged over the
+/// frames ([`metrics::psnr_ssim_frames`]).
 pub fn score_frames(pred: &Tensor, gt: &Tensor, border: i64) -> (f64, f64) {
-    let n = pred.size()[0];
-    let (mut p, mut s) = (0.0, 0.0);
-    for k in 0..n {
-        p += metrics::psnr(&pred.get(k), &gt.get(k), border);
-        s += metrics::ssim(&pred.get(k), &gt.get(k), border);
-    }
-    (p / n as f64, s / n as f64)
+    let (p, s) = metrics::psnr_ssim_frames(pred, gt, border);
+    let n = p.len().max(1) as f64;
+    (p.iter().sum::<f64>() / n, s.iter().sum::<f64>() / n)
 }

@@ -70,6 +70,17 @@ impl Score {
 
 type Table = BTreeMap<String, BTreeMap<String, Score>>;
 
+/// The wall time of an evaluation, seconds: waiting for decoded pairs (decoding runs on a
+/// loader thread, overlapped with the rest), correcting (every subject), scoring (every method
+/// incl. the baselines), and in all.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct TimeSplit {
+    pub load_wait: f64,
+    pub correct: f64,
+    pub score: f64,
+    pub total: f64,
+}
+
 /// The evaluation result.
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalReport {
@@ -85,6 +96,8 @@ pub struct EvalReport {
     pub mean: BTreeMap<String, Score>,
     /// Subject → mean time per pair (9 frames), seconds.
     pub secs_per_pair: BTreeMap<String, f64>,
+    /// Where the evaluation's wall time went.
+    pub time: TimeSplit,
     pub pairs: usize,
 }
 
@@ -124,44 +137,67 @@ pub fn evaluate(
     let (mut seqs, mut groups) = (Table::new(), Table::new());
     let mut total: BTreeMap<String, Score> = BTreeMap::new();
     let mut secs: BTreeMap<String, f64> = BTreeMap::new();
-    for (i, s) in data.samples.iter().enumerate() {
-        let l = load(s, true)?;
-        let gt = l.gs.ok_or_else(|| {
-            Error::InvalidArgument(format!("{}: missing GT frames", s.t2b.display()))
-        })?;
-        // Readers give BGR (the network's order); scoring is per channel, done in RGB.
-        let gt = bgr_to_rgb(&gt, 1);
-        let group = group_of(s);
-        let pair = RsPair::from_bgr(&l.x)?;
-        let on_device = RsPair {
-            t2b: pair.t2b.to_device(device),
-            b2t: pair.b2t.to_device(device),
-        };
-        let mut outs = Vec::new();
-        for sub in subjects {
+    let mut split = TimeSplit::default();
+    let started = Instant::now();
+    // Decoding the next pairs (11 PNGs each) overlaps the correction of this one.
+    let (tx, rx) = std::sync::mpsc::sync_channel(2);
+    let samples = &data.samples;
+    std::thread::scope(|scope| -> Result<()> {
+        scope.spawn(move || {
+            for s in samples {
+                if tx.send(load(s, true).map(|l| (l, group_of(s)))).is_err() {
+                    return;
+                }
+            }
+        });
+        for (i, s) in data.samples.iter().enumerate() {
             let t = Instant::now();
-            outs.push(sub.correct(&on_device, &sched)?);
-            *secs.entry(sub.name().to_string()).or_default() += t.elapsed().as_secs_f64();
-        }
-        let rep = |img: Tensor| img.unsqueeze(0).expand_as(&gt);
-        outs.push(rep(pair.t2b.shallow_clone()));
-        outs.push(rep(pair.b2t.shallow_clone()));
-        outs.push(rep((&pair.t2b + &pair.b2t) * 0.5));
-        for (m, o) in names.iter().zip(outs.iter()) {
-            let (p, q) = score_frames(o, &gt, border);
-            let add = |t: &mut Table, key: &str| {
-                t.entry(m.clone())
-                    .or_default()
-                    .entry(key.to_string())
-                    .or_default()
-                    .add(p, q)
+            let (l, group) = rx
+                .recv()
+                .map_err(|_| Error::Internal("the evaluation loader stopped".into()))??;
+            split.load_wait += t.elapsed().as_secs_f64();
+            let gt = l.gs.ok_or_else(|| {
+                Error::InvalidArgument(format!("{}: missing GT frames", s.t2b.display()))
+            })?;
+            // Readers give BGR (the network's order); scoring is per channel, done in RGB.
+            let gt = bgr_to_rgb(&gt, 1);
+            let pair = RsPair::from_bgr(&l.x)?;
+            let on_device = RsPair {
+                t2b: pair.t2b.to_device(device),
+                b2t: pair.b2t.to_device(device),
             };
-            add(&mut seqs, &s.seq);
-            add(&mut groups, &group);
-            total.entry(m.clone()).or_default().add(p, q);
+            let mut outs = Vec::new();
+            for sub in subjects {
+                let t = Instant::now();
+                outs.push(sub.correct(&on_device, &sched)?);
+                let dt = t.elapsed().as_secs_f64();
+                *secs.entry(sub.name().to_string()).or_default() += dt;
+                split.correct += dt;
+            }
+            let t = Instant::now();
+            let rep = |img: Tensor| img.unsqueeze(0).expand_as(&gt);
+            outs.push(rep(pair.t2b.shallow_clone()));
+            outs.push(rep(pair.b2t.shallow_clone()));
+            outs.push(rep((&pair.t2b + &pair.b2t) * 0.5));
+            for (m, o) in names.iter().zip(outs.iter()) {
+                let (p, q) = score_frames(o, &gt, border);
+                let add = |t: &mut Table, key: &str| {
+                    t.entry(m.clone())
+                        .or_default()
+                        .entry(key.to_string())
+                        .or_default()
+                        .add(p, q)
+                };
+                add(&mut seqs, &s.seq);
+                add(&mut groups, &group);
+                total.entry(m.clone()).or_default().add(p, q);
+            }
+            split.score += t.elapsed().as_secs_f64();
+            progress(i + 1, data.len());
         }
-        progress(i + 1, data.len());
-    }
+        Ok(())
+    })?;
+    split.total = started.elapsed().as_secs_f64();
     let finish = |t: Table| -> Table {
         t.into_iter()
             .map(|(m, v)| (m, v.into_iter().map(|(k, s)| (k, s.finish())).collect()))
@@ -175,6 +211,7 @@ pub fn evaluate(
         per_group: finish(groups),
         mean: total.into_iter().map(|(k, v)| (k, v.finish())).collect(),
         secs_per_pair: secs.into_iter().map(|(k, v)| (k, v / n)).collect(),
+        time: split,
         pairs: data.len(),
     })
 }
@@ -230,6 +267,12 @@ impl EvalReport {
             s.push_str(&format!(" {m} {t:.3} s;"));
         }
         s.pop();
+        let t = &self.time;
+        s.push_str(&format!(
+            "\nwall time {:.1} s: correcting {:.1} s, scoring {:.1} s, waiting for decoded pairs \
+             {:.1} s",
+            t.total, t.correct, t.score, t.load_wait
+        ));
         s.push_str("\n\n");
         s.push_str(&self.table("sequence", &self.rows(&self.per_sequence)));
         s
