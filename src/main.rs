@@ -3,5 +3,6 @@
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
+    drsc::threads::bound_openmp_spinning();
     drsc::cli::main()
 }

@@ -35,6 +35,43 @@ pub fn apply(explicit: Option<usize>) -> crate::Result<usize> {
     Ok(n)
 }
 
+/// Environment variable that stops [`bound_openmp_spinning`] from re-executing (set by it, so
+/// the new image does not loop; users may set it to opt out).
+pub const SPIN_ENV_SET: &str = "DRSC_OMP_ENV_SET";
+
+/// OpenMP (libgomp, inside libtorch) lets idle pool threads spin for a long time before they
+/// sleep; when other processes need the cores, those spinning threads take them from the thread
+/// doing the work, and on a busy 2-core machine a 640×640 geometric correction took 45 s with
+/// two threads instead of 6 s with one. A short spin (`GOMP_SPINCOUNT=10000`) keeps almost all
+/// of the idle-machine speed and takes the slowdown away (9 s). libgomp reads its environment
+/// when the binary is loaded, so the binary re-executes itself once with it set, unless the
+/// user already chose (`OMP_WAIT_POLICY`, `GOMP_SPINCOUNT`, or [`SPIN_ENV_SET`] to opt out).
+/// Returns only when no re-execution happened (or it failed).
+#[cfg(unix)]
+pub fn bound_openmp_spinning() {
+    use std::os::unix::process::CommandExt;
+    let chosen = ["OMP_WAIT_POLICY", "GOMP_SPINCOUNT", SPIN_ENV_SET]
+        .iter()
+        .any(|v| std::env::var_os(v).is_some());
+    if chosen {
+        return;
+    }
+    let Ok(exe) = std::env::current_exe() else {
+        return;
+    };
+    let err = std::process::Command::new(exe)
+        .args(std::env::args_os().skip(1))
+        .env("GOMP_SPINCOUNT", "10000")
+        .env(SPIN_ENV_SET, "1")
+        .exec();
+    // `exec` returns only on failure: carry on with libgomp's defaults.
+    eprintln!("drsc: note: could not re-execute with a bounded OpenMP spin ({err}); continuing");
+}
+
+/// No OpenMP environment to set on this platform.
+#[cfg(not(unix))]
+pub fn bound_openmp_spinning() {}
+
 #[cfg(test)]
 mod tests {
     use super::*;
