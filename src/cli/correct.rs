@@ -3,8 +3,8 @@
 use super::model_args::{Method, ModelArgs};
 use crate::geometric::GeometricCorrector;
 use crate::imageio;
-use crate::infer::{Corrector, RsPair, Schedule};
-use crate::timing::TimingSpec;
+use crate::infer::{Corrector, RsPair};
+use crate::timing::{Names, RawTiming, TimingSpec};
 pub use crate::timing::{FrameEntry, FramesJson};
 use crate::{Error, Result};
 use std::path::PathBuf;
@@ -50,28 +50,28 @@ pub struct TimingArgs {
 }
 
 impl TimingArgs {
-    /// The library's timing request.
-    pub fn spec(&self) -> TimingSpec {
-        TimingSpec {
+    /// The library's validated timing request (messages name these flags).
+    ///
+    /// # Errors
+    /// [`crate::Error::InvalidArgument`] for conflicting or out-of-range values.
+    pub fn spec(&self) -> Result<TimingSpec> {
+        RawTiming {
             frames: self.frames,
             times: self.times.clone(),
             fps: self.fps,
             readout_us: self.readout_us,
         }
-    }
-
-    /// The schedule for an image of height `h`.
-    pub fn schedule(&self, h: usize) -> Result<Schedule> {
-        self.spec().schedule(h)
+        .validate(Names::CLI)
     }
 }
 
 pub fn run(a: CorrectArgs) -> Result<()> {
+    let timing = a.timing.spec()?;
     let t2b = imageio::read(&a.t2b)?;
     let b2t = imageio::read(&a.b2t)?;
     let pair = RsPair::from_images(&t2b, &b2t)?;
     let (h, w) = pair.size();
-    let schedule = a.timing.schedule(h)?;
+    let schedule = timing.schedule(h)?;
     let started = std::time::Instant::now();
     let explicit = a.model.model.is_some();
     if let Some(note) = a.method.auto_note(explicit) {
@@ -96,7 +96,7 @@ pub fn run(a: CorrectArgs) -> Result<()> {
         "corrected"
     );
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
-    let json = FramesJson::new((w, h), &a.timing.spec(), info, &schedule.times);
+    let json = FramesJson::new((w, h), &timing, info, &schedule.times);
     for entry in &json.frames {
         let img = imageio::RgbImage::from_tensor(&frames.get(entry.index as i64))?;
         imageio::write_png(&img, &a.out.join(&entry.file))?;

@@ -101,8 +101,33 @@ pub fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("drsc: error: {e:#}");
-            ExitCode::from(1)
+            ExitCode::from(exit_code(&e))
         }
+    }
+}
+
+/// Exit status for success.
+pub const EXIT_OK: u8 = 0;
+/// Exit status for an internal failure (libtorch, a bug, an unexpected I/O error).
+pub const EXIT_INTERNAL: u8 = 1;
+/// Exit status for a usage error: bad flags or flag values (clap's own errors use it too), a
+/// device the machine lacks.
+pub const EXIT_USAGE: u8 = 2;
+/// Exit status for bad input: an image, weights or data file that cannot be used or read.
+pub const EXIT_INPUT: u8 = 3;
+
+/// The exit status for a failed command (README "Exit codes").
+pub fn exit_code(e: &crate::Error) -> u8 {
+    use crate::Error;
+    match e {
+        Error::InvalidArgument(_) | Error::Device(_) => EXIT_USAGE,
+        Error::InvalidImage(_)
+        | Error::UnsupportedFormat(_)
+        | Error::Decode { .. }
+        | Error::Weights { .. }
+        | Error::NoModel(_)
+        | Error::Io { .. } => EXIT_INPUT,
+        _ => EXIT_INTERNAL,
     }
 }
 

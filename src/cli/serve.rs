@@ -70,6 +70,21 @@ pub struct ServeArgs {
     /// WebSocket: server ping interval, seconds.
     #[arg(long, env = "DRSC_WS_PING_INTERVAL", default_value_t = 15.0)]
     pub ws_ping_interval: f64,
+    /// WebSocket sessions open at once, server-wide; an upgrade beyond it gets 503.
+    #[arg(long, env = "DRSC_MAX_WS_SESSIONS", default_value_t = 64)]
+    pub max_ws_sessions: usize,
+    /// WebSocket: bytes one session may hold in flight (pairs not yet answered plus frames
+    /// not yet sent), MiB.
+    #[arg(long, env = "DRSC_WS_MAX_SESSION_MB", default_value_t = 256)]
+    pub ws_max_session_mb: usize,
+    /// Pixels held by all admitted pairs together (a W×H pair with N frames holds
+    /// W·H·(2+N) from admission until its answer is encoded); beyond it 429.
+    #[arg(long, env = "DRSC_MAX_INFLIGHT_PIXELS", default_value_t = server::DEFAULT_MAX_INFLIGHT_PIXELS)]
+    pub max_inflight_pixels: usize,
+    /// File of API tokens, one per line: `/v1/*` then requires `Authorization: Bearer TOKEN`
+    /// (or `?token=`). Reloaded on SIGHUP and when the file changes.
+    #[arg(long, env = "DRSC_API_KEYS_FILE")]
+    pub api_keys_file: Option<std::path::PathBuf>,
 }
 
 fn secs(name: &str, v: f64) -> Result<Duration> {
@@ -115,11 +130,14 @@ impl ServeArgs {
             request_timeout: secs("request-timeout", self.request_timeout)?,
             drain_timeout: secs("drain-timeout", self.drain_timeout)?,
             max_concurrent_requests: self.max_concurrent_requests,
+            max_inflight_pixels: self.max_inflight_pixels,
             ws: WsConfig {
                 default_window: self.ws_window.max(1),
                 max_window: self.ws_max_window.max(self.ws_window).max(1),
                 ping_interval: secs("ws-ping-interval", self.ws_ping_interval)?,
                 idle_timeout: secs("ws-idle-timeout", self.ws_idle_timeout)?,
+                max_sessions: self.max_ws_sessions,
+                max_session_bytes: self.ws_max_session_mb.saturating_mul(1 << 20),
             },
         };
         Ok((engine, server))
@@ -169,6 +187,12 @@ impl ServeArgs {
 
 pub fn run(a: ServeArgs) -> Result<()> {
     let (engine_cfg, server_cfg) = a.configs()?;
+    let keys = a
+        .api_keys_file
+        .as_ref()
+        .map(server::auth::ApiKeys::load)
+        .transpose()?
+        .map(Arc::new);
     let factory = a.factory();
     // Fail fast, with the loader's message, before binding anything (no model, bad file).
     drop(factory(0)?);
@@ -194,7 +218,12 @@ pub fn run(a: ServeArgs) -> Result<()> {
             metrics.engine.clone(),
         )
         .map_err(|e| Error::io("worker threads", e))?;
-        let state = AppState::new(engine, server_cfg, metrics);
+        let mut state = AppState::new(engine, server_cfg, metrics);
+        if let Some(keys) = keys {
+            tracing::info!(file = %keys.path().display(), tokens = keys.len(), "/v1 requires an API token");
+            keys.watch();
+            state = state.with_api_keys(keys);
+        }
         tracing::info!(
             addr = %a.listen,
             workers = a.workers,

@@ -49,6 +49,9 @@ pub struct StreamArgs {
     /// Pace sending like a live camera (one pair per capture interval).
     #[arg(long)]
     pub live: bool,
+    /// API token for servers started with --api-keys-file (sent as Authorization: Bearer).
+    #[arg(long, env = "DRSC_TOKEN", hide_env_values = true)]
+    pub token: Option<String>,
 }
 
 pub fn run(a: StreamArgs) -> Result<()> {
@@ -69,7 +72,7 @@ pub fn run(a: StreamArgs) -> Result<()> {
         EncodingArg::Raw => (v1::Encoding::RawRgb8, "rgb"),
     };
     let opts = stream::StreamOptions {
-        timing: a.timing.spec(),
+        timing: a.timing.spec()?,
         encoding,
         policy: match a.policy {
             PolicyArg::Block => v1::DropPolicy::Block,
@@ -79,6 +82,7 @@ pub fn run(a: StreamArgs) -> Result<()> {
         pace: a
             .live
             .then(|| Duration::from_secs_f64(a.capture_interval_us / 1e6)),
+        token: a.token.clone(),
     };
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()

@@ -3,7 +3,7 @@
 
 use crate::proto::v1::{self, client_message, server_message, ClientMessage, ServerMessage};
 use crate::proto::SUBPROTOCOL_V1;
-use crate::timing::TimingSpec;
+use crate::timing::{FrameTimes, TimingSpec};
 use crate::{Error, Result};
 use futures_util::{SinkExt, StreamExt};
 use prost::Message as _;
@@ -32,6 +32,8 @@ pub struct StreamOptions {
     pub window: u32,
     /// Pause between pairs (a live source); `None` sends as fast as credits allow.
     pub pace: Option<Duration>,
+    /// API token, sent as `Authorization: Bearer` (servers with `--api-keys-file`).
+    pub token: Option<String>,
 }
 
 /// A received frame.
@@ -101,21 +103,25 @@ pub async fn run(url: &str, pairs: Vec<PairBytes>, opts: &StreamOptions) -> Resu
             .parse()
             .map_err(|_| Error::InvalidArgument("subprotocol".into()))?,
     );
+    if let Some(token) = &opts.token {
+        let v = format!("Bearer {token}")
+            .parse()
+            .map_err(|_| Error::InvalidArgument("the API token is not a valid header value".into()))?;
+        req.headers_mut().insert("authorization", v);
+    }
     let (mut ws, _) = tokio_tungstenite::connect_async(req).await.map_err(net)?;
     let t0 = Instant::now();
     let t = &opts.timing;
-    let timing = if let Some(times) = &t.times {
-        Some(v1::config::Timing::Times(v1::Times {
+    let timing = Some(match t.frames() {
+        FrameTimes::Times(times) => v1::config::Timing::Times(v1::Times {
             times: times.clone(),
-        }))
-    } else if let Some(fps) = t.fps {
-        Some(v1::config::Timing::Fps(fps))
-    } else {
-        t.frames.map(|n| v1::config::Timing::Frames(n as u32))
-    };
+        }),
+        FrameTimes::Fps(fps) => v1::config::Timing::Fps(*fps),
+        FrameTimes::Uniform(n) => v1::config::Timing::Frames(*n as u32),
+    });
     ws.send(encode(client_message::Msg::Config(v1::Config {
         timing,
-        readout_us: t.readout_us.unwrap_or(0.0),
+        readout_us: t.readout_us().unwrap_or(0.0),
         encoding: opts.encoding as i32,
         drop_policy: opts.policy as i32,
         window: opts.window,

@@ -82,15 +82,26 @@ pub struct Encoded {
     pub body: Vec<u8>,
 }
 
-fn enc_err(what: &str, e: impl std::fmt::Display) -> Error {
-    Error::Decode {
-        what: what.into(),
+/// An encoder failed on frames the engine produced: a server fault (500), never the client's.
+#[derive(Debug, Clone, thiserror::Error, PartialEq)]
+#[error("cannot encode the frames ({what}): {reason}")]
+pub struct EncodeError {
+    pub what: &'static str,
+    pub reason: String,
+}
+
+/// `Result` of the encoders.
+pub type EncodeResult<T> = std::result::Result<T, EncodeError>;
+
+fn enc_err(what: &'static str, e: impl std::fmt::Display) -> EncodeError {
+    EncodeError {
+        what,
         reason: e.to_string(),
     }
 }
 
 /// One frame (interleaved RGB8) as PNG, fast compression.
-pub fn png_frame(rgb: &[u8], w: usize, h: usize) -> Result<Vec<u8>> {
+pub fn png_frame(rgb: &[u8], w: usize, h: usize) -> EncodeResult<Vec<u8>> {
     let mut out = Vec::new();
     let mut enc = png::Encoder::new(&mut out, w as u32, h as u32);
     enc.set_color(png::ColorType::Rgb);
@@ -104,7 +115,7 @@ pub fn png_frame(rgb: &[u8], w: usize, h: usize) -> Result<Vec<u8>> {
 }
 
 /// One frame as JPEG (quality 90).
-pub fn jpeg_frame(rgb: &[u8], w: usize, h: usize) -> Result<Vec<u8>> {
+pub fn jpeg_frame(rgb: &[u8], w: usize, h: usize) -> EncodeResult<Vec<u8>> {
     let mut out = Vec::new();
     let enc = image::codecs::jpeg::JpegEncoder::new_with_quality(&mut out, 90);
     image::ImageEncoder::write_image(enc, rgb, w as u32, h as u32, image::ExtendedColorType::Rgb8)
@@ -116,7 +127,7 @@ pub fn jpeg_frame(rgb: &[u8], w: usize, h: usize) -> Result<Vec<u8>> {
 ///
 /// # Errors
 /// Encoder failures (not expected for valid frames).
-pub fn encode(out: &Output, manifest: &FramesJson, format: Format) -> Result<Encoded> {
+pub fn encode(out: &Output, manifest: &FramesJson, format: Format) -> EncodeResult<Encoded> {
     let (w, h) = (out.width, out.height);
     let body = match format {
         Format::Zip => zip_body(out, manifest)?,
@@ -157,7 +168,7 @@ pub fn encode(out: &Output, manifest: &FramesJson, format: Format) -> Result<Enc
                         png_base64: b64.encode(png_frame(rgb, w, h)?),
                     })
                 })
-                .collect::<Result<Vec<_>>>()?;
+                .collect::<EncodeResult<Vec<_>>>()?;
             serde_json::to_vec(&JsonBody {
                 width: w,
                 height: h,
@@ -174,7 +185,7 @@ pub fn encode(out: &Output, manifest: &FramesJson, format: Format) -> Result<Enc
     })
 }
 
-fn zip_body(out: &Output, manifest: &FramesJson) -> Result<Vec<u8>> {
+fn zip_body(out: &Output, manifest: &FramesJson) -> EncodeResult<Vec<u8>> {
     use zip::write::FileOptions;
     let mut z = zip::ZipWriter::new(Cursor::new(Vec::new()));
     let stored = FileOptions::default().compression_method(zip::CompressionMethod::Stored);
@@ -194,7 +205,7 @@ fn zip_body(out: &Output, manifest: &FramesJson) -> Result<Vec<u8>> {
     Ok(z.finish().map_err(|e| enc_err("zip", e))?.into_inner())
 }
 
-fn multipart_body(out: &Output, manifest: &FramesJson, boundary: &str) -> Result<Vec<u8>> {
+fn multipart_body(out: &Output, manifest: &FramesJson, boundary: &str) -> EncodeResult<Vec<u8>> {
     let mut body = Vec::new();
     for (entry, rgb) in manifest.frames.iter().zip(&out.frames) {
         let png = png_frame(rgb, out.width, out.height)?;
@@ -221,7 +232,7 @@ fn multipart_body(out: &Output, manifest: &FramesJson, boundary: &str) -> Result
 /// Preview frame delay: 10 frames per second.
 const PREVIEW_DELAY_MS: u16 = 100;
 
-fn apng_body(out: &Output) -> Result<Vec<u8>> {
+fn apng_body(out: &Output) -> EncodeResult<Vec<u8>> {
     let mut buf = Vec::new();
     let mut enc = png::Encoder::new(&mut buf, out.width as u32, out.height as u32);
     enc.set_color(png::ColorType::Rgb);
@@ -239,7 +250,7 @@ fn apng_body(out: &Output) -> Result<Vec<u8>> {
     Ok(buf)
 }
 
-fn gif_body(out: &Output) -> Result<Vec<u8>> {
+fn gif_body(out: &Output) -> EncodeResult<Vec<u8>> {
     use image::codecs::gif::{GifEncoder, Repeat};
     let mut buf = Vec::new();
     {

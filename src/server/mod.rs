@@ -5,10 +5,18 @@
 //! * [`ws`]: `GET /v1/stream`, live correction over protobuf messages ([`crate::proto`]).
 //! * [`health`]: KServe v2 liveness/readiness. [`metrics`]: Prometheus text and the HTTP
 //!   metrics middleware. [`web`]: the embedded web page. [`openapi`]: `GET /openapi.json`.
-//! * [`error`]: [`ApiError`], the JSON error every route returns.
+//! * [`admit`]: the one admission path of REST and WebSocket pairs (probe, size match, limits,
+//!   schedule, pixel budget, decode, submit).
+//! * [`auth`]: bearer tokens from `--api-keys-file` on `/v1/*`. [`body`]: draining unread
+//!   request bodies so that early errors reach the client. [`tls`]: the rustls listener.
+//! * [`error`]: [`ApiError`], the JSON error every route returns, and the middleware that turns
+//!   errors produced outside the handlers (405, 413, 414, layer errors) into the same JSON.
 //!
 //! The server sees the engine only as [`Infer`]; it never touches `tch` types.
 
+pub mod admit;
+pub mod auth;
+pub mod body;
 pub mod encode;
 pub mod error;
 pub mod health;
@@ -67,6 +75,12 @@ pub struct WsConfig {
     pub ping_interval: Duration,
     /// A session with no message from the client for this long and nothing in flight closes.
     pub idle_timeout: Duration,
+    /// Open sessions server-wide (`--max-ws-sessions`); an upgrade beyond it gets 503.
+    pub max_sessions: usize,
+    /// Bytes one session may hold in flight (`--ws-max-session-mb`): encoded pairs received
+    /// and not yet answered plus encoded frames not yet sent. A pair beyond it is refused
+    /// (`overloaded`), and finished pairs wait (under the pixel budget) until the client reads.
+    pub max_session_bytes: usize,
 }
 
 impl Default for WsConfig {
@@ -76,6 +90,8 @@ impl Default for WsConfig {
             max_window: 32,
             ping_interval: Duration::from_secs(15),
             idle_timeout: Duration::from_secs(60),
+            max_sessions: 64,
+            max_session_bytes: 256 << 20,
         }
     }
 }
@@ -90,8 +106,16 @@ pub struct ServerConfig {
     pub drain_timeout: Duration,
     /// Concurrent `POST /v1/correct` requests being handled (uploads included); more get 429.
     pub max_concurrent_requests: usize,
+    /// Server-wide budget of pixels held by admitted pairs (`--max-inflight-pixels`): from
+    /// admission (before decoding) until the response is encoded, a pair of W×H with N frames
+    /// holds W·H·(2 + N). A pair beyond the budget gets 429 (413 if it exceeds the whole budget).
+    pub max_inflight_pixels: usize,
     pub ws: WsConfig,
 }
+
+/// The default `--max-inflight-pixels`: one request at the default limits (4096², 64 frames)
+/// plus some; see README "Bounded memory" for the bytes per budget pixel.
+pub const DEFAULT_MAX_INFLIGHT_PIXELS: usize = 4096 * 4096 * 72;
 
 impl Default for ServerConfig {
     fn default() -> Self {
@@ -100,6 +124,7 @@ impl Default for ServerConfig {
             request_timeout: Duration::from_secs(30),
             drain_timeout: Duration::from_secs(30),
             max_concurrent_requests: 256,
+            max_inflight_pixels: DEFAULT_MAX_INFLIGHT_PIXELS,
             ws: WsConfig::default(),
         }
     }
@@ -117,6 +142,10 @@ pub struct AppState {
     shutdown_at: Arc<OnceLock<std::time::Instant>>,
     /// Open WebSocket sessions; `serve` waits for them at shutdown.
     sessions: Arc<Sessions>,
+    /// Pixels held by admitted pairs ([`ServerConfig::max_inflight_pixels`]).
+    pub budget: Arc<admit::PixelBudget>,
+    /// Accepted bearer tokens; `None`: `/v1/*` is open.
+    pub keys: Option<Arc<auth::ApiKeys>>,
 }
 
 /// Counts open WebSocket sessions (each holds a [`SessionGuard`]).
@@ -158,8 +187,11 @@ impl AppState {
     /// State over an engine; `metrics` should hold the engine's metrics registry.
     pub fn new(engine: Arc<dyn Infer>, cfg: ServerConfig, metrics: metrics::Metrics) -> Self {
         let (shutdown_tx, _) = watch::channel(false);
+        let budget = Arc::new(admit::PixelBudget::new(cfg.max_inflight_pixels));
         Self {
             engine,
+            budget,
+            keys: None,
             cfg: Arc::new(cfg),
             metrics,
             shutting_down: Arc::new(AtomicBool::new(false)),
@@ -187,10 +219,21 @@ impl AppState {
         }
     }
 
-    /// A guard that keeps [`serve`] waiting while a session is open.
-    pub fn session_guard(&self) -> SessionGuard {
-        self.sessions.open.fetch_add(1, Ordering::SeqCst);
-        SessionGuard(Arc::clone(&self.sessions))
+    /// Requires a bearer token from `keys` on `/v1/*`.
+    pub fn with_api_keys(mut self, keys: Arc<auth::ApiKeys>) -> Self {
+        self.keys = Some(keys);
+        self
+    }
+
+    /// A guard that keeps [`serve`] waiting while a session is open; `None` when
+    /// [`WsConfig::max_sessions`] are open already.
+    pub fn session_guard(&self) -> Option<SessionGuard> {
+        let max = self.cfg.ws.max_sessions;
+        self.sessions
+            .open
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| (n < max).then_some(n + 1))
+            .ok()?;
+        Some(SessionGuard(Arc::clone(&self.sessions)))
     }
 
     /// Open WebSocket sessions.
@@ -214,15 +257,28 @@ impl MakeRequestId for Counter {
 pub fn app(state: AppState) -> Router {
     let request_id = HeaderName::from_static("x-request-id");
     let body_limit = state.cfg.limits.max_body_bytes;
-    Router::new()
+    // `/v1/*`: tokens checked before any work; unread bodies drained (outermost) so that every
+    // early answer, 401 included, reaches a client that is still uploading.
+    let v1 = Router::new()
         .merge(rest::routes(&state))
         .merge(ws::routes())
+        .route_layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            auth::require_token,
+        ))
+        .route_layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            body::drain_unread,
+        ));
+    Router::new()
+        .merge(v1)
         .merge(health::routes())
         .merge(metrics::routes())
         .merge(openapi::routes())
         .merge(web::routes())
         .fallback(|| async { ApiError::new(axum::http::StatusCode::NOT_FOUND, "not_found", "no such route") })
         .layer(DefaultBodyLimit::max(body_limit))
+        .layer(axum::middleware::from_fn(error::json_errors))
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
             metrics::track_http,

@@ -1,11 +1,10 @@
 //! `POST /v1/correct` (one pair in, GS frames out) and `GET /v1/models`.
 
+use super::admit::{admit, Submission};
 use super::encode::{self, Format};
 use super::{ApiError, AppState};
-use crate::engine::{EngineError, Job};
-use crate::imageio;
-use crate::infer::{check_size, ModelInfo};
-use crate::timing::{FramesJson, TimingSpec};
+use crate::engine::{EngineError, EngineInfo};
+use crate::timing::{parse_times, FramesJson, Names, RawTiming};
 use axum::error_handling::HandleErrorLayer;
 use axum::extract::multipart::{Multipart, MultipartError, MultipartRejection};
 use axum::extract::{Query, State};
@@ -72,34 +71,27 @@ pub struct CorrectParams {
 /// Parameters as given, before validation.
 #[derive(Debug, Default)]
 struct RawParams {
-    timing: TimingSpec,
+    timing: RawTiming,
     format: Option<String>,
 }
 
 fn parse_num<T: std::str::FromStr>(name: &str, v: &str) -> Result<T, ApiError> {
-    v.trim()
-        .parse()
+    v.parse()
         .map_err(|_| ApiError::bad_request(format!("{name}: cannot parse {v:?} as a number")))
 }
 
 impl RawParams {
-    fn set(&mut self, name: &str, value: &str) -> Result<(), ApiError> {
+    fn set(&mut self, name: &str, value: &str, from_query: bool) -> Result<(), ApiError> {
         let dup = || ApiError::bad_request(format!("parameter {name} given twice"));
         let t = &mut self.timing;
         match name {
             "frames" if t.frames.is_none() => t.frames = Some(parse_num(name, value)?),
-            "times" if t.times.is_none() => {
-                t.times = Some(
-                    value
-                        .split(',')
-                        .filter(|s| !s.trim().is_empty())
-                        .map(|s| parse_num(name, s))
-                        .collect::<Result<_, _>>()?,
-                )
-            }
+            "times" if t.times.is_none() => t.times = Some(parse_times(name, value)?),
             "fps" if t.fps.is_none() => t.fps = Some(parse_num(name, value)?),
             "readout_us" if t.readout_us.is_none() => t.readout_us = Some(parse_num(name, value)?),
             "format" if self.format.is_none() => self.format = Some(value.to_string()),
+            // The API token (read by the auth layer), accepted here as a query parameter only.
+            "token" if from_query => {}
             "frames" | "times" | "fps" | "readout_us" | "format" => return Err(dup()),
             other => {
                 return Err(ApiError::bad_request(format!(
@@ -118,34 +110,6 @@ fn multipart_error(e: MultipartError) -> ApiError {
     } else {
         ApiError::bad_request(format!("malformed multipart body: {}", e.body_text()))
     }
-}
-
-/// Format check, dimensions from the header only (no decode), pixel limit.
-pub(crate) fn probe(
-    bytes: &[u8],
-    what: &str,
-    max_pixels: usize,
-) -> Result<(usize, usize), ApiError> {
-    let format = imageio::sniff_format(bytes).map_err(|e| match e {
-        crate::Error::UnsupportedFormat(m) => {
-            crate::Error::UnsupportedFormat(format!("{what}: {m}"))
-        }
-        other => other,
-    })?;
-    let (w, h) = image::ImageReader::with_format(std::io::Cursor::new(bytes), format)
-        .into_dimensions()
-        .map_err(|e| crate::Error::Decode {
-            what: what.into(),
-            reason: e.to_string(),
-        })?;
-    let (w, h) = (w as usize, h as usize);
-    if w.saturating_mul(h) > max_pixels {
-        return Err(ApiError::too_large(format!(
-            "{what} is {w}x{h} = {} pixels; this server accepts at most {max_pixels}",
-            w * h
-        )));
-    }
-    Ok((w, h))
 }
 
 fn ms(d: Duration) -> String {
@@ -218,7 +182,7 @@ async fn handle(
     let mut params = RawParams::default();
     let Query(pairs) = query.map_err(|e| ApiError::bad_request(e.body_text()))?;
     for (k, v) in &pairs {
-        params.set(k, v)?;
+        params.set(k, v, true)?;
     }
     let mut mp = multipart.map_err(|e| ApiError::bad_request(e.body_text()))?;
     let (mut t2b, mut b2t) = (None, None);
@@ -232,7 +196,7 @@ async fn handle(
             _ => {
                 let v = std::str::from_utf8(&bytes)
                     .map_err(|_| ApiError::bad_request(format!("field {name} is not text")))?;
-                params.set(&name, v)?;
+                params.set(&name, v, false)?;
             }
         }
     }
@@ -251,44 +215,27 @@ async fn handle(
                 .unwrap_or("*/*"),
         ),
     };
-    let (w, h) = probe(&t2b, "t2b", limits.max_pixels)?;
-    let (w2, h2) = probe(&b2t, "b2t", limits.max_pixels)?;
-    if (w, h) != (w2, h2) {
-        return Err(crate::Error::InvalidImage(format!(
-            "t2b is {w}x{h} but b2t is {w2}x{h2}: the two images of a pair must have the same size"
-        ))
-        .into());
-    }
-    check_size(h, w)?;
-    let n = params.timing.frame_count(h)?;
-    if n > limits.max_frames {
-        return Err(ApiError::too_large(format!(
-            "{n} frames requested; this server returns at most {} per pair",
-            limits.max_frames
-        )));
-    }
-    let schedule = params.timing.schedule(h)?;
-    let t = Instant::now();
-    let (t2b, b2t) = tokio::task::spawn_blocking(move || {
-        Ok::<_, crate::Error>((imageio::decode(&t2b, "t2b")?, imageio::decode(&b2t, "b2t")?))
-    })
-    .await
-    .map_err(|e| ApiError::internal(e.to_string()))??;
-    let decode_time = t.elapsed();
-    let ticket = state.engine.submit(Job {
-        t2b,
-        b2t,
-        schedule,
-        deadline: Some(deadline),
-    })?;
+    let timing = std::mem::take(&mut params.timing).validate(Names::API)?;
+    let admitted = admit(
+        state,
+        Submission {
+            t2b,
+            b2t,
+            timing: timing.clone(),
+            expect_size: None,
+            deadline,
+        },
+    )
+    .await?;
+    let decode_time = admitted.decode_time;
     // Dropping this future (client gone, deadline) drops the ticket: queued work is freed.
-    let out = ticket.await?;
+    let out = admitted.ticket.await?;
     let model = state
         .engine
         .info()
         .model
         .ok_or_else(|| ApiError::internal("engine reports no model"))?;
-    let manifest = FramesJson::new((out.width, out.height), &params.timing, model, &out.times);
+    let manifest = FramesJson::new((out.width, out.height), &timing, model, &out.times);
     let t = Instant::now();
     let (out, encoded) = tokio::task::spawn_blocking(move || {
         let e = encode::encode(&out, &manifest, format);
@@ -297,6 +244,8 @@ async fn handle(
     .await
     .map_err(|e| ApiError::internal(e.to_string()))?;
     let encoded = encoded?;
+    // The frames are encoded: the pair's pixels leave the budget.
+    drop(admitted.permit);
     let encode_time = t.elapsed();
     let mut resp = (StatusCode::OK, encoded.body).into_response();
     let hs = resp.headers_mut();
@@ -332,37 +281,34 @@ async fn handle(
     Ok(resp)
 }
 
-/// `GET /v1/models`.
+/// `GET /v1/models`: the engine's [`EngineInfo`] (model, workers, batching, queue) and the
+/// server's limits.
 #[derive(Debug, Serialize, utoipa::ToSchema)]
 pub struct ModelsBody {
-    /// The loaded model: preset, config, parameter count, source file, device.
+    /// The loaded model (preset, config, parameter count, source file, device), workers,
+    /// threads per worker, max batch, batch delay, queue capacity.
+    #[serde(flatten)]
     #[schema(value_type = Object)]
-    pub model: Option<ModelInfo>,
-    pub workers: usize,
-    pub threads_per_worker: Option<usize>,
-    pub max_batch: usize,
-    pub batch_delay_ms: f64,
-    pub queue_capacity: usize,
+    pub engine: EngineInfo,
     pub max_frames: usize,
     pub max_pixels: usize,
     pub max_body_bytes: usize,
+    pub max_inflight_pixels: usize,
+    /// Whether `/v1/*` requires an API token.
+    pub auth_required: bool,
 }
 
 /// The loaded model and how it is served.
 #[utoipa::path(get, path = "/v1/models", tag = "correction",
     responses((status = 200, body = ModelsBody)))]
 pub async fn models(State(state): State<AppState>) -> Json<ModelsBody> {
-    let i = state.engine.info();
     let l = state.cfg.limits;
     Json(ModelsBody {
-        model: i.model,
-        workers: i.workers,
-        threads_per_worker: i.threads_per_worker,
-        max_batch: i.max_batch,
-        batch_delay_ms: i.batch_delay_ms,
-        queue_capacity: i.queue_capacity,
+        engine: state.engine.info(),
         max_frames: l.max_frames,
         max_pixels: l.max_pixels,
         max_body_bytes: l.max_body_bytes,
+        max_inflight_pixels: state.cfg.max_inflight_pixels,
+        auth_required: state.keys.is_some(),
     })
 }

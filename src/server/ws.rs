@@ -1,34 +1,53 @@
 //! `GET /v1/stream`: live correction over WebSocket (subprotocol `drsc.v1`, binary protobuf
 //! messages of [`crate::proto::v1`]).
 //!
-//! Keepalive: pongs (and any message) prove the peer alive; a peer silent for two and a half
-//! ping intervals is dropped. The idle timeout counts application messages only.
-//!
 //! A session: Config → Ready; then pairs in, frames out in pair order, each pair closed by
-//! PairDone (or an Error with its seq, or Dropped) and one Credit. At most `window` pairs are
-//! outstanding: policy `block` refuses a pair beyond it (`window_exceeded`), `drop-oldest`
-//! discards the oldest pair no worker has started and reports it. Per-pair errors keep the
-//! session open. The server pings every `ping_interval`; a session silent for `idle_timeout`
-//! with nothing in flight is closed (1000). On shutdown, outstanding pairs are finished, new
-//! ones refused, and the socket closed with 1001.
+//! PairDone (or an Error with its seq, or Dropped) and one Credit. Pairs go through the same
+//! admission as REST requests ([`super::admit`]). At most `window` pairs are in flight: policy
+//! `block` refuses a pair beyond it (`window_exceeded`); `drop-oldest` discards the oldest
+//! pair no worker has started, and when every pair in flight has started it keeps the new
+//! pair as the one waiting pair (a newer one replaces it, reported Dropped): a live stream
+//! always keeps its newest pair. After `End`, new pairs are refused (`ended`). Per-pair
+//! errors keep the session open.
+//!
+//! Reading, the work on pairs and writing run apart: a writer sends queued messages while
+//! the reader keeps reading, pinging and admitting, and pairs decode, wait for the engine and
+//! encode concurrently (answered in pair order). Bounds: `--max-ws-sessions` server-wide (503
+//! before the upgrade beyond it), `--ws-max-session-mb` per session (encoded pairs not yet
+//! answered plus encoded frames not yet sent; a pair beyond it gets `overloaded`, and finished
+//! pairs wait to be encoded while the client is not reading), and the server-wide pixel
+//! budget.
+//!
+//! Keepalive: pongs (and any message) prove the peer alive; a peer silent for two and a half
+//! ping intervals is dropped. The idle timeout counts application messages only: a session
+//! silent for `idle_timeout` with nothing in flight is closed (1000). On shutdown, outstanding
+//! pairs are finished, new ones refused, and the socket closed with 1001.
 
+use super::admit::{admit, Admitted, PixelPermit, Submission};
+use super::encode::EncodeResult;
 use super::{ApiError, AppState};
-use crate::engine::{EngineError, Job, Ticket};
-use crate::imageio;
-use crate::infer::{check_size, Schedule};
+use crate::engine::{EngineError, Output};
 use crate::proto::v1::{self, client_message, config, server_message, ServerMessage};
 use crate::proto::SUBPROTOCOL_V1;
-use crate::timing::TimingSpec;
+use crate::timing::{Names, RawTiming, TimingSpec};
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::Router;
+use futures_util::future::BoxFuture;
 use futures_util::{Sink, SinkExt, Stream, StreamExt};
 use prost::Message as _;
 use std::collections::VecDeque;
+use std::future::Future;
+use std::pin::Pin;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::task::{Context, Poll};
 use std::time::Instant;
+use tokio::sync::{mpsc, Notify};
+use tokio::task::JoinHandle;
 
 pub fn routes() -> Router<AppState> {
     Router::new().route("/v1/stream", get(upgrade))
@@ -53,7 +72,20 @@ async fn upgrade(State(state): State<AppState>, ws: WebSocketUpgrade) -> Respons
         )
         .into_response();
     }
+    let Some(guard) = state.session_guard() else {
+        return ApiError::new(
+            StatusCode::SERVICE_UNAVAILABLE,
+            "too_many_sessions",
+            format!(
+                "{} WebSocket sessions are open, the most this server allows; retry later",
+                state.cfg.ws.max_sessions
+            ),
+        )
+        .with_retry_after(1)
+        .into_response();
+    };
     ws.on_upgrade(move |socket: WebSocket| async move {
+        let _guard = guard;
         let (sink, stream) = socket.split();
         run_session(sink, stream, state).await;
     })
@@ -68,11 +100,35 @@ struct StreamConfig {
     window: u32,
 }
 
-/// A pair handed to the engine, waiting for its frames.
+/// Where a pair in flight stands.
+enum Stage {
+    /// Probing, decoding, submitting.
+    Admitting(BoxFuture<'static, Result<Admitted, ApiError>>),
+    /// In the engine (queued or running).
+    Queued(Admitted),
+    /// Frames ready, waiting for room in the session's byte bound to be encoded.
+    Finished(Output, PixelPermit),
+    /// Frames being encoded on the blocking pool.
+    Encoding(JoinHandle<EncodeResult<Vec<Vec<u8>>>>, Output, PixelPermit),
+    /// The answer, to send when the pairs before it are answered.
+    Done(Vec<ServerMessage>),
+}
+
+/// What [`Session::poll_progress`] found a pair's stage ready for.
+enum Step {
+    Admitted(Result<Admitted, ApiError>),
+    Ran(Result<Output, EngineError>),
+    Encode,
+    Encoded(Result<EncodeResult<Vec<Vec<u8>>>, tokio::task::JoinError>),
+}
+
+/// A pair in flight.
 struct Pending {
     seq: u64,
     capture_ts_ns: i64,
-    ticket: Ticket,
+    /// Encoded size of the pair as received.
+    bytes: usize,
+    stage: Stage,
 }
 
 fn err_msg(seq: Option<u64>, code: &str, message: impl Into<String>) -> ServerMessage {
@@ -91,51 +147,119 @@ fn credit() -> ServerMessage {
     }
 }
 
-fn engine_code(e: &EngineError) -> &'static str {
-    match e {
-        EngineError::QueueFull { .. } => "overloaded",
-        EngineError::NotReady => "not_ready",
-        EngineError::ShuttingDown => "shutting_down",
-        EngineError::DeadlineExceeded => "timeout",
-        EngineError::Invalid(_) => "invalid_image",
-        EngineError::WorkerFailed(_) => "internal",
+fn dropped(seq: u64, reason: &str) -> ServerMessage {
+    ServerMessage {
+        msg: Some(server_message::Msg::Dropped(v1::Dropped {
+            seq,
+            reason: reason.into(),
+        })),
     }
 }
 
-fn lib_code(e: &crate::Error) -> &'static str {
-    match e {
-        crate::Error::UnsupportedFormat(_) => "unsupported_format",
-        crate::Error::Decode { .. } => "decode",
-        crate::Error::InvalidImage(_) => "invalid_image",
-        crate::Error::InvalidArgument(_) => "bad_config",
-        _ => "internal",
+/// A pair's refusal: the error (same code and message as REST) and its credit.
+fn refusal(seq: u64, e: &ApiError) -> Vec<ServerMessage> {
+    vec![err_msg(Some(seq), e.code, e.message.clone()), credit()]
+}
+
+/// Messages to the writer, with the bytes the session counts for them.
+struct Outbox {
+    tx: mpsc::UnboundedSender<(Message, usize)>,
+    queued: Arc<AtomicUsize>,
+    sent: Arc<Notify>,
+}
+
+impl Outbox {
+    /// Queues a message; false once the writer is gone.
+    fn send(&self, m: &ServerMessage) -> bool {
+        let b = m.encode_to_vec();
+        let n = b.len();
+        self.queued.fetch_add(n, Ordering::SeqCst);
+        self.tx.send((Message::Binary(b.into()), n)).is_ok()
     }
+
+    fn control(&self, m: Message) -> bool {
+        self.tx.send((m, 0)).is_ok()
+    }
+
+    /// Encoded bytes queued and not yet written.
+    fn queued(&self) -> usize {
+        self.queued.load(Ordering::SeqCst)
+    }
+}
+
+/// Sends what the session queues until it stops (after a Close) or the peer is gone.
+async fn write_loop<S>(
+    mut sink: S,
+    mut rx: mpsc::UnboundedReceiver<(Message, usize)>,
+    queued: Arc<AtomicUsize>,
+    sent: Arc<Notify>,
+) where
+    S: Sink<Message> + Unpin,
+{
+    while let Some((m, n)) = rx.recv().await {
+        let close = matches!(m, Message::Close(_));
+        let ok = sink.send(m).await.is_ok();
+        queued.fetch_sub(n, Ordering::SeqCst);
+        sent.notify_waiters();
+        if !ok || close {
+            break;
+        }
+    }
+    let _ = sink.close().await;
 }
 
 struct Session {
     state: AppState,
     cfg: Option<StreamConfig>,
-    /// `(H, W)` of the first pair, and its schedule.
-    geometry: Option<((usize, usize), Schedule)>,
+    /// `(W, H)` of the first pair: the stream keeps it.
+    size: Option<(usize, usize)>,
     outstanding: VecDeque<Pending>,
+    /// drop-oldest: the newest pair, held while every pair in flight has started.
+    waiting: Option<v1::Pair>,
+    out: Outbox,
 }
 
 /// Runs one session until the client leaves, ends, idles out, or the server shuts down.
 /// Generic over the socket halves so tests can drive it with channels.
-pub async fn run_session<S, R, E>(mut sink: S, mut stream: R, state: AppState)
+pub async fn run_session<S, R, E>(sink: S, stream: R, state: AppState)
 where
     S: Sink<Message> + Unpin,
     R: Stream<Item = Result<Message, E>> + Unpin,
     E: std::fmt::Display,
 {
-    let _guard = state.session_guard();
+    let (tx, rx) = mpsc::unbounded_channel();
+    let queued = Arc::new(AtomicUsize::new(0));
+    let sent = Arc::new(Notify::new());
+    let linger = state.cfg.drain_timeout;
+    let writer = write_loop(sink, rx, Arc::clone(&queued), Arc::clone(&sent));
+    let out = Outbox { tx, queued, sent };
+    let reader = read_loop(stream, state, out);
+    tokio::pin!(writer, reader);
+    tokio::select! {
+        // The session ended: let the writer send what is queued (the Close last).
+        _ = &mut reader => {
+            let _ = tokio::time::timeout(linger, writer).await;
+        }
+        // The peer is gone: dropping the reader drops its tickets, freeing queued work.
+        _ = &mut writer => {}
+    }
+}
+
+async fn read_loop<R, E>(mut stream: R, state: AppState, out: Outbox)
+where
+    R: Stream<Item = Result<Message, E>> + Unpin,
+    E: std::fmt::Display,
+{
     let ws = state.cfg.ws;
     let mut shutdown = state.shutdown_signal();
+    let sent = Arc::clone(&out.sent);
     let mut s = Session {
         state,
         cfg: None,
-        geometry: None,
+        size: None,
         outstanding: VecDeque::new(),
+        waiting: None,
+        out,
     };
     let mut ping = tokio::time::interval_at(
         tokio::time::Instant::now() + ws.ping_interval,
@@ -147,23 +271,27 @@ where
     let mut closing: Option<(u16, &'static str)> =
         (*shutdown.borrow()).then_some((CLOSE_GOING_AWAY, "server shutting down"));
     loop {
+        if !s.flush() {
+            return;
+        }
         if let Some((code, reason)) = closing {
-            if s.outstanding.is_empty() {
+            if s.outstanding.is_empty() && s.waiting.is_none() {
                 let frame = CloseFrame {
                     code,
                     reason: reason.into(),
                 };
-                let _ = sink.send(Message::Close(Some(frame))).await;
+                s.out.control(Message::Close(Some(frame)));
                 return;
             }
         }
+        let idle = s.outstanding.is_empty() && s.waiting.is_none();
         let idle_at = tokio::time::Instant::from_std(last_active + ws.idle_timeout);
-        let out: Vec<ServerMessage> = tokio::select! {
+        let blocked = s.blocked_on_writer();
+        let room = sent.notified();
+        tokio::select! {
             biased;
-            r = front(&mut s.outstanding), if !s.outstanding.is_empty() => {
-                let Some(p) = s.outstanding.pop_front() else { continue };
-                s.finish(p, r).await
-            }
+            _ = std::future::poll_fn(|cx| s.poll_progress(cx)), if !s.outstanding.is_empty() => {}
+            _ = room, if blocked => {}
             m = stream.next() => match m {
                 None => return,
                 Some(Err(e)) => {
@@ -175,19 +303,20 @@ where
                     match msg {
                         Message::Binary(b) => {
                             last_active = last_heard;
-                            s.on_message(&b, &mut closing).await
+                            s.on_message(&b, &mut closing);
                         }
-                        Message::Text(_) => vec![err_msg(None, "bad_message",
-                            "send binary protobuf messages (drsc.v1 ClientMessage)")],
+                        Message::Text(_) => {
+                            s.out.send(&err_msg(None, "bad_message",
+                                "send binary protobuf messages (drsc.v1 ClientMessage)"));
+                        }
                         Message::Close(_) => return,
-                        Message::Ping(_) | Message::Pong(_) => vec![],
+                        Message::Ping(_) | Message::Pong(_) => {}
                     }
                 }
             },
             r = shutdown.changed(), if closing.is_none() => {
                 let _ = r;
                 closing = Some((CLOSE_GOING_AWAY, "server shutting down"));
-                vec![]
             }
             _ = ping.tick() => {
                 // A peer that answered none of the last two pings is gone.
@@ -195,70 +324,170 @@ where
                     tracing::info!("websocket peer stopped answering pings; ending session");
                     return;
                 }
-                if sink.send(Message::Ping(Default::default())).await.is_err() {
+                if !s.out.control(Message::Ping(Default::default())) {
                     return;
                 }
-                vec![]
             }
-            _ = tokio::time::sleep_until(idle_at), if s.outstanding.is_empty() && closing.is_none() => {
+            _ = tokio::time::sleep_until(idle_at), if idle && closing.is_none() => {
                 closing = Some((CLOSE_NORMAL, "idle timeout"));
-                vec![]
-            }
-        };
-        for m in out {
-            if sink
-                .send(Message::Binary(m.encode_to_vec().into()))
-                .await
-                .is_err()
-            {
-                // Client gone: dropping `s` drops the tickets, freeing queued work.
-                return;
             }
         }
-    }
-}
-
-async fn front(q: &mut VecDeque<Pending>) -> Result<crate::engine::Output, EngineError> {
-    match q.front_mut() {
-        Some(p) => (&mut p.ticket).await,
-        None => std::future::pending().await,
     }
 }
 
 impl Session {
-    async fn on_message(
-        &mut self,
-        bytes: &[u8],
-        closing: &mut Option<(u16, &'static str)>,
-    ) -> Vec<ServerMessage> {
-        let msg = match v1::ClientMessage::decode(bytes) {
-            Ok(m) => m,
-            Err(e) => {
-                return vec![err_msg(
-                    None,
-                    "bad_message",
-                    format!("not a drsc.v1 ClientMessage: {e}"),
-                )]
+    /// Bytes the session holds: pairs in flight (and the waiting one) plus unsent frames.
+    fn held_bytes(&self) -> usize {
+        let pairs: usize = self.outstanding.iter().map(|p| p.bytes).sum();
+        let waiting = self
+            .waiting
+            .as_ref()
+            .map_or(0, |p| p.t2b.len() + p.b2t.len());
+        pairs + waiting + self.out.queued()
+    }
+
+    /// Whether a finished pair waits for the writer to make room.
+    fn blocked_on_writer(&self) -> bool {
+        self.outstanding
+            .iter()
+            .any(|p| matches!(p.stage, Stage::Finished(..)))
+            && self.out.queued() >= self.state.cfg.ws.max_session_bytes
+    }
+
+    /// Sends the answers of the leading finished pairs, then admits the waiting pair if the
+    /// window has room. False once the writer is gone.
+    fn flush(&mut self) -> bool {
+        while matches!(
+            self.outstanding.front(),
+            Some(Pending {
+                stage: Stage::Done(_),
+                ..
+            })
+        ) {
+            let Some(p) = self.outstanding.pop_front() else {
+                break;
+            };
+            if let Stage::Done(msgs) = p.stage {
+                for m in &msgs {
+                    if !self.out.send(m) {
+                        return false;
+                    }
+                }
             }
-        };
-        match msg.msg {
-            Some(client_message::Msg::Config(c)) => self.on_config(c),
-            Some(client_message::Msg::Pair(p)) => self.on_pair(p).await,
-            Some(client_message::Msg::End(_)) => {
-                closing.get_or_insert((CLOSE_NORMAL, "end of stream"));
-                vec![]
+        }
+        let window = self.cfg.as_ref().map_or(0, |c| c.window as usize);
+        if self.outstanding.len() < window {
+            if let Some(p) = self.waiting.take() {
+                self.start(p);
             }
-            None => vec![err_msg(None, "bad_message", "empty ClientMessage")],
+        }
+        true
+    }
+
+    /// Advances every pair as far as it can go; ready when any moved.
+    fn poll_progress(&mut self, cx: &mut Context<'_>) -> Poll<()> {
+        let room = self.out.queued() < self.state.cfg.ws.max_session_bytes;
+        let cfg = self.cfg.as_ref();
+        let encoding = cfg.map_or(v1::Encoding::Png, |c| c.encoding);
+        let mut moved = false;
+        for p in self.outstanding.iter_mut() {
+            loop {
+                let step = match &mut p.stage {
+                    Stage::Admitting(f) => match f.as_mut().poll(cx) {
+                        Poll::Ready(r) => Step::Admitted(r),
+                        Poll::Pending => break,
+                    },
+                    Stage::Queued(a) => match Pin::new(&mut a.ticket).poll(cx) {
+                        Poll::Ready(r) => Step::Ran(r),
+                        Poll::Pending => break,
+                    },
+                    Stage::Finished(..) if room => Step::Encode,
+                    Stage::Encoding(job, ..) => match Pin::new(job).poll(cx) {
+                        Poll::Ready(r) => Step::Encoded(r),
+                        Poll::Pending => break,
+                    },
+                    Stage::Finished(..) | Stage::Done(_) => break,
+                };
+                let old = std::mem::replace(&mut p.stage, Stage::Done(vec![]));
+                p.stage = match (old, step) {
+                    (_, Step::Admitted(Ok(a))) => Stage::Queued(a),
+                    (_, Step::Admitted(Err(e))) => Stage::Done(refusal(p.seq, &e)),
+                    (Stage::Queued(a), Step::Ran(Ok(o))) => Stage::Finished(o, a.permit),
+                    (_, Step::Ran(Err(e))) => Stage::Done(refusal(p.seq, &ApiError::from(e))),
+                    (Stage::Finished(mut o, permit), Step::Encode) => {
+                        let (frames, w, h) = (std::mem::take(&mut o.frames), o.width, o.height);
+                        let job = tokio::task::spawn_blocking(move || {
+                            encode_frames(frames, w, h, encoding)
+                        });
+                        Stage::Encoding(job, o, permit)
+                    }
+                    (Stage::Encoding(_, o, permit), Step::Encoded(r)) => {
+                        let msgs = match r {
+                            Ok(Ok(images)) => answer(p.seq, p.capture_ts_ns, &o, images, cfg),
+                            Ok(Err(e)) => refusal(p.seq, &ApiError::from(e)),
+                            Err(e) => refusal(
+                                p.seq,
+                                &ApiError::internal(format!("encoding stopped: {e}")),
+                            ),
+                        };
+                        // Encoded: the pair's pixels leave the budget.
+                        drop(permit);
+                        Stage::Done(msgs)
+                    }
+                    (other, _) => other,
+                };
+                moved = true;
+            }
+        }
+        let front_done = matches!(
+            self.outstanding.front(),
+            Some(Pending {
+                stage: Stage::Done(_),
+                ..
+            })
+        );
+        if moved || front_done {
+            Poll::Ready(())
+        } else {
+            Poll::Pending
         }
     }
 
-    fn on_config(&mut self, c: v1::Config) -> Vec<ServerMessage> {
+    fn on_message(&mut self, bytes: &[u8], closing: &mut Option<(u16, &'static str)>) {
+        let msg = match v1::ClientMessage::decode(bytes) {
+            Ok(m) => m,
+            Err(e) => {
+                self.out.send(&err_msg(
+                    None,
+                    "bad_message",
+                    format!("not a drsc.v1 ClientMessage: {e}"),
+                ));
+                return;
+            }
+        };
+        match msg.msg {
+            Some(client_message::Msg::Config(c)) => {
+                let m = self.on_config(c);
+                self.out.send(&m);
+            }
+            Some(client_message::Msg::Pair(p)) => {
+                for m in self.on_pair(p, *closing) {
+                    self.out.send(&m);
+                }
+            }
+            Some(client_message::Msg::End(_)) => {
+                closing.get_or_insert((CLOSE_NORMAL, "end of stream"));
+            }
+            None => {
+                self.out
+                    .send(&err_msg(None, "bad_message", "empty ClientMessage"));
+            }
+        }
+    }
+
+    fn on_config(&mut self, c: v1::Config) -> ServerMessage {
         if self.cfg.is_some() {
-            return vec![err_msg(
-                None,
-                "bad_config",
-                "the stream is already configured",
-            )];
+            return err_msg(None, "bad_config", "the stream is already configured");
         }
         match self.validate(c) {
             Ok(cfg) => {
@@ -271,42 +500,40 @@ impl Session {
                     .model
                     .map(|m| format!("{} ({})", m.source, m.preset))
                     .unwrap_or_default();
-                vec![ServerMessage {
+                ServerMessage {
                     msg: Some(server_message::Msg::Ready(v1::Ready {
                         window,
                         model,
                         max_frames: self.state.cfg.limits.max_frames as u32,
                     })),
-                }]
+                }
             }
-            Err(m) => vec![err_msg(None, "bad_config", m)],
+            Err(m) => err_msg(None, "bad_config", m),
         }
     }
 
     fn validate(&self, c: v1::Config) -> Result<StreamConfig, String> {
         let ws = self.state.cfg.ws;
-        let readout_us = (c.readout_us != 0.0).then_some(c.readout_us);
-        let mut timing = TimingSpec {
-            readout_us,
-            ..Default::default()
+        let mut raw = RawTiming {
+            readout_us: (c.readout_us != 0.0).then_some(c.readout_us),
+            ..RawTiming::default()
         };
         match c.timing {
-            Some(config::Timing::Frames(n)) => timing.frames = Some(n as usize),
-            Some(config::Timing::Times(t)) => timing.times = Some(t.times),
-            Some(config::Timing::Fps(f)) => timing.fps = Some(f),
+            Some(config::Timing::Frames(n)) => raw.frames = Some(n as usize),
+            Some(config::Timing::Times(t)) => raw.times = Some(t.times),
+            Some(config::Timing::Fps(f)) => raw.fps = Some(f),
             None => {}
         }
-        // Height-independent checks now; fps spacing is checked against the first pair.
-        let probe_h = 1 << 12;
-        let n = timing.frame_count(probe_h).map_err(|e| e.to_string())?;
-        if timing.fps.is_none() && n > self.state.cfg.limits.max_frames {
-            return Err(format!(
-                "{n} frames requested; this server returns at most {} per pair",
-                self.state.cfg.limits.max_frames
-            ));
-        }
-        if timing.fps.is_none() {
-            timing.schedule(probe_h).map_err(|e| e.to_string())?;
+        let timing = raw.validate(Names::API).map_err(|e| e.to_string())?;
+        // Height-independent limits now; fps spacing is checked against the first pair.
+        if !matches!(timing.frames(), crate::timing::FrameTimes::Fps(_)) {
+            let n = timing.frame_count(2).map_err(|e| e.to_string())?;
+            if n > self.state.cfg.limits.max_frames {
+                return Err(format!(
+                    "{n} frames requested; this server returns at most {} per pair",
+                    self.state.cfg.limits.max_frames
+                ));
+            }
         }
         let encoding = v1::Encoding::try_from(c.encoding)
             .map_err(|_| format!("unknown encoding {}", c.encoding))?;
@@ -325,14 +552,36 @@ impl Session {
         })
     }
 
-    async fn on_pair(&mut self, p: v1::Pair) -> Vec<ServerMessage> {
+    /// Takes a new pair: refuses it, holds it, makes room for it, or starts it.
+    fn on_pair(&mut self, p: v1::Pair, closing: Option<(u16, &str)>) -> Vec<ServerMessage> {
         let seq = p.seq;
         let Some(cfg) = self.cfg.clone() else {
+            return vec![err_msg(Some(seq), "no_config", "send a Config first"), credit()];
+        };
+        if let Some((code, _)) = closing {
+            let (c, m) = if code == CLOSE_GOING_AWAY {
+                ("shutting_down", "the server is shutting down")
+            } else {
+                ("ended", "the stream has ended (End was sent); no new pairs are taken")
+            };
+            return vec![err_msg(Some(seq), c, m), credit()];
+        }
+        let bytes = p.t2b.len() + p.b2t.len();
+        let max = self.state.cfg.ws.max_session_bytes;
+        if self.held_bytes() + bytes > max {
             return vec![
-                err_msg(Some(seq), "no_config", "send a Config first"),
+                err_msg(
+                    Some(seq),
+                    "overloaded",
+                    format!(
+                        "this session holds {} bytes in flight; with this pair ({bytes}) it \
+                         would exceed its {max} bytes; read the answers or wait for a Credit",
+                        self.held_bytes()
+                    ),
+                ),
                 credit(),
             ];
-        };
+        }
         let mut out = Vec::new();
         if self.outstanding.len() >= cfg.window as usize {
             if cfg.policy == v1::DropPolicy::Block {
@@ -349,194 +598,121 @@ impl Session {
                     credit(),
                 ];
             }
-            // drop-oldest: the oldest pair no worker has started yet.
-            let victim = self.outstanding.iter_mut().position(|p| p.ticket.cancel());
+            // drop-oldest: the oldest pair no worker has started yet makes room.
+            let victim = self.outstanding.iter_mut().position(|q| match &mut q.stage {
+                Stage::Queued(a) => a.ticket.cancel(),
+                _ => false,
+            });
             match victim.and_then(|i| self.outstanding.remove(i)) {
                 Some(old) => {
                     out.push(dropped(old.seq, "drop-oldest: a newer pair arrived"));
                     out.push(credit());
                 }
                 None => {
-                    return vec![
-                        dropped(seq, "drop-oldest: every pair in flight is already running"),
-                        credit(),
-                    ]
+                    // Every pair in flight has started: keep the newest as the waiting pair.
+                    if let Some(old) = self.waiting.replace(p) {
+                        out.push(dropped(old.seq, "drop-oldest: a newer pair arrived"));
+                        out.push(credit());
+                    }
+                    return out;
                 }
             }
         }
-        match self.admit(&cfg, p).await {
-            Ok(pending) => self.outstanding.push_back(pending),
-            Err((code, message)) => {
-                out.push(err_msg(Some(seq), code, message));
-                out.push(credit());
-            }
-        }
+        self.start(p);
         out
     }
 
-    /// Decodes and checks a pair and submits it to the engine.
-    async fn admit(
-        &mut self,
-        cfg: &StreamConfig,
-        p: v1::Pair,
-    ) -> Result<Pending, (&'static str, String)> {
-        let limits = self.state.cfg.limits;
-        let (seq, capture_ts_ns) = (p.seq, p.capture_ts_ns);
-        // Header checks before decoding (format, pixel limit: no decompression bombs).
-        for (bytes, what) in [(&p.t2b, "t2b"), (&p.b2t, "b2t")] {
-            if let Err(e) = super::rest::probe(bytes, what, limits.max_pixels) {
-                return Err((e.code, e.message));
+    /// Starts admitting a pair (in the window).
+    fn start(&mut self, p: v1::Pair) {
+        let Some(cfg) = &self.cfg else { return };
+        let state = self.state.clone();
+        let bytes = p.t2b.len() + p.b2t.len();
+        if self.size.is_none() {
+            // The stream's size is that of its first usable pair; taken from the headers now
+            // so that later pairs are checked against it while this one is still decoding.
+            let max = state.cfg.limits.max_pixels;
+            let probe = |b: &[u8], what| super::admit::probe(b, what, max).ok();
+            if let (Some(a), Some(b)) = (probe(&p.t2b, "t2b"), probe(&p.b2t, "b2t")) {
+                if a == b && crate::infer::check_size(a.1, a.0).is_ok() {
+                    self.size = Some(a);
+                }
             }
         }
-        let decoded = tokio::task::spawn_blocking(move || {
-            Ok::<_, crate::Error>((
-                imageio::decode(&p.t2b, "t2b")?,
-                imageio::decode(&p.b2t, "b2t")?,
-            ))
-        })
-        .await
-        .map_err(|e| ("internal", e.to_string()))?;
-        let (t2b, b2t) = decoded.map_err(|e| (lib_code(&e), e.to_string()))?;
-        let (w, h) = (t2b.width, t2b.height);
-        if (b2t.width, b2t.height) != (w, h) {
-            return Err((
-                "invalid_image",
-                format!(
-                    "t2b is {w}x{h} but b2t is {}x{}: the two images of a pair must have the same size",
-                    b2t.width, b2t.height
-                ),
-            ));
-        }
-        check_size(h, w).map_err(|e| ("invalid_image", e.to_string()))?;
-        let schedule = match &self.geometry {
-            Some((size, sched)) if *size == (h, w) => sched.clone(),
-            Some((size, _)) => {
-                return Err((
-                    "size_changed",
-                    format!(
-                    "pair is {w}x{h} but the stream started at {}x{}; the size must stay the same",
-                    size.1, size.0
-                ),
-                ))
-            }
-            None => {
-                let n = cfg
-                    .timing
-                    .frame_count(h)
-                    .map_err(|e| ("bad_config", e.to_string()))?;
-                if n > limits.max_frames {
-                    return Err((
-                        "too_large",
-                        format!(
-                            "{n} frames per pair; this server returns at most {}",
-                            limits.max_frames
-                        ),
-                    ));
-                }
-                let sched = cfg
-                    .timing
-                    .schedule(h)
-                    .map_err(|e| ("bad_config", e.to_string()))?;
-                self.geometry = Some(((h, w), sched.clone()));
-                sched
-            }
+        let sub = Submission {
+            t2b: p.t2b.into(),
+            b2t: p.b2t.into(),
+            timing: cfg.timing.clone(),
+            expect_size: self.size,
+            deadline: Instant::now() + state.cfg.request_timeout,
         };
-        let deadline = Some(Instant::now() + self.state.cfg.request_timeout);
-        let ticket = self
-            .state
-            .engine
-            .submit(Job {
-                t2b,
-                b2t,
-                schedule,
-                deadline,
-            })
-            .map_err(|e| (engine_code(&e), e.to_string()))?;
-        Ok(Pending {
-            seq,
-            capture_ts_ns,
-            ticket,
-        })
-    }
-
-    /// The messages answering a finished pair.
-    async fn finish(
-        &mut self,
-        p: Pending,
-        r: Result<crate::engine::Output, EngineError>,
-    ) -> Vec<ServerMessage> {
-        let out = match r {
-            Ok(o) => o,
-            Err(e) => {
-                return vec![
-                    err_msg(Some(p.seq), engine_code(&e), e.to_string()),
-                    credit(),
-                ]
-            }
+        let fut = async move { admit(&state, sub).await };
+        let pending = Pending {
+            seq: p.seq,
+            capture_ts_ns: p.capture_ts_ns,
+            bytes,
+            stage: Stage::Admitting(Box::pin(fut)),
         };
-        let Some(cfg) = self.cfg.clone() else {
-            return vec![];
-        };
-        let window_us = cfg.timing.window_us(out.height);
-        let engine_ms = out.timing.engine.as_secs_f64() * 1e3;
-        let enc = cfg.encoding;
-        let (w, h) = (out.width, out.height);
-        let encoded = tokio::task::spawn_blocking(move || {
-            out.frames
-                .into_iter()
-                .map(|rgb| match enc {
-                    v1::Encoding::Png => super::encode::png_frame(&rgb, w, h),
-                    v1::Encoding::Jpeg => super::encode::jpeg_frame(&rgb, w, h),
-                    v1::Encoding::RawRgb8 => Ok(rgb),
-                })
-                .collect::<crate::Result<Vec<_>>>()
-                .map(|f| (f, out.times))
-        })
-        .await;
-        let (images, times) = match encoded {
-            Ok(Ok(x)) => x,
-            Ok(Err(e)) => return vec![err_msg(Some(p.seq), "internal", e.to_string()), credit()],
-            Err(e) => return vec![err_msg(Some(p.seq), "internal", e.to_string()), credit()],
-        };
-        let n = images.len();
-        let mut msgs: Vec<ServerMessage> = images
-            .into_iter()
-            .zip(times)
-            .enumerate()
-            .map(|(i, (image, time))| {
-                let offset_us = window_us.map_or(0.0, |w| time * w);
-                ServerMessage {
-                    msg: Some(server_message::Msg::Frame(v1::Frame {
-                        seq: p.seq,
-                        index: i as u32,
-                        time,
-                        timestamp_ns: p.capture_ts_ns + (offset_us * 1e3).round() as i64,
-                        offset_us,
-                        width: w as u32,
-                        height: h as u32,
-                        encoding: enc as i32,
-                        image,
-                    })),
-                }
-            })
-            .collect();
-        msgs.push(ServerMessage {
-            msg: Some(server_message::Msg::PairDone(v1::PairDone {
-                seq: p.seq,
-                frames: n as u32,
-                engine_ms,
-            })),
-        });
-        msgs.push(credit());
-        msgs
+        self.outstanding.push_back(pending);
     }
 }
 
-fn dropped(seq: u64, reason: &str) -> ServerMessage {
-    ServerMessage {
-        msg: Some(server_message::Msg::Dropped(v1::Dropped {
+/// Encodes the frames of a pair as the stream asked.
+fn encode_frames(
+    frames: Vec<Vec<u8>>,
+    w: usize,
+    h: usize,
+    enc: v1::Encoding,
+) -> EncodeResult<Vec<Vec<u8>>> {
+    frames
+        .into_iter()
+        .map(|rgb| match enc {
+            v1::Encoding::Png => super::encode::png_frame(&rgb, w, h),
+            v1::Encoding::Jpeg => super::encode::jpeg_frame(&rgb, w, h),
+            v1::Encoding::RawRgb8 => Ok(rgb),
+        })
+        .collect()
+}
+
+/// The messages answering a corrected pair: its frames, PairDone, a Credit.
+fn answer(
+    seq: u64,
+    capture_ts_ns: i64,
+    o: &Output,
+    images: Vec<Vec<u8>>,
+    cfg: Option<&StreamConfig>,
+) -> Vec<ServerMessage> {
+    let enc = cfg.map_or(v1::Encoding::Png, |c| c.encoding);
+    let window_us = cfg.and_then(|c| c.timing.window_us(o.height));
+    let n = images.len();
+    let (w, h) = (o.width, o.height);
+    let mut msgs: Vec<ServerMessage> = images
+        .into_iter()
+        .zip(&o.times)
+        .enumerate()
+        .map(|(i, (image, &time))| {
+            let offset_us = window_us.map_or(0.0, |w| time * w);
+            ServerMessage {
+                msg: Some(server_message::Msg::Frame(v1::Frame {
+                    seq,
+                    index: i as u32,
+                    time,
+                    timestamp_ns: capture_ts_ns + (offset_us * 1e3).round() as i64,
+                    offset_us,
+                    width: w as u32,
+                    height: h as u32,
+                    encoding: enc as i32,
+                    image,
+                })),
+            }
+        })
+        .collect();
+    msgs.push(ServerMessage {
+        msg: Some(server_message::Msg::PairDone(v1::PairDone {
             seq,
-            reason: reason.into(),
+            frames: n as u32,
+            engine_ms: o.timing.engine.as_secs_f64() * 1e3,
         })),
-    }
+    });
+    msgs.push(credit());
+    msgs
 }
