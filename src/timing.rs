@@ -95,7 +95,10 @@ impl RawTiming {
         }
         if let Some(r) = self.readout_us {
             if !(r.is_finite() && r > 0.0) {
-                return Err(invalid(format!("{} must be > 0, got {r}", names.readout_us)));
+                return Err(invalid(format!(
+                    "{} must be > 0, got {r}",
+                    names.readout_us
+                )));
             }
         }
         let frames = if let Some(t) = self.times {
@@ -348,13 +351,37 @@ mod tests {
         assert_eq!(s.schedule(32).unwrap().len(), 2);
         assert_eq!(s.window_us(33), Some(64.0));
         for bad in [
-            RawTiming { frames: Some(1), ..raw() },
-            RawTiming { times: Some(vec![]), ..raw() },
-            RawTiming { times: Some(vec![0.0, 1.5]), ..raw() },
-            RawTiming { times: Some(vec![f64::NAN]), ..raw() },
-            RawTiming { fps: Some(-1.0), readout_us: Some(1.0), ..raw() },
-            RawTiming { frames: Some(3), readout_us: Some(0.0), ..raw() },
-            RawTiming { frames: Some(3), readout_us: Some(f64::INFINITY), ..raw() },
+            RawTiming {
+                frames: Some(1),
+                ..raw()
+            },
+            RawTiming {
+                times: Some(vec![]),
+                ..raw()
+            },
+            RawTiming {
+                times: Some(vec![0.0, 1.5]),
+                ..raw()
+            },
+            RawTiming {
+                times: Some(vec![f64::NAN]),
+                ..raw()
+            },
+            RawTiming {
+                fps: Some(-1.0),
+                readout_us: Some(1.0),
+                ..raw()
+            },
+            RawTiming {
+                frames: Some(3),
+                readout_us: Some(0.0),
+                ..raw()
+            },
+            RawTiming {
+                frames: Some(3),
+                readout_us: Some(f64::INFINITY),
+                ..raw()
+            },
         ] {
             assert!(bad.clone().validate(Names::API).is_err(), "{bad:?}");
         }
@@ -397,12 +424,18 @@ mod tests {
         }
         .validate(Names::API)
         .unwrap();
-        assert_eq!(ok.frame_count(101).unwrap(), ok.schedule(101).unwrap().len());
+        assert_eq!(
+            ok.frame_count(101).unwrap(),
+            ok.schedule(101).unwrap().len()
+        );
     }
 
     #[test]
     fn time_lists_are_parsed_strictly() {
-        assert_eq!(parse_times("times", "0,0.5,1").unwrap(), vec![0.0, 0.5, 1.0]);
+        assert_eq!(
+            parse_times("times", "0,0.5,1").unwrap(),
+            vec![0.0, 0.5, 1.0]
+        );
         assert_eq!(parse_times("times", "0.25").unwrap(), vec![0.25]);
         for bad in ["0,,1", "0,1,", ",0.5", " 0.5", "0.5 ", "", "a", "0;1"] {
             let e = parse_times("times", bad).unwrap_err().to_string();

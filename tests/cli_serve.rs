@@ -18,7 +18,7 @@ fn serve_with_a_missing_model_file_fails_fast_naming_it() {
         .env_remove("DRSC_DEMO_WEIGHTS")
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(out.status.code(), Some(3), "bad input exits 3");
     let err = String::from_utf8_lossy(&out.stderr);
     let line = err.lines().last().unwrap_or("");
     assert!(

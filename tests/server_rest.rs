@@ -228,11 +228,106 @@ async fn every_error_status_is_json() {
     let (st, code, msg) =
         json_error(post("?fps=100", form(a.clone(), b.clone())).await.unwrap()).await;
     assert!(
-        msg.contains("--fps needs --readout-us"),
+        msg.contains("fps needs readout_us") && !msg.contains("--"),
         "{st} {code} {msg}"
     );
     let r = c.get(s.url("/nope")).send().await.unwrap();
     assert_eq!(json_error(r).await.0, 404);
+    // Errors axum and the layers produce are JSON too: 405 keeps its Allow header.
+    let r = c.get(s.url("/v1/correct")).send().await.unwrap();
+    let allow = r
+        .headers()
+        .get("allow")
+        .map(|v| v.to_str().unwrap().to_string());
+    let (st, code, msg) = json_error(r).await;
+    assert_eq!((st, code.as_str()), (405, "method_not_allowed"), "{msg}");
+    assert_eq!(allow.as_deref(), Some("POST"));
+    let long = format!("/v1/correct?times={}", "0.5,".repeat(4000));
+    let r = c
+        .post(s.url(&long))
+        .multipart(form(a.clone(), b.clone()))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(json_error(r).await.1, "uri_too_long");
+    let r = c
+        .post(s.url("/v1/correct"))
+        .header("content-type", "text/plain")
+        .body("hello")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(json_error(r).await.0, 400);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn time_lists_are_parsed_strictly_as_the_cli_does() {
+    let s = TestServer::ready(Opts::default()).await;
+    let c = client();
+    let (a, b) = (png(32, 32, 1), png(32, 32, 2));
+    for bad in ["0,,1", "0,1,", ",0.5", "%200.5", "0.5%20", "0;1"] {
+        let r = c
+            .post(s.url(&format!("/v1/correct?times={bad}")))
+            .multipart(form(a.clone(), b.clone()))
+            .send()
+            .await
+            .unwrap();
+        let (st, code, msg) = json_error(r).await;
+        assert_eq!((st, code.as_str()), (400, "bad_request"), "{bad}: {msg}");
+        assert!(msg.starts_with("times:"), "{bad}: {msg}");
+    }
+    // The same list as a form field.
+    let f = form(a.clone(), b.clone()).text("times", " 0.5");
+    let r = c
+        .post(s.url("/v1/correct"))
+        .multipart(f)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(json_error(r).await.0, 400);
+    let r = c
+        .post(s.url("/v1/correct?times=0,0.5,1&format=json"))
+        .multipart(form(a.clone(), b.clone()))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let v: serde_json::Value = r.json().await.unwrap();
+    assert_eq!(v["frames"].as_array().unwrap().len(), 3);
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn pixel_budget_refuses_beyond_it_and_frees_on_completion() {
+    let mut opts = Opts::default();
+    // Room for one 32x32 pair with 3 frames: 32·32·(2 + 3) pixels.
+    opts.server.max_inflight_pixels = 32 * 32 * 5;
+    let s = TestServer::ready(opts).await;
+    let c = client();
+    let (a, b) = (png(32, 32, 1), png(32, 32, 2));
+    let send = |q: &'static str| {
+        c.post(s.url(&format!("/v1/correct{q}")))
+            .multipart(form(a.clone(), b.clone()))
+            .send()
+    };
+    let before = s.gate.entered();
+    s.gate.close();
+    let held = tokio::spawn(send("?frames=3"));
+    s.gate.wait_entered(before + 1).await;
+    assert_eq!(s.state.budget.used(), 32 * 32 * 5);
+    let r = send("?frames=2").await.unwrap();
+    let retry = r.headers().get("retry-after").is_some();
+    let (st, code, msg) = json_error(r).await;
+    assert_eq!((st, code.as_str()), (429, "overloaded"), "{msg}");
+    assert!(retry && msg.contains("pixels"), "{msg}");
+    // Larger than the whole budget: never fits, 413.
+    let (st, code, msg) = json_error(send("?frames=4").await.unwrap()).await;
+    assert_eq!((st, code.as_str()), (413, "too_large"), "{msg}");
+    s.gate.open();
+    assert_eq!(held.await.unwrap().unwrap().status(), 200);
+    wait_until(|| s.state.budget.used() == 0, "the budget to be freed").await;
+    assert_eq!(send("?frames=3").await.unwrap().status(), 200);
     s.stop().await;
 }
 

@@ -4,7 +4,7 @@ use crate::common::server::*;
 use drsc::client::stream::{self, Outcome, PairBytes, StreamOptions};
 use drsc::engine::Infer;
 use drsc::proto::v1::{self, client_message, server_message, ServerMessage};
-use drsc::timing::TimingSpec;
+use drsc::timing::{Names, RawTiming};
 use futures_util::{SinkExt, StreamExt};
 use prost::Message as _;
 use std::time::Duration;
@@ -150,15 +150,18 @@ async fn frames_come_in_order_with_absolute_timestamps() {
         })
         .collect();
     let opts = StreamOptions {
-        timing: TimingSpec {
+        timing: RawTiming {
             frames: Some(3),
             readout_us: Some(10.0),
             ..Default::default()
-        },
+        }
+        .validate(Names::API)
+        .unwrap(),
         encoding: v1::Encoding::Png,
         policy: v1::DropPolicy::Block,
         window: 3,
         pace: None,
+        token: None,
     };
     let r = stream::run(&s.ws_url(), pairs.clone(), &opts)
         .await
@@ -326,7 +329,12 @@ async fn config_errors_subprotocol_and_idle_timeout() {
     .await;
     match c.recv().await {
         server_message::Msg::Error(e) => {
-            assert!(e.message.contains("--readout-us"), "{}", e.message)
+            // Messages name the API's parameters, not the CLI's flags.
+            assert!(
+                e.message.contains("fps needs readout_us") && !e.message.contains("--"),
+                "{}",
+                e.message
+            )
         }
         other => panic!("{other:?}"),
     }
@@ -391,4 +399,179 @@ async fn shutdown_finishes_outstanding_pairs_then_closes_1001() {
         .unwrap()
         .unwrap()
         .unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn drop_oldest_keeps_the_newest_pair_when_every_pair_has_started() {
+    let s = TestServer::ready(Opts::default()).await;
+    s.gate.close();
+    let before = s.gate.entered();
+    let mut c = Raw::connect(&s.ws_url()).await;
+    c.config(3, 1, v1::DropPolicy::DropOldest).await;
+    let (a, b) = (png(32, 32, 1), png(32, 32, 2));
+    c.pair(0, a.clone(), b.clone()).await;
+    s.gate.wait_entered(before + 1).await; // pair 0 is running: the window is full
+    c.pair(1, a.clone(), b.clone()).await; // kept as the waiting pair
+    c.pair(2, a.clone(), b.clone()).await; // newer: replaces pair 1
+    let (_, m) = c.answer(1).await;
+    match m {
+        server_message::Msg::Dropped(d) => assert_eq!(d.seq, 1),
+        other => panic!("expected Dropped(1), got {other:?}"),
+    }
+    s.gate.open();
+    for seq in [0, 2] {
+        let (frames, m) = c.answer(seq).await;
+        assert_eq!(done_seq(&m), Some(seq), "the newest pair is answered");
+        assert_eq!(frames.len(), 3);
+    }
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sessions_beyond_the_limit_get_503_before_the_upgrade() {
+    let mut opts = Opts::default();
+    opts.server.ws.max_sessions = 1;
+    let s = TestServer::ready(opts).await;
+    let first = Raw::connect(&s.ws_url()).await;
+    let mut req = s.ws_url().into_client_request().unwrap();
+    req.headers_mut()
+        .insert("sec-websocket-protocol", "drsc.v1".parse().unwrap());
+    match tokio_tungstenite::connect_async(req).await {
+        Err(tokio_tungstenite::tungstenite::Error::Http(resp)) => {
+            assert_eq!(resp.status().as_u16(), 503);
+            let body: serde_json::Value =
+                serde_json::from_slice(resp.body().as_deref().unwrap_or_default()).unwrap();
+            assert_eq!(body["error"]["code"], "too_many_sessions");
+        }
+        other => panic!("expected 503, got {:?}", other.map(|_| ())),
+    }
+    drop(first);
+    wait_until(
+        || s.state.open_sessions() == 0,
+        "the first session to close",
+    )
+    .await;
+    let _again = Raw::connect(&s.ws_url()).await;
+    s.stop().await;
+}
+
+/// The next protobuf message the in-memory session sent.
+async fn next_msg(
+    rx: &mut tokio::sync::mpsc::UnboundedReceiver<axum::extract::ws::Message>,
+) -> server_message::Msg {
+    use axum::extract::ws::Message as AxMessage;
+    match tokio::time::timeout(Duration::from_secs(20), rx.recv()).await {
+        Ok(Some(AxMessage::Binary(b))) => ServerMessage::decode(&b[..]).unwrap().msg.unwrap(),
+        Ok(Some(AxMessage::Close(c))) => panic!("closed early: {c:?}"),
+        other => panic!("no message: {other:?}"),
+    }
+}
+
+/// The session loop over in-memory channels with the fake engine: reads go on while a pair
+/// is in the engine, pairs after End are refused, answers come in order, the session closes.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn session_loop_over_channels_with_a_fake_engine() {
+    use crate::common::fake::{fake_value, FakeEngine};
+    use axum::extract::ws::Message as AxMessage;
+    use std::sync::Arc;
+    let engine = Arc::new(FakeEngine::default());
+    let state = drsc::server::AppState::new(
+        engine.clone(),
+        Opts::default().server,
+        drsc::server::metrics::Metrics::new().unwrap(),
+    );
+    let (to_server, from_client) = tokio::sync::mpsc::unbounded_channel::<AxMessage>();
+    let (to_client, mut from_server) = tokio::sync::mpsc::unbounded_channel::<AxMessage>();
+    let stream = Box::pin(futures_util::stream::unfold(
+        from_client,
+        |mut rx| async move { rx.recv().await.map(|m| (Ok::<_, std::io::Error>(m), rx)) },
+    ));
+    let sink = Box::pin(futures_util::sink::unfold(
+        to_client,
+        |tx, m: AxMessage| async move {
+            tx.send(m)
+                .map_err(|_| std::io::Error::other("client gone"))?;
+            Ok::<_, std::io::Error>(tx)
+        },
+    ));
+    let session = tokio::spawn(drsc::server::ws::run_session(sink, stream, state));
+    let send = |m: client_message::Msg| {
+        let bytes = v1::ClientMessage { msg: Some(m) }.encode_to_vec();
+        to_server.send(AxMessage::Binary(bytes.into())).unwrap();
+    };
+    let config = v1::Config {
+        timing: Some(v1::config::Timing::Frames(3)),
+        readout_us: 0.0,
+        encoding: v1::Encoding::RawRgb8 as i32,
+        drop_policy: v1::DropPolicy::Block as i32,
+        window: 2,
+    };
+    send(client_message::Msg::Config(config.clone()));
+    assert!(matches!(
+        next_msg(&mut from_server).await,
+        server_message::Msg::Ready(_)
+    ));
+    engine.gate.close();
+    send(client_message::Msg::Pair(v1::Pair {
+        seq: 7,
+        capture_ts_ns: 0,
+        t2b: png(32, 32, 1),
+        b2t: png(32, 32, 2),
+    }));
+    wait_until(
+        || engine.submitted.load(std::sync::atomic::Ordering::SeqCst) == 1,
+        "the pair to reach the engine",
+    )
+    .await;
+    // The pair is held in the engine; the session still reads and answers.
+    send(client_message::Msg::Config(config));
+    match next_msg(&mut from_server).await {
+        server_message::Msg::Error(e) => assert_eq!(e.code, "bad_config"),
+        other => panic!("expected bad_config, got {other:?}"),
+    }
+    send(client_message::Msg::End(v1::End {}));
+    send(client_message::Msg::Pair(v1::Pair {
+        seq: 8,
+        capture_ts_ns: 0,
+        t2b: png(32, 32, 1),
+        b2t: png(32, 32, 2),
+    }));
+    match next_msg(&mut from_server).await {
+        server_message::Msg::Error(e) => assert_eq!((e.seq, e.code.as_str()), (Some(8), "ended")),
+        other => panic!("expected ended, got {other:?}"),
+    }
+    assert!(matches!(
+        next_msg(&mut from_server).await,
+        server_message::Msg::Credit(_)
+    ));
+    engine.gate.open();
+    for (k, t) in [0.0, 0.5, 1.0].into_iter().enumerate() {
+        match next_msg(&mut from_server).await {
+            server_message::Msg::Frame(f) => {
+                assert_eq!((f.seq, f.index), (7, k as u32));
+                assert_eq!(f.image.len(), 32 * 32 * 3);
+                assert!(f.image.iter().all(|&v| v == fake_value(t)));
+            }
+            other => panic!("expected frame {k}, got {other:?}"),
+        }
+    }
+    assert!(
+        matches!(next_msg(&mut from_server).await, server_message::Msg::PairDone(d) if d.seq == 7)
+    );
+    assert!(matches!(
+        next_msg(&mut from_server).await,
+        server_message::Msg::Credit(_)
+    ));
+    match tokio::time::timeout(Duration::from_secs(20), from_server.recv()).await {
+        Ok(Some(AxMessage::Close(Some(c)))) => assert_eq!(c.code, 1000),
+        other => panic!("expected a close, got {other:?}"),
+    }
+    tokio::time::timeout(Duration::from_secs(20), session)
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        engine.submitted.load(std::sync::atomic::Ordering::SeqCst),
+        1
+    );
 }

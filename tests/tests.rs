@@ -15,6 +15,8 @@ mod parity_loss;
 mod parity_pwc;
 mod parity_train;
 mod precision;
+mod server_auth;
+mod server_memory;
 mod server_rest;
 mod server_ws;
 mod state_dict;

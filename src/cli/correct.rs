@@ -4,8 +4,8 @@ use super::model_args::{Method, ModelArgs};
 use crate::geometric::GeometricCorrector;
 use crate::imageio;
 use crate::infer::{Corrector, RsPair};
-use crate::timing::{Names, RawTiming, TimingSpec};
 pub use crate::timing::{FrameEntry, FramesJson};
+use crate::timing::{Names, RawTiming, TimingSpec};
 use crate::{Error, Result};
 use std::path::PathBuf;
 

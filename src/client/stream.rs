@@ -104,9 +104,9 @@ pub async fn run(url: &str, pairs: Vec<PairBytes>, opts: &StreamOptions) -> Resu
             .map_err(|_| Error::InvalidArgument("subprotocol".into()))?,
     );
     if let Some(token) = &opts.token {
-        let v = format!("Bearer {token}")
-            .parse()
-            .map_err(|_| Error::InvalidArgument("the API token is not a valid header value".into()))?;
+        let v = format!("Bearer {token}").parse().map_err(|_| {
+            Error::InvalidArgument("the API token is not a valid header value".into())
+        })?;
         req.headers_mut().insert("authorization", v);
     }
     let (mut ws, _) = tokio_tungstenite::connect_async(req).await.map_err(net)?;

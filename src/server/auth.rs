@@ -136,9 +136,15 @@ impl ApiKeys {
 
     fn reload_logged(&self, why: &str) {
         match self.reload() {
-            Ok(0) => tracing::warn!(file = %self.path.display(), "{why}: API key file holds no token; every /v1 request is refused"),
-            Ok(n) => tracing::info!(file = %self.path.display(), tokens = n, "{why}: API keys reloaded"),
-            Err(e) => tracing::error!(error = %e, "{why}: cannot reload API keys; keeping the previous ones"),
+            Ok(0) => {
+                tracing::warn!(file = %self.path.display(), "{why}: API key file holds no token; every /v1 request is refused")
+            }
+            Ok(n) => {
+                tracing::info!(file = %self.path.display(), tokens = n, "{why}: API keys reloaded")
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "{why}: cannot reload API keys; keeping the previous ones")
+            }
         }
     }
 
@@ -187,10 +193,11 @@ fn presented(req: &Request) -> Option<String> {
 }
 
 fn unauthorized(message: &str, challenge: &'static str) -> Response {
-    let mut resp =
-        ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", message).into_response();
-    resp.headers_mut()
-        .insert(header::WWW_AUTHENTICATE, HeaderValue::from_static(challenge));
+    let mut resp = ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", message).into_response();
+    resp.headers_mut().insert(
+        header::WWW_AUTHENTICATE,
+        HeaderValue::from_static(challenge),
+    );
     resp
 }
 
@@ -232,7 +239,10 @@ mod tests {
         assert!(keys.accepts("gamma") && !keys.accepts("alpha"));
         std::fs::remove_file(&path).unwrap();
         assert!(keys.reload().is_err());
-        assert!(keys.accepts("gamma"), "an unreadable file keeps the previous tokens");
+        assert!(
+            keys.accepts("gamma"),
+            "an unreadable file keeps the previous tokens"
+        );
         std::fs::write(&path, "# nothing\n").unwrap();
         assert!(ApiKeys::load(&path).is_err());
     }

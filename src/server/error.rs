@@ -164,10 +164,7 @@ fn is_json(resp: &Response) -> bool {
 /// and path), keeping their headers (`Allow`, `Retry-After`, `WWW-Authenticate`). Request
 /// targets over [`MAX_URI_BYTES`] are refused with 414 before routing.
 pub async fn json_errors(req: Request, next: Next) -> Response {
-    let target_len = req
-        .uri()
-        .path_and_query()
-        .map_or(0, |p| p.as_str().len());
+    let target_len = req.uri().path_and_query().map_or(0, |p| p.as_str().len());
     if target_len > MAX_URI_BYTES {
         return ApiError::new(
             StatusCode::URI_TOO_LONG,

@@ -231,7 +231,9 @@ impl AppState {
         let max = self.cfg.ws.max_sessions;
         self.sessions
             .open
-            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| (n < max).then_some(n + 1))
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| {
+                (n < max).then_some(n + 1)
+            })
             .ok()?;
         Some(SessionGuard(Arc::clone(&self.sessions)))
     }

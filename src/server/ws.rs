@@ -556,13 +556,19 @@ impl Session {
     fn on_pair(&mut self, p: v1::Pair, closing: Option<(u16, &str)>) -> Vec<ServerMessage> {
         let seq = p.seq;
         let Some(cfg) = self.cfg.clone() else {
-            return vec![err_msg(Some(seq), "no_config", "send a Config first"), credit()];
+            return vec![
+                err_msg(Some(seq), "no_config", "send a Config first"),
+                credit(),
+            ];
         };
         if let Some((code, _)) = closing {
             let (c, m) = if code == CLOSE_GOING_AWAY {
                 ("shutting_down", "the server is shutting down")
             } else {
-                ("ended", "the stream has ended (End was sent); no new pairs are taken")
+                (
+                    "ended",
+                    "the stream has ended (End was sent); no new pairs are taken",
+                )
             };
             return vec![err_msg(Some(seq), c, m), credit()];
         }
@@ -599,10 +605,15 @@ impl Session {
                 ];
             }
             // drop-oldest: the oldest pair no worker has started yet makes room.
-            let victim = self.outstanding.iter_mut().position(|q| match &mut q.stage {
-                Stage::Queued(a) => a.ticket.cancel(),
-                _ => false,
-            });
+            // A pair still decoding has not started either: dropping it drops its admission.
+            let victim = self
+                .outstanding
+                .iter_mut()
+                .position(|q| match &mut q.stage {
+                    Stage::Admitting(_) => true,
+                    Stage::Queued(a) => a.ticket.cancel(),
+                    _ => false,
+                });
             match victim.and_then(|i| self.outstanding.remove(i)) {
                 Some(old) => {
                     out.push(dropped(old.seq, "drop-oldest: a newer pair arrived"));

@@ -1,6 +1,7 @@
 //! Helpers shared by the integration tests: fixture loading and the fixtures' tolerances.
 #![allow(dead_code)]
 
+pub mod fake;
 pub mod scene;
 pub mod server;
 

@@ -42,7 +42,7 @@ impl Gate {
     pub fn entered(&self) -> usize {
         self.inner.0.lock().unwrap().1
     }
-    fn pass(&self) {
+    pub fn pass(&self) {
         let (m, cv) = &*self.inner;
         let mut g = m.lock().unwrap();
         g.1 += 1;
@@ -77,6 +77,8 @@ pub struct Opts {
     pub hold_warmup: Option<Gate>,
     /// Workers run the training-free geometric corrector instead of the network.
     pub geometric: bool,
+    /// `/v1/*` requires a token from this file (watched for changes).
+    pub api_keys: Option<std::path::PathBuf>,
 }
 
 impl Default for Opts {
@@ -112,6 +114,7 @@ impl Default for Opts {
             fail_batches: 0,
             hold_warmup: None,
             geometric: false,
+            api_keys: None,
         }
     }
 }
@@ -155,7 +158,12 @@ impl TestServer {
         });
         let metrics = Metrics::new().unwrap();
         let engine = Engine::start(opts.engine, factory, hooks, metrics.engine.clone()).unwrap();
-        let state = AppState::new(engine.clone(), opts.server, metrics);
+        let mut state = AppState::new(engine.clone(), opts.server, metrics);
+        if let Some(path) = &opts.api_keys {
+            let keys = Arc::new(drsc::server::auth::ApiKeys::load(path).unwrap());
+            keys.watch();
+            state = state.with_api_keys(keys);
+        }
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
