@@ -8,8 +8,8 @@
 //! is checked when it is built, the rest (how many frames an fps gives) by
 //! [`TimingSpec::frame_count`] before any schedule is made.
 
-use crate::infer::schedule::MAX_SCHEDULE_FRAMES;
-use crate::infer::{ModelInfo, Schedule};
+use crate::model_info::ModelInfo;
+use crate::schedule::{Schedule, MAX_SCHEDULE_FRAMES};
 use crate::{Error, Result};
 use serde::Serialize;
 

@@ -25,7 +25,7 @@ pub struct BenchTrainArgs {
         value_delimiter = ',',
         default_value = "official,lite"
     )]
-    pub presets: Vec<Preset>,
+    pub presets: Vec<super::values::PresetArg>,
     /// Patch sides.
     #[arg(long, value_delimiter = ',', default_value = "256")]
     pub patches: Vec<i64>,
@@ -41,8 +41,8 @@ pub struct BenchTrainArgs {
     #[arg(long, default_value_t = 3)]
     pub steps: usize,
     #[arg(long, value_enum, default_value = "cpu")]
-    pub device: crate::device::DeviceChoice,
-    /// Intra-op threads (default: libtorch's choice).
+    pub device: super::values::DeviceArg,
+    /// Intra-op threads (default: the cores this process may use).
     #[arg(long)]
     pub threads: Option<usize>,
     /// bf16 autocast (CUDA only).
@@ -98,9 +98,7 @@ fn batch(b: i64, p: i64, dev: Device) -> Batch {
 }
 
 pub fn run(a: BenchTrainArgs) -> Result<()> {
-    if let Some(t) = a.threads {
-        tch::set_num_threads(t.max(1) as i32);
-    }
+    crate::threads::apply(a.threads)?;
     let dev = a.device.resolve()?;
     let threads = tch::get_num_threads();
     let flow: Box<dyn FlowEstimator> = match a.flow {
@@ -121,7 +119,7 @@ pub fn run(a: BenchTrainArgs) -> Result<()> {
     println!("| preset | patch | batch | flow | loss | ms/step | images/s | net fwd | flows | recon | bwd+AdamW |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
     let mut rows = Vec::new();
-    for &preset in &a.presets {
+    for preset in a.presets.iter().map(|&p| Preset::from(p)) {
         let vs = nn::VarStore::new(dev);
         let net = Drsc::new(&vs.root(), preset.config());
         init::fill_deterministic(&vs, 1.0, init::drsc_param_kind);

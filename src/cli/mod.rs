@@ -13,6 +13,7 @@ pub mod serve;
 pub mod stream;
 pub mod synth;
 pub mod train;
+pub mod values;
 
 use clap::{Parser, Subcommand};
 use std::path::Path;
@@ -101,23 +102,25 @@ pub fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("drsc: error: {e:#}");
-            ExitCode::from(exit_code(&e))
+            ExitCode::from(exit_code(&e) as u8)
         }
     }
 }
 
 /// Exit status for success.
-pub const EXIT_OK: u8 = 0;
-/// Exit status for an internal failure (libtorch, a bug, an unexpected I/O error).
-pub const EXIT_INTERNAL: u8 = 1;
+pub const EXIT_OK: i32 = 0;
 /// Exit status for a usage error: bad flags or flag values (clap's own errors use it too), a
 /// device the machine lacks.
-pub const EXIT_USAGE: u8 = 2;
-/// Exit status for bad input: an image, weights or data file that cannot be used or read.
-pub const EXIT_INPUT: u8 = 3;
+pub const EXIT_USAGE: i32 = 2;
+/// Exit status for bad input: an image, weights, data or key file that cannot be used or
+/// read, an address that cannot be bound.
+pub const EXIT_INPUT: i32 = 3;
+/// Exit status of an internal failure (libtorch, a bug), also when it ends the process
+/// abruptly (sysexits' EX_SOFTWARE).
+pub const EXIT_INTERNAL: i32 = 70;
 
 /// The exit status for a failed command (README "Exit codes").
-pub fn exit_code(e: &crate::Error) -> u8 {
+pub fn exit_code(e: &crate::Error) -> i32 {
     use crate::Error;
     match e {
         Error::InvalidArgument(_) | Error::Device(_) => EXIT_USAGE,
@@ -134,7 +137,7 @@ pub fn exit_code(e: &crate::Error) -> u8 {
 /// Writes `value` as pretty JSON (with a final newline) to `path`: the machine-readable result
 /// file of the bench, eval, load-test and stream commands.
 pub fn write_json(path: &Path, value: &impl serde::Serialize) -> crate::Result<()> {
-    let text = serde_json::to_string_pretty(value)
-        .map_err(|e| crate::Error::InvalidArgument(e.to_string()))?;
+    let text =
+        serde_json::to_string_pretty(value).map_err(|e| crate::Error::Internal(e.to_string()))?;
     std::fs::write(path, text + "\n").map_err(|e| crate::Error::io(path, e))
 }

@@ -9,7 +9,7 @@
 use super::{ApiError, AppState};
 use crate::engine::{Job, Ticket};
 use crate::imageio;
-use crate::infer::check_size;
+use crate::pair::check_size;
 use crate::timing::TimingSpec;
 use axum::body::Bytes;
 use axum::http::StatusCode;
@@ -194,7 +194,10 @@ pub async fn admit(state: &AppState, s: Submission) -> Result<Admitted, ApiError
     let t = Instant::now();
     let (t2b, b2t) = (s.t2b, s.b2t);
     let (t2b, b2t) = tokio::task::spawn_blocking(move || {
-        Ok::<_, crate::Error>((imageio::decode(&t2b, "t2b")?, imageio::decode(&b2t, "b2t")?))
+        Ok::<_, crate::Error>((
+            imageio::decode_pixels(&t2b, "t2b")?,
+            imageio::decode_pixels(&b2t, "b2t")?,
+        ))
     })
     .await
     .map_err(|e| ApiError::internal(format!("decoding stopped: {e}")))??;

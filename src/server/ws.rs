@@ -644,7 +644,7 @@ impl Session {
             let max = state.cfg.limits.max_pixels;
             let probe = |b: &[u8], what| super::admit::probe(b, what, max).ok();
             if let (Some(a), Some(b)) = (probe(&p.t2b, "t2b"), probe(&p.b2t, "b2t")) {
-                if a == b && crate::infer::check_size(a.1, a.0).is_ok() {
+                if a == b && crate::pair::check_size(a.1, a.0).is_ok() {
                     self.size = Some(a);
                 }
             }
