@@ -52,8 +52,29 @@ function body() {
   return fd;
 }
 
+// API token, for servers started with --api-keys-file: asked for when /v1 answers 401, kept
+// for this tab only (sessionStorage), sent as Authorization: Bearer.
+function authHeaders() {
+  const t = $("token").value.trim();
+  if (t) sessionStorage.setItem("drsc-token", t);
+  return t ? { Authorization: "Bearer " + t } : {};
+}
+
+function askToken(why) {
+  $("token-row").hidden = false;
+  $("token").focus();
+  setStatus(why, true);
+}
+
+$("token").value = sessionStorage.getItem("drsc-token") || "";
+fetch("/v1/models", { headers: authHeaders() }).then((r) => {
+  if (r.status === 401) askToken("this server requires an API token");
+}).catch(() => {});
+
 async function request(format) {
-  const resp = await fetch("/v1/correct?" + params(format), { method: "POST", body: body() });
+  const resp = await fetch("/v1/correct?" + params(format),
+    { method: "POST", body: body(), headers: authHeaders() });
+  if (resp.status === 401) $("token-row").hidden = false;
   if (!resp.ok) {
     let msg = resp.status + " " + resp.statusText;
     try { msg = (await resp.json()).error.message; } catch (_) { /* not JSON */ }

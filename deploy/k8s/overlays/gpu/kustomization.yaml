@@ -10,6 +10,7 @@ resources:
   - namespace.yaml
 
 components:
+  - ../../components/api-keys
   - ../../components/queue-wait-autoscaling
 
 images:
