@@ -102,13 +102,37 @@ pub fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("drsc: error: {e:#}");
-            ExitCode::from(1)
+            ExitCode::from(exit_code(&e) as u8)
         }
     }
 }
 
-/// Exit status of an internal failure that ends the process abruptly.
+/// Exit status for success.
+pub const EXIT_OK: i32 = 0;
+/// Exit status for a usage error: bad flags or flag values (clap's own errors use it too), a
+/// device the machine lacks.
+pub const EXIT_USAGE: i32 = 2;
+/// Exit status for bad input: an image, weights, data or key file that cannot be used or
+/// read, an address that cannot be bound.
+pub const EXIT_INPUT: i32 = 3;
+/// Exit status of an internal failure (libtorch, a bug), also when it ends the process
+/// abruptly (sysexits' EX_SOFTWARE).
 pub const EXIT_INTERNAL: i32 = 70;
+
+/// The exit status for a failed command (README "Exit codes").
+pub fn exit_code(e: &crate::Error) -> i32 {
+    use crate::Error;
+    match e {
+        Error::InvalidArgument(_) | Error::Device(_) => EXIT_USAGE,
+        Error::InvalidImage(_)
+        | Error::UnsupportedFormat(_)
+        | Error::Decode { .. }
+        | Error::Weights { .. }
+        | Error::NoModel(_)
+        | Error::Io { .. } => EXIT_INPUT,
+        _ => EXIT_INTERNAL,
+    }
+}
 
 /// Writes `value` as pretty JSON (with a final newline) to `path`: the machine-readable result
 /// file of the bench, eval, load-test and stream commands.

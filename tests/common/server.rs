@@ -43,7 +43,7 @@ impl Gate {
     pub fn entered(&self) -> usize {
         self.inner.0.lock().unwrap().1
     }
-    fn pass(&self) {
+    pub fn pass(&self) {
         let (m, cv) = &*self.inner;
         let mut g = m.lock().unwrap();
         g.1 += 1;
@@ -78,6 +78,8 @@ pub struct Opts {
     pub hold_warmup: Option<Gate>,
     /// Workers run the training-free geometric corrector instead of the network.
     pub geometric: bool,
+    /// `/v1/*` requires a token from this file (watched for changes).
+    pub api_keys: Option<std::path::PathBuf>,
 }
 
 impl Default for Opts {
@@ -100,16 +102,20 @@ impl Default for Opts {
                 request_timeout: Duration::from_secs(20),
                 drain_timeout: Duration::from_secs(20),
                 max_concurrent_requests: 128,
+                max_inflight_pixels: drsc::server::DEFAULT_MAX_INFLIGHT_PIXELS,
                 ws: WsConfig {
                     default_window: 4,
                     max_window: 8,
                     ping_interval: Duration::from_secs(5),
                     idle_timeout: Duration::from_secs(20),
+                    max_sessions: 16,
+                    max_session_bytes: 64 << 20,
                 },
             },
             fail_batches: 0,
             hold_warmup: None,
             geometric: false,
+            api_keys: None,
         }
     }
 }
@@ -153,7 +159,12 @@ impl TestServer {
         });
         let metrics = Metrics::new().unwrap();
         let engine = Engine::start(opts.engine, factory, hooks, metrics.engine.clone()).unwrap();
-        let state = AppState::new(engine.clone(), opts.server, metrics);
+        let mut state = AppState::new(engine.clone(), opts.server, metrics);
+        if let Some(path) = &opts.api_keys {
+            let keys = Arc::new(drsc::server::auth::ApiKeys::load(path).unwrap());
+            keys.watch();
+            state = state.with_api_keys(keys);
+        }
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
