@@ -37,6 +37,12 @@ pub enum Error {
     /// No model was given and none is embedded.
     #[error("{0}")]
     NoModel(String),
+    /// A video could not be read or written (ffmpeg missing or failing, mismatched inputs).
+    #[error("{0}")]
+    Video(String),
+    /// A rig calibration file is missing fields, has another version or invalid values.
+    #[error("rig file {path}: {problem}")]
+    Rig { path: String, problem: String },
 }
 
 /// `Result` with [`Error`].

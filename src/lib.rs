@@ -18,6 +18,8 @@
 //! * [`imageio`]: decoding (8/16-bit PNG, JPEG, gray or RGB) and encoding frames.
 //! * [`device`]: run-time CPU/CUDA selection.
 //! * [`timing`]: frame-time requests (`frames | times | fps + readout_us`) and `frames.json`.
+//! * [`video`]: video in and out through ffmpeg (probe, streaming decoder and encoder).
+//! * [`video_correct`]: two RS videos → a GS video through the engine, in constant memory.
 //! * [`engine`]: the worker pool behind the server — one model replica per OS thread, a bounded
 //!   queue with cancellation, dynamic batching of same-size calls.
 //! * [`server`]: REST, WebSocket, health, metrics and the web page (axum); sees only
@@ -42,6 +44,8 @@ pub mod proto;
 pub mod server;
 pub mod timing;
 pub mod train;
+pub mod video;
+pub mod video_correct;
 pub mod warp;
 pub mod weights;
 

@@ -19,4 +19,5 @@ mod server_rest;
 mod server_ws;
 mod state_dict;
 mod train_smoke;
+mod video;
 mod web_e2e;

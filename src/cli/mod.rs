@@ -5,6 +5,7 @@ pub mod bench;
 pub mod bench_train;
 pub mod convert;
 pub mod correct;
+pub mod correct_video;
 pub mod eval;
 pub mod flow_eval;
 pub mod loadtest;
@@ -45,6 +46,8 @@ pub enum LogFormat {
 pub enum Command {
     /// Correct one dual RS pair into GS frames (PNG files + frames.json).
     Correct(correct::CorrectArgs),
+    /// Correct two synchronized RS videos into a GS video (or PNG frames), streaming.
+    CorrectVideo(correct_video::CorrectVideoArgs),
     /// Convert an original SelfDRSC PyTorch checkpoint (.pth) to safetensors.
     Convert(convert::ConvertArgs),
     /// Measure network speed for both presets (ms per call, ms per GS frame, frames/s).
@@ -86,6 +89,7 @@ pub fn main() -> ExitCode {
     init_tracing(cli.log_format);
     let res = match cli.command {
         Command::Correct(a) => correct::run(a),
+        Command::CorrectVideo(a) => correct_video::run(a),
         Command::Convert(a) => convert::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Serve(a) => serve::run(a),

@@ -3,6 +3,7 @@
 use crate::data::synth::{
     list_images, synth_from_images, synth_from_video, SynthConfig, VideoSynthConfig,
 };
+use crate::data::synth_video::{synth_video, SynthVideoConfig};
 use crate::{Error, Result};
 use indicatif::ProgressBar;
 use std::path::PathBuf;
@@ -10,12 +11,32 @@ use std::path::PathBuf;
 #[derive(Debug, clap::Args)]
 pub struct SynthArgs {
     /// Folder of photos (PNG/JPEG, searched recursively) to render scenes from.
-    #[arg(long, required_unless_present = "video", conflicts_with = "video")]
+    #[arg(long, required_unless_present_any = ["video", "video_out"], conflicts_with_all = ["video", "video_out"])]
     pub images: Option<PathBuf>,
     /// Instead: a high-fps GS video, as a folder of frames or a folder of such folders (one per
     /// sequence); uses the original row-averaging synthesis.
     #[arg(long)]
     pub video: Option<PathBuf>,
+    /// Instead: render a synthetic dual RS *video* pair with GT into --out (`t2b.mkv`,
+    /// `b2t.mkv`, `gt.mkv` = the GS frames at mid-readout, `scene.json`), from a procedural
+    /// texture (no photos needed). Uses --size, --max-motion (px per readout), --seed.
+    #[arg(long, conflicts_with = "video")]
+    pub video_out: bool,
+    /// Video out: number of frames (pairs).
+    #[arg(long, default_value_t = 48)]
+    pub video_frames: usize,
+    /// Video out: frame rate.
+    #[arg(long, default_value_t = 24.0)]
+    pub video_fps: f64,
+    /// Video out: readout time as a share of the frame period, in (0, 1].
+    #[arg(long, default_value_t = 0.5)]
+    pub readout_fraction: f64,
+    /// Video out: codec (ffv1 lossless by default; h264 for small files).
+    #[arg(long, value_enum, default_value = "ffv1")]
+    pub codec: crate::video::Codec,
+    /// Video out: H.264 quality.
+    #[arg(long, default_value_t = 18)]
+    pub crf: u8,
     /// Output root (train/, valid/, test/ are created below it).
     #[arg(long)]
     pub out: PathBuf,
@@ -64,6 +85,34 @@ fn parse_hw(s: &str) -> Result<(usize, usize)> {
 }
 
 pub fn run(a: SynthArgs) -> Result<()> {
+    if a.video_out {
+        let (height, width) = parse_hw(&a.size)?;
+        let cfg = SynthVideoConfig {
+            width,
+            height,
+            frames: a.video_frames,
+            fps: a.video_fps,
+            readout_fraction: a.readout_fraction,
+            motion: a.max_motion,
+            seed: a.seed,
+            codec: a.codec,
+            crf: a.crf,
+            ..Default::default()
+        };
+        let bar = ProgressBar::new(cfg.frames as u64);
+        let s = synth_video(&a.out, &cfg, |i, _| bar.set_position(i as u64))?;
+        bar.finish_and_clear();
+        println!(
+            "wrote {}, {} and {} ({} frames of {width}x{height} at {} fps; readout {:.3} µs per row)",
+            s.t2b.display(),
+            s.b2t.display(),
+            s.gt.display(),
+            cfg.frames,
+            cfg.fps,
+            s.readout_us
+        );
+        return Ok(());
+    }
     if let Some(video) = &a.video {
         let cfg = VideoSynthConfig {
             src_fps: a.src_fps,

@@ -1,0 +1,250 @@
+//! `drsc correct-video`: two RS videos → a GS video (or PNG frames), through the engine.
+
+use super::model_args::{Method, ModelArgs};
+use crate::engine::{Backend, Engine, EngineConfig, EngineMetrics, Factory, Hooks, Infer};
+use crate::geometric::GeometricCorrector;
+use crate::infer::Corrector;
+use crate::video::Codec;
+use crate::video_correct::{correct_video, FramesPerPair, VideoJob, VideoOutput};
+use crate::{Error, Result};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+#[derive(Debug, clap::Args)]
+pub struct CorrectVideoArgs {
+    /// The top-to-bottom RS video (any container/codec ffmpeg reads).
+    #[arg(long)]
+    pub t2b: PathBuf,
+    /// The bottom-to-top RS video, same size and frame rate.
+    #[arg(long)]
+    pub b2t: PathBuf,
+    /// Output video (`.mp4`, `.mkv`, `.mov`, `.avi`, `.nut`), manifest `<stem>.frames.json`
+    /// beside it; or `DIR/` (trailing slash) for `frame_000000.png …` + `DIR/frames.json`.
+    #[arg(long)]
+    pub out: String,
+    /// One GS frame per pair at this normalised scan time (default 0.5): a GS video at the
+    /// cameras' frame rate.
+    #[arg(long, conflicts_with_all = ["frames", "fps"])]
+    pub time: Option<f64>,
+    /// N GS frames per pair at k/(N−1); the output plays at N × the input frame rate.
+    #[arg(long, conflicts_with = "fps")]
+    pub frames: Option<usize>,
+    /// GS frames 1/F s apart across each readout (needs --readout-us); the output plays at F.
+    #[arg(long, requires = "readout_us")]
+    pub fps: Option<f64>,
+    /// Per-row readout time in µs: frame times in the manifest become absolute.
+    #[arg(long)]
+    pub readout_us: Option<f64>,
+    /// Start this many seconds into both videos.
+    #[arg(long)]
+    pub start: Option<f64>,
+    /// Process at most this many seconds.
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Trigger offset in frames: K > 0 pairs b2t frame K with t2b frame 0 (b2t started K
+    /// frames earlier); K < 0 pairs t2b frame |K| with b2t frame 0.
+    #[arg(long, default_value_t = 0, allow_hyphen_values = true)]
+    pub offset_frames: i64,
+    /// Output codec: h264 (lossy, plays everywhere; default), ffv1 or png (lossless, .mkv).
+    #[arg(long, value_enum, default_value = "h264")]
+    pub codec: Codec,
+    /// H.264 quality: 0 lossless … 51 worst (18 looks lossless).
+    #[arg(long, default_value_t = 18)]
+    pub crf: u8,
+    /// Pairs in flight in the engine (decoding runs this far ahead of correction).
+    #[arg(long, default_value_t = 4)]
+    pub window: usize,
+    /// Network calls per forward batch (across the pairs in flight).
+    #[arg(long, default_value_t = 4)]
+    pub max_batch: usize,
+    /// `auto` (default), `network` or `geometric`, as for `drsc correct`.
+    #[arg(long, value_enum, default_value = "auto", env = "DRSC_METHOD")]
+    pub method: Method,
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// Also write the run's summary (pairs, frames, fps, peak memory) as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+impl CorrectVideoArgs {
+    fn job(&self) -> Result<VideoJob> {
+        let per_pair = match (self.time, self.frames, self.fps) {
+            (_, Some(n), _) => FramesPerPair::Frames(n),
+            (_, _, Some(f)) => FramesPerPair::Fps(f),
+            (t, None, None) => FramesPerPair::Time(t.unwrap_or(0.5)),
+        };
+        let output = if self.out.ends_with('/') {
+            VideoOutput::Frames {
+                dir: PathBuf::from(&self.out),
+            }
+        } else {
+            if PathBuf::from(&self.out).is_dir() {
+                return Err(Error::InvalidArgument(format!(
+                    "--out {} is a folder: add a trailing slash for PNG frames, or name a video file",
+                    self.out
+                )));
+            }
+            VideoOutput::Video {
+                path: PathBuf::from(&self.out),
+                codec: self.codec,
+                crf: self.crf,
+            }
+        };
+        Ok(VideoJob {
+            t2b: self.t2b.clone(),
+            b2t: self.b2t.clone(),
+            output,
+            per_pair,
+            readout_us: self.readout_us,
+            start: self.start,
+            duration: self.duration,
+            offset_frames: self.offset_frames,
+            window: self.window,
+        })
+    }
+
+    /// The replica every worker builds (the corrector `--method` names).
+    fn factory(&self, method: Method) -> Factory {
+        let args = self.model.clone();
+        let max_batch = self.max_batch.max(1);
+        Arc::new(move |_worker| {
+            if method == Method::Geometric {
+                return Ok(Backend::Geometric(GeometricCorrector::default()));
+            }
+            Ok(Corrector::new(args.load()?)
+                .with_precision(args.precision)
+                .with_max_batch(max_batch)
+                .into())
+        })
+    }
+}
+
+/// Sets `stop` on the first Ctrl-C or SIGTERM; a second one exits at once (ffmpeg, in its own
+/// process group, still sees its input close and finalises the file).
+fn watch_signals(stop: Arc<AtomicBool>) {
+    let spawned = std::thread::Builder::new()
+        .name("drsc-signals".into())
+        .spawn(move || {
+            let Ok(rt) = tokio::runtime::Builder::new_current_thread()
+                .enable_all()
+                .build()
+            else {
+                return;
+            };
+            rt.block_on(async move {
+                let mut term =
+                    tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
+                loop {
+                    let term_recv = async {
+                        match term.as_mut() {
+                            Some(t) => {
+                                t.recv().await;
+                            }
+                            None => std::future::pending::<()>().await,
+                        }
+                    };
+                    tokio::select! {
+                        _ = tokio::signal::ctrl_c() => {}
+                        _ = term_recv => {}
+                    }
+                    if stop.swap(true, Ordering::SeqCst) {
+                        eprintln!("drsc: interrupted again, exiting now");
+                        std::process::exit(130);
+                    }
+                    eprintln!(
+                        "drsc: stopping after the pairs in flight (press Ctrl-C again to exit at once)"
+                    );
+                }
+            });
+        });
+    if let Err(e) = spawned {
+        tracing::warn!("cannot watch for Ctrl-C: {e}");
+    }
+}
+
+pub fn run(a: CorrectVideoArgs) -> Result<()> {
+    let job = a.job()?;
+    let explicit = a.model.model.is_some();
+    if let Some(note) = a.method.auto_note(explicit) {
+        tracing::info!("{note}");
+    }
+    let method = a.method.resolve(explicit);
+    let factory = a.factory(method);
+    // Fail fast with the loader's message (no model, bad file) before decoding anything.
+    let info = factory(0)?.info();
+    let engine = Engine::start(
+        EngineConfig {
+            workers: 1,
+            threads: a.model.threads,
+            queue_capacity: job.window.max(1),
+            max_batch: a.max_batch.max(1),
+            batch_delay: Duration::from_millis(2),
+            warmup_size: (64, 64),
+        },
+        factory,
+        Hooks::default(),
+        EngineMetrics::unregistered(),
+    )
+    .map_err(|e| Error::io("worker threads", e))?;
+    let waited = Instant::now();
+    while !engine.health().ready {
+        if waited.elapsed() > Duration::from_secs(300) {
+            return Err(Error::Video(
+                "the correction worker did not become ready within 300 s".into(),
+            ));
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    watch_signals(Arc::clone(&stop));
+    let bar = ProgressBar::new(0);
+    bar.set_style(
+        ProgressStyle::with_template(
+            "{elapsed_precise} [{wide_bar}] {pos}/{len} pairs · {per_sec} · ETA {eta} · {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let summary = correct_video(&job, engine.as_ref(), &info, &stop, |p| {
+        bar.set_length(p.pairs_total.max(p.pairs_done));
+        bar.set_position(p.pairs_done);
+        bar.set_message(format!("{} GS frames", p.frames_written));
+    });
+    bar.finish_and_clear();
+    engine.close();
+    engine.drain(Duration::from_secs(5));
+    let summary = summary?;
+    let target = match &job.output {
+        VideoOutput::Video { path, .. } => path.display().to_string(),
+        VideoOutput::Frames { dir } => dir.display().to_string(),
+    };
+    println!(
+        "{} {} GS frames from {} pairs to {} at {} fps ({:.1} pairs/s){}; manifest {}",
+        if summary.interrupted {
+            "interrupted: wrote"
+        } else {
+            "wrote"
+        },
+        summary.gs_frames,
+        summary.pairs,
+        target,
+        summary.output_fps,
+        summary.pairs_per_second,
+        if summary.unpaired_t2b_frames + summary.unpaired_b2t_frames > 0 {
+            format!(
+                " — the inputs differ in length, {} t2b / {} b2t frames were left unpaired",
+                summary.unpaired_t2b_frames, summary.unpaired_b2t_frames
+            )
+        } else {
+            String::new()
+        },
+        summary.manifest.display()
+    );
+    if let Some(p) = &a.json {
+        super::write_json(p, &summary)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,461 @@
+//! `drsc correct-video` and `drsc synth --video-out` through the real binary, on generated
+//! clips: GS output against GT, PNG-folder output, flat memory on a long clip, Ctrl-C, and every
+//! mismatched input.
+
+use drsc::data::synth_video::{synth_video, SynthVideoConfig};
+use drsc::video::{probe, Codec, Decoder};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output, Stdio};
+
+fn drsc(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_drsc"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .expect("run drsc")
+}
+
+fn ok(out: &Output) -> String {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "drsc failed: {err}");
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// The single `drsc: error:` line of a clean failure.
+fn error_line(out: &Output) -> String {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "expected failure; stderr: {err}");
+    assert!(!err.contains("panicked"), "panicked: {err}");
+    let lines: Vec<&str> = err
+        .lines()
+        .filter(|l| l.starts_with("drsc: error:"))
+        .collect();
+    assert_eq!(lines.len(), 1, "one error line expected, stderr: {err}");
+    lines[0].to_string()
+}
+
+fn clip(dir: &Path, name: &str, cfg: SynthVideoConfig) -> PathBuf {
+    let d = dir.join(name);
+    synth_video(&d, &cfg, |_, _| {}).expect("synth video");
+    d
+}
+
+fn small(frames: usize) -> SynthVideoConfig {
+    SynthVideoConfig {
+        width: 64,
+        height: 48,
+        frames,
+        motion: 4.0,
+        codec: Codec::Ffv1,
+        ..Default::default()
+    }
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn frames_of(path: &Path) -> Vec<Vec<u8>> {
+    let mut d = Decoder::open(path, None, None).unwrap();
+    let mut v = Vec::new();
+    while let Some(f) = d.next_frame().unwrap() {
+        v.push(f);
+    }
+    v
+}
+
+fn psnr8(a: &[u8], b: &[u8]) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let mse = a
+        .iter()
+        .zip(b)
+        .map(|(&x, &y)| (x as f64 - y as f64).powi(2))
+        .sum::<f64>()
+        / a.len() as f64;
+    10.0 * (255.0f64.powi(2) / mse.max(1e-9)).log10()
+}
+
+fn mean_psnr(a: &[Vec<u8>], b: &[Vec<u8>]) -> f64 {
+    assert_eq!(a.len(), b.len(), "frame counts");
+    a.iter().zip(b).map(|(x, y)| psnr8(x, y)).sum::<f64>() / a.len() as f64
+}
+
+fn json(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn synth_video_renders_a_dual_rs_pair_with_gt() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("v");
+    let stdout = ok(&drsc(&[
+        "synth",
+        "--video-out",
+        "--out",
+        s(&out),
+        "--size",
+        "48x64",
+        "--video-frames",
+        "5",
+        "--max-motion",
+        "6",
+    ]));
+    assert!(stdout.contains("5 frames of 64x48"), "{stdout}");
+    for n in ["t2b", "b2t", "gt"] {
+        let info = probe(&out.join(format!("{n}.mkv"))).unwrap();
+        assert_eq!((info.width, info.height, info.frames), (64, 48, 5), "{n}");
+        assert_eq!(info.fps.to_string(), "24");
+        assert_eq!(info.codec, "ffv1");
+    }
+    let scene = json(&out.join("scene.json"));
+    assert!(scene["readout_us"].as_f64().unwrap() > 0.0);
+    // The two RS views differ (reversed readouts of a moving scene); t2b ≠ GT.
+    let (t2b, b2t, gt) = (
+        frames_of(&out.join("t2b.mkv")),
+        frames_of(&out.join("b2t.mkv")),
+        frames_of(&out.join("gt.mkv")),
+    );
+    assert!(mean_psnr(&t2b, &b2t) < 35.0);
+    assert!(mean_psnr(&t2b, &gt) < 40.0);
+}
+
+#[test]
+fn correct_video_reconstructs_the_gs_video() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = clip(dir.path(), "v", small(4));
+    let gs = dir.path().join("out/gs.mkv");
+    let stdout = ok(&drsc(&[
+        "correct-video",
+        "--t2b",
+        s(&v.join("t2b.mkv")),
+        "--b2t",
+        s(&v.join("b2t.mkv")),
+        "--out",
+        s(&gs),
+        "--codec",
+        "ffv1",
+        "--method",
+        "geometric",
+    ]));
+    assert!(stdout.contains("4 GS frames from 4 pairs"), "{stdout}");
+    let out = frames_of(&gs);
+    let gt = frames_of(&v.join("gt.mkv"));
+    let t2b = frames_of(&v.join("t2b.mkv"));
+    let b2t = frames_of(&v.join("b2t.mkv"));
+    let (p_out, p_t2b, p_b2t) = (
+        mean_psnr(&out, &gt),
+        mean_psnr(&t2b, &gt),
+        mean_psnr(&b2t, &gt),
+    );
+    assert!(
+        p_out > p_t2b.max(p_b2t) + 3.0,
+        "GS video {p_out:.2} dB vs GT; the inputs as they are: t2b {p_t2b:.2}, b2t {p_b2t:.2}"
+    );
+    let m = json(&dir.path().join("out/gs.frames.json"));
+    assert_eq!(m["output_fps"], "24");
+    assert_eq!(m["model"]["method"], "geometric");
+    let frames = m["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 4);
+    assert_eq!(frames[3]["pair"], 3);
+    assert_eq!(frames[3]["time"], 0.5);
+    assert!((frames[3]["pair_time_s"].as_f64().unwrap() - 3.0 / 24.0).abs() < 1e-9);
+    assert_eq!(m["interrupted"], false);
+}
+
+#[test]
+fn correct_video_writes_png_frames_with_times() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = clip(dir.path(), "v", small(3));
+    let out = dir.path().join("frames");
+    let out_arg = format!("{}/", out.display());
+    // Three frames per pair, the readout known: absolute times; h264 output plays at 3 × 24.
+    ok(&drsc(&[
+        "correct-video",
+        "--t2b",
+        s(&v.join("t2b.mkv")),
+        "--b2t",
+        s(&v.join("b2t.mkv")),
+        "--out",
+        &out_arg,
+        "--frames",
+        "3",
+        "--readout-us",
+        "100",
+        "--start",
+        "0.04",
+        "--method",
+        "network",
+    ]));
+    let m = json(&out.join("frames.json"));
+    assert_eq!(m["output_fps"], "72");
+    let frames = m["frames"].as_array().unwrap();
+    // --start 0.04 s at 24 fps starts at the second frame (0.0417 s): two pairs, six frames.
+    assert_eq!(frames.len(), 6, "{m}");
+    for (i, f) in frames.iter().enumerate() {
+        let file = f["file"].as_str().unwrap();
+        assert_eq!(file, format!("frame_{i:06}.png"));
+        let img = image::open(out.join(file)).unwrap();
+        assert_eq!((img.width(), img.height()), (64, 48));
+    }
+    let last = &frames[5];
+    assert_eq!(last["pair"], 1);
+    assert_eq!(last["time"], 1.0);
+    assert_eq!(last["offset_us"], 4700.0);
+    let t = last["time_s"].as_f64().unwrap();
+    let pair_t = last["pair_time_s"].as_f64().unwrap();
+    assert!((t - pair_t - 0.0047).abs() < 1e-9);
+    assert!((pair_t - 2.0 / 24.0).abs() < 1e-9, "{pair_t}");
+
+    // An h264 video of the same: 72 fps.
+    let mp4 = dir.path().join("hfr.mp4");
+    ok(&drsc(&[
+        "correct-video",
+        "--t2b",
+        s(&v.join("t2b.mkv")),
+        "--b2t",
+        s(&v.join("b2t.mkv")),
+        "--out",
+        s(&mp4),
+        "--frames",
+        "3",
+        "--method",
+        "network",
+    ]));
+    let info = probe(&mp4).unwrap();
+    assert_eq!((info.codec.as_str(), info.frames), ("h264", 9));
+    assert_eq!(info.fps.to_string(), "72");
+}
+
+#[test]
+fn correct_video_memory_stays_flat_on_a_long_clip() {
+    let dir = tempfile::tempdir().unwrap();
+    // The short clip is long enough for the allocators to reach their steady state.
+    let (short_n, long_n) = (150, 600);
+    let short = clip(dir.path(), "short", small(short_n));
+    let long = clip(dir.path(), "long", small(long_n));
+    let peak = |v: &Path, tag: &str| {
+        let sum = dir.path().join(format!("{tag}.json"));
+        ok(&drsc(&[
+            "correct-video",
+            "--t2b",
+            s(&v.join("t2b.mkv")),
+            "--b2t",
+            s(&v.join("b2t.mkv")),
+            "--out",
+            s(&dir.path().join(format!("{tag}.mkv"))),
+            "--codec",
+            "ffv1",
+            "--method",
+            "network",
+            "--threads",
+            "1",
+            "--json",
+            s(&sum),
+        ]));
+        let j = json(&sum);
+        (
+            j["peak_rss_mb"].as_f64().unwrap(),
+            j["gs_frames"].as_u64().unwrap(),
+        )
+    };
+    let (short_mb, short_frames) = peak(&short, "short");
+    let (long_mb, long_frames) = peak(&long, "long");
+    assert_eq!((short_frames, long_frames), (short_n as u64, long_n as u64));
+    // Holding the 450 extra pairs' decoded inputs would take 450 × 2 × 64·48·3 B = 8.3 MB as
+    // 8-bit and 4 × that as f32; their GS frames another 4.1 MB.
+    assert!(
+        long_mb < short_mb + 4.0,
+        "peak RSS {long_mb:.1} MB for {long_n} pairs vs {short_mb:.1} MB for {short_n}"
+    );
+}
+
+#[test]
+fn ctrl_c_finishes_and_leaves_a_playable_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = clip(dir.path(), "v", small(400));
+    let out = dir.path().join("gs.mp4");
+    let child = Command::new(env!("CARGO_BIN_EXE_drsc"))
+        .args([
+            "correct-video",
+            "--t2b",
+            s(&v.join("t2b.mkv")),
+            "--b2t",
+            s(&v.join("b2t.mkv")),
+            "--out",
+            s(&out),
+            "--method",
+            "network",
+            "--threads",
+            "1",
+        ])
+        .env("RUST_LOG", "warn")
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait until some frames are written, then SIGINT drsc alone (as a terminal's Ctrl-C would
+    // reach drsc; its ffmpeg children sit in their own process group).
+    let manifest = dir.path().join("gs.frames.json");
+    let t0 = std::time::Instant::now();
+    loop {
+        let n = std::fs::read_to_string(&manifest)
+            .map(|t| t.matches("\"pair\"").count())
+            .unwrap_or(0);
+        if n >= 5 {
+            break;
+        }
+        assert!(t0.elapsed().as_secs() < 120, "no frames written");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let pid = child.id().to_string();
+    assert!(Command::new("kill")
+        .args(["-INT", &pid])
+        .status()
+        .unwrap()
+        .success());
+    let res = child.wait_with_output().unwrap();
+    let stdout = ok(&res);
+    assert!(stdout.starts_with("interrupted: wrote"), "{stdout}");
+    let m = json(&manifest);
+    assert_eq!(m["interrupted"], true);
+    let written = m["gs_frames"].as_u64().unwrap();
+    assert!(written >= 5 && written < 400, "{written}");
+    assert_eq!(m["frames"].as_array().unwrap().len() as u64, written);
+    // Playable: ffmpeg decodes every frame the manifest lists.
+    assert_eq!(frames_of(&out).len() as u64, written);
+}
+
+#[test]
+fn mismatched_inputs_get_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let a = clip(dir.path(), "a", small(4));
+    let b = clip(
+        dir.path(),
+        "b",
+        SynthVideoConfig {
+            width: 48,
+            ..small(4)
+        },
+    );
+    let c = clip(
+        dir.path(),
+        "c",
+        SynthVideoConfig {
+            fps: 30.0,
+            ..small(4)
+        },
+    );
+    let d = clip(dir.path(), "d", small(6));
+    let out = dir.path().join("o.mkv");
+    let run = |t2b: &Path, b2t: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "correct-video",
+            "--t2b",
+            s(t2b),
+            "--b2t",
+            s(b2t),
+            "--out",
+            s(&out),
+            "--codec",
+            "ffv1",
+            "--method",
+            "network",
+        ];
+        args.extend_from_slice(extra);
+        drsc(&args)
+    };
+    let e = error_line(&run(&a.join("t2b.mkv"), &b.join("b2t.mkv"), &[]));
+    assert!(e.contains("64x48") && e.contains("48x48"), "{e}");
+    let e = error_line(&run(&a.join("t2b.mkv"), &c.join("b2t.mkv"), &[]));
+    assert!(e.contains("24 fps") && e.contains("30 fps"), "{e}");
+    let e = error_line(&run(&a.join("t2b.mkv"), &dir.path().join("none.mp4"), &[]));
+    assert!(e.contains("none.mp4") && e.contains("no such video"), "{e}");
+    let junk = dir.path().join("x.mp4");
+    std::fs::write(&junk, b"not a video").unwrap();
+    let e = error_line(&run(&junk, &a.join("b2t.mkv"), &[]));
+    assert!(e.contains("x.mp4") && e.contains("ffprobe failed"), "{e}");
+    let e = error_line(&run(
+        &a.join("t2b.mkv"),
+        &a.join("b2t.mkv"),
+        &["--offset-frames", "9"],
+    ));
+    assert!(e.contains("--offset-frames 9"), "{e}");
+    let e = error_line(&drsc(&[
+        "correct-video",
+        "--t2b",
+        s(&a.join("t2b.mkv")),
+        "--b2t",
+        s(&a.join("b2t.mkv")),
+        "--out",
+        s(&dir.path().join("o.mp4")),
+        "--codec",
+        "ffv1",
+    ]));
+    assert!(e.contains("ffv1") && e.contains(".mkv"), "{e}");
+    let e = error_line(&run(
+        &a.join("t2b.mkv"),
+        &a.join("b2t.mkv"),
+        &["--time", "1.5"],
+    ));
+    assert!(e.contains("1.5"), "{e}");
+
+    // Different lengths: the common part, said so.
+    let stdout = ok(&run(&d.join("t2b.mkv"), &a.join("b2t.mkv"), &[]));
+    assert!(stdout.contains("from 4 pairs"), "{stdout}");
+    assert!(
+        stdout.contains("2 t2b / 0 b2t frames were left unpaired"),
+        "{stdout}"
+    );
+    // A trigger offset pairs later frames: 6 − 2 = 4 pairs of d's t2b with a's b2t … and with
+    // K = −2 the t2b video skips two.
+    let stdout = ok(&run(
+        &d.join("t2b.mkv"),
+        &a.join("b2t.mkv"),
+        &["--offset-frames", "-2"],
+    ));
+    assert!(
+        stdout.contains("from 4 pairs") && !stdout.contains("unpaired"),
+        "{stdout}"
+    );
+}
+
+#[test]
+fn missing_ffmpeg_names_the_package() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_drsc"))
+        .args([
+            "synth",
+            "--video-out",
+            "--out",
+            s(&dir.path().join("v")),
+            "--size",
+            "16x16",
+            "--video-frames",
+            "1",
+        ])
+        .env("DRSC_FFMPEG", "/nonexistent/ffmpeg")
+        .output()
+        .unwrap();
+    let e = error_line(&out);
+    assert!(e.contains("apt-get install ffmpeg"), "{e}");
+    let png = dir.path().join("a.mkv");
+    std::fs::write(&png, b"not a video").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_drsc"))
+        .args([
+            "correct-video",
+            "--t2b",
+            s(&png),
+            "--b2t",
+            s(&png),
+            "--out",
+            "o.mp4",
+        ])
+        .env("DRSC_FFPROBE", "/nonexistent/ffprobe")
+        .output()
+        .unwrap();
+    let e = error_line(&out);
+    assert!(
+        e.contains("ffprobe not found") && e.contains("apt-get install ffmpeg"),
+        "{e}"
+    );
+}
