@@ -459,3 +459,75 @@ fn missing_ffmpeg_names_the_package() {
         "{e}"
     );
 }
+
+fn encode_png(rgb: &[u8], w: u32, h: u32) -> Vec<u8> {
+    let img = image::RgbImage::from_raw(w, h, rgb.to_vec()).unwrap();
+    let mut c = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut c, image::ImageFormat::Png).unwrap();
+    c.into_inner()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stream_sends_a_video_pair_with_live_pacing_and_writes_the_gs_video() {
+    use crate::common::server::{expected_frames, max_u8_diff, Opts, TestServer};
+    let server = TestServer::ready(Opts::default()).await;
+    let dir = tempfile::tempdir().unwrap();
+    let n = 6;
+    let v = clip(dir.path(), "v", small(n));
+    let out = dir.path().join("gs.mkv");
+    let (url, v2, o) = (server.ws_url(), v.clone(), out.clone());
+    let res = tokio::task::spawn_blocking(move || {
+        Command::new(env!("CARGO_BIN_EXE_drsc"))
+            .args([
+                "stream",
+                "--url",
+                &url,
+                "--frames",
+                "2",
+                "--readout-us",
+                "10",
+            ])
+            .args([
+                "--t2b-video",
+                s(&v2.join("t2b.mkv")),
+                "--b2t-video",
+                s(&v2.join("b2t.mkv")),
+            ])
+            .args(["--out", s(&o), "--codec", "ffv1", "--live"])
+            .output()
+            .unwrap()
+    })
+    .await
+    .unwrap();
+    let stdout = ok(&res);
+    assert!(stdout.contains("6 pairs: 6 corrected"), "{stdout}");
+    let m = json(&dir.path().join("gs.frames.json"));
+    assert_eq!(m["output_fps"], "48");
+    let frames = m["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 2 * n);
+    // Live pacing: one pair per frame period (1/24 s), so ≥ 5 periods for 6 pairs.
+    assert!(m["wall_s"].as_f64().unwrap() >= 5.0 / 24.0, "{m}");
+    // Absolute frame times: capture time of the pair + offset in the readout (47 rows × 10 µs).
+    let last = &frames[2 * n - 1];
+    assert_eq!(last["pair"], 5);
+    let t = last["time_s"].as_f64().unwrap();
+    assert!((t - (5.0 / 24.0 + 470e-6)).abs() < 1e-6, "{t}");
+    // The frames are the server's corrections of the decoded pairs.
+    let gs = frames_of(&out);
+    let (t2b, b2t) = (frames_of(&v.join("t2b.mkv")), frames_of(&v.join("b2t.mkv")));
+    let sched = drsc::infer::Schedule::uniform(2).unwrap();
+    for p in [0, n - 1] {
+        let want = expected_frames(
+            &encode_png(&t2b[p], 64, 48),
+            &encode_png(&b2t[p], 64, 48),
+            &sched,
+        );
+        for k in 0..2 {
+            assert!(
+                max_u8_diff(&gs[2 * p + k], &want[k]) <= 1,
+                "pair {p} frame {k}"
+            );
+        }
+    }
+    server.stop().await;
+}

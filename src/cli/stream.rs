@@ -1,5 +1,6 @@
 //! `drsc stream`: streams a folder of pairs to a server's `GET /v1/stream` and writes the
-//! frames (`OUT/N_frame_KKK.png` …) and `OUT/stream.json`.
+//! frames (`OUT/N_frame_KKK.png` …) and `OUT/stream.json`; or a recorded pair of videos, into
+//! a GS video.
 
 use super::correct::TimingArgs;
 use crate::client::{self, stream};
@@ -27,11 +28,29 @@ pub struct StreamArgs {
     #[arg(long, default_value = "ws://127.0.0.1:8080/v1/stream")]
     pub url: String,
     /// Folder of pairs `N_t2b.png` / `N_b2t.png` (or .jpg).
-    #[arg(long)]
-    pub pairs: PathBuf,
-    /// Output folder (created).
+    #[arg(
+        long,
+        required_unless_present = "t2b_video",
+        conflicts_with = "t2b_video"
+    )]
+    pub pairs: Option<PathBuf>,
+    /// Instead: a recorded t2b video (any format ffmpeg reads); needs --b2t-video. `--out` is
+    /// then the GS video (manifest `<stem>.frames.json` beside it); one GS frame per pair at 0.5
+    /// unless --frames/--times/--fps say otherwise; `--live` paces at the videos' frame rate.
+    #[arg(long, requires = "b2t_video")]
+    pub t2b_video: Option<PathBuf>,
+    /// The b2t video, same size and frame rate.
+    #[arg(long, requires = "t2b_video")]
+    pub b2t_video: Option<PathBuf>,
+    /// Output folder (created), or with videos the GS video file.
     #[arg(long)]
     pub out: PathBuf,
+    /// Videos: output codec (h264, or ffv1/png for lossless .mkv).
+    #[arg(long, value_enum, default_value = "h264")]
+    pub codec: crate::video::Codec,
+    /// Videos: H.264 quality (0 lossless … 51).
+    #[arg(long, default_value_t = 18)]
+    pub crf: u8,
     #[command(flatten)]
     pub timing: TimingArgs,
     /// Frame encoding the server sends.
@@ -51,9 +70,64 @@ pub struct StreamArgs {
     pub live: bool,
 }
 
+fn policy(p: PolicyArg) -> v1::DropPolicy {
+    match p {
+        PolicyArg::Block => v1::DropPolicy::Block,
+        PolicyArg::DropOldest => v1::DropPolicy::DropOldest,
+    }
+}
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .map_err(|e| Error::io("tokio runtime", e))
+}
+
+fn run_videos(a: &StreamArgs, t2b: &std::path::Path, b2t: &std::path::Path) -> Result<()> {
+    let job = client::video::VideoStream {
+        t2b: t2b.to_path_buf(),
+        b2t: b2t.to_path_buf(),
+        out: a.out.clone(),
+        codec: a.codec,
+        crf: a.crf,
+        timing: a.timing.spec(),
+        policy: policy(a.policy),
+        window: a.window,
+        live: a.live,
+    };
+    let s = runtime()?.block_on(client::video::stream_videos(&a.url, &job))?;
+    println!(
+        "{} pairs: {} corrected, {} dropped, {} failed; {} GS frames written to {} at {} fps in \
+         {:.2} s; manifest {}",
+        s.pairs_sent,
+        s.pairs_done,
+        s.pairs_dropped,
+        s.pairs_failed,
+        s.gs_frames,
+        a.out.display(),
+        s.output_fps,
+        s.wall_s,
+        s.manifest.display()
+    );
+    for e in &s.errors {
+        eprintln!("drsc stream: {e}");
+    }
+    Ok(())
+}
+
 pub fn run(a: StreamArgs) -> Result<()> {
     client::require_loopback(&a.url)?;
-    let files = client::pair_files(&a.pairs)?;
+    let pairs_dir = match (&a.pairs, &a.t2b_video, &a.b2t_video) {
+        (_, Some(t2b), Some(b2t)) => return run_videos(&a, t2b, b2t),
+        (Some(d), _, _) => d,
+        _ => {
+            return Err(Error::InvalidArgument(
+                "give --pairs DIR or --t2b-video and --b2t-video".into(),
+            ))
+        }
+    };
+    let files = client::pair_files(pairs_dir)?;
     let mut pairs = Vec::new();
     for (n, t2b, b2t) in &files {
         pairs.push(stream::PairBytes {
@@ -71,20 +145,13 @@ pub fn run(a: StreamArgs) -> Result<()> {
     let opts = stream::StreamOptions {
         timing: a.timing.spec(),
         encoding,
-        policy: match a.policy {
-            PolicyArg::Block => v1::DropPolicy::Block,
-            PolicyArg::DropOldest => v1::DropPolicy::DropOldest,
-        },
+        policy: policy(a.policy),
         window: a.window,
         pace: a
             .live
             .then(|| Duration::from_secs_f64(a.capture_interval_us / 1e6)),
     };
-    let rt = tokio::runtime::Builder::new_current_thread()
-        .enable_all()
-        .build()
-        .map_err(|e| Error::io("tokio runtime", e))?;
-    let report = rt.block_on(stream::run(&a.url, pairs, &opts))?;
+    let report = runtime()?.block_on(stream::run(&a.url, pairs, &opts))?;
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
     let mut written = 0;
     for p in &report.pairs {

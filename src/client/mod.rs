@@ -1,10 +1,12 @@
 //! Clients of the drsc server, used by `drsc stream` and `drsc loadtest` (and the tests):
 //! * [`stream`]: streams a folder of pairs over `GET /v1/stream` and writes the frames.
+//! * [`video`]: streams a recorded pair of RS videos (live pacing) and writes the GS video.
 //! * [`loadtest`]: concurrent `POST /v1/correct` clients; throughput, latency percentiles and
 //!   server overhead.
 
 pub mod loadtest;
 pub mod stream;
+pub mod video;
 
 use crate::{Error, Result};
 use std::net::ToSocketAddrs;

@@ -92,6 +92,23 @@ fn encode(m: client_message::Msg) -> Message {
 /// # Errors
 /// Connection failures, protocol violations by the server, a refused config.
 pub async fn run(url: &str, pairs: Vec<PairBytes>, opts: &StreamOptions) -> Result<StreamReport> {
+    run_source(url, pairs.into_iter().map(Ok), opts, true, |_| Ok(())).await
+}
+
+/// Streams the pairs `source` yields (read only when a pair may be sent, so a source that
+/// decodes video holds one pair at a time) and hands every answered pair to `on_pair` as it
+/// completes. With `keep_frames` false the report keeps each pair's outcome but not its
+/// frames (flat memory for any length).
+///
+/// # Errors
+/// As [`run`], plus the source's and `on_pair`'s errors (which end the stream).
+pub async fn run_source(
+    url: &str,
+    source: impl Iterator<Item = Result<PairBytes>>,
+    opts: &StreamOptions,
+    keep_frames: bool,
+    mut on_pair: impl FnMut(&PairResult) -> Result<()>,
+) -> Result<StreamReport> {
     let net =
         |e: tokio_tungstenite::tungstenite::Error| Error::InvalidArgument(format!("{url}: {e}"));
     let mut req = url.into_client_request().map_err(net)?;
@@ -155,18 +172,24 @@ pub async fn run(url: &str, pairs: Vec<PairBytes>, opts: &StreamOptions) -> Resu
             None => return Err(Error::InvalidArgument("server closed before Ready".into())),
         }
     };
-    let total = pairs.len();
-    let mut queue = pairs.into_iter();
+    let mut total = 0usize;
+    let mut queue = source.peekable();
     let mut sent_at: BTreeMap<u64, Instant> = BTreeMap::new();
     let mut frames: BTreeMap<u64, Vec<FrameOut>> = BTreeMap::new();
     let mut answered = 0usize;
     let mut ended = false;
     let mut next_send = tokio::time::Instant::now();
+    // The event log is for ordering checks on short streams; long (video) streams skip it.
+    let event = |report: &mut StreamReport, e: String| {
+        if keep_frames {
+            report.events.push(e);
+        }
+    };
     loop {
         let may_send = !ended
             && (opts.policy == v1::DropPolicy::DropOldest || credits > 0)
-            && !queue.as_slice().is_empty();
-        if !ended && queue.as_slice().is_empty() {
+            && queue.peek().is_some();
+        if !ended && queue.peek().is_none() {
             ws.send(encode(client_message::Msg::End(v1::End {})))
                 .await
                 .map_err(net)?;
@@ -175,6 +198,8 @@ pub async fn run(url: &str, pairs: Vec<PairBytes>, opts: &StreamOptions) -> Resu
         tokio::select! {
             _ = tokio::time::sleep_until(next_send), if may_send => {
                 if let Some(p) = queue.next() {
+                    let p = p?;
+                    total += 1;
                     sent_at.insert(p.seq, Instant::now());
                     credits -= 1;
                     ws.send(encode(client_message::Msg::Pair(v1::Pair {
@@ -200,12 +225,18 @@ pub async fn run(url: &str, pairs: Vec<PairBytes>, opts: &StreamOptions) -> Resu
                         .map_err(|e| Error::InvalidArgument(format!("bad server message: {e}")))?,
                     Some(Ok(_)) => continue,
                 };
-                let latency = |seq: u64, sent_at: &BTreeMap<u64, Instant>| {
-                    sent_at.get(&seq).map_or(0.0, |t| t.elapsed().as_secs_f64() * 1e3)
+                let latency = |seq: u64, sent_at: &mut BTreeMap<u64, Instant>| {
+                    sent_at.remove(&seq).map_or(0.0, |t| t.elapsed().as_secs_f64() * 1e3)
+                };
+                let mut done = |r: PairResult, report: &mut StreamReport| -> Result<()> {
+                    on_pair(&r)?;
+                    let r = if keep_frames { r } else { PairResult { frames: vec![], ..r } };
+                    report.pairs.push(r);
+                    Ok(())
                 };
                 match msg.msg {
                     Some(server_message::Msg::Frame(f)) => {
-                        report.events.push(format!("frame:{}:{}", f.seq, f.index));
+                        event(&mut report, format!("frame:{}:{}", f.seq, f.index));
                         frames.entry(f.seq).or_default().push(FrameOut {
                             index: f.index,
                             time: f.time,
@@ -217,35 +248,35 @@ pub async fn run(url: &str, pairs: Vec<PairBytes>, opts: &StreamOptions) -> Resu
                         });
                     }
                     Some(server_message::Msg::PairDone(d)) => {
-                        report.events.push(format!("done:{}", d.seq));
+                        event(&mut report, format!("done:{}", d.seq));
                         answered += 1;
-                        report.pairs.push(PairResult {
+                        done(PairResult {
                             seq: d.seq,
                             outcome: Outcome::Done { engine_ms: d.engine_ms },
                             frames: frames.remove(&d.seq).unwrap_or_default(),
-                            latency_ms: latency(d.seq, &sent_at),
-                        });
+                            latency_ms: latency(d.seq, &mut sent_at),
+                        }, &mut report)?;
                     }
                     Some(server_message::Msg::Dropped(d)) => {
-                        report.events.push(format!("dropped:{}", d.seq));
+                        event(&mut report, format!("dropped:{}", d.seq));
                         answered += 1;
-                        report.pairs.push(PairResult {
+                        done(PairResult {
                             seq: d.seq,
                             outcome: Outcome::Dropped { reason: d.reason },
                             frames: vec![],
-                            latency_ms: latency(d.seq, &sent_at),
-                        });
+                            latency_ms: latency(d.seq, &mut sent_at),
+                        }, &mut report)?;
                     }
                     Some(server_message::Msg::Error(e)) => match e.seq {
                         Some(seq) => {
-                            report.events.push(format!("error:{seq}"));
+                            event(&mut report, format!("error:{seq}"));
                             answered += 1;
-                            report.pairs.push(PairResult {
+                            done(PairResult {
                                 seq,
                                 outcome: Outcome::Error { code: e.code, message: e.message },
                                 frames: frames.remove(&seq).unwrap_or_default(),
-                                latency_ms: latency(seq, &sent_at),
-                            });
+                                latency_ms: latency(seq, &mut sent_at),
+                            }, &mut report)?;
                         }
                         None => report.errors.push(format!("{}: {}", e.code, e.message)),
                     },
