@@ -1,9 +1,8 @@
 //! `drsc correct-video`: two RS videos → a GS video (or PNG frames), through the engine.
 
-use super::model_args::{Method, ModelArgs};
-use crate::engine::{Backend, Engine, EngineConfig, EngineMetrics, Factory, Hooks, Infer};
-use crate::geometric::GeometricCorrector;
-use crate::infer::Corrector;
+use super::model_args::ModelArgs;
+use super::values::MethodArg;
+use crate::engine::{Engine, EngineConfig, EngineMetrics, Factory, Hooks, Infer};
 use crate::video::Codec;
 use crate::video_correct::{correct_video, FramesPerPair, VideoJob, VideoOutput};
 use crate::{Error, Result};
@@ -62,7 +61,7 @@ pub struct CorrectVideoArgs {
     pub max_batch: usize,
     /// `auto` (default), `network` or `geometric`, as for `drsc correct`.
     #[arg(long, value_enum, default_value = "auto", env = "DRSC_METHOD")]
-    pub method: Method,
+    pub method: MethodArg,
     #[command(flatten)]
     pub model: ModelArgs,
     /// Also write the run's summary (pairs, frames, fps, peak memory) as JSON here.
@@ -108,18 +107,10 @@ impl CorrectVideoArgs {
     }
 
     /// The replica every worker builds (the corrector `--method` names).
-    fn factory(&self, method: Method) -> Factory {
-        let args = self.model.clone();
-        let max_batch = self.max_batch.max(1);
-        Arc::new(move |_worker| {
-            if method == Method::Geometric {
-                return Ok(Backend::Geometric(GeometricCorrector::default()));
-            }
-            Ok(Corrector::new(args.load()?)
-                .with_precision(args.precision)
-                .with_max_batch(max_batch)
-                .into())
-        })
+    fn factory(&self) -> Factory {
+        let mut spec = self.model.spec(self.method);
+        spec.max_batch = self.max_batch.max(1);
+        Arc::new(move |worker| spec.build(worker))
     }
 }
 
@@ -168,12 +159,11 @@ fn watch_signals(stop: Arc<AtomicBool>) {
 
 pub fn run(a: CorrectVideoArgs) -> Result<()> {
     let job = a.job()?;
-    let explicit = a.model.model.is_some();
-    if let Some(note) = a.method.auto_note(explicit) {
+    if let Some(note) = a.model.spec(a.method).auto_note() {
         tracing::info!("{note}");
     }
-    let method = a.method.resolve(explicit);
-    let factory = a.factory(method);
+    a.model.apply_threads()?;
+    let factory = a.factory();
     // Fail fast with the loader's message (no model, bad file) before decoding anything.
     let info = factory(0)?.info();
     let engine = Engine::start(

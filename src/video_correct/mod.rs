@@ -9,8 +9,9 @@
 pub mod manifest;
 
 use crate::engine::{EngineError, Infer, Job};
-use crate::imageio::RgbImage;
-use crate::infer::{ModelInfo, Schedule};
+use crate::imageio::Pixels;
+use crate::model_info::ModelInfo;
+use crate::schedule::Schedule;
 use crate::timing::TimingSpec;
 use crate::video::{Codec, Decoder, Encoder, Rational, VideoInfo};
 use crate::{Error, Result};
@@ -227,7 +228,7 @@ pub fn correct_video(
     let mut b2t = Decoder::open(&job.b2t, job.start, job.duration)?;
     check_pairable(&t2b.info, &b2t.info)?;
     let (w, h) = (t2b.info.width, t2b.info.height);
-    crate::infer::check_size(h, w)?;
+    crate::pair::check_size(h, w)?;
     let schedule = schedule_of(&job.per_pair, job.readout_us, h)?;
     let n = schedule.len();
     let in_fps = t2b.info.fps;
@@ -326,8 +327,8 @@ pub fn correct_video(
             match (t2b.next_frame()?, b2t.next_frame()?) {
                 (Some(a), Some(b)) => {
                     let job = Job {
-                        t2b: RgbImage::from_rgb8(w, h, &a)?,
-                        b2t: RgbImage::from_rgb8(w, h, &b)?,
+                        t2b: Pixels::from_rgb8(w, h, a)?,
+                        b2t: Pixels::from_rgb8(w, h, b)?,
                         schedule: schedule.clone(),
                         deadline: None,
                     };
