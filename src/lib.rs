@@ -22,6 +22,8 @@
 //! * [`device`]: run-time CPU/CUDA selection.
 //! * [`timing`]: frame-time requests (`frames | times | fps + readout_us`) and `frames.json`.
 //! * [`video`]: video in and out through ffmpeg (probe, streaming decoder and encoder).
+//! * [`rig`]: rig calibration (`rig.json`: orientation, homography, gain/offset), estimation
+//!   from static pairs and applying it to b2t images.
 //! * [`video_correct`]: two RS videos → a GS video through the engine, in constant memory.
 //! * [`engine`]: the worker pool behind the server — one model replica per OS thread, a bounded
 //!   queue with cancellation, dynamic batching of same-size calls.
@@ -46,6 +48,7 @@ pub mod model_info;
 pub mod net;
 pub mod pair;
 pub mod proto;
+pub mod rig;
 pub mod schedule;
 pub mod server;
 pub mod timing;

@@ -16,6 +16,7 @@ mod parity_loss;
 mod parity_pwc;
 mod parity_train;
 mod precision;
+mod rig;
 mod server_rest;
 mod server_ws;
 mod state_dict;

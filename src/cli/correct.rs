@@ -32,6 +32,10 @@ pub struct CorrectArgs {
     pub method: MethodArg,
     #[command(flatten)]
     pub model: ModelArgs,
+    /// Rig calibration (`drsc calibrate`): b2t is oriented, warped and photometrically matched
+    /// to t2b before correction.
+    #[arg(long, env = "DRSC_RIG")]
+    pub rig: Option<PathBuf>,
 }
 
 /// How many frames, at which times. Exactly one of `--frames`, `--times`, `--fps`.
@@ -70,7 +74,12 @@ impl TimingArgs {
 
 pub fn run(a: CorrectArgs) -> Result<()> {
     let t2b = imageio::read(&a.t2b)?;
-    let b2t = imageio::read(&a.b2t)?;
+    let mut b2t = imageio::read(&a.b2t)?;
+    if let Some(path) = &a.rig {
+        let rig = crate::rig::Rig::load(path)?;
+        rig.check_size((b2t.width, b2t.height))?;
+        b2t = imageio::RgbImage::from_tensor(&rig.apply(&b2t.to_tensor()))?;
+    }
     let pair = RsPair::from_images(&t2b, &b2t)?;
     let (h, w) = pair.size();
     let schedule = a.timing.schedule(h)?;

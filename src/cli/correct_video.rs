@@ -64,6 +64,10 @@ pub struct CorrectVideoArgs {
     pub method: MethodArg,
     #[command(flatten)]
     pub model: ModelArgs,
+    /// Rig calibration (`drsc calibrate`): every b2t frame is oriented, warped and
+    /// photometrically matched to t2b before correction.
+    #[arg(long, env = "DRSC_RIG")]
+    pub rig: Option<PathBuf>,
     /// Also write the run's summary (pairs, frames, fps, peak memory) as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -103,6 +107,7 @@ impl CorrectVideoArgs {
             duration: self.duration,
             offset_frames: self.offset_frames,
             window: self.window,
+            rig: self.rig.as_deref().map(crate::rig::Rig::load).transpose()?,
         })
     }
 

@@ -3,6 +3,7 @@
 
 pub mod bench;
 pub mod bench_train;
+pub mod calibrate;
 pub mod convert;
 pub mod correct;
 pub mod correct_video;
@@ -47,6 +48,8 @@ pub enum LogFormat {
 pub enum Command {
     /// Correct one dual RS pair into GS frames (PNG files + frames.json).
     Correct(correct::CorrectArgs),
+    /// Calibrate a rig from static-scene pairs: orientation, homography b2t→t2b, gain/offset.
+    Calibrate(calibrate::CalibrateArgs),
     /// Correct two synchronized RS videos into a GS video (or PNG frames), streaming.
     CorrectVideo(correct_video::CorrectVideoArgs),
     /// Convert an original SelfDRSC PyTorch checkpoint (.pth) to safetensors.
@@ -91,6 +94,7 @@ pub fn main() -> ExitCode {
     let res = match cli.command {
         Command::Correct(a) => correct::run(a),
         Command::CorrectVideo(a) => correct_video::run(a),
+        Command::Calibrate(a) => calibrate::run(a),
         Command::Convert(a) => convert::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Serve(a) => serve::run(a),

@@ -11,6 +11,7 @@ pub mod manifest;
 use crate::engine::{EngineError, Infer, Job};
 use crate::imageio::Pixels;
 use crate::model_info::ModelInfo;
+use crate::rig::Rig;
 use crate::schedule::Schedule;
 use crate::timing::TimingSpec;
 use crate::video::{Codec, Decoder, Encoder, Rational, VideoInfo};
@@ -78,6 +79,8 @@ pub struct VideoJob {
     pub offset_frames: i64,
     /// Pairs in the engine at once (decoding runs ahead of correction by this much).
     pub window: usize,
+    /// Rig calibration applied to every b2t frame before correction.
+    pub rig: Option<Rig>,
 }
 
 /// Progress after each written pair.
@@ -125,6 +128,8 @@ struct Header<'a> {
     #[serde(skip_serializing_if = "Option::is_none")]
     codec: Option<Codec>,
     model: &'a ModelInfo,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    rig: Option<&'a Rig>,
 }
 
 /// Checks that two probed inputs can be paired: same size and frame rate.
@@ -192,6 +197,27 @@ pub fn peak_rss_mb() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
+/// Applies the rig (if any) to an interleaved 8-bit b2t frame.
+fn align_b2t(rig: Option<&Rig>, rgb: Vec<u8>, w: usize, h: usize) -> Result<Vec<u8>> {
+    let Some(rig) = rig else {
+        return Ok(rgb);
+    };
+    let _g = tch::no_grad_guard();
+    let t = tch::Tensor::from_slice(&rgb)
+        .view([h as i64, w as i64, 3])
+        .permute([2, 0, 1])
+        .to_kind(tch::Kind::Float)
+        / 255.0;
+    let out = (rig.apply(&t) * 255.0)
+        .round()
+        .clamp(0.0, 255.0)
+        .to_kind(tch::Kind::Uint8)
+        .permute([1, 2, 0])
+        .contiguous()
+        .view([-1]);
+    Ok(Vec::<u8>::try_from(out)?)
+}
+
 /// Sink of GS frames: the encoder or the PNG folder.
 enum Sink {
     Video(Encoder),
@@ -229,6 +255,9 @@ pub fn correct_video(
     check_pairable(&t2b.info, &b2t.info)?;
     let (w, h) = (t2b.info.width, t2b.info.height);
     crate::pair::check_size(h, w)?;
+    if let Some(rig) = &job.rig {
+        rig.check_size((w, h))?;
+    }
     let schedule = schedule_of(&job.per_pair, job.readout_us, h)?;
     let n = schedule.len();
     let in_fps = t2b.info.fps;
@@ -293,6 +322,7 @@ pub fn correct_video(
             VideoOutput::Frames { .. } => None,
         },
         model,
+        rig: job.rig.as_ref(),
     };
     let mut manifest = ManifestWriter::create(&manifest_path, &header)?;
     tracing::info!(
@@ -328,7 +358,7 @@ pub fn correct_video(
                 (Some(a), Some(b)) => {
                     let job = Job {
                         t2b: Pixels::from_rgb8(w, h, a)?,
-                        b2t: Pixels::from_rgb8(w, h, b)?,
+                        b2t: Pixels::from_rgb8(w, h, align_b2t(job.rig.as_ref(), b, w, h)?)?,
                         schedule: schedule.clone(),
                         deadline: None,
                     };

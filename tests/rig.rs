@@ -1,0 +1,210 @@
+//! Rig calibration on synthetic misaligned pairs: a known orientation, homography and
+//! per-channel gain/offset applied to a synthetic b2t camera, recovered by `drsc calibrate`'s
+//! estimator, then used for correction.
+
+use crate::common::scene::{psnr, Scene};
+use drsc::infer::{Correct, Geometric, RsPair, Schedule};
+use drsc::rig::{corner_error, estimate, Orientation, Rig};
+use tch::Tensor;
+
+/// The b2t camera of a real rig: mirrored by the splitter, rotated 0.8°, scaled 1.5 %, shifted
+/// (2.5, −1.8) px, and darker in red and green (the gain brightens them back).
+fn true_rig(w: usize, h: usize) -> Rig {
+    let (cx, cy) = ((w - 1) as f64 / 2.0, (h - 1) as f64 / 2.0);
+    let (a, s) = (0.8f64.to_radians(), 1.015);
+    let (c, sn) = (s * a.cos(), s * a.sin());
+    let mut rig = Rig::identity((w, h));
+    rig.orientation = Orientation::FlipHorizontal;
+    rig.homography = [
+        [c, -sn, cx - c * cx + sn * cy + 2.5],
+        [sn, c, cy - sn * cx - c * cy - 1.8],
+        [0.0, 0.0, 1.0],
+    ];
+    rig.gain = [1.25, 1.15, 0.95];
+    rig.offset = [-0.03, 0.02, 0.01];
+    rig
+}
+
+fn scene(v: (f64, f64), a: [[f64; 2]; 2], seed: u64) -> Scene {
+    Scene {
+        h: 96,
+        w: 128,
+        v,
+        a,
+        seed,
+    }
+}
+
+const STILL: [[f64; 2]; 2] = [[0.0, 0.0], [0.0, 0.0]];
+
+fn geometric_psnr(t2b: &Tensor, b2t: &Tensor, gt: &Tensor) -> f64 {
+    let pair = RsPair {
+        t2b: t2b.shallow_clone(),
+        b2t: b2t.shallow_clone(),
+    };
+    let out = Geometric::default()
+        .correct(&pair, &Schedule::from_times(&[0.5]).unwrap())
+        .unwrap();
+    psnr(&out.get(0), gt, 12)
+}
+
+#[test]
+fn calibration_recovers_a_known_misalignment_and_restores_correction() {
+    let truth = true_rig(128, 96);
+    // Calibrate on a static scene: both cameras see the same image, b2t through the rig.
+    let stat = scene((0.0, 0.0), STILL, 3).gs(0.0);
+    let cal = estimate(&[(stat.shallow_clone(), truth.simulate(&stat))]).unwrap();
+    eprintln!(
+        "{:?} residual {:.3} px, warnings {:?}",
+        cal.rig, cal.residual_px, cal.warnings
+    );
+    assert_eq!(cal.rig.orientation, Orientation::FlipHorizontal);
+    let err = corner_error(&cal.rig.homography, &truth.homography, (128, 96));
+    assert!(err <= 0.5, "corner error {err:.3} px");
+    for c in 0..3 {
+        assert!(
+            (cal.rig.gain[c] - truth.gain[c]).abs() < 0.03,
+            "{:?}",
+            cal.rig.gain
+        );
+        assert!(
+            (cal.rig.offset[c] - truth.offset[c]).abs() < 0.02,
+            "{:?}",
+            cal.rig.offset
+        );
+    }
+    assert!(cal.residual_px < 0.5, "{}", cal.residual_px);
+    assert!(cal.warnings.is_empty(), "{:?}", cal.warnings);
+
+    // Correct a moving scene recorded through the same rig: a pan with rotation and zoom, where
+    // the corrector reaches a realistic PSNR (on a pure slow pan it reaches 54 dB, where the
+    // rig's own resampling of b2t — two bilinear interpolations here — dominates).
+    let moving = scene((14.0, 5.0), [[0.01, -0.03], [0.03, 0.01]], 5);
+    let (t2b, b2t, gt) = (moving.t2b(), moving.b2t(), moving.gs(0.5));
+    let raw = truth.simulate(&b2t);
+    let aligned = geometric_psnr(&t2b, &b2t, &gt);
+    let calibrated = geometric_psnr(&t2b, &cal.rig.apply(&raw), &gt);
+    let uncalibrated = geometric_psnr(&t2b, &raw, &gt);
+    let exact = geometric_psnr(&t2b, &truth.apply(&raw), &gt);
+    eprintln!(
+        "aligned {aligned:.2} dB, calibrated {calibrated:.2} dB (true rig {exact:.2} dB), \
+         uncalibrated {uncalibrated:.2} dB"
+    );
+    // Not worse than the perfectly aligned pair by more than 0.5 dB (it comes out higher: the
+    // bicubic resampling smooths b2t a little, which the flow estimate likes), and as good as
+    // the true rig's correction.
+    assert!(
+        calibrated >= aligned - 0.5,
+        "calibrated {calibrated:.2} dB vs perfectly aligned {aligned:.2} dB"
+    );
+    assert!(
+        (calibrated - exact).abs() <= 1.0,
+        "calibrated {calibrated:.2} dB vs true rig {exact:.2} dB"
+    );
+    assert!(
+        uncalibrated < aligned - 6.0,
+        "without calibration {uncalibrated:.2} dB vs aligned {aligned:.2} dB"
+    );
+}
+
+#[test]
+fn a_moving_scene_is_flagged() {
+    // Two RS views of a moving scene are not related by a homography: the residual says so.
+    let moving = scene((10.0, 0.0), STILL, 7);
+    let cal = estimate(&[(moving.t2b(), moving.b2t())]).unwrap();
+    assert!(
+        cal.warnings.iter().any(|w| w.contains("static")),
+        "residual {:.2} px, warnings {:?}",
+        cal.residual_px,
+        cal.warnings
+    );
+}
+
+fn save_png(t: &Tensor, path: &std::path::Path) {
+    let img = drsc::imageio::RgbImage::from_tensor(t).unwrap();
+    drsc::imageio::write_png(&img, path).unwrap();
+}
+
+fn drsc(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_drsc"))
+        .args(args)
+        .env("RUST_LOG", "warn")
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn calibrate_command_writes_a_rig_that_correct_uses_and_bad_files_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let truth = true_rig(128, 96);
+    let stat = scene((0.0, 0.0), STILL, 3).gs(0.0);
+    save_png(&stat, &dir.path().join("t.png"));
+    save_png(&truth.simulate(&stat), &dir.path().join("b.png"));
+    let out = drsc(&[
+        "calibrate",
+        "--t2b",
+        &p("t.png"),
+        "--b2t",
+        &p("b.png"),
+        "--out",
+        &p("rig.json"),
+    ]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("FlipHorizontal") && stdout.contains("residual"),
+        "{stdout}"
+    );
+    let rig = Rig::load(&dir.path().join("rig.json")).unwrap();
+    assert!(corner_error(&rig.homography, &truth.homography, (128, 96)) <= 0.5);
+
+    let moving = scene((6.0, 2.0), STILL, 5);
+    save_png(&moving.t2b(), &dir.path().join("mt.png"));
+    save_png(&truth.simulate(&moving.b2t()), &dir.path().join("mb.png"));
+    let run = |rig: &str| {
+        drsc(&[
+            "correct",
+            "--t2b",
+            &p("mt.png"),
+            "--b2t",
+            &p("mb.png"),
+            "--out",
+            &p("o"),
+            "--method",
+            "geometric",
+            "--times",
+            "0.5",
+            "--rig",
+            rig,
+        ])
+    };
+    let ok = run(&p("rig.json"));
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let got = drsc::imageio::read(&dir.path().join("o/frame_000.png"))
+        .unwrap()
+        .to_tensor();
+    let db = psnr(&got, &moving.gs(0.5), 12);
+    assert!(db > 40.0, "{db:.2} dB with the rig");
+
+    let text = std::fs::read_to_string(dir.path().join("rig.json")).unwrap();
+    std::fs::write(
+        dir.path().join("v2.json"),
+        text.replace("\"version\": 1", "\"version\": 2"),
+    )
+    .unwrap();
+    let e = String::from_utf8_lossy(&run(&p("v2.json")).stderr).to_string();
+    assert!(e.contains("v2.json") && e.contains("version 2"), "{e}");
+    let small = serde_json::to_string(&Rig::identity((64, 48))).unwrap();
+    std::fs::write(dir.path().join("small.json"), small).unwrap();
+    let e = String::from_utf8_lossy(&run(&p("small.json")).stderr).to_string();
+    assert!(e.contains("64x48") && e.contains("128x96"), "{e}");
+}
