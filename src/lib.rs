@@ -5,6 +5,7 @@
 //!
 //! # Layout
 //! * [`geometry`]: scan-time conventions, distortion/time maps, padding to the size grid.
+//! * [`init`]: deterministic and seeded parameter initialisation shared by the networks.
 //! * [`net`]: the DRSC network with the official parameter names, presets, deterministic init.
 //! * [`warp`]: backward warps (each official variant under its own name).
 //! * [`data`]: dataset readers (RS-GOPRO, real rig), training patches, synthetic data.
@@ -20,6 +21,7 @@
 //!   RGB/BGR convention, which calls make which frames, what a corrector reports.
 //! * [`imageio`]: decoding (8/16-bit PNG, JPEG, gray or RGB) and encoding frames.
 //! * [`device`]: run-time CPU/CUDA selection.
+//! * [`threads`]: thread budgets (cores from cgroup quotas, split across workers).
 //! * [`timing`]: frame-time requests (`frames | times | fps + readout_us`) and `frames.json`.
 //! * [`video`]: video in and out through ffmpeg (probe, streaming decoder and encoder).
 //! * [`rig`]: rig calibration (`rig.json`: orientation, homography, gain/offset), estimation
@@ -44,6 +46,7 @@ pub mod geometric;
 pub mod geometry;
 pub mod imageio;
 pub mod infer;
+pub mod init;
 pub mod model_info;
 pub mod net;
 pub mod pair;
@@ -51,6 +54,7 @@ pub mod proto;
 pub mod rig;
 pub mod schedule;
 pub mod server;
+pub mod threads;
 pub mod timing;
 pub mod train;
 pub mod video;

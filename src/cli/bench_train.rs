@@ -5,7 +5,8 @@
 use crate::flow::classical::Classical;
 use crate::flow::pwc::Pwc;
 use crate::flow::{FlowEstimator, FlowKind};
-use crate::net::{init, Drsc, Preset};
+use crate::init;
+use crate::net::{Drsc, Preset};
 use crate::train::bdwarp::{reconstruct, GsFlows, TimeCodes};
 use crate::train::losses::{StructureLoss, Vgg19Features};
 use crate::train::optim::{clip_grad_norm, AdamW, AdamWConfig};
@@ -42,7 +43,7 @@ pub struct BenchTrainArgs {
     pub steps: usize,
     #[arg(long, value_enum, default_value = "cpu")]
     pub device: super::values::DeviceArg,
-    /// Intra-op threads (default: libtorch's choice).
+    /// Intra-op threads (default: the cores this process may use).
     #[arg(long)]
     pub threads: Option<usize>,
     /// bf16 autocast (CUDA only).
@@ -98,9 +99,7 @@ fn batch(b: i64, p: i64, dev: Device) -> Batch {
 }
 
 pub fn run(a: BenchTrainArgs) -> Result<()> {
-    if let Some(t) = a.threads {
-        tch::set_num_threads(t.max(1) as i32);
-    }
+    crate::threads::apply(a.threads)?;
     let dev = a.device.resolve()?;
     let threads = tch::get_num_threads();
     let flow: Box<dyn FlowEstimator> = match a.flow {
@@ -124,7 +123,7 @@ pub fn run(a: BenchTrainArgs) -> Result<()> {
     for preset in a.presets.iter().map(|&p| Preset::from(p)) {
         let vs = nn::VarStore::new(dev);
         let net = Drsc::new(&vs.root(), preset.config());
-        init::fill_deterministic(&vs, 1.0, init::drsc_param_kind);
+        init::fill_deterministic(&vs, 1.0, crate::net::param_kind);
         let params: BTreeMap<String, Tensor> = vs.variables().into_iter().collect();
         for &p in &a.patches {
             for &b in &a.batches {
