@@ -47,6 +47,12 @@ pub enum Error {
     /// non-finite training loss, a broken invariant).
     #[error("internal error: {0}")]
     Internal(String),
+    /// A video could not be read or written (ffmpeg missing or failing, mismatched inputs).
+    #[error("{0}")]
+    Video(String),
+    /// A rig calibration file is missing fields, has another version or invalid values.
+    #[error("rig file {path}: {problem}")]
+    Rig { path: String, problem: String },
 }
 
 /// `Result` with [`Error`].
