@@ -101,6 +101,6 @@ fn training_checkpoint_resaves_as_float16_keeping_its_metadata() {
         .args(["--preset", "official"])
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(1));
+    assert_eq!(out.status.code(), Some(3));
     assert!(String::from_utf8_lossy(&out.stderr).contains("drop --preset"));
 }

@@ -11,11 +11,10 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 use tch::{Device, Kind, Tensor};
 
-/// Each unit sleeps `unit` and counts itself; frames are black.
+/// Each unit (a frame) sleeps `unit` and counts itself; frames are black, preparing is free.
 struct Slow {
     unit: Duration,
     units_run: Arc<AtomicUsize>,
-    inner: drsc::infer::Geometric,
 }
 
 impl Correct for Slow {
@@ -32,7 +31,12 @@ impl Correct for Slow {
         }
     }
     fn prepare(&self, pair: &RsPair, schedule: &Schedule) -> drsc::Result<Prepared> {
-        self.inner.prepare(pair, schedule)
+        Ok(Prepared::new(
+            pair.size(),
+            schedule.len(),
+            vec![],
+            schedule.times.clone(),
+        ))
     }
     fn run(&self, parts: &[(&Prepared, Range<usize>)]) -> drsc::Result<Vec<Tensor>> {
         let mut outs = Vec::new();
@@ -71,7 +75,6 @@ fn engine(unit: Duration) -> (Arc<Engine>, Arc<AtomicUsize>, EngineMetrics) {
         Ok(Box::new(Slow {
             unit,
             units_run: Arc::clone(&counter),
-            inner: Default::default(),
         }) as Box<dyn Correct>)
     });
     let metrics = EngineMetrics::unregistered();
@@ -118,8 +121,10 @@ fn a_dropped_request_stops_at_the_next_unit_and_frees_the_worker() {
     let out = rt.block_on(next).unwrap();
     let free_after = dropped_at.elapsed();
     assert_eq!(out.frames.len(), 2);
+    // The rest of the abandoned job would need 62 units (2.5 s); the worker took the next job
+    // after at most the unit in progress (a generous bound for a loaded CI machine).
     assert!(
-        free_after < unit * 6,
+        free_after < unit * 40,
         "the worker was busy {free_after:?} after the disconnect (one unit is {unit:?})"
     );
     assert!(

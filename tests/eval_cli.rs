@@ -162,7 +162,7 @@ fn synth_groups_and_eval_reports_them() {
             compare,
         ];
         let r = drsc(&all);
-        assert_eq!(r.status.code(), Some(1), "{all:?}");
+        assert_eq!(r.status.code(), Some(2), "{all:?}");
         let err = String::from_utf8_lossy(&r.stderr);
         assert!(
             err.contains("drsc: error:") && err.contains(want),
@@ -179,7 +179,7 @@ fn synth_groups_and_eval_reports_them() {
         "--objects",
         "1.5",
     ]);
-    assert_eq!(r.status.code(), Some(1));
+    assert_eq!(r.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&r.stderr).contains("--objects 1.5"));
 
     // No GT: a clear error naming the folder.
@@ -190,6 +190,6 @@ fn synth_groups_and_eval_reports_them() {
         "--methods",
         "geometric",
     ]);
-    assert_eq!(r.status.code(), Some(1));
+    assert_eq!(r.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&r.stderr).contains("drsc: error:"));
 }

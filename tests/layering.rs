@@ -29,10 +29,11 @@ const LAYERS: &[(&str, u32)] = &[
     ("eval", 7),
     ("train", 8),
     ("server", 8),
-    ("client", 8),
-    ("video", 8),
+    ("client", 9),
+    ("video", 0),
     ("rig", 5),
-    ("cli", 9),
+    ("video_correct", 8),
+    ("cli", 10),
 ];
 
 /// Edges the layers allow but the design forbids: optical flow is independent of the DRSC

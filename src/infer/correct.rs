@@ -42,6 +42,32 @@ pub struct Prepared {
 }
 
 impl Prepared {
+    /// A prepared pair of `size` with `units` units, the corrector's per-pair `tensors` and
+    /// each unit's time (correctors outside this crate build theirs with this).
+    pub fn new(
+        size: (usize, usize),
+        units: usize,
+        tensors: Vec<Tensor>,
+        unit_times: Vec<f64>,
+    ) -> Self {
+        Self {
+            size,
+            units,
+            tensors,
+            unit_times,
+        }
+    }
+
+    /// The corrector's per-pair tensors.
+    pub fn tensors(&self) -> &[Tensor] {
+        &self.tensors
+    }
+
+    /// The normalised time of each unit.
+    pub fn unit_times(&self) -> &[f64] {
+        &self.unit_times
+    }
+
     /// The tensor at `i`, or an internal error naming the corrector's broken invariant.
     pub(crate) fn tensor(&self, i: usize) -> Result<&Tensor> {
         self.tensors
