@@ -235,6 +235,17 @@ fn correct_video_memory_stays_flat_on_a_long_clip() {
     let long = clip(dir.path(), "long", small(long_n));
     let peak = |v: &Path, tag: &str| {
         let sum = dir.path().join(format!("{tag}.json"));
+        // glibc gives every thread that allocates its own malloc arena, so a run that happens
+        // to use more threads (a loaded machine) peaks higher without holding more data; two
+        // arenas make the two runs' peaks comparable.
+        let drsc = |args: &[&str]| {
+            Command::new(env!("CARGO_BIN_EXE_drsc"))
+                .args(args)
+                .env("RUST_LOG", "warn")
+                .env("MALLOC_ARENA_MAX", "2")
+                .output()
+                .expect("run drsc")
+        };
         ok(&drsc(&[
             "correct-video",
             "--t2b",
