@@ -19,6 +19,7 @@ mod precision;
 mod server_auth;
 mod server_memory;
 mod server_rest;
+mod server_tls;
 mod server_ws;
 mod state_dict;
 mod train_smoke;

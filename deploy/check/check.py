@@ -41,6 +41,9 @@ CONTRACT_ENV = {
     "DRSC_DRAIN_TIMEOUT", "DRSC_LOG_FORMAT",
     # request limits of issue 3 (--max-body-mb, --max-pixels, --max-frames)
     "DRSC_MAX_BODY_MB", "DRSC_MAX_PIXELS", "DRSC_MAX_FRAMES",
+    # bounded memory and access control of issue 13
+    "DRSC_MAX_INFLIGHT_PIXELS", "DRSC_MAX_WS_SESSIONS", "DRSC_WS_MAX_SESSION_MB",
+    "DRSC_API_KEYS_FILE", "DRSC_TLS_CERT", "DRSC_TLS_KEY",
 }
 COUNTERS = {"drsc_http_requests_total", "drsc_gs_frames_total", "drsc_worker_restarts_total"}
 GAUGES = {"drsc_queue_depth", "drsc_ready"}
@@ -535,6 +538,13 @@ for _overlay in ("cpu", "gpu"):
         env = cm["data"]
         expect(set(env) <= CONTRACT_ENV, f"unknown variables {set(env) - CONTRACT_ENV}")
         expect(env["DRSC_LISTEN"] == f"0.0.0.0:{PORT}", "DRSC_LISTEN")
+        # Access control: the key file comes from the Secret, mounted read-only where
+        # DRSC_API_KEYS_FILE points.
+        keys = env.get("DRSC_API_KEYS_FILE", "")
+        vols = {v["name"]: v for v in pod["spec"]["volumes"]}
+        mounts = [m for m in c["volumeMounts"] if vols.get(m["name"], {}).get("secret", {}).get("secretName") == "drsc-api-keys"]
+        expect(len(mounts) == 1 and mounts[0].get("readOnly") and keys.startswith(mounts[0]["mountPath"].rstrip("/") + "/"),
+               f"DRSC_API_KEYS_FILE {keys!r} is not in the read-only mount of the Secret drsc-api-keys")
         # Graceful termination: preStop sleep + drain timeout + margin within the grace period.
         pre = c["lifecycle"]["preStop"]["exec"]["command"]
         expect(pre[0] == "sleep", "preStop")

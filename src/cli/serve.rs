@@ -84,6 +84,12 @@ pub struct ServeArgs {
     /// (or `?token=`). Reloaded on SIGHUP and when the file changes.
     #[arg(long, env = "DRSC_API_KEYS_FILE")]
     pub api_keys_file: Option<std::path::PathBuf>,
+    /// Serve HTTPS/WSS with this PEM certificate chain (needs --tls-key).
+    #[arg(long, env = "DRSC_TLS_CERT", requires = "tls_key")]
+    pub tls_cert: Option<std::path::PathBuf>,
+    /// PEM private key of --tls-cert.
+    #[arg(long, env = "DRSC_TLS_KEY", requires = "tls_cert")]
+    pub tls_key: Option<std::path::PathBuf>,
 }
 
 fn secs(name: &str, v: f64) -> Result<Duration> {
@@ -172,6 +178,10 @@ pub fn run(a: ServeArgs) -> Result<()> {
         .map(server::auth::ApiKeys::load)
         .transpose()?
         .map(Arc::new);
+    let tls = match (&a.tls_cert, &a.tls_key) {
+        (Some(c), Some(k)) => Some(server::tls::acceptor(c, k)?),
+        _ => None,
+    };
     let factory = a.factory();
     // Fail fast, with the loader's message, before binding anything (no model, bad file).
     drop(factory(0)?);
@@ -206,14 +216,21 @@ pub fn run(a: ServeArgs) -> Result<()> {
         let listener = tokio::net::TcpListener::bind(listen)
             .await
             .map_err(|e| Error::io(listen.to_string(), e))?;
+        let scheme = if tls.is_some() { "https" } else { "http" };
         tracing::info!(
             addr = %listen,
             workers,
-            "listening on http://{listen} (web page at /, readiness at /v2/health/ready)"
+            "listening on {scheme}://{listen} (web page at /, readiness at /v2/health/ready)"
         );
-        server::serve(listener, state, shutdown_signal())
-            .await
-            .map_err(|e| Error::io(listen.to_string(), e))
+        match tls {
+            Some(acceptor) => {
+                let listener = server::tls::TlsListener::new(listener, acceptor)
+                    .map_err(|e| Error::io(listen.to_string(), e))?;
+                server::serve(listener, state, shutdown_signal()).await
+            }
+            None => server::serve(listener, state, shutdown_signal()).await,
+        }
+        .map_err(|e| Error::io(listen.to_string(), e))
     });
     // Encodes and decodes still running on blocking threads are abandoned.
     rt.shutdown_timeout(Duration::from_secs(1));

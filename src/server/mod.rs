@@ -23,6 +23,7 @@ pub mod health;
 pub mod metrics;
 pub mod openapi;
 pub mod rest;
+pub mod tls;
 pub mod web;
 pub mod ws;
 
@@ -308,11 +309,15 @@ pub fn app(state: AppState) -> Router {
 ///
 /// # Errors
 /// I/O errors of the listener.
-pub async fn serve(
-    listener: tokio::net::TcpListener,
+pub async fn serve<L>(
+    listener: L,
     state: AppState,
     shutdown: impl Future<Output = ()> + Send + 'static,
-) -> std::io::Result<()> {
+) -> std::io::Result<()>
+where
+    L: axum::serve::Listener,
+    L::Addr: std::fmt::Debug,
+{
     let drain = state.cfg.drain_timeout;
     let mut signal = state.shutdown_signal();
     let st = state.clone();
