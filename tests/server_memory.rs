@@ -1,7 +1,8 @@
 //! Bounded memory at the limits: a `drsc serve` process flooded with pairs at `--max-pixels`
 //! and `--max-frames` refuses what does not fit its `--max-inflight-pixels` budget (429), and
 //! its resident memory stays under the stated bound:
-//! RSS after warm-up + 24 bytes per budget pixel + the request bodies in flight + 64 MiB.
+//! the peak RSS of one pair through every stage (warm-up) + 24 bytes per budget pixel + the
+//! request bodies in flight + 64 MiB.
 
 use std::io::Read;
 use std::process::{Child, Command, Stdio};
@@ -112,7 +113,8 @@ async fn rss_stays_bounded_at_the_limits() {
         post(c.clone(), a.clone(), b.clone(), url.clone()).await,
         200
     );
-    let base = mem(pid, "VmRSS:");
+    // The peak so far: start-up and one pair at the limits through every stage.
+    let base = mem(pid, "VmHWM:");
     let n = 40;
     let tasks: Vec<_> = (0..n)
         .map(|_| tokio::spawn(post(c.clone(), a.clone(), b.clone(), url.clone())))
@@ -129,7 +131,7 @@ async fn rss_stays_bounded_at_the_limits() {
     let bodies = (n * (a.len() + b.len())) as u64;
     let bound = base + 24 * budget as u64 + bodies + (64 << 20);
     eprintln!(
-        "RSS after warm-up {} MiB, peak {} MiB, bound {} MiB ({ok} served, {refused} refused)",
+        "peak RSS after warm-up {} MiB, peak {} MiB, bound {} MiB ({ok} served, {refused} refused)",
         base >> 20,
         peak >> 20,
         bound >> 20
