@@ -3,8 +3,10 @@
 
 pub mod bench;
 pub mod bench_train;
+pub mod calibrate;
 pub mod convert;
 pub mod correct;
+pub mod correct_video;
 pub mod eval;
 pub mod flow_eval;
 pub mod loadtest;
@@ -46,6 +48,10 @@ pub enum LogFormat {
 pub enum Command {
     /// Correct one dual RS pair into GS frames (PNG files + frames.json).
     Correct(correct::CorrectArgs),
+    /// Calibrate a rig from static-scene pairs: orientation, homography b2t→t2b, gain/offset.
+    Calibrate(calibrate::CalibrateArgs),
+    /// Correct two synchronized RS videos into a GS video (or PNG frames), streaming.
+    CorrectVideo(correct_video::CorrectVideoArgs),
     /// Convert an original SelfDRSC PyTorch checkpoint (.pth) to safetensors.
     Convert(convert::ConvertArgs),
     /// Measure network speed for both presets (ms per call, ms per GS frame, frames/s).
@@ -87,6 +93,8 @@ pub fn main() -> ExitCode {
     init_tracing(cli.log_format);
     let res = match cli.command {
         Command::Correct(a) => correct::run(a),
+        Command::CorrectVideo(a) => correct_video::run(a),
+        Command::Calibrate(a) => calibrate::run(a),
         Command::Convert(a) => convert::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Serve(a) => serve::run(a),
