@@ -57,10 +57,23 @@ async fn https_with_a_self_signed_certificate() {
         .arg(&cert_path)
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(2), "{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let port = free_port();
     let child = Command::new(env!("CARGO_BIN_EXE_drsc"))
-        .args(["serve", "--method", "geometric", "--workers", "1", "--threads", "1"])
+        .args([
+            "serve",
+            "--method",
+            "geometric",
+            "--workers",
+            "1",
+            "--threads",
+            "1",
+        ])
         .args(["--listen", &format!("127.0.0.1:{port}")])
         .arg("--tls-cert")
         .arg(&cert_path)
@@ -97,7 +110,9 @@ async fn https_with_a_self_signed_certificate() {
     }
     assert!(live.starts_with("HTTP/1.1 200"), "{live}");
     // Plain HTTP on the TLS port gets no answer, and the server goes on serving TLS.
-    let mut plain = tokio::net::TcpStream::connect(("127.0.0.1", port)).await.unwrap();
+    let mut plain = tokio::net::TcpStream::connect(("127.0.0.1", port))
+        .await
+        .unwrap();
     plain
         .write_all(b"GET /v2/health/live HTTP/1.1\r\nHost: x\r\n\r\n")
         .await
@@ -106,5 +121,8 @@ async fn https_with_a_self_signed_certificate() {
     let _ = tokio::time::timeout(Duration::from_secs(15), plain.read_to_end(&mut buf)).await;
     assert!(!String::from_utf8_lossy(&buf).contains("200 OK"));
     let r = get_tls(&connector, port, "/v1/nope").await.unwrap();
-    assert!(r.starts_with("HTTP/1.1 404") && r.contains("\"not_found\""), "{r}");
+    assert!(
+        r.starts_with("HTTP/1.1 404") && r.contains("\"not_found\""),
+        "{r}"
+    );
 }

@@ -319,7 +319,7 @@ fn ctrl_c_finishes_and_leaves_a_playable_file() {
     let m = json(&manifest);
     assert_eq!(m["interrupted"], true);
     let written = m["gs_frames"].as_u64().unwrap();
-    assert!(written >= 5 && written < 400, "{written}");
+    assert!((5..400).contains(&written), "{written}");
     assert_eq!(m["frames"].as_array().unwrap().len() as u64, written);
     // Playable: ffmpeg decodes every frame the manifest lists.
     assert_eq!(frames_of(&out).len() as u64, written);

@@ -60,13 +60,17 @@ impl TimingArgs {
     /// # Errors
     /// [`crate::Error::InvalidArgument`] for conflicting or out-of-range values.
     pub fn spec(&self) -> Result<TimingSpec> {
+        self.raw().validate(Names::CLI)
+    }
+
+    /// The flags as given, for callers that fill in their own default before validating.
+    pub fn raw(&self) -> RawTiming {
         RawTiming {
             frames: self.frames,
             times: self.times.clone(),
             fps: self.fps,
             readout_us: self.readout_us,
         }
-        .validate(Names::CLI)
     }
 }
 

@@ -94,10 +94,11 @@ fn run_videos(a: &StreamArgs, t2b: &std::path::Path, b2t: &std::path::Path) -> R
         out: a.out.clone(),
         codec: a.codec,
         crf: a.crf,
-        timing: a.timing.spec(),
+        timing: a.timing.raw(),
         policy: policy(a.policy),
         window: a.window,
         live: a.live,
+        token: a.token.clone(),
     };
     let s = runtime()?.block_on(client::video::stream_videos(&a.url, &job))?;
     println!(

@@ -4,7 +4,7 @@
 
 use super::stream::{run_source, Outcome, PairBytes, PairResult, StreamOptions, StreamReport};
 use crate::proto::v1;
-use crate::timing::TimingSpec;
+use crate::timing::{FrameTimes, Names, RawTiming};
 use crate::video::{Codec, Decoder, Encoder, Rational};
 use crate::video_correct::check_pairable;
 use crate::video_correct::manifest::{ManifestWriter, VideoFrameEntry};
@@ -22,13 +22,16 @@ pub struct VideoStream {
     pub out: PathBuf,
     pub codec: Codec,
     pub crf: u8,
-    /// Frame times per pair; without frames/times/fps, one frame at 0.5.
-    pub timing: TimingSpec,
+    /// Frame times per pair, as the flags gave them (validated here, messages name the
+    /// flags); without frames/times/fps, one frame at 0.5.
+    pub timing: RawTiming,
     pub policy: v1::DropPolicy,
     pub window: u32,
     /// Send one pair per frame period of the videos (a live rig) instead of as fast as the
     /// credits allow.
     pub live: bool,
+    /// API token for servers with `--api-keys-file`.
+    pub token: Option<String>,
 }
 
 /// The stream's outcome.
@@ -68,15 +71,16 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
     check_pairable(&t2b.info, &b2t.info)?;
     let (w, h) = (t2b.info.width, t2b.info.height);
     let fps = t2b.info.fps;
-    let mut timing = job.timing.clone();
-    if timing.frames.is_none() && timing.times.is_none() && timing.fps.is_none() {
-        timing.times = Some(vec![0.5]);
+    let mut raw = job.timing.clone();
+    if raw.frames.is_none() && raw.times.is_none() && raw.fps.is_none() {
+        raw.times = Some(vec![0.5]);
     }
+    let timing = raw.validate(Names::CLI)?;
     let n = timing.frame_count(h)?;
-    let out_fps = match timing.fps {
-        Some(f) => Rational::from_f64(f)
+    let out_fps = match *timing.frames() {
+        FrameTimes::Fps(f) => Rational::from_f64(f)
             .ok_or_else(|| Error::InvalidArgument(format!("--fps must be > 0, got {f}")))?,
-        None => fps.times(n as u64),
+        _ => fps.times(n as u64),
     };
     let mut enc = Encoder::create(&job.out, (w, h), out_fps, job.codec, job.crf)?;
     let stem = job.out.file_stem().unwrap_or_default().to_string_lossy();
@@ -86,7 +90,7 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
         &serde_json::json!({
             "t2b": job.t2b, "b2t": job.b2t, "width": w, "height": h,
             "input_fps": fps.to_string(), "output_fps": out_fps.to_string(),
-            "frames_per_pair": n, "readout_us": timing.readout_us, "server": url,
+            "frames_per_pair": n, "readout_us": timing.readout_us(), "server": url,
         }),
     )?;
     let period_ns = 1e9 / fps.as_f64();
@@ -115,6 +119,7 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
         pace: job
             .live
             .then(|| Duration::from_secs_f64(1.0 / fps.as_f64())),
+        token: job.token.clone(),
     };
     let mut written = 0u64;
     let on_pair = |p: &PairResult| -> Result<()> {
@@ -130,7 +135,7 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
             }
             enc.write_frame(&f.image)?;
             let pair_time_s = p.seq as f64 / fps.as_f64();
-            let offset_us = timing.readout_us.map(|_| f.offset_us);
+            let offset_us = timing.readout_us().map(|_| f.offset_us);
             manifest.frame(&VideoFrameEntry {
                 index: written,
                 file: None,

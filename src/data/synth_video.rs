@@ -196,7 +196,7 @@ pub fn synth_video(
             cfg.readout_fraction
         )));
     }
-    if !(0.0..=1.0).contains(&cfg.gt_time) || !(cfg.motion.is_finite() && cfg.motion >= 0.0) {
+    if !((0.0..=1.0).contains(&cfg.gt_time) && cfg.motion.is_finite() && cfg.motion >= 0.0) {
         return Err(Error::InvalidArgument(
             "the GT time must lie in [0, 1] and the motion be ≥ 0".into(),
         ));

@@ -13,7 +13,7 @@ use crate::imageio::Pixels;
 use crate::model_info::ModelInfo;
 use crate::rig::Rig;
 use crate::schedule::Schedule;
-use crate::timing::TimingSpec;
+use crate::timing::{Names, RawTiming};
 use crate::video::{Codec, Decoder, Encoder, Rational, VideoInfo};
 use crate::{Error, Result};
 use manifest::{ManifestWriter, VideoFrameEntry};
@@ -158,17 +158,19 @@ pub fn check_pairable(t2b: &VideoInfo, b2t: &VideoInfo) -> Result<()> {
 fn schedule_of(per_pair: &FramesPerPair, readout_us: Option<f64>, h: usize) -> Result<Schedule> {
     match *per_pair {
         FramesPerPair::Time(t) => Schedule::from_times(&[t]),
-        FramesPerPair::Frames(n) => TimingSpec {
+        FramesPerPair::Frames(n) => RawTiming {
             frames: Some(n),
             readout_us,
             ..Default::default()
         }
+        .validate(Names::CLI)?
         .schedule(h),
-        FramesPerPair::Fps(fps) => TimingSpec {
+        FramesPerPair::Fps(fps) => RawTiming {
             fps: Some(fps),
             readout_us,
             ..Default::default()
         }
+        .validate(Names::CLI)?
         .schedule(h),
     }
 }
