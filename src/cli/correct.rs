@@ -63,7 +63,7 @@ impl TimingArgs {
         self.raw().validate(Names::CLI)
     }
 
-    /// The flags as given, for callers that fill in their own default before validating.
+    /// The flags as given, before validation.
     pub fn raw(&self) -> RawTiming {
         RawTiming {
             frames: self.frames,

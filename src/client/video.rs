@@ -22,15 +22,15 @@ pub struct VideoStream {
     pub out: PathBuf,
     pub codec: Codec,
     pub crf: u8,
-    /// Frame times per pair, as the flags gave them (validated here, messages name the
-    /// flags); without frames/times/fps, one frame at 0.5.
+    /// Frame times per pair; without frames/times/fps, one frame at 0.5.
+    /// Frame times as given (one frame at t = ½ per pair when none is asked for).
     pub timing: RawTiming,
     pub policy: v1::DropPolicy,
     pub window: u32,
     /// Send one pair per frame period of the videos (a live rig) instead of as fast as the
     /// credits allow.
     pub live: bool,
-    /// API token for servers with `--api-keys-file`.
+    /// API token for servers started with `--api-keys-file`.
     pub token: Option<String>,
 }
 
