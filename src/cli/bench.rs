@@ -1,5 +1,8 @@
-//! `drsc bench`: network speed for both presets (not a timed test; numbers for humans and JSON).
+//! `drsc bench`: speed of the correction paths — the network for both presets and the geometric
+//! corrector (split into flow, velocity and sampling) — not a timed test; numbers for humans and
+//! JSON.
 
+use crate::geometric::GeometricCorrector;
 use crate::infer::{Corrector, Model, Precision, RsPair, Schedule};
 use crate::net::Preset;
 use crate::{Error, Result};
@@ -8,8 +11,25 @@ use std::path::PathBuf;
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 
+/// A correction path to measure.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BenchPath {
+    /// The DRSC network (`--presets`, `--precisions`).
+    Network,
+    /// The training-free geometric corrector.
+    Geometric,
+}
+
 #[derive(Debug, clap::Args)]
 pub struct BenchArgs {
+    /// Paths to measure.
+    #[arg(
+        long,
+        value_enum,
+        value_delimiter = ',',
+        default_value = "network,geometric"
+    )]
+    pub paths: Vec<BenchPath>,
     /// Sizes as WxH.
     #[arg(long, value_delimiter = ',', default_value = "256x256,640x480")]
     pub sizes: Vec<String>,
@@ -52,15 +72,68 @@ struct Row {
     psnr_vs_f32_db: Option<f64>,
 }
 
-fn parse_size(s: &str) -> Result<(i64, i64)> {
-    let bad = || Error::InvalidArgument(format!("bad size {s:?} (expected WxH, e.g. 640x480)"));
-    let (w, h) = s.split_once('x').ok_or_else(bad)?;
-    let w: i64 = w.parse().map_err(|_| bad())?;
-    let h: i64 = h.parse().map_err(|_| bad())?;
-    if w < 8 || h < 8 {
-        return Err(bad());
+/// One geometric-corrector measurement (medians over the runs, per pair).
+#[derive(Debug, Serialize)]
+struct GeometricRow {
+    width: i64,
+    height: i64,
+    threads: i32,
+    /// Per-pair step: images out of their tensors, both flows, both velocity fields.
+    read_ms: f64,
+    flow_ms: f64,
+    velocity_ms: f64,
+    /// Rendering one frame (fixed point, both views sampled, blend, tensor out).
+    sampling_ms_per_frame: f64,
+    /// Whole pair, 9 frames (N = 9) and 1 frame (t = 0.5), as `frames()` runs it.
+    ms_per_pair_9: f64,
+    ms_per_pair_1: f64,
+    pairs_per_s_9: f64,
+    pairs_per_s_1: f64,
+}
+
+#[derive(Debug, Serialize)]
+struct Report {
+    network: Vec<Row>,
+    geometric: Vec<GeometricRow>,
+}
+
+fn geometric_row(w: i64, h: i64, runs: usize) -> GeometricRow {
+    let pair = synthetic_pair(h, w);
+    let (a, b) = (pair.t2b.unsqueeze(0), pair.b2t.unsqueeze(0));
+    let g = GeometricCorrector::default();
+    let n9: Vec<f64> = (0..9).map(|k| k as f64 / 8.0).collect();
+    let _ = g.frames(&a, &b, &n9); // warm-up
+    let (mut read, mut flow, mut vel, mut samp, mut p9, mut p1) =
+        (vec![], vec![], vec![], vec![], vec![], vec![]);
+    for _ in 0..runs.max(1) {
+        let (v, t) = g.velocities_timed(&a, &b);
+        read.push(t.read_ms);
+        flow.push(t.flow_ms);
+        vel.push(t.velocity_ms);
+        let t0 = Instant::now();
+        let _ = g.frames_with(&a, &b, &v, &n9);
+        samp.push(t0.elapsed().as_secs_f64() * 1e3 / 9.0);
+        let t0 = Instant::now();
+        let _ = g.frames(&a, &b, &n9);
+        p9.push(t0.elapsed().as_secs_f64() * 1e3);
+        let t0 = Instant::now();
+        let _ = g.frames(&a, &b, &[0.5]);
+        p1.push(t0.elapsed().as_secs_f64() * 1e3);
     }
-    Ok((w, h))
+    let (p9, p1) = (median(p9), median(p1));
+    GeometricRow {
+        width: w,
+        height: h,
+        threads: tch::get_num_threads(),
+        read_ms: median(read),
+        flow_ms: median(flow),
+        velocity_ms: median(vel),
+        sampling_ms_per_frame: median(samp),
+        ms_per_pair_9: p9,
+        ms_per_pair_1: p1,
+        pairs_per_s_9: 1e3 / p9,
+        pairs_per_s_1: 1e3 / p1,
+    }
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -111,16 +184,23 @@ pub fn run(a: BenchArgs) -> Result<()> {
     let sizes: Vec<(i64, i64)> = a
         .sizes
         .iter()
-        .map(|s| parse_size(s))
+        .map(|s| super::parse_size(s))
         .collect::<Result<_>>()?;
     let n9 = Schedule::uniform(9)?;
     let one = Schedule::uniform(3)?;
     let mut rows = Vec::new();
-    println!(
+    let presets: &[Preset] = if a.paths.contains(&BenchPath::Network) {
+        &a.presets
+    } else {
+        &[]
+    };
+    if !presets.is_empty() {
+        println!(
         "| preset | precision | size | threads | ms/call | ms/GS frame (N=9) | frames/s | PSNR vs f32 |"
     );
-    println!("|---|---|---|---|---|---|---|---|");
-    for &preset in &a.presets {
+        println!("|---|---|---|---|---|---|---|---|");
+    }
+    for &preset in presets {
         for &(w, h) in &sizes {
             let pair = synthetic_pair(h, w);
             let mut reference: Option<Tensor> = None;
@@ -170,8 +250,39 @@ pub fn run(a: BenchArgs) -> Result<()> {
             }
         }
     }
+    let mut geometric = Vec::new();
+    if a.paths.contains(&BenchPath::Geometric) {
+        println!(
+            "\n| geometric | threads | read | flow | velocity | sampling/frame | pair, 9 frames | pair, 1 frame | pairs/s (9 / 1) |"
+        );
+        println!("|---|---|---|---|---|---|---|---|---|");
+        for &(w, h) in &sizes {
+            let r = geometric_row(w, h, a.runs);
+            println!(
+                "| {}x{} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} / {:.1} |",
+                r.width,
+                r.height,
+                r.threads,
+                r.read_ms,
+                r.flow_ms,
+                r.velocity_ms,
+                r.sampling_ms_per_frame,
+                r.ms_per_pair_9,
+                r.ms_per_pair_1,
+                r.pairs_per_s_9,
+                r.pairs_per_s_1
+            );
+            geometric.push(r);
+        }
+    }
     if let Some(path) = &a.json {
-        super::write_json(path, &rows)?;
+        super::write_json(
+            path,
+            &Report {
+                network: rows,
+                geometric,
+            },
+        )?;
     }
     Ok(())
 }

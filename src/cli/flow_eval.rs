@@ -1,16 +1,14 @@
 //! `drsc flow-eval`: end-point error and time per call of the flow estimators on synthetic scenes
-//! with exact flows (`drsc synth` writes them to `FL/`), to choose the default estimator.
+//! with exact flows (`drsc synth` writes them to `FL/`), to choose the default estimators
+//! (evaluation logic: [`crate::flow::eval`]).
 
-use crate::data::readers;
-use crate::data::synth::{read_flo, FLOW_PAIRS};
 use crate::flow::classical::{Classical, ClassicalConfig};
+use crate::flow::dis::DisParams;
+use crate::flow::epe;
+use crate::flow::eval::{evaluate, load_cases, Estimator, Row};
 use crate::flow::pwc::Pwc;
-use crate::flow::{epe, FlowEstimator};
 use crate::{Error, Result};
-use serde::Serialize;
 use std::path::PathBuf;
-use std::time::Instant;
-use tch::{Device, Kind, Tensor};
 
 #[derive(Debug, clap::Args)]
 pub struct FlowEvalArgs {
@@ -27,26 +25,26 @@ pub struct FlowEvalArgs {
     /// config is always first).
     #[arg(long, value_delimiter = ',')]
     pub classical: Vec<String>,
-    /// At most this many pairs (0: all).
+    /// DIS variants to compare, as patch:stride:iterations[:refine[:alpha[:finest]]] (the
+    /// default is always evaluated).
+    #[arg(long, value_delimiter = ',')]
+    pub dis: Vec<String>,
+    /// Resize every case to WxH first (flows scaled with the image), e.g. 320x240.
+    #[arg(long)]
+    pub size: Option<String>,
+    /// At most this many flows (0: all).
     #[arg(long, default_value_t = 0)]
     pub limit: usize,
     /// Border (pixels) ignored by the EPE.
     #[arg(long, default_value_t = 4)]
     pub border: i64,
+    /// Intra-op threads (default: libtorch's choice; the DIS pool follows it).
+    #[arg(long)]
+    pub threads: Option<usize>,
     #[arg(long, value_enum, default_value = "cpu")]
     pub device: crate::device::DeviceChoice,
     #[arg(long)]
     pub json: Option<PathBuf>,
-}
-
-#[derive(Debug, Serialize)]
-struct Row {
-    estimator: String,
-    epe: f64,
-    /// EPE restricted to pixels whose true motion exceeds 2 px.
-    epe_moving: f64,
-    ms_per_call: f64,
-    flows: usize,
 }
 
 fn parse_classical(s: &str) -> Result<ClassicalConfig> {
@@ -68,121 +66,137 @@ fn parse_classical(s: &str) -> Result<ClassicalConfig> {
     })
 }
 
-pub fn run(a: FlowEvalArgs) -> Result<()> {
-    let dev = a.device.resolve()?;
-    let data = match readers::open_split(&a.data, "test") {
-        Some(d) => d?,
-        None => readers::open(&a.data)?,
+fn parse_dis(s: &str) -> Result<DisParams> {
+    let bad = || {
+        Error::InvalidArgument(format!(
+            "bad --dis {s:?} (patch:stride:iterations[:refine[:alpha[:finest]]])"
+        ))
     };
-    // (first, second, truth) triples from the GT frames and the exact flows.
-    let mut cases: Vec<(Tensor, Tensor, Tensor)> = Vec::new();
-    for s in &data.samples {
-        let Some(gs_dir) = s.gs.first().and_then(|p| p.parent()) else {
-            continue;
-        };
-        let fl = gs_dir.with_file_name("FL");
-        for (x, y) in FLOW_PAIRS {
-            let f = fl.join(format!("{:08}_flow_{x}_{y}.flo", s.index));
-            if !f.exists() {
-                continue;
-            }
-            let first = readers::read_bgr(&s.gs[x])?.unsqueeze(0).to_device(dev);
-            let second = readers::read_bgr(&s.gs[y])?.unsqueeze(0).to_device(dev);
-            cases.push((first, second, read_flo(&f)?.unsqueeze(0).to_device(dev)));
-        }
-        if a.limit > 0 && cases.len() >= a.limit {
-            cases.truncate(a.limit);
-            break;
-        }
+    let v: Vec<&str> = s.split(':').collect();
+    if !(3..=6).contains(&v.len()) {
+        return Err(bad());
     }
-    if cases.is_empty() {
-        return Err(Error::InvalidArgument(format!(
-            "{}: no FL/*.flo files (render the data with `drsc synth` without --no-flows)",
-            data.root.display()
-        )));
+    let d = DisParams::default();
+    let num = |i: usize, def: usize| -> Result<usize> {
+        v.get(i).map_or(Ok(def), |x| x.parse().map_err(|_| bad()))
+    };
+    let p = DisParams {
+        patch: num(0, d.patch)?,
+        stride: num(1, d.stride)?,
+        iterations: num(2, d.iterations)?,
+        refine: num(3, d.refine)?,
+        refine_alpha: v
+            .get(4)
+            .map_or(Ok(d.refine_alpha), |x| x.parse().map_err(|_| bad()))?,
+        finest: num(5, d.finest)?,
+        ..d
+    };
+    if p.patch < 2 || p.stride == 0 || p.stride > p.patch {
+        return Err(bad());
     }
-    let mut ests: Vec<(String, Box<dyn FlowEstimator>)> = vec![(
-        format!("classical {:?}", ClassicalConfig::default()),
-        Box::new(Classical::default()),
-    )];
+    Ok(p)
+}
+
+fn print(r: &Row) {
+    let m = r.epe_moving.map_or("–".into(), |m| format!("{m:.3}"));
+    println!(
+        "| {} | {:.3} | {m} | {:.1} |",
+        r.estimator, r.epe, r.ms_per_call
+    );
+}
+
+pub fn run(a: FlowEvalArgs) -> Result<()> {
+    if let Some(t) = a.threads {
+        tch::set_num_threads(t.max(1) as i32);
+    }
+    let dev = a.device.resolve()?;
+    let (root, mut cases) = load_cases(&a.data, a.limit, dev)?;
+    if let Some(s) = &a.size {
+        let (w, h) = super::parse_size(s)?;
+        cases = cases.iter().map(|c| c.resized(w, h)).collect();
+    }
+    let mut ests: Vec<(String, Estimator)> = vec![
+        (
+            format!("classical {:?}", ClassicalConfig::default()),
+            Estimator::Tensor(Box::new(Classical::default())),
+        ),
+        (
+            format!("dis {:?}", DisParams::default()),
+            Estimator::Dis(DisParams::default()),
+        ),
+    ];
     for c in &a.classical {
         let cfg = parse_classical(c)?;
-        ests.push((format!("classical {c}"), Box::new(Classical::new(cfg))));
+        ests.push((
+            format!("classical {c}"),
+            Estimator::Tensor(Box::new(Classical::new(cfg))),
+        ));
+    }
+    for c in &a.dis {
+        ests.push((format!("dis {c}"), Estimator::Dis(parse_dis(c)?)));
     }
     if let Some(p) = &a.pwc_weights {
         ests.push((
             "pwc (network-default)".into(),
-            Box::new(Pwc::load(p, dev)?.1),
+            Estimator::Tensor(Box::new(Pwc::load(p, dev)?.1)),
         ));
     }
     if a.pwc_untrained {
         ests.push((
             "pwc (untrained)".into(),
-            Box::new(Pwc::deterministic(dev).1),
+            Estimator::Tensor(Box::new(Pwc::deterministic(dev).1)),
         ));
     }
     let zero = cases
         .iter()
-        .map(|(_, _, t)| epe(&t.zeros_like(), t, a.border))
+        .map(|c| epe(&c.truth.zeros_like(), &c.truth, a.border))
         .sum::<f64>()
         / cases.len() as f64;
+    let s = cases[0].truth.size();
     println!(
-        "{} flows from {}; zero-flow EPE {zero:.3} px",
+        "{} flows from {} at {}x{}, {} threads; zero-flow EPE {zero:.3} px",
         cases.len(),
-        data.root.display()
+        root.display(),
+        s[3],
+        s[2],
+        tch::get_num_threads()
     );
     println!("| estimator | EPE (px) | EPE where |flow| > 2 px | ms/call |");
     println!("|---|---|---|---|");
-    let mut rows = vec![Row {
-        estimator: "zero flow".into(),
-        epe: zero,
-        epe_moving: f64::NAN,
-        ms_per_call: 0.0,
-        flows: cases.len(),
-    }];
+    let mut rows = Vec::new();
     for (name, est) in &ests {
-        let (mut e, mut em, mut ms) = (0.0, 0.0, 0.0);
-        let _ = tch::no_grad(|| est.flow(&cases[0].0, &cases[0].1)); // warm-up
-        for (f, s, t) in &cases {
-            let t0 = Instant::now();
-            let pred = tch::no_grad(|| est.flow(f, s));
-            if let Device::Cuda(i) = dev {
-                tch::Cuda::synchronize(i as i64);
-            }
-            ms += t0.elapsed().as_secs_f64() * 1e3;
-            e += epe(&pred, t, a.border);
-            let moving = t
-                .square()
-                .sum_dim_intlist(1, false, Kind::Float)
-                .sqrt()
-                .gt(2.0);
-            let err = (&pred - t)
-                .square()
-                .sum_dim_intlist(1, false, Kind::Float)
-                .sqrt();
-            let n = f64::try_from(moving.sum(Kind::Double)).unwrap_or(0.0);
-            if n > 0.0 {
-                em += f64::try_from((err * moving.to_kind(Kind::Float)).sum(Kind::Double))
-                    .unwrap_or(0.0)
-                    / n;
-            }
-        }
-        let n = cases.len() as f64;
-        let row = Row {
-            estimator: name.clone(),
-            epe: e / n,
-            epe_moving: em / n,
-            ms_per_call: ms / n,
-            flows: cases.len(),
-        };
-        println!(
-            "| {} | {:.3} | {:.3} | {:.1} |",
-            row.estimator, row.epe, row.epe_moving, row.ms_per_call
-        );
+        let row = evaluate(name, est, &cases, a.border)?;
+        print(&row);
         rows.push(row);
     }
     if let Some(p) = &a.json {
-        super::write_json(p, &rows)?;
+        #[derive(serde::Serialize)]
+        struct Report<'a> {
+            zero_flow_epe: f64,
+            rows: &'a [Row],
+        }
+        super::write_json(
+            p,
+            &Report {
+                zero_flow_epe: zero,
+                rows: &rows,
+            },
+        )?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn dis_variants_parse_or_fail_clearly() {
+        let p = super::parse_dis("6:3:8:2:0.03:1").unwrap();
+        assert_eq!(
+            (p.patch, p.stride, p.iterations, p.refine, p.finest),
+            (6, 3, 8, 2, 1)
+        );
+        assert!(super::parse_dis("8:4").is_err());
+        assert!(super::parse_dis("8:9:4").is_err());
+        assert!(super::parse_dis("a:4:4").is_err());
+    }
 }

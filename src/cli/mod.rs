@@ -113,3 +113,16 @@ pub fn write_json(path: &Path, value: &impl serde::Serialize) -> crate::Result<(
         .map_err(|e| crate::Error::InvalidArgument(e.to_string()))?;
     std::fs::write(path, text + "\n").map_err(|e| crate::Error::io(path, e))
 }
+
+/// `WxH` (both at least 8) → `(w, h)`.
+pub(crate) fn parse_size(s: &str) -> crate::Result<(i64, i64)> {
+    let bad =
+        || crate::Error::InvalidArgument(format!("bad size {s:?} (expected WxH, e.g. 640x480)"));
+    let (w, h) = s.split_once('x').ok_or_else(bad)?;
+    let w: i64 = w.parse().map_err(|_| bad())?;
+    let h: i64 = h.parse().map_err(|_| bad())?;
+    if w < 8 || h < 8 {
+        return Err(bad());
+    }
+    Ok((w, h))
+}

@@ -1,11 +1,19 @@
-//! Optical flow between GS frames, for the BDWarping losses (SELFDRSC.md §5.1).
+//! Optical flow: the differentiable estimators of the BDWarping losses (SELFDRSC.md §5.1) and
+//! the fast flow of the inference path.
 //!
 //! [`FlowEstimator`] is the interface the trainer uses; [`pwc::Pwc`] is the frozen PWC-Net of the
 //! original (weights converted from `network-default.pytorch`); [`classical::Classical`] is a
-//! weights-free coarse-to-fine estimator in tensor ops (the default: nothing to download).
+//! weights-free coarse-to-fine Horn–Schunck in tensor ops (the default: nothing to download).
+//! [`dis::dis_flow`] is Dense Inverse Search in plain Rust on [`plane::Plane`]s (not
+//! differentiable, many times faster and sharper at motion boundaries): the geometric
+//! corrector's flow. [`eval`] scores them against exact flows (`drsc flow-eval`).
 
 pub mod classical;
 pub mod correlation;
+pub mod dis;
+pub mod eval;
+pub mod par;
+pub mod plane;
 pub mod pwc;
 
 use crate::{Error, Result};

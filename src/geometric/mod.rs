@@ -3,124 +3,66 @@
 //! Model: every scene point moves with a constant velocity `v` (pixels per readout) during the
 //! readout. t2b row `y` is exposed at `a = y/(H−1)`, b2t row `y` at `1 − a`, so a dense flow `f`
 //! from t2b to b2t obeys `f = v·(1 − 2a − f_y/(H−1))`. We
-//! 1. estimate `f` (t2b→b2t) and `g` (b2t→t2b) with a weights-free optical flow,
+//! 1. estimate `f` (t2b→b2t) and `g` (b2t→t2b) with Dense Inverse Search ([`crate::flow::dis`];
+//!    both directions at once, on a copy reduced to `max_side`),
 //! 2. recover `v` where the factor is well away from zero (it vanishes near the middle row),
-//!    weighted by that factor, photometric and forward–backward consistency,
-//! 3. fill and smooth `v` by normalized convolution,
+//!    weighted by that factor, photometric and forward–backward consistency ([`velocity`]),
+//! 3. fill and smooth `v` by normalized convolution ([`fill`]),
 //! 4. for a time `t`, sample t2b at the point `q` solving `q = p + v(q)·(a(q) − t)` (a few
-//!    fixed-point steps), likewise b2t with `1 − a`, and blend both by how close each one's
-//!    exposure time at `q` is to `t`.
+//!    fixed-point steps on the reduced grid), likewise b2t with `1 − a`, and blend both by how
+//!    close each one's exposure time at `q` is to `t` ([`sample`]).
 //!
+//! Everything runs in plain Rust on `f32` planes (rayon, in the caller's pool sized from the
+//! libtorch thread setting: [`crate::flow::par`]); tensors appear only at the boundary.
 //! Strong on smooth camera motion; it cannot resolve occlusions or objects whose motion
 //! changes within the readout, which is where the learned model should win.
 
 pub mod fill;
-pub mod hs_flow;
+pub mod sample;
+pub mod velocity;
 
+use crate::flow::dis::{dis_flow, DisParams, Flow};
+use crate::flow::par;
+use crate::flow::plane::{luma, planes_from_tensor, Plane};
 use crate::infer::{RsPair, Schedule};
 use crate::{Error, Result};
-use hs_flow::{gray, hs_flow, warp_border, HsParams};
+use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 
 /// Tunables of the geometric corrector.
 #[derive(Debug, Clone, Copy)]
 pub struct GeometricParams {
-    pub flow: HsParams,
+    /// The flow between the two views.
+    pub flow: DisParams,
     /// `|1 − 2a − f_y/(H−1)|` below this gives no velocity evidence.
     pub min_factor: f64,
-    /// Smoothing of the velocity field, as a fraction of the image diagonal.
+    /// Smoothing of the velocity field, as a fraction of the (reduced) image diagonal.
     pub smooth: f64,
-    /// Fixed-point iterations for the sample position.
+    /// Fixed-point iterations for the sample position (the map contracts by `|v_y|/(H−1)` per
+    /// step, a few hundredths for real motions: three steps leave ≪ 0.1 px).
     pub steps: usize,
     /// Exposure-time tolerance of the blend (normalised time).
     pub blend_tau: f64,
     /// Flows and velocities are estimated on a copy scaled to at most this many pixels on the
     /// long side (the velocity field is smooth; this bounds the cost on large frames).
     pub max_side: i64,
+    /// The sample positions' fixed point is solved on a grid of at most this many pixels on
+    /// the long side and upsampled (the velocity field is smoother than this grid).
+    pub offset_side: i64,
 }
 
 impl Default for GeometricParams {
     fn default() -> Self {
         Self {
-            flow: HsParams::default(),
+            flow: DisParams::default(),
             min_factor: 0.05,
             smooth: 0.01,
-            steps: 6,
+            steps: 3,
             blend_tau: 0.05,
             max_side: 320,
+            offset_side: 160,
         }
     }
-}
-
-/// Row exposure times `[1, 1, H, W]`: t2b `y/(H−1)`, or b2t `1 − y/(H−1)`.
-fn row_time(h: i64, w: i64, b2t: bool, dev: Device) -> Tensor {
-    let t = Tensor::arange(h, (Kind::Float, dev)) / (h as f64 - 1.0);
-    let t = if b2t { -t + 1.0 } else { t };
-    t.view([1, 1, h, 1]).expand([1, 1, h, w], false)
-}
-
-/// The velocity field of one view, `[1, 2, H, W]`, from its flow to the other view.
-fn velocity(
-    src: &Tensor,
-    dst: &Tensor,
-    flow: &Tensor,
-    back: &Tensor,
-    b2t: bool,
-    p: &GeometricParams,
-) -> Tensor {
-    let s = flow.size();
-    let (h, w) = (s[2], s[3]);
-    let a = row_time(h, w, b2t, flow.device());
-    let fy_t = flow.narrow(1, 1, 1) / (h as f64 - 1.0);
-    // t2b: 1 − 2a − f_y/(H−1); b2t (time b = 1 − y/(H−1)): a(q+g) − b = 1 − 2b + g_y/(H−1).
-    let factor = if b2t {
-        -(&a * 2.0) + 1.0 + &fy_t
-    } else {
-        -(&a * 2.0) + 1.0 - &fy_t
-    };
-    let photo = (src - warp_border(dst, flow))
-        .abs()
-        .mean_dim([1i64].as_slice(), true, Kind::Float);
-    let fb = (flow + warp_border(back, flow)).square().sum_dim_intlist(
-        [1i64].as_slice(),
-        true,
-        Kind::Float,
-    );
-    let reliab = (-(photo / 0.05).square() - fb / 1.0).exp();
-    let active = factor.abs().ge(p.min_factor).to_kind(Kind::Float);
-    // c·v = c·f/factor with c = factor²·reliability: computed without dividing by ~0.
-    let c = factor.square() * &reliab * &active;
-    let cv = flow * (&factor * &reliab * &active);
-    let diag = ((h * h + w * w) as f64).sqrt();
-    let sigma = (p.smooth * diag).max(1.0);
-    let num = fill::normalized_fill(&cv, &Tensor::ones_like(&c), sigma, 1e-3);
-    let den = fill::normalized_fill(&c, &Tensor::ones_like(&c), sigma, 1e-3);
-    let v = &num / (&den + 1e-6);
-    // Where even the smoothed evidence is weak, fall back to a coarse fill of v.
-    let conf = (&den / 0.05).clamp(0.0, 1.0);
-    let coarse = fill::normalized_fill(&v, &den, 8.0 * sigma, 0.05);
-    &conf * v + (-&conf + 1.0) * coarse
-}
-
-/// Samples `img` `[1, C, H, W]` at the position `q` with `q = p + v(q)·(a(q) − t)`; returns the
-/// sample and the exposure-time error `|a(q) − t|` `[1, 1, H, W]`.
-fn sample_at_time(img: &Tensor, v: &Tensor, t: f64, b2t: bool, steps: usize) -> (Tensor, Tensor) {
-    let s = img.size();
-    let (h, w) = (s[2], s[3]);
-    let dev = img.device();
-    let ys = Tensor::arange(h, (Kind::Float, dev)).view([1, 1, h, 1]);
-    let mut d = Tensor::zeros([1, 2, h, w], (Kind::Float, dev)); // q − p
-    for _ in 0..steps {
-        let vq = warp_border(v, &d);
-        let qy = &ys + d.narrow(1, 1, 1);
-        let aq = qy / (h as f64 - 1.0);
-        let aq = if b2t { -aq + 1.0 } else { aq };
-        d = vq * (aq - t);
-    }
-    let qy = (&ys + d.narrow(1, 1, 1)).clamp(0.0, h as f64 - 1.0);
-    let aq = &qy / (h as f64 - 1.0);
-    let aq = if b2t { -aq + 1.0 } else { aq };
-    (warp_border(img, &d), (aq - t).abs())
 }
 
 /// The weights-free geometric corrector.
@@ -129,80 +71,158 @@ pub struct GeometricCorrector {
     pub params: GeometricParams,
 }
 
-/// Per-pair state: both velocity fields.
-#[derive(Debug)]
+/// Per-pair state: both velocity fields, on the reduced grid the flow ran on, in
+/// full-resolution pixels per readout.
+#[derive(Debug, Clone)]
 pub struct Velocities {
-    /// `[1, 2, H, W]` in t2b coordinates.
-    pub t2b: Tensor,
-    /// `[1, 2, H, W]` in b2t coordinates.
-    pub b2t: Tensor,
+    /// Full frame width and height.
+    pub width: usize,
+    pub height: usize,
+    /// In t2b coordinates.
+    pub t2b: Flow,
+    /// In b2t coordinates.
+    pub b2t: Flow,
+}
+
+impl Velocities {
+    /// Both fields upsampled to the full frame, `([1, 2, H, W], [1, 2, H, W])` (t2b, b2t).
+    pub fn tensors(&self, dev: Device) -> (Tensor, Tensor) {
+        let (w, h) = (self.width, self.height);
+        let full = |f: &Flow| {
+            let (u, v) = par::install(|| (f.u.resize(w, h), f.v.resize(w, h)));
+            crate::flow::plane::planes_to_tensor(&[&u, &v], dev)
+        };
+        (full(&self.t2b), full(&self.b2t))
+    }
+}
+
+/// Where the per-pair step's time went, in milliseconds.
+#[derive(Debug, Clone, Copy, Default, serde::Serialize)]
+pub struct PrepareTimes {
+    /// Copying the two images out of their tensors.
+    pub read_ms: f64,
+    /// Luma, reduction to `max_side` and both DIS flows.
+    pub flow_ms: f64,
+    /// Both velocity fields (evidence, smoothing, filling).
+    pub velocity_ms: f64,
+}
+
+/// `[1, 3, H, W]` RGB → planes.
+///
+/// # Panics
+/// On any other shape (callers pass validated pairs).
+fn rgb(t: &Tensor) -> [Plane; 3] {
+    let p = planes_from_tensor(t).unwrap_or_default();
+    match <[Plane; 3]>::try_from(p) {
+        Ok(p) => p,
+        Err(_) => panic!(
+            "geometric corrector: expected a [1, 3, H, W] image, got {:?}",
+            t.size()
+        ),
+    }
 }
 
 impl GeometricCorrector {
-    /// Estimates the velocity fields of a pair (`[1, 3, H, W]` RGB images).
+    /// Estimates the velocity fields of a pair (`[1, 3, H, W]` RGB images in [0, 1]): the
+    /// per-pair step (flows, velocities); frames then cost one [`Self::frame`] each.
     pub fn velocities(&self, t2b: &Tensor, b2t: &Tensor) -> Velocities {
-        tch::no_grad(|| {
-            let s = t2b.size();
-            let (h, w) = (s[2], s[3]);
-            let scale = (self.params.max_side as f64 / h.max(w) as f64).min(1.0);
-            let (a, b) = if scale < 1.0 {
-                let (sh, sw) = (
-                    ((h as f64 * scale).round() as i64).max(8),
-                    ((w as f64 * scale).round() as i64).max(8),
-                );
-                let small = |x: &Tensor| {
-                    let sigma = 0.5 / scale;
-                    let c: Vec<Tensor> = (0..3)
-                        .map(|i| hs_flow::blur(&x.narrow(1, i, 1), sigma))
-                        .collect();
-                    Tensor::cat(&c, 1).upsample_bilinear2d([sh, sw], false, None, None)
-                };
-                (small(t2b), small(b2t))
-            } else {
-                (t2b.shallow_clone(), b2t.shallow_clone())
-            };
-            let (ga, gb) = (gray(&a), gray(&b));
-            // Both directions in one batch: [t2b→b2t, b2t→t2b].
-            let fg = hs_flow(
-                &Tensor::cat(&[&ga, &gb], 0),
-                &Tensor::cat(&[&gb, &ga], 0),
-                &self.params.flow,
-            );
-            let (f, g) = (fg.narrow(0, 0, 1), fg.narrow(0, 1, 1));
-            let va = velocity(&a, &b, &f, &g, false, &self.params);
-            let vb = velocity(&b, &a, &g, &f, true, &self.params);
-            let full = |v: Tensor| {
-                if scale < 1.0 {
-                    let sz = v.size();
-                    let up = v.upsample_bilinear2d([h, w], false, None, None);
-                    Tensor::cat(
-                        &[
-                            up.narrow(1, 0, 1) * (w as f64 / sz[3] as f64),
-                            up.narrow(1, 1, 1) * (h as f64 / sz[2] as f64),
-                        ],
-                        1,
-                    )
-                } else {
-                    v
-                }
-            };
-            Velocities {
-                t2b: full(va),
-                b2t: full(vb),
-            }
-        })
+        self.velocities_timed(t2b, b2t).0
     }
 
-    /// GS frame at normalised time `t`, `[1, 3, H, W]`.
+    /// [`Self::velocities`] and where its time went (for `drsc bench`).
+    pub fn velocities_timed(&self, t2b: &Tensor, b2t: &Tensor) -> (Velocities, PrepareTimes) {
+        let t0 = Instant::now();
+        let (a, b) = (rgb(t2b), rgb(b2t));
+        let read_ms = t0.elapsed().as_secs_f64() * 1e3;
+        let (v, mut times) = par::install(|| self.velocities_of(&a, &b));
+        times.read_ms = read_ms;
+        (v, times)
+    }
+
+    fn velocities_of(&self, a: &[Plane; 3], b: &[Plane; 3]) -> (Velocities, PrepareTimes) {
+        let t0 = Instant::now();
+        let (w, h) = (a[0].w, a[0].h);
+        let scale = (self.params.max_side as f64 / w.max(h) as f64).min(1.0);
+        let (sw, sh) = if scale < 1.0 {
+            (
+                ((w as f64 * scale).round() as usize).max(8),
+                ((h as f64 * scale).round() as usize).max(8),
+            )
+        } else {
+            (w, h)
+        };
+        let small = |img: &[Plane; 3]| {
+            let g = luma(&img[0], &img[1], &img[2]);
+            if scale < 1.0 {
+                g.blur((0.5 / scale) as f32).resize(sw, sh)
+            } else {
+                g
+            }
+        };
+        let (ga, gb) = rayon::join(|| small(a), || small(b));
+        // Both directions at once: t2b→b2t and b2t→t2b.
+        let fp = &self.params.flow;
+        let (f, g) = rayon::join(|| dis_flow(&ga, &gb, fp), || dis_flow(&gb, &ga, fp));
+        let t1 = Instant::now();
+        let (va, vb) = rayon::join(
+            || velocity::velocity(&ga, &gb, &f, &g, false, &self.params),
+            || velocity::velocity(&gb, &ga, &g, &f, true, &self.params),
+        );
+        // Reduced-grid pixels → full-resolution pixels.
+        let (kx, ky) = (w as f32 / sw as f32, h as f32 / sh as f32);
+        let full = |v: Flow| Flow {
+            u: v.u.map(|x| x * kx),
+            v: v.v.map(|y| y * ky),
+        };
+        let v = Velocities {
+            width: w,
+            height: h,
+            t2b: full(va),
+            b2t: full(vb),
+        };
+        let times = PrepareTimes {
+            read_ms: 0.0,
+            flow_ms: (t1 - t0).as_secs_f64() * 1e3,
+            velocity_ms: t1.elapsed().as_secs_f64() * 1e3,
+        };
+        (v, times)
+    }
+
+    fn render(&self, a: &[Plane; 3], b: &[Plane; 3], v: &Velocities, t: f64) -> Vec<f32> {
+        let (w, h) = (v.width, v.height);
+        let (steps, t) = (self.params.steps, t as f32);
+        let k = (self.params.offset_side as f64 / w.max(h) as f64).min(1.0);
+        let grid = (
+            ((w as f64 * k).round() as usize).clamp(2, w.max(2)),
+            ((h as f64 * k).round() as usize).clamp(2, h.max(2)),
+        );
+        let (da, db) = rayon::join(
+            || sample::offsets(&v.t2b, (w, h), grid, t, false, steps),
+            || sample::offsets(&v.b2t, (w, h), grid, t, true, steps),
+        );
+        sample::render(a, b, &da, &db, t, self.params.blend_tau as f32)
+    }
+
+    /// GS frame at normalised time `t`, `[1, 3, H, W]` (the pair given to [`Self::velocities`]).
     pub fn frame(&self, t2b: &Tensor, b2t: &Tensor, v: &Velocities, t: f64) -> Tensor {
-        tch::no_grad(|| {
-            let (sa, ea) = sample_at_time(t2b, &v.t2b, t, false, self.params.steps);
-            let (sb, eb) = sample_at_time(b2t, &v.b2t, t, true, self.params.steps);
-            let tau = self.params.blend_tau;
-            let wa = (-(ea / tau).square()).exp() + 1e-4;
-            let wb = (-(eb / tau).square()).exp() + 1e-4;
-            ((sa * &wa + sb * &wb) / (wa + wb)).clamp(0.0, 1.0)
-        })
+        self.frames_with(t2b, b2t, v, &[t])
+    }
+
+    /// GS frames at `times` from prepared velocities → `[N, 3, H, W]`; the images are read
+    /// once for all frames.
+    pub fn frames_with(&self, t2b: &Tensor, b2t: &Tensor, v: &Velocities, times: &[f64]) -> Tensor {
+        let (a, b) = (rgb(t2b), rgb(b2t));
+        let (w, h) = (v.width as i64, v.height as i64);
+        let out: Vec<f32> = par::install(|| {
+            let mut out = Vec::with_capacity(times.len() * 3 * (w * h) as usize);
+            for &t in times {
+                out.extend(self.render(&a, &b, v, t));
+            }
+            out
+        });
+        Tensor::from_slice(&out)
+            .view([times.len() as i64, 3, h, w])
+            .to_device(t2b.device())
     }
 
     /// Corrects one pair: `[N, 3, H, W]` RGB frames in [0, 1], in the schedule's order.
@@ -220,7 +240,6 @@ impl GeometricCorrector {
     /// GS frames of the pair `t2b`, `b2t` (`[1, 3, H, W]` RGB) at `times` → `[N, 3, H, W]`.
     pub fn frames(&self, t2b: &Tensor, b2t: &Tensor, times: &[f64]) -> Tensor {
         let v = self.velocities(t2b, b2t);
-        let frames: Vec<Tensor> = times.iter().map(|&t| self.frame(t2b, b2t, &v, t)).collect();
-        Tensor::cat(&frames, 0)
+        self.frames_with(t2b, b2t, &v, times)
     }
 }

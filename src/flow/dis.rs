@@ -1,0 +1,593 @@
+//! Dense Inverse Search optical flow (Kroeger, Timofte, Dai, Van Gool, "Fast Optical Flow using
+//! Dense Inverse Search", ECCV 2016) in plain Rust on `f32` planes: the fast, non-differentiable
+//! flow of the inference path (the geometric corrector). Training keeps the differentiable
+//! tensor flows of [`super::classical`] / [`super::pwc`].
+//!
+//! Coarse to fine over a 2× pyramid, at every level:
+//! 1. **Patch search.** Square patches on a regular grid (`patch`, `stride`) of the first image
+//!    are matched in the second by inverse-compositional Gauss–Newton on the mean-normalised
+//!    SSD (robust to a brightness offset between the views). Each patch starts from the best
+//!    (lowest SSD) of: the coarser level's dense flow at its centre, its left and its upper
+//!    neighbour's result (spatial propagation), then a second, backward pass propagates from
+//!    the right and lower neighbours; a patch that drifts further than its own size from its
+//!    start falls back to it.
+//! 2. **Densification.** Every pixel's flow is the average of the flows of the patches that
+//!    cover it, each weighted by `1/max(1, 255·|I₁(x+u) − I₀(x)|)`: at a motion boundary the
+//!    patch whose motion fits the pixel wins, so the field stays sharp where objects occlude.
+//! 3. **Variational refinement** (optional, `refine` iterations): a few robust (Charbonnier)
+//!    brightness-constancy + smoothness Jacobi steps on the densified field, which removes the
+//!    patch-grid artefacts without blurring across edges (edge-aware smoothness weights).
+//!
+//! Rows of patches and pixels run in parallel (rayon, in the caller's pool: [`super::par`]).
+
+use super::plane::Plane;
+use rayon::prelude::*;
+
+/// Parameters of [`dis_flow`]. Defaults chosen by EPE on the `valid` split of a `drsc synth`
+/// set (README, "Flow estimators").
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DisParams {
+    /// Patch side in pixels.
+    pub patch: usize,
+    /// Distance between patch origins (smaller: denser, slower).
+    pub stride: usize,
+    /// Gauss–Newton iterations per patch.
+    pub iterations: usize,
+    /// The coarsest level's shorter side is at least this (and the patch size).
+    pub min_side: usize,
+    /// Finest level searched (0: full resolution; 1: half, then upsampled).
+    pub finest: usize,
+    /// Variational refinement iterations per level (0: off).
+    pub refine: usize,
+    /// Smoothness weight of the refinement (intensities in [0, 1]).
+    pub refine_alpha: f32,
+}
+
+impl Default for DisParams {
+    fn default() -> Self {
+        Self {
+            patch: 8,
+            stride: 4,
+            iterations: 12,
+            min_side: 16,
+            finest: 0,
+            refine: 1,
+            refine_alpha: 0.02,
+        }
+    }
+}
+
+/// A flow field: `(dx, dy)` planes in pixels.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Flow {
+    pub u: Plane,
+    pub v: Plane,
+}
+
+impl Flow {
+    pub fn zeros(w: usize, h: usize) -> Self {
+        Self {
+            u: Plane::filled(w, h, 0.0),
+            v: Plane::filled(w, h, 0.0),
+        }
+    }
+
+    /// Bilinear resize to `w × h`, scaling the vectors with the image.
+    pub fn resize(&self, w: usize, h: usize) -> Self {
+        let (sx, sy) = (w as f32 / self.u.w as f32, h as f32 / self.u.h as f32);
+        Self {
+            u: self.u.resize(w, h).map(|a| a * sx),
+            v: self.v.resize(w, h).map(|a| a * sy),
+        }
+    }
+}
+
+/// Backward flow from `a` to `b` (`a(x) ≈ b(x + f(x))`), both gray planes of one size in [0, 1].
+pub fn dis_flow(a: &Plane, b: &Plane, p: &DisParams) -> Flow {
+    assert_eq!(
+        (a.w, a.h),
+        (b.w, b.h),
+        "dis_flow: images of different sizes"
+    );
+    let mut pyr = vec![(a.clone(), b.clone())];
+    loop {
+        let (la, lb) = &pyr[pyr.len() - 1];
+        if la.w.min(la.h) / 2 < p.min_side.max(p.patch) {
+            break;
+        }
+        let next = (la.down2(), lb.down2());
+        pyr.push(next);
+    }
+    let finest = p.finest.min(pyr.len() - 1);
+    let mut flow: Option<Flow> = None;
+    for (la, lb) in pyr[finest..].iter().rev() {
+        let init = match flow.take() {
+            Some(f) => f.resize(la.w, la.h),
+            None => Flow::zeros(la.w, la.h),
+        };
+        let mut f = level(la, lb, init, p);
+        for _ in 0..p.refine {
+            f = refine(la, lb, &f, p.refine_alpha);
+        }
+        flow = Some(f);
+    }
+    let f = flow.unwrap_or_else(|| Flow::zeros(a.w, a.h));
+    if (f.u.w, f.u.h) != (a.w, a.h) {
+        f.resize(a.w, a.h)
+    } else {
+        f
+    }
+}
+
+/// Patch rows per parallel stripe of the search.
+const STRIPE: usize = 8;
+
+/// Jacobi iterations per refinement step.
+const REFINE_JACOBI: usize = 8;
+
+/// Patch origins along a side of `n` pixels: every `stride`, plus one flush with the end.
+fn origins(n: usize, patch: usize, stride: usize) -> Vec<usize> {
+    let mut v: Vec<usize> = (0..)
+        .map(|i| i * stride)
+        .take_while(|&o| o + patch <= n)
+        .collect();
+    if v.last().is_none_or(|&o| o + patch < n) {
+        v.push(n - patch);
+    }
+    v
+}
+
+/// Sobel gradients (÷8) with replicate borders.
+fn gradients(img: &Plane) -> (Plane, Plane) {
+    let (w, h) = (img.w, img.h);
+    let at = |x: isize, y: isize| {
+        img.at(
+            x.clamp(0, w as isize - 1) as usize,
+            y.clamp(0, h as isize - 1) as usize,
+        )
+    };
+    let gx = Plane::from_fn(w, h, |x, y| {
+        let (x, y) = (x as isize, y as isize);
+        (at(x + 1, y - 1) + 2.0 * at(x + 1, y) + at(x + 1, y + 1)
+            - at(x - 1, y - 1)
+            - 2.0 * at(x - 1, y)
+            - at(x - 1, y + 1))
+            / 8.0
+    });
+    let gy = Plane::from_fn(w, h, |x, y| {
+        let (x, y) = (x as isize, y as isize);
+        (at(x - 1, y + 1) + 2.0 * at(x, y + 1) + at(x + 1, y + 1)
+            - at(x - 1, y - 1)
+            - 2.0 * at(x, y - 1)
+            - at(x + 1, y - 1))
+            / 8.0
+    });
+    (gx, gy)
+}
+
+/// `b` sampled at the patch at `(x0, y0)` shifted by `u`, into `out` (`patch²`, row-major).
+#[inline]
+fn warped_patch(b: &Plane, x0: usize, y0: usize, n: usize, u: [f32; 2], out: &mut [f32]) {
+    let bx = x0 as f32 + u[0];
+    let by = y0 as f32 + u[1];
+    if bx >= 0.0 && by >= 0.0 && (bx as usize) + n < b.w && (by as usize) + n < b.h {
+        let (ix, iy) = (bx as usize, by as usize);
+        let (fx, fy) = (bx - ix as f32, by - iy as f32);
+        for j in 0..n {
+            let r0 = &b.data[(iy + j) * b.w + ix..(iy + j) * b.w + ix + n + 1];
+            let r1 = &b.data[(iy + j + 1) * b.w + ix..(iy + j + 1) * b.w + ix + n + 1];
+            let o = &mut out[j * n..(j + 1) * n];
+            for i in 0..n {
+                let top = r0[i] + fx * (r0[i + 1] - r0[i]);
+                let bot = r1[i] + fx * (r1[i + 1] - r1[i]);
+                o[i] = top + fy * (bot - top);
+            }
+        }
+    } else {
+        for j in 0..n {
+            for i in 0..n {
+                out[j * n + i] = b.sample(bx + i as f32, by + j as f32);
+            }
+        }
+    }
+}
+
+/// One patch's template: values, mean, mean-free gradients and the inverse Gauss–Newton matrix.
+struct Template {
+    t: Vec<f32>,
+    mean: f32,
+    gx: Vec<f32>,
+    gy: Vec<f32>,
+    inv: Option<[f32; 3]>,
+}
+
+impl Template {
+    fn new(a: &Plane, gx: &Plane, gy: &Plane, x0: usize, y0: usize, n: usize) -> Self {
+        let mut t = Vec::with_capacity(n * n);
+        let (mut px, mut py) = (Vec::with_capacity(n * n), Vec::with_capacity(n * n));
+        for j in 0..n {
+            let r = (y0 + j) * a.w + x0;
+            t.extend_from_slice(&a.data[r..r + n]);
+            px.extend_from_slice(&gx.data[r..r + n]);
+            py.extend_from_slice(&gy.data[r..r + n]);
+        }
+        let k = (n * n) as f32;
+        let mean = t.iter().sum::<f32>() / k;
+        let (mx, my) = (px.iter().sum::<f32>() / k, py.iter().sum::<f32>() / k);
+        px.iter_mut().for_each(|g| *g -= mx);
+        py.iter_mut().for_each(|g| *g -= my);
+        let (mut hxx, mut hxy, mut hyy) = (0.0f32, 0.0f32, 0.0f32);
+        for (&x, &y) in px.iter().zip(&py) {
+            hxx += x * x;
+            hxy += x * y;
+            hyy += y * y;
+        }
+        let det = hxx * hyy - hxy * hxy;
+        // A textureless or one-dimensional patch: no reliable update (keeps its start).
+        let inv = (det > 1e-10 * k * k).then(|| [hyy / det, -hxy / det, hxx / det]);
+        Self {
+            t,
+            mean,
+            gx: px,
+            gy: py,
+            inv,
+        }
+    }
+
+    /// Mean-normalised SSD of the warped patch `w`; also the brightness offset.
+    #[inline]
+    fn ssd(&self, w: &[f32]) -> (f32, f32) {
+        let dm = w.iter().sum::<f32>() / w.len() as f32 - self.mean;
+        let s = w
+            .iter()
+            .zip(&self.t)
+            .map(|(&w, &t)| (w - t - dm) * (w - t - dm))
+            .sum();
+        (s, dm)
+    }
+}
+
+/// Patch search + densification at one level, starting from the dense `init`.
+fn level(a: &Plane, b: &Plane, init: Flow, p: &DisParams) -> Flow {
+    let n = p.patch.min(a.w).min(a.h).max(1);
+    let xs = origins(a.w, n, p.stride.max(1));
+    let ys = origins(a.h, n, p.stride.max(1));
+    let (gx, gy) = gradients(a);
+    let nx = xs.len();
+    // Stripes of STRIPE patch rows run in parallel (a fixed size: the result does not depend
+    // on the thread count). Inside a stripe, a forward raster pass that propagates from the
+    // left and upper neighbours, then a backward one from the right and lower neighbours, each
+    // with half of the iterations.
+    let mut flows = vec![[0.0f32; 2]; nx * ys.len()];
+    let mut offsets = vec![0.0f32; nx * ys.len()];
+    let (it_fwd, it_bwd) = (p.iterations.div_ceil(2), p.iterations / 2);
+    flows
+        .par_chunks_mut(nx * STRIPE)
+        .zip(offsets.par_chunks_mut(nx * STRIPE))
+        .enumerate()
+        .for_each(|(s, (fl, off))| {
+            let mut buf = vec![0.0f32; n * n];
+            let rows = fl.len() / nx;
+            let mut cands = Vec::with_capacity(3);
+            for r in 0..rows {
+                let y0 = ys[s * STRIPE + r];
+                for c in 0..nx {
+                    let x0 = xs[c];
+                    let tpl = Template::new(a, &gx, &gy, x0, y0, n);
+                    let (cx, cy) = (x0 + n / 2, y0 + n / 2);
+                    cands.clear();
+                    cands.push([init.u.at(cx, cy), init.v.at(cx, cy)]);
+                    if c > 0 {
+                        cands.push(fl[r * nx + c - 1]);
+                    }
+                    if r > 0 {
+                        cands.push(fl[(r - 1) * nx + c]);
+                    }
+                    let (u, dm) = search(&tpl, b, x0, y0, n, &cands, it_fwd, &mut buf);
+                    fl[r * nx + c] = u;
+                    off[r * nx + c] = dm;
+                }
+            }
+            if it_bwd == 0 {
+                return;
+            }
+            for r in (0..rows).rev() {
+                let y0 = ys[s * STRIPE + r];
+                for c in (0..nx).rev() {
+                    let x0 = xs[c];
+                    let tpl = Template::new(a, &gx, &gy, x0, y0, n);
+                    cands.clear();
+                    cands.push(fl[r * nx + c]);
+                    if c + 1 < nx {
+                        cands.push(fl[r * nx + c + 1]);
+                    }
+                    if r + 1 < rows {
+                        cands.push(fl[(r + 1) * nx + c]);
+                    }
+                    let (u, dm) = search(&tpl, b, x0, y0, n, &cands, it_bwd, &mut buf);
+                    fl[r * nx + c] = u;
+                    off[r * nx + c] = dm;
+                }
+            }
+        });
+    densify(a, b, &xs, &ys, n, &flows, &offsets)
+}
+
+/// Inverse-compositional Gauss–Newton for one patch from the best of `cands`; returns the flow
+/// and the brightness offset at it.
+#[allow(clippy::too_many_arguments)]
+fn search(
+    tpl: &Template,
+    b: &Plane,
+    x0: usize,
+    y0: usize,
+    n: usize,
+    cands: &[[f32; 2]],
+    iterations: usize,
+    buf: &mut [f32],
+) -> ([f32; 2], f32) {
+    let mut best = (cands[0], f32::INFINITY, 0.0f32);
+    for &c in cands {
+        warped_patch(b, x0, y0, n, c, buf);
+        let (s, dm) = tpl.ssd(buf);
+        if s < best.1 {
+            best = (c, s, dm);
+        }
+    }
+    let start = best.0;
+    let Some(inv) = tpl.inv else {
+        return (best.0, best.2);
+    };
+    let mut u = start;
+    for it in 0..=iterations {
+        warped_patch(b, x0, y0, n, u, buf);
+        let dm = buf.iter().sum::<f32>() / buf.len() as f32 - tpl.mean;
+        let (mut s, mut bx, mut by) = (0.0f32, 0.0f32, 0.0f32);
+        for k in 0..buf.len() {
+            let r = buf[k] - tpl.t[k] - dm;
+            s += r * r;
+            bx += tpl.gx[k] * r;
+            by += tpl.gy[k] * r;
+        }
+        if s < best.1 {
+            best = (u, s, dm);
+        }
+        if it == iterations {
+            break;
+        }
+        let du = [inv[0] * bx + inv[1] * by, inv[1] * bx + inv[2] * by];
+        u = [u[0] - du[0], u[1] - du[1]];
+        if du[0] * du[0] + du[1] * du[1] < 1e-4 {
+            warped_patch(b, x0, y0, n, u, buf);
+            let (s, dm) = tpl.ssd(buf);
+            if s < best.1 {
+                best = (u, s, dm);
+            }
+            break;
+        }
+    }
+    let d = [best.0[0] - start[0], best.0[1] - start[1]];
+    if d[0] * d[0] + d[1] * d[1] > (n * n) as f32 {
+        warped_patch(b, x0, y0, n, start, buf);
+        return (start, tpl.ssd(buf).1);
+    }
+    (best.0, best.2)
+}
+
+/// For each pixel, the range of patch indices (along one side) covering it.
+fn cover(origins: &[usize], len: usize, n: usize) -> Vec<(usize, usize)> {
+    (0..len)
+        .map(|x| {
+            let first = origins.iter().position(|&o| o + n > x).unwrap_or(0);
+            let last = origins.iter().rposition(|&o| o <= x).unwrap_or(first);
+            (first, last.max(first))
+        })
+        .collect()
+}
+
+/// Patch flows → dense flow by photometric-error-weighted averaging.
+fn densify(
+    a: &Plane,
+    b: &Plane,
+    xs: &[usize],
+    ys: &[usize],
+    n: usize,
+    flows: &[[f32; 2]],
+    offsets: &[f32],
+) -> Flow {
+    let (w, h) = (a.w, a.h);
+    let cx = cover(xs, w, n);
+    let cy = cover(ys, h, n);
+    let nx = xs.len();
+    let mut u = vec![0.0f32; w * h];
+    let mut v = vec![0.0f32; w * h];
+    u.par_chunks_mut(w)
+        .zip(v.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(y, (ur, vr))| {
+            let (r0, r1) = cy[y];
+            for x in 0..w {
+                let (c0, c1) = cx[x];
+                let i0 = a.at(x, y);
+                let (mut su, mut sv, mut sw) = (0.0f32, 0.0f32, 0.0f32);
+                for r in r0..=r1 {
+                    for c in c0..=c1 {
+                        let k = r * nx + c;
+                        let f = flows[k];
+                        let d = b.sample(x as f32 + f[0], y as f32 + f[1]) - i0 - offsets[k];
+                        let wt = 1.0 / (255.0 * d.abs()).max(1.0);
+                        su += wt * f[0];
+                        sv += wt * f[1];
+                        sw += wt;
+                    }
+                }
+                ur[x] = su / sw;
+                vr[x] = sv / sw;
+            }
+        });
+    Flow {
+        u: Plane { w, h, data: u },
+        v: Plane { w, h, data: v },
+    }
+}
+
+/// One refinement step: re-linearise brightness constancy at `f`, robust data and edge-aware
+/// smoothness weights, then Jacobi iterations of the resulting linear system.
+fn refine(a: &Plane, b: &Plane, f: &Flow, alpha: f32) -> Flow {
+    let (w, h) = (a.w, a.h);
+    if w < 3 || h < 3 {
+        return f.clone();
+    }
+    let eps = 1e-3f32;
+    // Warped second image and its gradients averaged with the first's.
+    let bw = Plane::from_fn(w, h, |x, y| {
+        b.sample(x as f32 + f.u.at(x, y), y as f32 + f.v.at(x, y))
+    });
+    let (ax, ay) = gradients(a);
+    let (bx, by) = gradients(&bw);
+    let ix = ax.zip(&bx, |p, q| 0.5 * (p + q));
+    let iy = ay.zip(&by, |p, q| 0.5 * (p + q));
+    let it = bw.zip(a, |p, q| p - q);
+    // Data weight (Charbonnier at the current flow) and smoothness weight per pixel.
+    let wd = it.map(|d| 1.0 / (d * d + eps * eps).sqrt());
+    let at = |p: &Plane, x: usize, y: usize| p.at(x.min(w - 1), y.min(h - 1));
+    let ws = Plane::from_fn(w, h, |x, y| {
+        let ux = at(&f.u, x + 1, y) - f.u.at(x, y);
+        let uy = at(&f.u, x, y + 1) - f.u.at(x, y);
+        let vx = at(&f.v, x + 1, y) - f.v.at(x, y);
+        let vy = at(&f.v, x, y + 1) - f.v.at(x, y);
+        alpha / (ux * ux + uy * uy + vx * vx + vy * vy + eps * eps).sqrt()
+    });
+    // Edge weights to the right and down neighbour (mean of the two pixels' weights).
+    let er = Plane::from_fn(w, h, |x, y| {
+        if x + 1 < w {
+            0.5 * (ws.at(x, y) + ws.at(x + 1, y))
+        } else {
+            0.0
+        }
+    });
+    let ed = Plane::from_fn(w, h, |x, y| {
+        if y + 1 < h {
+            0.5 * (ws.at(x, y) + ws.at(x, y + 1))
+        } else {
+            0.0
+        }
+    });
+    let mut du = vec![0.0f32; w * h];
+    let mut dv = vec![0.0f32; w * h];
+    let (mut nu, mut nv) = (du.clone(), dv.clone());
+    for _ in 0..REFINE_JACOBI {
+        nu.par_chunks_mut(w)
+            .zip(nv.par_chunks_mut(w))
+            .enumerate()
+            .for_each(|(y, (ou, ov))| {
+                for x in 0..w {
+                    let k = y * w + x;
+                    let (mut su, mut sv, mut sw) = (0.0f32, 0.0f32, 0.0f32);
+                    let mut add = |kn: usize, e: f32| {
+                        su += e * (f.u.data[kn] + du[kn] - f.u.data[k]);
+                        sv += e * (f.v.data[kn] + dv[kn] - f.v.data[k]);
+                        sw += e;
+                    };
+                    if x > 0 {
+                        add(k - 1, er.data[k - 1]);
+                    }
+                    if x + 1 < w {
+                        add(k + 1, er.data[k]);
+                    }
+                    if y > 0 {
+                        add(k - w, ed.data[k - w]);
+                    }
+                    if y + 1 < h {
+                        add(k + w, ed.data[k]);
+                    }
+                    let (gx, gy, gt, d) = (ix.data[k], iy.data[k], it.data[k], wd.data[k]);
+                    // The 2×2 system [d·g gᵀ + sw·I] δ = s − d·g·gt, solved exactly per pixel.
+                    let (a11, a12, a22) = (d * gx * gx + sw, d * gx * gy, d * gy * gy + sw);
+                    let (r1, r2) = (su - d * gx * gt, sv - d * gy * gt);
+                    let det = a11 * a22 - a12 * a12;
+                    if det.abs() > 1e-12 {
+                        ou[x] = (a22 * r1 - a12 * r2) / det;
+                        ov[x] = (a11 * r2 - a12 * r1) / det;
+                    }
+                }
+            });
+        std::mem::swap(&mut du, &mut nu);
+        std::mem::swap(&mut dv, &mut nv);
+    }
+    let du = Plane { w, h, data: du };
+    let dv = Plane { w, h, data: dv };
+    Flow {
+        u: f.u.zip(&du, |a, b| a + b),
+        v: f.v.zip(&dv, |a, b| a + b),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn texture(w: usize, h: usize, ox: f32, oy: f32) -> Plane {
+        Plane::from_fn(w, h, |x, y| {
+            let (x, y) = (x as f32 + ox, y as f32 + oy);
+            0.5 + 0.2 * (x * 0.31).sin() * (y * 0.23).cos()
+                + 0.15 * ((x + 2.0 * y) * 0.11).sin()
+                + 0.1 * ((x * 0.7 - y * 0.4).sin())
+        })
+    }
+
+    /// A translated texture (second = first shifted by (3.5, −2.25)) is recovered.
+    #[test]
+    fn recovers_a_translation() {
+        let a = texture(96, 80, 0.0, 0.0);
+        let b = texture(96, 80, -3.5, 2.25);
+        let f = dis_flow(&a, &b, &DisParams::default());
+        let mut err = 0.0f32;
+        let mut k = 0;
+        for y in 12..68 {
+            for x in 12..84 {
+                err += ((f.u.at(x, y) - 3.5).powi(2) + (f.v.at(x, y) + 2.25).powi(2)).sqrt();
+                k += 1;
+            }
+        }
+        let e = err / k as f32;
+        assert!(e < 0.1, "mean EPE {e}");
+    }
+
+    /// Two regions moving differently keep a sharp boundary (the reason for DIS here).
+    #[test]
+    fn keeps_a_motion_boundary() {
+        let (w, h) = (96, 64);
+        let left = |ox: f32| texture(w, h, ox, 0.0);
+        let (a0, a1) = (left(0.0), left(-4.0)); // right half moves by +4 px
+        let a = a0.clone();
+        let b = Plane::from_fn(
+            w,
+            h,
+            |x, y| {
+                if x < w / 2 {
+                    a0.at(x, y)
+                } else {
+                    a1.at(x, y)
+                }
+            },
+        );
+        let f = dis_flow(&a, &b, &DisParams::default());
+        // Away from the seam by one patch, each side has its own motion.
+        for y in 10..54 {
+            assert!(f.u.at(30, y).abs() < 0.5, "left {}", f.u.at(30, y));
+            assert!((f.u.at(66, y) - 4.0).abs() < 0.5, "right {}", f.u.at(66, y));
+        }
+    }
+
+    #[test]
+    fn patch_origins_cover_the_side() {
+        assert_eq!(origins(20, 8, 4), vec![0, 4, 8, 12]);
+        assert_eq!(origins(21, 8, 4), vec![0, 4, 8, 12, 13]);
+        assert_eq!(origins(8, 8, 4), vec![0]);
+        let c = cover(&origins(21, 8, 4), 21, 8);
+        assert_eq!(c[0], (0, 0));
+        assert_eq!(c[20], (4, 4));
+        assert_eq!(c[9], (1, 2));
+    }
+}
