@@ -2,9 +2,12 @@
 //! corrector (split into flow, velocity and sampling) — not a timed test; numbers for humans and
 //! JSON.
 
+use super::values::{DeviceArg, PrecisionArg, PresetArg};
 use crate::geometric::GeometricCorrector;
-use crate::infer::{Corrector, Model, Precision, RsPair, Schedule};
+use crate::infer::{Correct, Model, NetworkCorrector, Precision};
 use crate::net::Preset;
+use crate::pair::RsPair;
+use crate::schedule::Schedule;
 use crate::{Error, Result};
 use serde::Serialize;
 use std::path::PathBuf;
@@ -40,19 +43,19 @@ pub struct BenchArgs {
         value_delimiter = ',',
         default_value = "official,lite"
     )]
-    pub presets: Vec<Preset>,
+    pub presets: Vec<PresetArg>,
     /// Precisions to measure (bf16 also reports its PSNR against f32).
     #[arg(long, value_enum, value_delimiter = ',', default_value = "f32,bf16")]
-    pub precisions: Vec<Precision>,
+    pub precisions: Vec<PrecisionArg>,
     /// Timed repetitions (median reported) after one warm-up.
     #[arg(long, default_value_t = 5)]
     pub runs: usize,
-    /// Intra-op threads (default: libtorch's choice).
+    /// Intra-op threads (default: the cores this process may use).
     #[arg(long)]
     pub threads: Option<usize>,
     /// Device.
     #[arg(long, value_enum, default_value = "cpu")]
-    pub device: crate::device::DeviceChoice,
+    pub device: DeviceArg,
     /// Also write the results as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -176,9 +179,7 @@ fn psnr(a: &Tensor, b: &Tensor) -> f64 {
 }
 
 pub fn run(a: BenchArgs) -> Result<()> {
-    if let Some(t) = a.threads {
-        tch::set_num_threads(t.max(1) as i32);
-    }
+    crate::threads::apply(a.threads)?;
     let device = a.device.resolve()?;
     let threads = tch::get_num_threads();
     let sizes: Vec<(i64, i64)> = a
@@ -189,7 +190,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     let n9 = Schedule::uniform(9)?;
     let one = Schedule::uniform(3)?;
     let mut rows = Vec::new();
-    let presets: &[Preset] = if a.paths.contains(&BenchPath::Network) {
+    let presets: &[PresetArg] = if a.paths.contains(&BenchPath::Network) {
         &a.presets
     } else {
         &[]
@@ -200,13 +201,15 @@ pub fn run(a: BenchArgs) -> Result<()> {
     );
         println!("|---|---|---|---|---|---|---|---|");
     }
-    for &preset in presets {
+    for preset in presets.iter().map(|&p| Preset::from(p)) {
         for &(w, h) in &sizes {
             let pair = synthetic_pair(h, w);
             let mut reference: Option<Tensor> = None;
-            for &prec in &a.precisions {
+            for prec in a.precisions.iter().map(|&p| Precision::from(p)) {
                 let model = Model::deterministic(preset.config(), 1.0, device);
-                let c = Corrector::new(model).with_precision(prec).with_max_batch(1);
+                let c = NetworkCorrector::new(model)
+                    .with_precision(prec)
+                    .with_max_batch(1);
                 let call = time_ms(a.runs, || {
                     let _ = c.correct(&pair, &one);
                 });

@@ -5,7 +5,8 @@
 use crate::flow::classical::Classical;
 use crate::flow::pwc::Pwc;
 use crate::flow::{FlowEstimator, FlowKind};
-use crate::net::{init, Drsc, Preset};
+use crate::init;
+use crate::net::{Drsc, Preset};
 use crate::train::bdwarp::{reconstruct, GsFlows, TimeCodes};
 use crate::train::losses::{StructureLoss, Vgg19Features};
 use crate::train::optim::{clip_grad_norm, AdamW, AdamWConfig};
@@ -25,7 +26,7 @@ pub struct BenchTrainArgs {
         value_delimiter = ',',
         default_value = "official,lite"
     )]
-    pub presets: Vec<Preset>,
+    pub presets: Vec<super::values::PresetArg>,
     /// Patch sides.
     #[arg(long, value_delimiter = ',', default_value = "256")]
     pub patches: Vec<i64>,
@@ -41,8 +42,8 @@ pub struct BenchTrainArgs {
     #[arg(long, default_value_t = 3)]
     pub steps: usize,
     #[arg(long, value_enum, default_value = "cpu")]
-    pub device: crate::device::DeviceChoice,
-    /// Intra-op threads (default: libtorch's choice).
+    pub device: super::values::DeviceArg,
+    /// Intra-op threads (default: the cores this process may use).
     #[arg(long)]
     pub threads: Option<usize>,
     /// bf16 autocast (CUDA only).
@@ -98,9 +99,7 @@ fn batch(b: i64, p: i64, dev: Device) -> Batch {
 }
 
 pub fn run(a: BenchTrainArgs) -> Result<()> {
-    if let Some(t) = a.threads {
-        tch::set_num_threads(t.max(1) as i32);
-    }
+    crate::threads::apply(a.threads)?;
     let dev = a.device.resolve()?;
     let threads = tch::get_num_threads();
     let flow: Box<dyn FlowEstimator> = match a.flow {
@@ -121,10 +120,10 @@ pub fn run(a: BenchTrainArgs) -> Result<()> {
     println!("| preset | patch | batch | flow | loss | ms/step | images/s | net fwd | flows | recon | bwd+AdamW |");
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
     let mut rows = Vec::new();
-    for &preset in &a.presets {
+    for preset in a.presets.iter().map(|&p| Preset::from(p)) {
         let vs = nn::VarStore::new(dev);
         let net = Drsc::new(&vs.root(), preset.config());
-        init::fill_deterministic(&vs, 1.0, init::drsc_param_kind);
+        init::fill_deterministic(&vs, 1.0, crate::net::param_kind);
         let params: BTreeMap<String, Tensor> = vs.variables().into_iter().collect();
         for &p in &a.patches {
             for &b in &a.batches {

@@ -1,11 +1,12 @@
 //! `drsc correct`: one pair in, PNG frames + `frames.json` out.
 
-use super::model_args::{Method, ModelArgs};
-use crate::geometric::GeometricCorrector;
+use super::model_args::ModelArgs;
+use super::values::MethodArg;
 use crate::imageio;
-use crate::infer::{Corrector, RsPair, Schedule};
-use crate::timing::TimingSpec;
+use crate::infer::correct_all;
+use crate::pair::RsPair;
 pub use crate::timing::{FrameEntry, FramesJson};
+use crate::timing::{Names, RawTiming, TimingSpec};
 use crate::{Error, Result};
 use std::path::PathBuf;
 
@@ -27,9 +28,13 @@ pub struct CorrectArgs {
     /// learned DRSC model (`--model`, else the embedded one); `geometric`: the training-free
     /// corrector (no weights).
     #[arg(long, value_enum, default_value = "auto", env = "DRSC_METHOD")]
-    pub method: Method,
+    pub method: MethodArg,
     #[command(flatten)]
     pub model: ModelArgs,
+    /// Rig calibration (`drsc calibrate`): b2t is oriented, warped and photometrically matched
+    /// to t2b before correction.
+    #[arg(long, env = "DRSC_RIG")]
+    pub rig: Option<PathBuf>,
 }
 
 /// How many frames, at which times. Exactly one of `--frames`, `--times`, `--fps`.
@@ -50,45 +55,46 @@ pub struct TimingArgs {
 }
 
 impl TimingArgs {
-    /// The library's timing request.
-    pub fn spec(&self) -> TimingSpec {
-        TimingSpec {
+    /// The library's validated timing request (messages name these flags).
+    ///
+    /// # Errors
+    /// [`crate::Error::InvalidArgument`] for conflicting or out-of-range values.
+    pub fn spec(&self) -> Result<TimingSpec> {
+        self.raw().validate(Names::CLI)
+    }
+
+    /// The flags as given, before validation.
+    pub fn raw(&self) -> RawTiming {
+        RawTiming {
             frames: self.frames,
             times: self.times.clone(),
             fps: self.fps,
             readout_us: self.readout_us,
         }
     }
-
-    /// The schedule for an image of height `h`.
-    pub fn schedule(&self, h: usize) -> Result<Schedule> {
-        self.spec().schedule(h)
-    }
 }
 
 pub fn run(a: CorrectArgs) -> Result<()> {
+    let timing = a.timing.spec()?;
     let t2b = imageio::read(&a.t2b)?;
-    let b2t = imageio::read(&a.b2t)?;
+    let mut b2t = imageio::read(&a.b2t)?;
+    if let Some(path) = &a.rig {
+        let rig = crate::rig::Rig::load(path)?;
+        rig.check_size((b2t.width, b2t.height))?;
+        b2t = imageio::RgbImage::from_tensor(&rig.apply(&b2t.to_tensor()))?;
+    }
     let pair = RsPair::from_images(&t2b, &b2t)?;
     let (h, w) = pair.size();
-    let schedule = a.timing.schedule(h)?;
-    let started = std::time::Instant::now();
-    let explicit = a.model.model.is_some();
-    if let Some(note) = a.method.auto_note(explicit) {
+    let schedule = timing.schedule(h)?;
+    let spec = a.model.spec(a.method);
+    if let Some(note) = spec.auto_note() {
         tracing::info!("{note}");
     }
-    let (frames, info) = match a.method.resolve(explicit) {
-        Method::Network | Method::Auto => {
-            let model = a.model.load()?;
-            let info = model.info.clone();
-            let corrector = Corrector::new(model).with_precision(a.model.precision);
-            (corrector.correct(&pair, &schedule)?, info)
-        }
-        Method::Geometric => {
-            let frames = GeometricCorrector::default().correct(&pair, &schedule)?;
-            (frames, crate::infer::ModelInfo::geometric(tch::Device::Cpu))
-        }
-    };
+    a.model.apply_threads()?;
+    let corrector = spec.build(0)?;
+    let info = corrector.info();
+    let started = std::time::Instant::now();
+    let frames = correct_all(corrector.as_ref(), &pair, &schedule)?;
     tracing::info!(
         frames = schedule.len(),
         calls = schedule.calls.len(),
@@ -96,7 +102,7 @@ pub fn run(a: CorrectArgs) -> Result<()> {
         "corrected"
     );
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
-    let json = FramesJson::new((w, h), &a.timing.spec(), info, &schedule.times);
+    let json = FramesJson::new((w, h), &timing, info, &schedule.times);
     for entry in &json.frames {
         let img = imageio::RgbImage::from_tensor(&frames.get(entry.index as i64))?;
         imageio::write_png(&img, &a.out.join(&entry.file))?;

@@ -42,7 +42,7 @@ pub struct FlowEvalArgs {
     #[arg(long)]
     pub threads: Option<usize>,
     #[arg(long, value_enum, default_value = "cpu")]
-    pub device: crate::device::DeviceChoice,
+    pub device: super::values::DeviceArg,
     #[arg(long)]
     pub json: Option<PathBuf>,
 }

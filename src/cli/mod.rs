@@ -3,8 +3,10 @@
 
 pub mod bench;
 pub mod bench_train;
+pub mod calibrate;
 pub mod convert;
 pub mod correct;
+pub mod correct_video;
 pub mod eval;
 pub mod flow_eval;
 pub mod loadtest;
@@ -13,6 +15,7 @@ pub mod serve;
 pub mod stream;
 pub mod synth;
 pub mod train;
+pub mod values;
 
 use clap::{Parser, Subcommand};
 use std::path::Path;
@@ -45,6 +48,10 @@ pub enum LogFormat {
 pub enum Command {
     /// Correct one dual RS pair into GS frames (PNG files + frames.json).
     Correct(correct::CorrectArgs),
+    /// Calibrate a rig from static-scene pairs: orientation, homography b2t→t2b, gain/offset.
+    Calibrate(calibrate::CalibrateArgs),
+    /// Correct two synchronized RS videos into a GS video (or PNG frames), streaming.
+    CorrectVideo(correct_video::CorrectVideoArgs),
     /// Convert an original SelfDRSC PyTorch checkpoint (.pth) to safetensors.
     Convert(convert::ConvertArgs),
     /// Measure network speed for both presets (ms per call, ms per GS frame, frames/s).
@@ -86,6 +93,8 @@ pub fn main() -> ExitCode {
     init_tracing(cli.log_format);
     let res = match cli.command {
         Command::Correct(a) => correct::run(a),
+        Command::CorrectVideo(a) => correct_video::run(a),
+        Command::Calibrate(a) => calibrate::run(a),
         Command::Convert(a) => convert::run(a),
         Command::Bench(a) => bench::run(a),
         Command::Serve(a) => serve::run(a),
@@ -101,16 +110,43 @@ pub fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("drsc: error: {e:#}");
-            ExitCode::from(1)
+            ExitCode::from(exit_code(&e) as u8)
         }
+    }
+}
+
+/// Exit status for success.
+pub const EXIT_OK: i32 = 0;
+/// Exit status for a usage error: bad flags or flag values (clap's own errors use it too), a
+/// device the machine lacks.
+pub const EXIT_USAGE: i32 = 2;
+/// Exit status for bad input: an image, weights, data or key file that cannot be used or
+/// read, an address that cannot be bound.
+pub const EXIT_INPUT: i32 = 3;
+/// Exit status of an internal failure (libtorch, a bug), also when it ends the process
+/// abruptly (sysexits' EX_SOFTWARE).
+pub const EXIT_INTERNAL: i32 = 70;
+
+/// The exit status for a failed command (README "Exit codes").
+pub fn exit_code(e: &crate::Error) -> i32 {
+    use crate::Error;
+    match e {
+        Error::InvalidArgument(_) | Error::Device(_) => EXIT_USAGE,
+        Error::InvalidImage(_)
+        | Error::UnsupportedFormat(_)
+        | Error::Decode { .. }
+        | Error::Weights { .. }
+        | Error::NoModel(_)
+        | Error::Io { .. } => EXIT_INPUT,
+        _ => EXIT_INTERNAL,
     }
 }
 
 /// Writes `value` as pretty JSON (with a final newline) to `path`: the machine-readable result
 /// file of the bench, eval, load-test and stream commands.
 pub fn write_json(path: &Path, value: &impl serde::Serialize) -> crate::Result<()> {
-    let text = serde_json::to_string_pretty(value)
-        .map_err(|e| crate::Error::InvalidArgument(e.to_string()))?;
+    let text =
+        serde_json::to_string_pretty(value).map_err(|e| crate::Error::Internal(e.to_string()))?;
     std::fs::write(path, text + "\n").map_err(|e| crate::Error::io(path, e))
 }
 

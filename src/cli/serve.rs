@@ -1,11 +1,10 @@
 //! `drsc serve`: flags → engine and server configs, then [`crate::server::serve`] until SIGINT
 //! or SIGTERM.
 
-use super::model_args::{Method, ModelArgs};
-use crate::engine::{Backend, Engine, EngineConfig, Factory, Hooks};
-use crate::geometric::GeometricCorrector;
-use crate::infer::{Corrector, Model};
-use crate::net::Preset;
+use super::model_args::ModelArgs;
+use super::values::{MethodArg, PresetArg};
+use crate::engine::{Engine, EngineConfig, Factory, Hooks};
+use crate::infer::{CorrectorSpec, Method, WeightsSource};
 use crate::server::{self, metrics::Metrics, AppState, Limits, ServerConfig, WsConfig};
 use crate::{Error, Result};
 use std::net::SocketAddr;
@@ -24,11 +23,11 @@ pub struct ServeArgs {
     /// corrector, which then serves; `network`: the network (`--model`, else the embedded
     /// model); `geometric`: always the geometric corrector.
     #[arg(long, value_enum, env = "DRSC_METHOD", default_value = "auto")]
-    pub method: Method,
+    pub method: MethodArg,
     /// Serve UNTRAINED deterministic weights of this preset instead of a model file: only to
     /// try the API and measure speed (the frames are not corrected images).
     #[arg(long, value_enum, env = "DRSC_DEMO_WEIGHTS", conflicts_with = "model")]
-    pub demo_weights: Option<Preset>,
+    pub demo_weights: Option<PresetArg>,
     /// Model workers (each a dedicated thread with its own model replica).
     #[arg(long, env = "DRSC_WORKERS", default_value_t = 1)]
     pub workers: usize,
@@ -70,6 +69,21 @@ pub struct ServeArgs {
     /// WebSocket: server ping interval, seconds.
     #[arg(long, env = "DRSC_WS_PING_INTERVAL", default_value_t = 15.0)]
     pub ws_ping_interval: f64,
+    /// WebSocket sessions open at once, server-wide; an upgrade beyond it gets 503.
+    #[arg(long, env = "DRSC_MAX_WS_SESSIONS", default_value_t = 64)]
+    pub max_ws_sessions: usize,
+    /// WebSocket: bytes one session may hold in flight (pairs not yet answered plus frames
+    /// not yet sent), MiB.
+    #[arg(long, env = "DRSC_WS_MAX_SESSION_MB", default_value_t = 256)]
+    pub ws_max_session_mb: usize,
+    /// Pixels held by all admitted pairs together (a W×H pair with N frames holds
+    /// W·H·(2+N) from admission until its answer is encoded); beyond it 429.
+    #[arg(long, env = "DRSC_MAX_INFLIGHT_PIXELS", default_value_t = server::DEFAULT_MAX_INFLIGHT_PIXELS)]
+    pub max_inflight_pixels: usize,
+    /// File of API tokens, one per line: `/v1/*` then requires `Authorization: Bearer TOKEN`
+    /// (or `?token=`). Reloaded on SIGHUP and when the file changes.
+    #[arg(long, env = "DRSC_API_KEYS_FILE")]
+    pub api_keys_file: Option<std::path::PathBuf>,
 }
 
 fn secs(name: &str, v: f64) -> Result<Duration> {
@@ -115,96 +129,121 @@ impl ServeArgs {
             request_timeout: secs("request-timeout", self.request_timeout)?,
             drain_timeout: secs("drain-timeout", self.drain_timeout)?,
             max_concurrent_requests: self.max_concurrent_requests,
+            max_inflight_pixels: self.max_inflight_pixels,
             ws: WsConfig {
                 default_window: self.ws_window.max(1),
                 max_window: self.ws_max_window.max(self.ws_window).max(1),
                 ping_interval: secs("ws-ping-interval", self.ws_ping_interval)?,
                 idle_timeout: secs("ws-idle-timeout", self.ws_idle_timeout)?,
+                max_sessions: self.max_ws_sessions,
+                max_session_bytes: self.ws_max_session_mb.saturating_mul(1 << 20),
             },
         };
         Ok((engine, server))
     }
 
+    /// The corrector every worker builds.
+    pub fn spec(&self) -> CorrectorSpec {
+        let mut spec = self.model.spec(self.method);
+        if let Some(p) = self.demo_weights {
+            spec.weights = WeightsSource::Demo(p.into());
+        }
+        spec.max_batch = self.max_batch;
+        spec
+    }
+
     /// Builds one replica; the factory every worker calls.
     pub fn factory(&self) -> Factory {
-        let args = self.model.clone();
-        let demo = self.demo_weights;
-        let max_batch = self.max_batch;
-        let method = self.resolved_method();
-        Arc::new(move |worker| {
-            if method == Method::Geometric {
-                return Ok(Backend::Geometric(GeometricCorrector::default()));
-            }
-            let mut device = args.device.resolve()?;
-            if let tch::Device::Cuda(_) = device {
-                let n = tch::Cuda::device_count().max(1) as usize;
-                device = tch::Device::Cuda(worker % n);
-            }
-            let model = match (&args.model, demo) {
-                (_, Some(p)) => {
-                    let mut m = Model::deterministic(p.config(), 1.0, device);
-                    m.info.source = "deterministic (UNTRAINED demo weights)".into();
-                    m
-                }
-                (Some(path), None) => Model::load(path, args.preset, device)?,
-                (None, None) => Model::embedded_default(args.preset, device)?,
-            };
-            Ok(Corrector::new(model)
-                .with_precision(args.precision)
-                .with_max_batch(max_batch)
-                .into())
-        })
+        let spec = self.spec();
+        Arc::new(move |worker| spec.build(worker))
     }
 
     /// `--method` with `auto` resolved.
     pub fn resolved_method(&self) -> Method {
-        self.method.resolve(self.explicit_model())
-    }
-
-    /// Whether a model was named (`--model` or demo weights).
-    fn explicit_model(&self) -> bool {
-        self.model.model.is_some() || self.demo_weights.is_some()
+        self.spec().resolved_method()
     }
 }
 
 pub fn run(a: ServeArgs) -> Result<()> {
     let (engine_cfg, server_cfg) = a.configs()?;
+    let keys = a
+        .api_keys_file
+        .as_ref()
+        .map(server::auth::ApiKeys::load)
+        .transpose()?
+        .map(Arc::new);
     let factory = a.factory();
     // Fail fast, with the loader's message, before binding anything (no model, bad file).
     drop(factory(0)?);
-    if let Some(note) = a.method.auto_note(a.explicit_model()) {
+    if let Some(note) = a.spec().auto_note() {
         tracing::warn!("{note}");
     }
     if a.demo_weights.is_some() {
         tracing::warn!("serving UNTRAINED demo weights: output frames are not real corrections");
     }
+    let metrics = Metrics::new().map_err(|e| Error::Internal(e.to_string()))?;
+    let engine = Engine::start(
+        engine_cfg,
+        factory,
+        Hooks::default(),
+        metrics.engine.clone(),
+    )
+    .map_err(|e| Error::io("worker threads", e))?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .enable_all()
         .build()
         .map_err(|e| Error::io("tokio runtime", e))?;
-    rt.block_on(async move {
-        let listener = tokio::net::TcpListener::bind(a.listen)
+    let mut state = AppState::new(engine.clone(), server_cfg, metrics);
+    if let Some(keys) = keys {
+        tracing::info!(file = %keys.path().display(), tokens = keys.len(), "/v1 requires an API token");
+        let _rt = rt.enter();
+        keys.watch();
+        state = state.with_api_keys(keys);
+    }
+    let listen = a.listen;
+    let workers = a.workers;
+    let served = rt.block_on(async move {
+        let listener = tokio::net::TcpListener::bind(listen)
             .await
-            .map_err(|e| Error::io(a.listen.to_string(), e))?;
-        let metrics = Metrics::new().map_err(|e| Error::InvalidArgument(e.to_string()))?;
-        let engine = Engine::start(
-            engine_cfg,
-            factory,
-            Hooks::default(),
-            metrics.engine.clone(),
-        )
-        .map_err(|e| Error::io("worker threads", e))?;
-        let state = AppState::new(engine, server_cfg, metrics);
+            .map_err(|e| Error::io(listen.to_string(), e))?;
         tracing::info!(
-            addr = %a.listen,
-            workers = a.workers,
-            "listening on http://{} (web page at /, readiness at /v2/health/ready)",
-            a.listen
+            addr = %listen,
+            workers,
+            "listening on http://{listen} (web page at /, readiness at /v2/health/ready)"
         );
         server::serve(listener, state, shutdown_signal())
             .await
-            .map_err(|e| Error::io(a.listen.to_string(), e))
-    })
+            .map_err(|e| Error::io(listen.to_string(), e))
+    });
+    // Encodes and decodes still running on blocking threads are abandoned.
+    rt.shutdown_timeout(Duration::from_secs(1));
+    stop_workers(&engine);
+    served
+}
+
+/// How long shutdown waits for a worker to reach its next unit boundary (one network call or
+/// one geometric frame) after the drain deadline.
+const JOIN_GRACE: Duration = Duration::from_secs(20);
+
+/// Joins the workers (they stop at their next unit boundary once the drain deadline has
+/// passed), so that the process never tears libtorch down under a running worker: returning
+/// from `main` runs libtorch's static destructors, which crash a thread still inside an op.
+/// A worker stuck beyond [`JOIN_GRACE`] leaves through `_exit`, which skips them.
+fn stop_workers(engine: &Engine) {
+    if engine.join(JOIN_GRACE) {
+        tracing::info!("workers stopped");
+        return;
+    }
+    tracing::error!(
+        grace_s = JOIN_GRACE.as_secs(),
+        "a worker did not stop in time; exiting without running library destructors"
+    );
+    use std::io::Write;
+    let _ = std::io::stderr().flush();
+    let _ = std::io::stdout().flush();
+    // SAFETY: `_exit` ends the process at once; nothing runs after it, so no Rust invariant
+    // can be observed broken.
+    unsafe { libc::_exit(super::EXIT_INTERNAL) }
 }
 
 /// SIGINT (Ctrl-C) or SIGTERM.

@@ -343,6 +343,7 @@ fn search(
         warped_patch(b, x0, y0, n, u, buf);
         let dm = buf.iter().sum::<f32>() / buf.len() as f32 - tpl.mean;
         let (mut s, mut bx, mut by) = (0.0f32, 0.0f32, 0.0f32);
+        #[allow(clippy::needless_range_loop)] // four arrays in lockstep
         for k in 0..buf.len() {
             let r = buf[k] - tpl.t[k] - dm;
             s += r * r;

@@ -23,11 +23,9 @@ pub mod velocity;
 
 use crate::flow::dis::{dis_flow, DisParams, Flow};
 use crate::flow::par;
-use crate::flow::plane::{luma, planes_from_tensor, Plane};
-use crate::infer::{RsPair, Schedule};
-use crate::{Error, Result};
+use crate::flow::plane::{luma, planes_from_tensor, planes_to_tensor, Plane};
 use std::time::Instant;
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Tensor};
 
 /// Tunables of the geometric corrector.
 #[derive(Debug, Clone, Copy)]
@@ -71,28 +69,24 @@ pub struct GeometricCorrector {
     pub params: GeometricParams,
 }
 
-/// Per-pair state: both velocity fields, on the reduced grid the flow ran on, in
-/// full-resolution pixels per readout.
-#[derive(Debug, Clone)]
+/// Per-pair state: both velocity fields, `[1, 2, h, w]` on the reduced grid the flow ran on
+/// (the frame's aspect, long side ≤ `max_side`), in full-resolution pixels per readout.
+#[derive(Debug)]
 pub struct Velocities {
-    /// Full frame width and height.
-    pub width: usize,
-    pub height: usize,
     /// In t2b coordinates.
-    pub t2b: Flow,
+    pub t2b: Tensor,
     /// In b2t coordinates.
-    pub b2t: Flow,
+    pub b2t: Tensor,
 }
 
-impl Velocities {
-    /// Both fields upsampled to the full frame, `([1, 2, H, W], [1, 2, H, W])` (t2b, b2t).
-    pub fn tensors(&self, dev: Device) -> (Tensor, Tensor) {
-        let (w, h) = (self.width, self.height);
-        let full = |f: &Flow| {
-            let (u, v) = par::install(|| (f.u.resize(w, h), f.v.resize(w, h)));
-            crate::flow::plane::planes_to_tensor(&[&u, &v], dev)
-        };
-        (full(&self.t2b), full(&self.b2t))
+fn flow_of(t: &Tensor) -> Flow {
+    let mut p = planes_from_tensor(t).unwrap_or_default().into_iter();
+    match (p.next(), p.next()) {
+        (Some(u), Some(v)) => Flow { u, v },
+        _ => panic!(
+            "geometric corrector: expected a [1, 2, h, w] velocity, got {:?}",
+            t.size()
+        ),
     }
 }
 
@@ -174,11 +168,10 @@ impl GeometricCorrector {
             u: v.u.map(|x| x * kx),
             v: v.v.map(|y| y * ky),
         };
+        let (va, vb) = (full(va), full(vb));
         let v = Velocities {
-            width: w,
-            height: h,
-            t2b: full(va),
-            b2t: full(vb),
+            t2b: planes_to_tensor(&[&va.u, &va.v], Device::Cpu),
+            b2t: planes_to_tensor(&[&vb.u, &vb.v], Device::Cpu),
         };
         let times = PrepareTimes {
             read_ms: 0.0,
@@ -188,8 +181,8 @@ impl GeometricCorrector {
         (v, times)
     }
 
-    fn render(&self, a: &[Plane; 3], b: &[Plane; 3], v: &Velocities, t: f64) -> Vec<f32> {
-        let (w, h) = (v.width, v.height);
+    fn render(&self, a: &[Plane; 3], b: &[Plane; 3], v: &(Flow, Flow), t: f64) -> Vec<f32> {
+        let (w, h) = (a[0].w, a[0].h);
         let (steps, t) = (self.params.steps, t as f32);
         let k = (self.params.offset_side as f64 / w.max(h) as f64).min(1.0);
         let grid = (
@@ -197,8 +190,8 @@ impl GeometricCorrector {
             ((h as f64 * k).round() as usize).clamp(2, h.max(2)),
         );
         let (da, db) = rayon::join(
-            || sample::offsets(&v.t2b, (w, h), grid, t, false, steps),
-            || sample::offsets(&v.b2t, (w, h), grid, t, true, steps),
+            || sample::offsets(&v.0, (w, h), grid, t, false, steps),
+            || sample::offsets(&v.1, (w, h), grid, t, true, steps),
         );
         sample::render(a, b, &da, &db, t, self.params.blend_tau as f32)
     }
@@ -212,7 +205,9 @@ impl GeometricCorrector {
     /// once for all frames.
     pub fn frames_with(&self, t2b: &Tensor, b2t: &Tensor, v: &Velocities, times: &[f64]) -> Tensor {
         let (a, b) = (rgb(t2b), rgb(b2t));
-        let (w, h) = (v.width as i64, v.height as i64);
+        let (w, h) = (a[0].w as i64, a[0].h as i64);
+        let v = (flow_of(&v.t2b), flow_of(&v.b2t));
+        let v = &v;
         let out: Vec<f32> = par::install(|| {
             let mut out = Vec::with_capacity(times.len() * 3 * (w * h) as usize);
             for &t in times {
@@ -223,18 +218,6 @@ impl GeometricCorrector {
         Tensor::from_slice(&out)
             .view([times.len() as i64, 3, h, w])
             .to_device(t2b.device())
-    }
-
-    /// Corrects one pair: `[N, 3, H, W]` RGB frames in [0, 1], in the schedule's order.
-    pub fn correct(&self, pair: &RsPair, schedule: &Schedule) -> Result<Tensor> {
-        let (h, w) = pair.size();
-        crate::infer::check_size(h, w)?;
-        if schedule.is_empty() {
-            return Err(Error::InvalidArgument("no frame times given".into()));
-        }
-        let a = pair.t2b.to_kind(Kind::Float).unsqueeze(0);
-        let b = pair.b2t.to_kind(Kind::Float).unsqueeze(0);
-        Ok(self.frames(&a, &b, &schedule.times))
     }
 
     /// GS frames of the pair `t2b`, `b2t` (`[1, 3, H, W]` RGB) at `times` → `[N, 3, H, W]`.
