@@ -335,12 +335,14 @@ mod tests {
         let smooth = Plane::from_fn(64, 48, |x, y| (x as f32 * 0.15 + y as f32 * 0.1).sin());
         let exact = smooth.blur(2.9);
         let boxed = smooth.blur(3.0);
-        let diff = exact
-            .data
-            .iter()
-            .zip(&boxed.data)
-            .map(|(a, b)| (a - b).abs())
-            .fold(0.0f32, f32::max);
+        // Away from the borders (3σ), where both replicate the edge differently.
+        let mut diff = 0.0f32;
+        for y in 9..48 - 9 {
+            for x in 9..64 - 9 {
+                let i = y * 64 + x;
+                diff = diff.max((exact.data[i] - boxed.data[i]).abs());
+            }
+        }
         assert!(diff < 0.02, "box blur off by {diff}");
         let mean = |p: &Plane| p.data.iter().sum::<f32>() / p.data.len() as f32;
         let c = Plane::filled(20, 10, 0.7);
