@@ -21,7 +21,7 @@ const LAYERS: &[(&str, u32)] = &[
     ("weights", 3),
     ("model_info", 3),
     ("flow", 4),
-    ("data", 4),
+    ("data", 2),
     ("timing", 4),
     ("geometric", 5),
     ("infer", 6),
