@@ -145,7 +145,17 @@ impl CorrectorSpec {
             device = tch::Device::Cuda(worker % n);
         }
         Ok(match self.resolved_method() {
-            Method::Geometric => Box::new(Geometric::new(device)),
+            Method::Geometric => {
+                if device.is_cuda() {
+                    tracing::warn!(
+                        "--device {}: the geometric corrector runs on the CPU (its flow, \
+                         velocities and sampling are plain Rust on f32 planes); only the \
+                         network uses the GPU",
+                        crate::device::device_name(device)
+                    );
+                }
+                Box::new(Geometric::new(tch::Device::Cpu))
+            }
             Method::Network | Method::Auto => Box::new(
                 NetworkCorrector::new(self.load_model(device)?)
                     .with_precision(self.precision)
