@@ -4,7 +4,7 @@
 CARGO ?= cargo
 ARGS ?=
 
-.PHONY: setup build serve test fmt lint bench data default-model clean-libtorch setup-cuda build-cuda deploy-check
+.PHONY: setup build serve test fmt lint bench data default-model guided-model clean-libtorch setup-cuda build-cuda deploy-check
 
 setup:
 	@bash scripts/setup-libtorch.sh
@@ -32,6 +32,10 @@ data: build
 # Retrains the embedded default model from scratch (models/README.md; about 1.5 h on 2 cores).
 default-model: setup
 	bash scripts/train-default-model.sh
+
+# Trains the geometry-guided corrector (models/guided.md; about 40 min on 2 cores).
+guided-model: setup
+	bash scripts/train-guided-model.sh
 
 fmt:
 	$(CARGO) fmt --all

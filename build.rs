@@ -15,6 +15,11 @@ fn main() {
     if std::path::Path::new("models/default.safetensors").exists() {
         println!("cargo:rustc-cfg=drsc_default_model");
     }
+    println!("cargo::rustc-check-cfg=cfg(drsc_selfdrsc_model)");
+    println!("cargo:rerun-if-changed=models/selfdrsc-lite.safetensors");
+    if std::path::Path::new("models/selfdrsc-lite.safetensors").exists() {
+        println!("cargo:rustc-cfg=drsc_selfdrsc_model");
+    }
     if std::env::var_os("CARGO_FEATURE_CUDA").is_some() {
         link_cuda();
     }

@@ -44,6 +44,7 @@ pub mod eval;
 pub mod flow;
 pub mod geometric;
 pub mod geometry;
+pub mod guided;
 pub mod imageio;
 pub mod infer;
 pub mod init;

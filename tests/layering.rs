@@ -1,5 +1,5 @@
 //! The module layering holds: no module of `src/` refers to a module above it
-//! (cli → server/train/client → engine/eval → infer → geometric → flow/data/timing →
+//! (cli → server/train/client → engine/eval → infer → guided → geometric → flow/data/timing →
 //! weights/model_info → net → init/pair → plain leaves). Imports are read from the sources.
 
 use std::collections::{BTreeMap, BTreeSet};
@@ -24,16 +24,17 @@ const LAYERS: &[(&str, u32)] = &[
     ("data", 2),
     ("timing", 4),
     ("geometric", 5),
-    ("infer", 6),
-    ("engine", 7),
-    ("eval", 7),
-    ("train", 8),
-    ("server", 8),
-    ("client", 9),
+    ("guided", 6),
+    ("infer", 7),
+    ("engine", 8),
+    ("eval", 8),
+    ("train", 9),
+    ("server", 9),
+    ("client", 10),
     ("video", 0),
     ("rig", 5),
-    ("video_correct", 8),
-    ("cli", 10),
+    ("video_correct", 9),
+    ("cli", 11),
 ];
 
 /// Edges the layers allow but the design forbids: optical flow is independent of the DRSC

@@ -22,6 +22,7 @@ fn dataset(dir: &Path) -> PathBuf {
         seed: 5,
         flows: false,
         objects: 1.0,
+        hard: false,
     };
     synth_from_images(&photos, &out, &cfg, |_, _| {}).unwrap();
     out

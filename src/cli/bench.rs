@@ -21,6 +21,9 @@ pub enum BenchPath {
     Network,
     /// The training-free geometric corrector.
     Geometric,
+    /// The guided corrector against the geometric one, both through the correction path (the
+    /// cost does not depend on the weights: a fresh model is timed).
+    Guided,
 }
 
 #[derive(Debug, clap::Args)]
@@ -94,10 +97,64 @@ struct GeometricRow {
     pairs_per_s_1: f64,
 }
 
+/// The guided corrector's cost beside the geometric one's (medians, per pair, whole path).
+#[derive(Debug, Serialize)]
+struct GuidedRow {
+    width: i64,
+    height: i64,
+    threads: i32,
+    parameters: i64,
+    geometric_ms_9: f64,
+    guided_ms_9: f64,
+    /// `guided / geometric − 1`.
+    extra_9: f64,
+    geometric_ms_1: f64,
+    guided_ms_1: f64,
+    extra_1: f64,
+}
+
 #[derive(Debug, Serialize)]
 struct Report {
     network: Vec<Row>,
     geometric: Vec<GeometricRow>,
+    guided: Vec<GuidedRow>,
+}
+
+fn guided_row(w: i64, h: i64, runs: usize) -> Result<GuidedRow> {
+    use crate::guided::{GuidedConfig, GuidedModel};
+    use crate::infer::{correct_all, Correct, Geometric, GuidedCorrector, Schedule};
+    let pair = synthetic_pair(h, w);
+    let geo = Geometric::default();
+    let guided = GuidedCorrector::new(
+        GuidedModel::new(GuidedConfig::default(), Device::Cpu),
+        "bench",
+    );
+    let s9 = Schedule::uniform(9)?;
+    let s1 = Schedule::from_times(&[0.5])?;
+    let time = |c: &dyn Correct, s: &Schedule| -> Result<f64> {
+        let _ = correct_all(c, &pair, s)?; // warm-up
+        let mut v = Vec::new();
+        for _ in 0..runs.max(1) {
+            let t0 = Instant::now();
+            let _ = correct_all(c, &pair, s)?;
+            v.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+        Ok(median(v))
+    };
+    let (g9, q9) = (time(&geo, &s9)?, time(&guided, &s9)?);
+    let (g1, q1) = (time(&geo, &s1)?, time(&guided, &s1)?);
+    Ok(GuidedRow {
+        width: w,
+        height: h,
+        threads: tch::get_num_threads(),
+        parameters: guided.model.parameters(),
+        geometric_ms_9: g9,
+        guided_ms_9: q9,
+        extra_9: q9 / g9 - 1.0,
+        geometric_ms_1: g1,
+        guided_ms_1: q1,
+        extra_1: q1 / g1 - 1.0,
+    })
 }
 
 fn geometric_row(w: i64, h: i64, runs: usize) -> GeometricRow {
@@ -278,12 +335,36 @@ pub fn run(a: BenchArgs) -> Result<()> {
             geometric.push(r);
         }
     }
+    let mut guided = Vec::new();
+    if a.paths.contains(&BenchPath::Guided) {
+        println!(
+            "\n| guided vs geometric | threads | geometric, 9 frames | guided, 9 frames | extra | geometric, 1 frame | guided, 1 frame | extra |"
+        );
+        println!("|---|---|---|---|---|---|---|---|");
+        for &(w, h) in &sizes {
+            let r = guided_row(w, h, a.runs)?;
+            println!(
+                "| {}x{} | {} | {:.1} ms | {:.1} ms | {:+.0} % | {:.1} ms | {:.1} ms | {:+.0} % |",
+                r.width,
+                r.height,
+                r.threads,
+                r.geometric_ms_9,
+                r.guided_ms_9,
+                100.0 * r.extra_9,
+                r.geometric_ms_1,
+                r.guided_ms_1,
+                100.0 * r.extra_1
+            );
+            guided.push(r);
+        }
+    }
     if let Some(path) = &a.json {
         super::write_json(
             path,
             &Report {
                 network: rows,
                 geometric,
+                guided,
             },
         )?;
     }

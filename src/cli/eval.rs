@@ -2,9 +2,10 @@
 //! corrector, next to the naive baselines, per group (camera-only / moving objects) and sequence.
 
 use super::model_args::ModelArgs;
+use super::values::MethodArg;
 use crate::data::readers;
 use crate::eval::report::{evaluate, EvalReport, Subject};
-use crate::infer::{Geometric, Model, NetworkCorrector, RecordedEval, META_EVAL};
+use crate::infer::{Correct, Geometric, RecordedEval, WeightsKind, WeightsSource, META_EVAL};
 use crate::weights::{self, WeightsFile};
 use crate::{Error, Result};
 use indicatif::ProgressBar;
@@ -13,7 +14,7 @@ use std::path::PathBuf;
 /// A corrector `drsc eval` can score.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum EvalMethod {
-    /// The learned network: `--model`, else the embedded default model.
+    /// The learned model (SelfDRSC network or guided): `--model`, else the embedded default.
     Model,
     /// The training-free geometric corrector.
     Geometric,
@@ -69,18 +70,21 @@ pub fn run(a: EvalArgs) -> Result<()> {
     }
     a.model.apply_threads()?;
     let device = a.model.device.resolve()?;
-    let network = |m: Model| Box::new(NetworkCorrector::new(m).with_max_batch(a.batch));
     let mut subjects = Vec::new();
     if a.methods.contains(&EvalMethod::Model) {
-        subjects.push(Subject::new("model", network(a.model.load()?)));
+        subjects.push(Subject::new(
+            "model",
+            learned(&a, a.model.model.as_deref())?,
+        ));
     }
     for c in &a.compare {
         let (name, path) = c.split_once('=').ok_or_else(|| {
             Error::InvalidArgument(format!("--compare {c:?}: expected NAME=WEIGHTS"))
         })?;
-        let preset = a.model.preset.map(Into::into);
-        let m = Model::load(std::path::Path::new(path), preset, device)?;
-        subjects.push(Subject::new(name, network(m)));
+        subjects.push(Subject::new(
+            name,
+            learned(&a, Some(std::path::Path::new(path)))?,
+        ));
     }
     if a.methods.contains(&EvalMethod::Geometric) {
         subjects.push(Subject::new("geometric", Box::new(Geometric::new(device))));
@@ -104,6 +108,20 @@ pub fn run(a: EvalArgs) -> Result<()> {
         super::write_json(p, &rep)?;
     }
     Ok(())
+}
+
+/// The learned corrector in `path` (else the embedded default model): SelfDRSC network or
+/// guided, by the file's metadata.
+fn learned(a: &EvalArgs, path: Option<&std::path::Path>) -> Result<Box<dyn Correct>> {
+    let mut spec = a.model.spec(MethodArg::Auto);
+    spec.weights = path.map_or(WeightsSource::Embedded, |p| WeightsSource::File(p.into()));
+    let kind = match path {
+        Some(p) => WeightsKind::of(&weights::metadata_of_file(p)?),
+        None => WeightsKind::embedded().unwrap_or(WeightsKind::Network),
+    };
+    spec.method = kind.method();
+    spec.max_batch = a.batch;
+    spec.build(0)
 }
 
 /// Writes the mean scores of `rep` into the metadata of the weights file at `path` (tensors kept

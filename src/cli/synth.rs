@@ -61,6 +61,11 @@ pub struct SynthArgs {
     /// others move the camera only. `drsc eval` reports the two groups separately.
     #[arg(long, default_value_t = 1.0)]
     pub objects: f64,
+    /// Harder scenes, closer to real rigs: objects up to 3× --max-motion, up to 5 of them (a
+    /// third thin bars), rotation and zoom that change within the readout, and up to 6 % gain
+    /// difference between the two views (the GT keeps t2b's photometry).
+    #[arg(long)]
+    pub hard: bool,
     /// Video: source framerate.
     #[arg(long, default_value_t = 15360.0)]
     pub src_fps: f64,
@@ -165,6 +170,7 @@ pub fn run(a: SynthArgs) -> Result<()> {
         seed: a.seed,
         flows: !a.no_flows,
         objects: a.objects,
+        hard: a.hard,
     };
     let bar = ProgressBar::new(0);
     let s = synth_from_images(images, &a.out, &cfg, |i, n| {

@@ -1,6 +1,8 @@
 //! `drsc train`: stage 1 or 2 from a TOML config (see `configs/`).
 
-use crate::train::{TrainConfig, Trainer};
+use crate::train::config::Corrector;
+use crate::train::trainer::StepLog;
+use crate::train::{GuidedTrainer, TrainConfig, Trainer};
 use crate::{Error, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -35,17 +37,45 @@ pub struct TrainArgs {
 
 pub fn run(a: TrainArgs) -> Result<()> {
     let mut cfg = TrainConfig::read(&a.config)?;
-    if let Some(d) = a.data {
+    if let Some(d) = a.data.clone() {
         cfg.data.path = d;
     }
-    if let Some(v) = a.vgg_weights {
+    if let Some(v) = a.vgg_weights.clone() {
         cfg.vgg_weights = Some(v);
     }
     cfg.validate()?;
     let threads = crate::threads::apply(a.threads)?;
     tracing::info!(threads, "intra-op threads");
-    let mut t = Trainer::new(cfg, &a.out, a.resume)?;
-    let total = t.cfg.steps;
+    let bar = progress(&a, cfg.steps)?;
+    let on_step = |log: &StepLog| {
+        bar.set_position(log.step);
+        let total = log.losses.get("total").copied().unwrap_or(f64::NAN);
+        bar.set_message(format!(
+            "loss {total:.4}  lr {:.2e}  {:.2} s/step",
+            log.lr, log.secs
+        ));
+    };
+    let total = cfg.steps;
+    let step = if cfg.corrector == Corrector::Guided {
+        let mut t = GuidedTrainer::new(cfg, &a.out, a.resume)?;
+        bar.set_position(t.step);
+        t.run(a.max_steps, on_step)?;
+        t.step
+    } else {
+        let mut t = Trainer::new(cfg, &a.out, a.resume)?;
+        bar.set_position(t.step);
+        t.run(a.max_steps, on_step)?;
+        t.step
+    };
+    bar.finish();
+    println!(
+        "stopped at step {step} of {total}; weights in {}",
+        a.out.join("last.safetensors").display()
+    );
+    Ok(())
+}
+
+fn progress(a: &TrainArgs, total: u64) -> Result<ProgressBar> {
     let bar = if a.quiet {
         ProgressBar::hidden()
     } else {
@@ -57,21 +87,5 @@ pub fn run(a: TrainArgs) -> Result<()> {
         )
         .map_err(|e| Error::Internal(e.to_string()))?,
     );
-    bar.set_position(t.step);
-    t.run(a.max_steps, |log| {
-        bar.set_position(log.step);
-        let total = log.losses.get("total").copied().unwrap_or(f64::NAN);
-        bar.set_message(format!(
-            "loss {total:.4}  lr {:.2e}  {:.2} s/step",
-            log.lr, log.secs
-        ));
-    })?;
-    bar.finish();
-    println!(
-        "stopped at step {} of {}; weights in {}",
-        t.step,
-        total,
-        a.out.join("last.safetensors").display()
-    );
-    Ok(())
+    Ok(bar)
 }

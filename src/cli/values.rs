@@ -76,12 +76,14 @@ impl From<PrecisionArg> for Precision {
 /// `--method`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum MethodArg {
-    /// The network for an explicit `--model` (or demo weights); without one, the embedded
-    /// default model unless its recorded evaluation (models/README.md) scored it below the
-    /// geometric corrector, in which case the geometric corrector.
+    /// The model in `--model` (SelfDRSC or guided, by its metadata; or demo weights); without
+    /// one, the embedded default model unless its recorded evaluation (models/README.md) scored
+    /// it below the geometric corrector, in which case the geometric corrector.
     Auto,
-    /// The learned DRSC network (`--model`, else the embedded default; an error without either).
+    /// The learned SelfDRSC network (`--model`, else the embedded SelfDRSC model).
     Network,
+    /// The geometry-guided learned corrector (`--model`, else the embedded default).
+    Guided,
     /// The training-free geometric corrector (no weights).
     Geometric,
 }
@@ -91,6 +93,7 @@ impl From<MethodArg> for Method {
         match m {
             MethodArg::Auto => Method::Auto,
             MethodArg::Network => Method::Network,
+            MethodArg::Guided => Method::Guided,
             MethodArg::Geometric => Method::Geometric,
         }
     }

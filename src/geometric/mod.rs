@@ -63,6 +63,18 @@ impl Default for GeometricParams {
     }
 }
 
+impl GeometricParams {
+    /// The grid `(gw, gh)` on which the sample positions of a `w × h` frame are solved: the
+    /// frame's aspect with at most `offset_side` pixels on the long side.
+    pub fn offset_grid(&self, w: usize, h: usize) -> (usize, usize) {
+        let k = (self.offset_side as f64 / w.max(h) as f64).min(1.0);
+        (
+            ((w as f64 * k).round() as usize).clamp(2, w.max(2)),
+            ((h as f64 * k).round() as usize).clamp(2, h.max(2)),
+        )
+    }
+}
+
 /// The weights-free geometric corrector.
 #[derive(Debug, Clone, Default)]
 pub struct GeometricCorrector {
@@ -89,6 +101,10 @@ fn flow_of(t: &Tensor) -> Flow {
         ),
     }
 }
+
+/// A per-frame blend correction: `(offsets of t2b, offsets of b2t, t)` → `[logit, r, g, b]`
+/// planes on the offset grid.
+pub type Correction<'a> = dyn Fn(&Flow, &Flow, f64) -> [Plane; 4] + 'a;
 
 /// Where the per-pair step's time went, in milliseconds.
 #[derive(Debug, Clone, Copy, Default, serde::Serialize)]
@@ -181,19 +197,14 @@ impl GeometricCorrector {
         (v, times)
     }
 
-    fn render(&self, a: &[Plane; 3], b: &[Plane; 3], v: &(Flow, Flow), t: f64) -> Vec<f32> {
-        let (w, h) = (a[0].w, a[0].h);
+    /// Both views' sample offsets for time `t` on the offset grid.
+    fn offsets(&self, (w, h): (usize, usize), v: &(Flow, Flow), t: f64) -> (Flow, Flow) {
         let (steps, t) = (self.params.steps, t as f32);
-        let k = (self.params.offset_side as f64 / w.max(h) as f64).min(1.0);
-        let grid = (
-            ((w as f64 * k).round() as usize).clamp(2, w.max(2)),
-            ((h as f64 * k).round() as usize).clamp(2, h.max(2)),
-        );
-        let (da, db) = rayon::join(
+        let grid = self.params.offset_grid(w, h);
+        rayon::join(
             || sample::offsets(&v.0, (w, h), grid, t, false, steps),
             || sample::offsets(&v.1, (w, h), grid, t, true, steps),
-        );
-        sample::render(a, b, &da, &db, t, self.params.blend_tau as f32)
+        )
     }
 
     /// GS frame at normalised time `t`, `[1, 3, H, W]` (the pair given to [`Self::velocities`]).
@@ -204,17 +215,42 @@ impl GeometricCorrector {
     /// GS frames at `times` from prepared velocities → `[N, 3, H, W]`; the images are read
     /// once for all frames.
     pub fn frames_with(&self, t2b: &Tensor, b2t: &Tensor, v: &Velocities, times: &[f64]) -> Tensor {
+        self.frames_corrected(t2b, b2t, v, times, None)
+    }
+
+    /// [`Self::frames_with`] with a blend correction per frame: `correct(da, db, t)` gets the
+    /// frame's sample offsets (offset grid) and returns `[logit, r, g, b]` planes on that grid
+    /// ([`sample::BlendPlanes`]).
+    pub fn frames_corrected(
+        &self,
+        t2b: &Tensor,
+        b2t: &Tensor,
+        v: &Velocities,
+        times: &[f64],
+        correct: Option<&Correction<'_>>,
+    ) -> Tensor {
         let (a, b) = (rgb(t2b), rgb(b2t));
-        let (w, h) = (a[0].w as i64, a[0].h as i64);
+        let (w, h) = (a[0].w, a[0].h);
         let v = (flow_of(&v.t2b), flow_of(&v.b2t));
-        let v = &v;
-        let out: Vec<f32> = par::install(|| {
-            let mut out = Vec::with_capacity(times.len() * 3 * (w * h) as usize);
-            for &t in times {
-                out.extend(self.render(&a, &b, v, t));
-            }
-            out
-        });
+        let tau = self.params.blend_tau as f32;
+        let mut out = Vec::with_capacity(times.len() * 3 * w * h);
+        for &t in times {
+            let (da, db) = par::install(|| self.offsets((w, h), &v, t));
+            // The correction runs on this thread (libtorch tensors are not `Sync`).
+            let planes = correct.map(|c| c(&da, &db, t));
+            let frame = par::install(|| match &planes {
+                Some([l, r, g, bl]) => {
+                    let corr = sample::BlendPlanes {
+                        logit: l,
+                        residual: [r, g, bl],
+                    };
+                    sample::render_corrected(&a, &b, &da, &db, t as f32, tau, Some(corr))
+                }
+                None => sample::render(&a, &b, &da, &db, t as f32, tau),
+            });
+            out.extend(frame);
+        }
+        let (w, h) = (w as i64, h as i64);
         Tensor::from_slice(&out)
             .view([times.len() as i64, 3, h, w])
             .to_device(t2b.device())

@@ -78,6 +78,28 @@ fn table(m: usize, n: usize) -> Vec<(usize, usize, f32)> {
 /// offsets `da`, `db` (reduced grid) and blended with exposure-time tolerance `tau`; `[3, H, W]`
 /// RGB in [0, 1], planar.
 pub fn render(a: &[Plane; 3], b: &[Plane; 3], da: &Flow, db: &Flow, t: f32, tau: f32) -> Vec<f32> {
+    render_corrected(a, b, da, db, t, tau, None)
+}
+
+/// A learned correction of the blend, on the offset grid (the guided corrector's head): a logit
+/// `L` that scales the t2b weight by `e^{L/2}` and the b2t weight by `e^{−L/2}`, and an RGB
+/// residual added before clamping. Zero planes leave the frame bit-identical to [`render`].
+#[derive(Debug, Clone, Copy)]
+pub struct BlendPlanes<'a> {
+    pub logit: &'a Plane,
+    pub residual: [&'a Plane; 3],
+}
+
+/// [`render`] with an optional [`BlendPlanes`] correction (same grid as `da`).
+pub fn render_corrected(
+    a: &[Plane; 3],
+    b: &[Plane; 3],
+    da: &Flow,
+    db: &Flow,
+    t: f32,
+    tau: f32,
+    corr: Option<BlendPlanes<'_>>,
+) -> Vec<f32> {
     let (w, h) = (a[0].w, a[0].h);
     let hm = (h as f32 - 1.0).max(1.0);
     let (lw, lh) = (da.u.w, da.u.h);
@@ -93,18 +115,31 @@ pub fn render(a: &[Plane; 3], b: &[Plane; 3], da: &Flow, db: &Flow, t: f32, tau:
         .for_each(|(y, (rr, (gr, br)))| {
             let (y0, y1, fy) = ty[y];
             // The offsets of this row, interpolated vertically once: [view][component][lw].
+            let lerp_row = |p: &Plane| -> Vec<f32> {
+                let (r0, r1) = (p.row(y0), p.row(y1));
+                r0.iter().zip(r1).map(|(&a, &b)| a + fy * (b - a)).collect()
+            };
             let rows: Vec<Vec<f32>> = [&da.u, &da.v, &db.u, &db.v]
                 .iter()
-                .map(|p| {
-                    let (r0, r1) = (p.row(y0), p.row(y1));
-                    r0.iter().zip(r1).map(|(&a, &b)| a + fy * (b - a)).collect()
-                })
+                .map(|p| lerp_row(p))
                 .collect();
+            // [logit, r, g, b] of this row, when corrected.
+            let crow: Option<Vec<Vec<f32>>> = corr.map(|c| {
+                [c.logit, c.residual[0], c.residual[1], c.residual[2]]
+                    .iter()
+                    .map(|p| lerp_row(p))
+                    .collect()
+            });
+            let at_x = |r: &[f32], x0: usize, x1: usize, fx: f32| r[x0] + fx * (r[x1] - r[x0]);
             let yf = y as f32;
             for x in 0..w {
                 let (x0, x1, fx) = tx[x];
                 let mut acc = [0.0f32; 3];
                 let mut wsum = 0.0f32;
+                // e^{L/2}: 1 exactly without a correction (or with L = 0).
+                let k = crow
+                    .as_ref()
+                    .map_or(1.0, |c| (0.5 * at_x(&c[0], x0, x1, fx)).exp());
                 for (view, img, b2t) in [(0usize, a, false), (2, b, true)] {
                     let (ru, rv) = (&rows[view], &rows[view + 1]);
                     let dx = ru[x0] + fx * (ru[x1] - ru[x0]);
@@ -115,6 +150,7 @@ pub fn render(a: &[Plane; 3], b: &[Plane; 3], da: &Flow, db: &Flow, t: f32, tau:
                     let at = if b2t { 1.0 - at } else { at };
                     let e = (at - t) / tau;
                     let wt = (-e * e).exp() + 1e-4;
+                    let wt = if b2t { wt / k } else { wt * k };
                     let (ix, iy) = (qx as usize, qy as usize);
                     let (sx, sy) = (qx - ix as f32, qy - iy as f32);
                     let ix1 = if ix + 1 < w { ix + 1 } else { ix };
@@ -129,9 +165,16 @@ pub fn render(a: &[Plane; 3], b: &[Plane; 3], da: &Flow, db: &Flow, t: f32, tau:
                     wsum += wt;
                 }
                 let inv = 1.0 / wsum;
-                rr[x] = (acc[0] * inv).clamp(0.0, 1.0);
-                gr[x] = (acc[1] * inv).clamp(0.0, 1.0);
-                br[x] = (acc[2] * inv).clamp(0.0, 1.0);
+                let res = crow.as_ref().map_or([0.0; 3], |c| {
+                    [
+                        at_x(&c[1], x0, x1, fx),
+                        at_x(&c[2], x0, x1, fx),
+                        at_x(&c[3], x0, x1, fx),
+                    ]
+                });
+                rr[x] = (acc[0] * inv + res[0]).clamp(0.0, 1.0);
+                gr[x] = (acc[1] * inv + res[1]).clamp(0.0, 1.0);
+                br[x] = (acc[2] * inv + res[2]).clamp(0.0, 1.0);
             }
         });
     out

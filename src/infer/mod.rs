@@ -7,6 +7,7 @@
 //! * [`network`]: [`NetworkCorrector`], the learned DRSC network (units: network calls,
 //!   batchable across pairs). [`model`]: loading weights ([`Model`]).
 //! * [`geometric`]: [`Geometric`], the training-free corrector (units: frames).
+//! * [`guided`]: [`GuidedCorrector`], the geometry-guided learned corrector (units: frames).
 //! * [`select`]: which corrector a `--method`/`--model` request builds ([`CorrectorSpec`]).
 //! * [`recorded`]: a model's recorded evaluation, which `auto` consults.
 //!
@@ -15,6 +16,7 @@
 
 pub mod correct;
 pub mod geometric;
+pub mod guided;
 pub mod model;
 pub mod network;
 pub mod recorded;
@@ -25,7 +27,8 @@ pub use crate::pair::{check_size, RsPair, MIN_SIDE};
 pub use crate::schedule::{Call, MidTime, Schedule};
 pub use correct::{correct, correct_all, Batching, Correct, Prepared};
 pub use geometric::Geometric;
+pub use guided::GuidedCorrector;
 pub use model::Model;
 pub use network::{assemble, NetworkCorrector, Precision};
 pub use recorded::{RecordedEval, META_EVAL};
-pub use select::{CorrectorSpec, Method, WeightsSource};
+pub use select::{CorrectorSpec, Method, WeightsKind, WeightsSource};

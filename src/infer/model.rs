@@ -85,7 +85,35 @@ pub const EMBEDDED_DEFAULT: Option<&[u8]> = Some(include_bytes!(concat!(
 #[cfg(not(drsc_default_model))]
 pub const EMBEDDED_DEFAULT: Option<&[u8]> = None;
 
+/// The SelfDRSC (lite) model shipped in `models/selfdrsc-lite.safetensors`, embedded at build
+/// time for `--method network` when the default model is a guided one.
+#[cfg(drsc_selfdrsc_model)]
+pub const EMBEDDED_SELFDRSC: Option<&[u8]> = Some(include_bytes!(concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/models/selfdrsc-lite.safetensors"
+)));
+/// No SelfDRSC model was present at build time.
+#[cfg(not(drsc_selfdrsc_model))]
+pub const EMBEDDED_SELFDRSC: Option<&[u8]> = None;
+
 impl Model {
+    /// The embedded SelfDRSC network: the default model when it is one, else
+    /// `models/selfdrsc-lite.safetensors`.
+    pub fn embedded_selfdrsc(preset: Option<Preset>, device: Device) -> Result<Self> {
+        let default_is_network = EMBEDDED_DEFAULT
+            .and_then(|b| crate::weights::metadata_of_bytes(b, "embedded").ok())
+            .is_some_and(|m| !crate::guided::is_guided(&m));
+        if default_is_network || EMBEDDED_SELFDRSC.is_none() {
+            return Self::embedded_default(preset, device);
+        }
+        Self::from_embedded_named(
+            EMBEDDED_SELFDRSC,
+            "embedded:models/selfdrsc-lite.safetensors",
+            preset,
+            device,
+        )
+    }
+
     /// The embedded default model (see `models/README.md`), or a clear error if this build has
     /// none.
     pub fn embedded_default(preset: Option<Preset>, device: Device) -> Result<Self> {
@@ -98,9 +126,18 @@ impl Model {
         preset: Option<Preset>,
         device: Device,
     ) -> Result<Self> {
+        Self::from_embedded_named(bytes, "embedded:models/default.safetensors", preset, device)
+    }
+
+    fn from_embedded_named(
+        bytes: Option<&[u8]>,
+        label: &str,
+        preset: Option<Preset>,
+        device: Device,
+    ) -> Result<Self> {
         match bytes {
             Some(bytes) => {
-                let w = WeightsFile::from_bytes(bytes, "embedded:models/default.safetensors")?;
+                let w = WeightsFile::from_bytes(bytes, label)?;
                 Self::from_weights(&w, preset, device)
             }
             None => Err(Error::NoModel(

@@ -4,63 +4,93 @@
 
 use super::correct::Correct;
 use super::geometric::Geometric;
+use super::guided::GuidedCorrector;
 use super::model::{Model, EMBEDDED_DEFAULT};
 use super::network::{NetworkCorrector, Precision};
 use super::recorded::RecordedEval;
 use crate::device::DeviceChoice;
+use crate::guided::GuidedModel;
 use crate::net::Preset;
-use crate::Result;
+use crate::weights::WeightsFile;
+use crate::{Error, Result};
 use std::path::PathBuf;
 
 /// Which corrector runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Method {
-    /// The network for explicit weights; without them, the embedded default model unless its
-    /// recorded evaluation scored it below the geometric corrector, which then runs.
+    /// The model in the given weights (SelfDRSC network or guided, by the file's metadata);
+    /// without weights, the embedded default model unless its recorded evaluation scored it
+    /// below the geometric corrector, which then runs.
     Auto,
-    /// The learned DRSC network (the given weights, else the embedded default).
+    /// The learned SelfDRSC network (the given weights, else the embedded SelfDRSC model).
     Network,
+    /// The geometry-guided learned corrector (the given weights, else the embedded default).
+    Guided,
     /// The training-free geometric corrector (no weights).
     Geometric,
 }
 
 impl Method {
-    /// Resolves `Auto`: `explicit` says weights were given; the embedded default model (if
-    /// any) is judged by its recorded evaluation.
-    pub fn resolve(self, explicit: bool) -> Method {
-        let embedded = EMBEDDED_DEFAULT
-            .is_some()
-            .then(|| RecordedEval::embedded().is_none_or(|e| e.prefers_network()));
-        self.resolve_with(explicit, embedded)
-    }
-
-    /// [`Method::resolve`] given `embedded`: `None` without an embedded model, else whether its
-    /// record prefers it to the geometric corrector.
-    pub fn resolve_with(self, explicit: bool, embedded: Option<bool>) -> Method {
+    /// The name `/v1/models` and the logs use.
+    pub fn name(self) -> &'static str {
         match self {
-            Method::Auto if explicit || embedded == Some(true) => Method::Network,
-            Method::Auto => Method::Geometric,
-            m => m,
+            Method::Auto => "auto",
+            Method::Network => "network",
+            Method::Guided => "guided",
+            Method::Geometric => "geometric",
         }
     }
 
-    /// Why `auto` chose the geometric corrector, for the log (`None` when it did not).
-    pub fn auto_note(self, explicit: bool) -> Option<String> {
-        if self != Method::Auto || self.resolve(explicit) != Method::Geometric {
-            return None;
+    /// Resolves `Auto` given what the weights hold: `explicit`: the kind of the named weights
+    /// (`None` when none were named); `embedded`: the embedded default's kind and whether its
+    /// record prefers it to the geometric corrector (`None`: no embedded model).
+    pub fn resolve_with(
+        self,
+        explicit: Option<WeightsKind>,
+        embedded: Option<(WeightsKind, bool)>,
+    ) -> Method {
+        match (self, explicit, embedded) {
+            (Method::Auto, Some(k), _) => k.method(),
+            (Method::Auto, None, Some((k, true))) => k.method(),
+            (Method::Auto, None, _) => Method::Geometric,
+            (m, _, _) => m,
         }
-        Some(match RecordedEval::embedded() {
-            Some(e) => format!(
-                "using the training-free geometric corrector: on {} ({} pairs) it scored {:.2} dB \
-                 against the embedded model's {:.2} dB (pass --method network for the model)",
-                e.data,
-                e.pairs,
-                e.psnr.get("geometric").copied().unwrap_or(f64::NAN),
-                e.psnr.get("model").copied().unwrap_or(f64::NAN)
-            ),
-            None => "no model given and none embedded in this build: using the training-free \
-                     geometric corrector (pass --model FILE.safetensors for the learned network)"
-                .into(),
+    }
+}
+
+/// What a weights file holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum WeightsKind {
+    /// SelfDRSC network weights (official names).
+    Network,
+    /// A guided corrector ([`crate::guided`]).
+    Guided,
+}
+
+impl WeightsKind {
+    /// Reads the kind from weights metadata.
+    pub fn of(meta: &std::collections::HashMap<String, String>) -> Self {
+        if crate::guided::is_guided(meta) {
+            WeightsKind::Guided
+        } else {
+            WeightsKind::Network
+        }
+    }
+
+    /// The method that runs such weights.
+    pub fn method(self) -> Method {
+        match self {
+            WeightsKind::Network => Method::Network,
+            WeightsKind::Guided => Method::Guided,
+        }
+    }
+
+    /// The embedded default model's kind.
+    pub fn embedded() -> Option<Self> {
+        EMBEDDED_DEFAULT.and_then(|b| {
+            crate::weights::metadata_of_bytes(b, "embedded")
+                .ok()
+                .map(|m| Self::of(&m))
         })
     }
 }
@@ -108,14 +138,81 @@ impl CorrectorSpec {
         self.weights != WeightsSource::Embedded
     }
 
-    /// The method with `auto` resolved.
-    pub fn resolved_method(&self) -> Method {
-        self.method.resolve(self.explicit_weights())
+    /// The kind of the named weights (`None`: none named; an unreadable file counts as network
+    /// weights here, and loading it reports the problem).
+    fn explicit_kind(&self) -> Option<WeightsKind> {
+        match &self.weights {
+            WeightsSource::Embedded => None,
+            WeightsSource::Demo(_) => Some(WeightsKind::Network),
+            WeightsSource::File(p) => Some(
+                crate::weights::metadata_of_file(p)
+                    .map_or(WeightsKind::Network, |m| WeightsKind::of(&m)),
+            ),
+        }
     }
 
-    /// Why `auto` chose the geometric corrector (`None` when it did not).
+    /// The method with `auto` resolved.
+    pub fn resolved_method(&self) -> Method {
+        let embedded = WeightsKind::embedded().map(|k| {
+            (
+                k,
+                RecordedEval::embedded().is_none_or(|e| e.prefers_network()),
+            )
+        });
+        self.method.resolve_with(self.explicit_kind(), embedded)
+    }
+
+    /// Why `auto` chose the geometric corrector, for the log (`None` when it did not).
     pub fn auto_note(&self) -> Option<String> {
-        self.method.auto_note(self.explicit_weights())
+        if self.method != Method::Auto || self.resolved_method() != Method::Geometric {
+            return None;
+        }
+        Some(match RecordedEval::embedded() {
+            Some(e) => format!(
+                "using the training-free geometric corrector: on {} ({} pairs) it scored {:.2} dB \
+                 against the embedded model's {:.2} dB (pass --method {} for the model)",
+                e.data,
+                e.pairs,
+                e.psnr.get("geometric").copied().unwrap_or(f64::NAN),
+                e.psnr.get("model").copied().unwrap_or(f64::NAN),
+                WeightsKind::embedded().map_or("network", |k| k.method().name()),
+            ),
+            None => "no model given and none embedded in this build: using the training-free \
+                     geometric corrector (pass --model FILE.safetensors for a learned model)"
+                .into(),
+        })
+    }
+
+    /// Loads the guided model this spec names.
+    ///
+    /// # Errors
+    /// Missing or unreadable weights, SelfDRSC weights, no embedded guided model.
+    pub fn load_guided(&self) -> Result<(GuidedModel, String)> {
+        let (w, label) = match &self.weights {
+            WeightsSource::File(p) => (WeightsFile::read(p)?, p.display().to_string()),
+            WeightsSource::Demo(_) => {
+                return Err(Error::InvalidArgument(
+                    "--demo-weights are SelfDRSC presets; --method guided needs --model \
+                     FILE.safetensors or the embedded default"
+                        .into(),
+                ))
+            }
+            WeightsSource::Embedded => match EMBEDDED_DEFAULT {
+                Some(b) if WeightsKind::embedded() == Some(WeightsKind::Guided) => {
+                    let label = "embedded:models/default.safetensors";
+                    (WeightsFile::from_bytes(b, label)?, label.to_string())
+                }
+                _ => {
+                    return Err(Error::NoModel(
+                        "no guided model is embedded in this build; pass --model \
+                         FILE.safetensors (a guided model: `drsc train` with \
+                         configs/guided-supervised.toml)"
+                            .into(),
+                    ))
+                }
+            },
+        };
+        Ok((GuidedModel::from_weights(&w, tch::Device::Cpu)?, label))
     }
 
     /// Loads the network model this spec names on `device`.
@@ -130,7 +227,7 @@ impl CorrectorSpec {
                 m
             }
             WeightsSource::File(path) => Model::load(path, self.preset, device)?,
-            WeightsSource::Embedded => Model::embedded_default(self.preset, device)?,
+            WeightsSource::Embedded => Model::embedded_selfdrsc(self.preset, device)?,
         })
     }
 
@@ -156,6 +253,17 @@ impl CorrectorSpec {
                 }
                 Box::new(Geometric::new(tch::Device::Cpu))
             }
+            Method::Guided => {
+                if device.is_cuda() {
+                    tracing::warn!(
+                        "--device {}: the guided corrector runs on the CPU (its networks are \
+                         small and its sampler is plain Rust)",
+                        crate::device::device_name(device)
+                    );
+                }
+                let (m, label) = self.load_guided()?;
+                Box::new(GuidedCorrector::new(m, &label))
+            }
             Method::Network | Method::Auto => Box::new(
                 NetworkCorrector::new(self.load_model(device)?)
                     .with_precision(self.precision)
@@ -170,15 +278,20 @@ mod tests {
     use super::*;
 
     #[test]
-    fn auto_prefers_explicit_weights_then_a_recorded_better_embedded_model() {
+    fn auto_follows_the_weights_then_a_recorded_better_embedded_model() {
         use Method::*;
-        assert_eq!(Auto.resolve_with(true, None), Network);
-        assert_eq!(Auto.resolve_with(true, Some(false)), Network);
-        assert_eq!(Auto.resolve_with(false, Some(true)), Network);
-        assert_eq!(Auto.resolve_with(false, Some(false)), Geometric);
-        assert_eq!(Auto.resolve_with(false, None), Geometric);
-        assert_eq!(Network.resolve_with(false, Some(false)), Network);
-        assert_eq!(Geometric.resolve_with(true, Some(true)), Geometric);
+        use WeightsKind as K;
+        assert_eq!(Auto.resolve_with(Some(K::Network), None), Network);
+        assert_eq!(
+            Auto.resolve_with(Some(K::Guided), Some((K::Network, false))),
+            Guided
+        );
+        assert_eq!(Auto.resolve_with(None, Some((K::Guided, true))), Guided);
+        assert_eq!(Auto.resolve_with(None, Some((K::Network, true))), Network);
+        assert_eq!(Auto.resolve_with(None, Some((K::Guided, false))), Geometric);
+        assert_eq!(Auto.resolve_with(None, None), Geometric);
+        assert_eq!(Network.resolve_with(None, Some((K::Guided, true))), Network);
+        assert_eq!(Geometric.resolve_with(Some(K::Guided), None), Geometric);
     }
 
     #[test]

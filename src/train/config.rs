@@ -161,10 +161,61 @@ impl Default for PseudoConfig {
     }
 }
 
+/// Which corrector a run trains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Corrector {
+    /// The SelfDRSC network (stages 1 and 2).
+    #[default]
+    Selfdrsc,
+    /// The geometry-guided corrector ([`crate::guided`]; `[guided]`).
+    Guided,
+}
+
+/// What the guided corrector learns from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum GuidedObjective {
+    /// The GT frames of synthetic data (`drsc synth`) at the 9 times k/8.
+    Supervised,
+    /// No GT: each RS image re-rendered from the other view through the corrected motion
+    /// (what a rig owner can train on).
+    SelfSupervised,
+}
+
+/// `[guided]`: training the guided corrector.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GuidedTrainConfig {
+    pub objective: GuidedObjective,
+    /// Frames per pair per step (supervised: distinct GT times drawn at random).
+    pub times: usize,
+    /// Weight of the census structure term.
+    pub census: f64,
+    /// Pixels of the frame border left out of the loss.
+    pub border: i64,
+    /// Widths and bounds of a model started from scratch.
+    pub model: crate::guided::GuidedConfig,
+}
+
+impl Default for GuidedTrainConfig {
+    fn default() -> Self {
+        Self {
+            objective: GuidedObjective::Supervised,
+            times: 3,
+            census: 0.1,
+            border: 8,
+            model: crate::guided::GuidedConfig::default(),
+        }
+    }
+}
+
 /// The whole training configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct TrainConfig {
+    /// `selfdrsc` (default) or `guided`.
+    pub corrector: Corrector,
     pub stage: Stage,
     /// Network preset of the trained model.
     pub preset: Preset,
@@ -193,6 +244,7 @@ pub struct TrainConfig {
     pub flow: FlowConfig,
     pub distill: DistillConfig,
     pub pseudo: PseudoConfig,
+    pub guided: GuidedTrainConfig,
     /// Stage 1: start from these weights instead of the seeded initialisation (ignored when
     /// resuming).
     pub init: Option<PathBuf>,
@@ -201,6 +253,7 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     fn default() -> Self {
         Self {
+            corrector: Corrector::Selfdrsc,
             stage: Stage::One,
             preset: Preset::Official,
             steps: 205_000,
@@ -219,6 +272,7 @@ impl Default for TrainConfig {
             flow: FlowConfig::default(),
             distill: DistillConfig::default(),
             pseudo: PseudoConfig::default(),
+            guided: GuidedTrainConfig::default(),
             init: None,
         }
     }
@@ -236,6 +290,7 @@ impl TrainConfig {
         };
         fix(&mut c.data.path);
         for p in [
+            c.init.as_mut(),
             c.vgg_weights.as_mut(),
             c.flow.pwc_weights.as_mut(),
             c.distill.teacher.as_mut(),
@@ -259,6 +314,19 @@ impl TrainConfig {
     /// Consistency checks.
     pub fn validate(&self) -> Result<()> {
         let bad = |m: String| Err(Error::InvalidArgument(m));
+        if self.data.batch == 0 || self.steps == 0 {
+            return bad("data.batch and steps must be at least 1".into());
+        }
+        if self.corrector == Corrector::Guided {
+            let g = &self.guided;
+            if g.times == 0 || g.times > 9 {
+                return bad(format!("guided.times = {}: must lie in 1..=9", g.times));
+            }
+            if !(g.census >= 0.0 && g.census.is_finite()) || g.border < 0 {
+                return bad("guided.census and guided.border must be ≥ 0".into());
+            }
+            return Ok(());
+        }
         if self.data.patch < 32 || self.data.patch % 32 != 0 {
             return bad(format!(
                 "data.patch = {}: must be a multiple of 32",

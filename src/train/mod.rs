@@ -7,12 +7,14 @@
 //! * [`optim`]: AdamW, gradient clipping, the cosine schedule.
 //! * [`distill`]: stage 2 (self-distillation with a frozen or momentum teacher).
 //! * [`pseudo`]: optional stage-1 pseudo-targets from the geometric corrector (no GT).
+//! * [`guided`]: the geometry-guided corrector (supervised on synthetic GT, or self-supervised).
 //! * [`trainer`]: the loop, logs, checkpoints, validation and exact resumption.
 
 pub mod bdwarp;
 pub mod checkpoint;
 pub mod config;
 pub mod distill;
+pub mod guided;
 pub mod losses;
 pub mod objective;
 pub mod optim;
@@ -20,5 +22,6 @@ pub mod pseudo;
 pub mod trainer;
 
 pub use config::{Stage, TrainConfig};
+pub use guided::GuidedTrainer;
 pub use objective::{Batch, LossTerms, LossWeights, Objective, StepTrace};
 pub use trainer::Trainer;

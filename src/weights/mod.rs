@@ -99,6 +99,15 @@ impl WeightsFile {
     /// The config to build: the metadata's, or `preset` for files without one. A `preset` that
     /// contradicts the metadata is an error (it would otherwise be silently ignored).
     pub fn resolve_config(&self, preset: Option<Preset>) -> Result<NetConfig> {
+        if self.metadata.get(META_PRESET).map(String::as_str) == Some("guided") {
+            return Err(Error::Weights {
+                path: self.label.clone(),
+                problems: format!(
+                    "this is a guided-corrector model, not SelfDRSC weights{}; run it with                      --method guided (or auto)",
+                    preset.map_or(String::new(), |p| format!(" (--preset {p} was given)"))
+                ),
+            });
+        }
         match (self.config()?, preset) {
             (Some(cfg), Some(p)) if cfg != p.config() => Err(Error::Weights {
                 path: self.label.clone(),
@@ -244,4 +253,50 @@ pub fn save_var_store(
 ) -> Result<()> {
     let tensors: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
     write_atomic(path, &to_bytes(&tensors, metadata, half)?)
+}
+
+/// The metadata of safetensors bytes (empty when there is none).
+///
+/// # Errors
+/// Bytes that are not safetensors.
+pub fn metadata_of_bytes(bytes: &[u8], label: &str) -> Result<HashMap<String, String>> {
+    let (_, meta) = SafeTensors::read_metadata(bytes).map_err(|e| Error::Weights {
+        path: label.to_string(),
+        problems: format!("not a safetensors file ({e})"),
+    })?;
+    Ok(meta.metadata().clone().unwrap_or_default())
+}
+
+/// The metadata of a `.safetensors` file, reading only its header.
+///
+/// # Errors
+/// An unreadable file or one that is not safetensors.
+pub fn metadata_of_file(path: &Path) -> Result<HashMap<String, String>> {
+    use std::io::Read;
+    let label = path.display().to_string();
+    let bad = |m: String| Error::Weights {
+        path: label.clone(),
+        problems: m,
+    };
+    let mut f = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut len = [0u8; 8];
+    f.read_exact(&mut len)
+        .map_err(|_| bad("not a safetensors file (shorter than its header)".into()))?;
+    let n = u64::from_le_bytes(len);
+    if n > 100 << 20 {
+        return Err(bad(format!("not a safetensors file (header of {n} bytes)")));
+    }
+    let mut header = vec![0u8; n as usize];
+    f.read_exact(&mut header)
+        .map_err(|_| bad("not a safetensors file (truncated header)".into()))?;
+    let v: serde_json::Value = serde_json::from_slice(&header)
+        .map_err(|e| bad(format!("not a safetensors file (header: {e})")))?;
+    Ok(v.get("__metadata__")
+        .and_then(|m| m.as_object())
+        .map(|m| {
+            m.iter()
+                .filter_map(|(k, v)| v.as_str().map(|s| (k.clone(), s.to_string())))
+                .collect()
+        })
+        .unwrap_or_default())
 }

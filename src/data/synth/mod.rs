@@ -31,6 +31,7 @@ mod video;
 pub use flo::{read_flo, write_flo};
 pub use photos::list_images;
 use photos::{load_photo, write_bgr};
+pub use scene::Hardness;
 use scene::{random_scene, rs_times};
 pub use video::{synth_from_video, VideoSynthConfig};
 
@@ -54,6 +55,19 @@ pub struct SynthConfig {
     /// (the others move the camera only). Striped exactly: of any `n` consecutive sequences of a
     /// split, `⌊n·f⌋` or `⌈n·f⌉` have objects.
     pub objects: f64,
+    /// Harder motion, more and thinner occluders, view gain differences (`--hard`).
+    pub hard: bool,
+}
+
+impl SynthConfig {
+    /// The motion distribution these settings ask for.
+    pub fn hardness(&self) -> Hardness {
+        if self.hard {
+            Hardness::hard(self.max_motion)
+        } else {
+            Hardness::standard(self.max_motion)
+        }
+    }
 }
 
 impl Default for SynthConfig {
@@ -67,6 +81,7 @@ impl Default for SynthConfig {
             seed: 0,
             flows: true,
             objects: 1.0,
+            hard: false,
         }
     }
 }
@@ -142,6 +157,7 @@ pub fn synth_from_images(
     let total_pairs = counts.iter().sum::<usize>() * cfg.pairs_per_seq;
     let target = (cfg.height.max(cfg.width) as f64 * 1.6) as u32;
     let span = cfg.pairs_per_seq as f64 * PAIR_PERIOD;
+    let hard = cfg.hardness();
     let mut done = 0;
     let mut summary = Vec::new();
     for ((split, srcs), &nseq) in groups.iter().zip(counts.iter()) {
@@ -164,12 +180,19 @@ pub fn synth_from_images(
             let scene = random_scene(
                 photos[bg].shallow_clone(),
                 sprite_src,
-                cfg.height,
-                cfg.width,
+                (cfg.height, cfg.width),
                 cfg.max_motion,
                 span,
+                &hard,
                 &mut rng,
             );
+            // A splitter that is not 50/50: b2t's per-channel gain and offset (hard scenes).
+            let view_gain: Option<Tensor> = (hard.view_gain > 0.0).then(|| {
+                let g = hard.view_gain;
+                let mut v: Vec<f32> = (0..3).map(|_| 1.0 + rng.gen_range(-g..g) as f32).collect();
+                v.extend((0..3).map(|_| rng.gen_range(-g / 3.0..g / 3.0) as f32));
+                Tensor::from_slice(&v).view([2, 3, 1, 1])
+            });
             let dir = out.join(split).join(format!("seq_{s:03}"));
             for sub in ["RS", "GS", "FL"] {
                 if sub == "FL" && !cfg.flows {
@@ -200,10 +223,12 @@ pub fn synth_from_images(
                     &scene.render(&rs_times(h, w, t0, false)),
                     &dir.join(format!("RS/{i:08}_rs_t2b.png")),
                 )?;
-                write_bgr(
-                    &scene.render(&rs_times(h, w, t0, true)),
-                    &dir.join(format!("RS/{i:08}_rs_b2t.png")),
-                )?;
+                let b2t = scene.render(&rs_times(h, w, t0, true));
+                let b2t = match &view_gain {
+                    Some(g) => (b2t * g.get(0) + g.get(1)).clamp(0.0, 1.0),
+                    None => b2t,
+                };
+                write_bgr(&b2t, &dir.join(format!("RS/{i:08}_rs_b2t.png")))?;
                 for k in 0..9 {
                     let t = Tensor::full(
                         [h as i64, w as i64],
@@ -257,7 +282,15 @@ mod tests {
         let spr = Tensor::rand([1, 3, 6, 6], (Kind::Float, Device::Cpu))
             .upsample_bilinear2d([60, 60], false, None, None)
             .squeeze_dim(0);
-        random_scene(photo, &[spr], 48, 64, max_motion, 2.0, &mut rng)
+        random_scene(
+            photo,
+            &[spr],
+            (48, 64),
+            max_motion,
+            2.0,
+            &Hardness::standard(max_motion),
+            &mut rng,
+        )
     }
 
     #[test]

@@ -21,6 +21,54 @@ pub(crate) struct Camera {
     pub(crate) omega: f64,
     pub(crate) omega_wobble: (f64, f64, f64),
     pub(crate) zoom: f64,
+    /// Oscillation of the zoom rate (amplitude of the log-zoom, period, phase).
+    pub(crate) zoom_wobble: (f64, f64, f64),
+}
+
+/// How hard a scene's motion is (`drsc synth --hard` raises every knob).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Hardness {
+    /// Largest object displacement per readout (px); the camera's is `max_motion`.
+    pub object_motion: f64,
+    /// Most moving objects per scene.
+    pub max_objects: usize,
+    /// Share of objects that are thin bars (poles, wires) rather than ellipses.
+    pub thin: f64,
+    /// Share of the rotation and zoom budget that oscillates, and the shortest period of the
+    /// oscillation (readouts): short periods change the motion within one readout.
+    pub wobble: f64,
+    pub min_period: f64,
+    /// Largest per-channel gain difference of the b2t view (a splitter that is not 50/50),
+    /// applied to the b2t RS image only (the GT keeps t2b's photometry).
+    pub view_gain: f64,
+}
+
+impl Hardness {
+    /// The original distribution with camera motion up to `max_motion` px per readout.
+    pub fn standard(max_motion: f64) -> Self {
+        Self {
+            object_motion: max_motion,
+            max_objects: 3,
+            thin: 0.0,
+            wobble: 0.5,
+            min_period: 2.0,
+            view_gain: 0.0,
+        }
+    }
+
+    /// Harder scenes, closer to real rigs: objects three times faster than the camera bound,
+    /// up to five of them, a third thin, rotation and zoom that change within the readout, and
+    /// up to 6 % gain difference between the views.
+    pub fn hard(max_motion: f64) -> Self {
+        Self {
+            object_motion: 3.0 * max_motion,
+            max_objects: 5,
+            thin: 0.35,
+            wobble: 0.9,
+            min_period: 1.0,
+            view_gain: 0.06,
+        }
+    }
 }
 
 #[derive(Debug)]
@@ -52,7 +100,13 @@ impl Camera {
                 self.omega_wobble.2,
                 t,
             );
-        let z = t * self.zoom;
+        let z = t * self.zoom
+            + osc(
+                self.zoom_wobble.0,
+                self.zoom_wobble.1,
+                self.zoom_wobble.2,
+                t,
+            );
         let (a, p, ph, ph2) = self.wobble;
         let dx = t * self.vel.0 + osc(a, p, ph, t);
         let dy = t * self.vel.1 + osc(a, p, ph2, t);
@@ -212,10 +266,10 @@ impl Scene {
 pub(crate) fn random_scene(
     photo: Tensor,
     sprite_src: &[Tensor],
-    h: usize,
-    w: usize,
+    (h, w): (usize, usize),
     max_motion: f64,
     span: f64,
+    hard: &Hardness,
     rng: &mut impl Rng,
 ) -> Scene {
     let ps = photo.size();
@@ -250,9 +304,22 @@ pub(crate) fn random_scene(
         (1.0 - wob_frac) * pan * dir.sin(),
     );
     let rot = shares[1] / radius * if rng.gen() { 1.0 } else { -1.0 };
-    let rot_wob = rng.gen_range(0.0..0.5);
-    let rot_period = rng.gen_range(2.0..6.0);
+    let hi_period = hard.min_period.max(0.1) * 3.0;
+    let rot_wob = rng.gen_range(0.0..hard.wobble.max(1e-6));
+    let rot_period = rng.gen_range(hard.min_period..hi_period);
     let zoom = shares[2] / radius * if rng.gen() { 1.0 } else { -1.0 };
+    // The standard distribution keeps its constant zoom rate (and its random stream).
+    let zoom_wobble = if hard.wobble > 0.5 {
+        let f = rng.gen_range(0.0..hard.wobble);
+        let period = rng.gen_range(hard.min_period..hi_period);
+        (
+            f * zoom.abs() * period / (2.0 * PI),
+            period,
+            rng.gen_range(0.0..2.0 * PI),
+        )
+    } else {
+        (0.0, 1.0, 0.0)
+    };
     let cam = Camera {
         centre: (pw / 2.0, ph / 2.0),
         scale,
@@ -271,18 +338,31 @@ pub(crate) fn random_scene(
             rng.gen_range(0.0..2.0 * PI),
         ),
         zoom,
+        zoom_wobble,
     };
     let n_sprites = if sprite_src.is_empty() {
         0
     } else {
-        rng.gen_range(1..=3)
+        rng.gen_range(1..=hard.max_objects.max(1))
     };
     let mut sprites = Vec::new();
     for _ in 0..n_sprites {
         let src = &sprite_src[rng.gen_range(0..sprite_src.len())];
         let ss = src.size();
+        let thin = hard.thin > 0.0 && rng.gen_bool(hard.thin.clamp(0.0, 1.0));
         let side = (hf.min(wf) * rng.gen_range(0.18..0.4)).round().max(8.0);
-        let (sh, sw) = (side as i64, (side * rng.gen_range(0.7..1.4)).round() as i64);
+        let (sh, sw) = if thin {
+            // A bar: long, 3–8 % of the frame wide, upright or lying.
+            let long = (hf.min(wf) * rng.gen_range(0.4..0.8)).round().max(8.0) as i64;
+            let narrow = (hf.min(wf) * rng.gen_range(0.03..0.08)).round().max(3.0) as i64;
+            if rng.gen() {
+                (long, narrow)
+            } else {
+                (narrow, long)
+            }
+        } else {
+            (side as i64, (side * rng.gen_range(0.7..1.4)).round() as i64)
+        };
         if ss[1] < sh || ss[2] < sw {
             continue;
         }
@@ -293,7 +373,7 @@ pub(crate) fn random_scene(
         let r = axes.0.max(axes.1);
         // Rotating part or translating object: split this sprite's budget.
         let spin = rng.gen_range(0.0..1.0f64).powi(2);
-        let speed = max_motion * rng.gen_range(0.3..1.0);
+        let speed = hard.object_motion * rng.gen_range(0.3..1.0);
         let d = rng.gen_range(0.0..2.0 * PI);
         let v = speed * (1.0 - spin);
         let pos = (

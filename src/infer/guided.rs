@@ -1,0 +1,149 @@
+//! The geometry-guided learned corrector behind [`Correct`] ([`crate::guided`]): preparing a
+//! pair runs the geometric velocity estimate and the motion network once; a unit is one frame
+//! (its sample positions from the corrected velocities, the blend head, the plain-Rust sampler).
+//! Pairs are not batched together (each has its own fields), as for the geometric corrector.
+
+use super::correct::{one_per_part, Batching, Correct, Prepared};
+use crate::device::device_name;
+use crate::flow::dis::Flow;
+use crate::flow::plane::{planes_from_tensor, planes_to_tensor, Plane};
+use crate::geometric::{GeometricCorrector, Velocities};
+use crate::guided::{GuidedModel, PairState, PRESET_NAME};
+use crate::model_info::ModelInfo;
+use crate::pair::{check_size, RsPair};
+use crate::schedule::Schedule;
+use crate::{Error, Result};
+use std::ops::Range;
+use tch::{Device, Kind, Tensor};
+
+/// A [`GuidedModel`] serving frames (CPU: the sampler is plain Rust; the networks are small).
+#[derive(Debug)]
+pub struct GuidedCorrector {
+    pub model: GuidedModel,
+    geometric: GeometricCorrector,
+    source: String,
+}
+
+impl GuidedCorrector {
+    /// Serves `model` (weights from `source`, for `/v1/models`).
+    pub fn new(model: GuidedModel, source: &str) -> Self {
+        let geometric = GeometricCorrector { params: model.geo };
+        Self {
+            model,
+            geometric,
+            source: source.to_string(),
+        }
+    }
+
+    fn state(&self, p: &Prepared) -> Result<PairState> {
+        Ok(PairState {
+            t2b: p.tensor(0)?.shallow_clone(),
+            b2t: p.tensor(1)?.shallow_clone(),
+            v_t2b: p.tensor(2)?.shallow_clone(),
+            v_b2t: p.tensor(3)?.shallow_clone(),
+            features: p.tensor(4)?.shallow_clone(),
+        })
+    }
+}
+
+fn flow_tensor(f: &Flow) -> Tensor {
+    planes_to_tensor(&[&f.u, &f.v], Device::Cpu)
+}
+
+impl Correct for GuidedCorrector {
+    fn info(&self) -> ModelInfo {
+        ModelInfo {
+            method: "guided".into(),
+            preset: PRESET_NAME.into(),
+            config: None,
+            parameters: self.model.parameters(),
+            source: self.source.clone(),
+            device: device_name(Device::Cpu),
+        }
+    }
+
+    fn device(&self) -> Device {
+        Device::Cpu
+    }
+
+    fn batching(&self) -> Batching {
+        Batching {
+            max_units: 3,
+            across_pairs: false,
+        }
+    }
+
+    fn prepare(&self, pair: &RsPair, schedule: &Schedule) -> Result<Prepared> {
+        let (h, w) = pair.size();
+        check_size(h, w)?;
+        if schedule.is_empty() {
+            return Err(Error::InvalidArgument("no frame times given".into()));
+        }
+        let a = pair
+            .t2b
+            .to_device(Device::Cpu)
+            .to_kind(Kind::Float)
+            .unsqueeze(0);
+        let b = pair
+            .b2t
+            .to_device(Device::Cpu)
+            .to_kind(Kind::Float)
+            .unsqueeze(0);
+        let v = self.geometric.velocities(&a, &b);
+        let s = tch::no_grad(|| self.model.pair(&a, &b, &v.t2b, &v.b2t));
+        Ok(Prepared::new(
+            (h, w),
+            schedule.len(),
+            vec![s.t2b, s.b2t, s.v_t2b, s.v_b2t, s.features],
+            schedule.times.clone(),
+        ))
+    }
+
+    fn run(&self, parts: &[(&Prepared, Range<usize>)]) -> Result<Vec<Tensor>> {
+        let mut outs = Vec::with_capacity(parts.len());
+        for (p, r) in parts {
+            let s = self.state(p)?;
+            let times = p.unit_times.get(r.clone()).ok_or_else(|| {
+                Error::Internal(format!("units {r:?} of a {}-frame pair", p.units))
+            })?;
+            let v = Velocities {
+                t2b: s.v_t2b.shallow_clone(),
+                b2t: s.v_b2t.shallow_clone(),
+            };
+            let correct = |da: &Flow, db: &Flow, t: f64| -> [Plane; 4] {
+                let tt = Tensor::from_slice(&[t as f32]);
+                let c = tch::no_grad(|| {
+                    self.model
+                        .correction(&s, &flow_tensor(da), &flow_tensor(db), &tt)
+                });
+                let planes =
+                    planes_from_tensor(&Tensor::cat(&[c.logit, c.residual], 1)).unwrap_or_default();
+                match <[Plane; 4]>::try_from(planes) {
+                    Ok(p) => p,
+                    Err(_) => {
+                        let (w, h) = (da.u.w, da.u.h);
+                        std::array::from_fn(|_| Plane::filled(w, h, 0.0))
+                    }
+                }
+            };
+            outs.push(
+                self.geometric
+                    .frames_corrected(&s.t2b, &s.b2t, &v, times, Some(&correct)),
+            );
+        }
+        one_per_part(&outs, parts.len())?;
+        Ok(outs)
+    }
+
+    fn assemble(&self, prep: &Prepared, outs: &[Tensor], schedule: &Schedule) -> Result<Tensor> {
+        let out = Tensor::f_cat(outs, 0)?;
+        if out.size()[0] as usize != schedule.len() || prep.units != schedule.len() {
+            return Err(Error::Internal(format!(
+                "{} guided frames for a {}-frame schedule",
+                out.size()[0],
+                schedule.len()
+            )));
+        }
+        Ok(out)
+    }
+}
