@@ -21,6 +21,10 @@ pub struct TrainArgs {
     /// Dataset root (overrides the config's data.path).
     #[arg(long)]
     pub data: Option<PathBuf>,
+    /// Start from these weights (overrides the config's `init`; ignored with --resume): e.g. a
+    /// guided model to adapt to a rig with configs/guided-finetune.toml.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
     /// Stop after this many steps of this invocation (the schedule still runs to `steps`).
     #[arg(long)]
     pub max_steps: Option<u64>,
@@ -39,6 +43,9 @@ pub fn run(a: TrainArgs) -> Result<()> {
     let mut cfg = TrainConfig::read(&a.config)?;
     if let Some(d) = a.data.clone() {
         cfg.data.path = d;
+    }
+    if let Some(i) = a.init.clone() {
+        cfg.init = Some(i);
     }
     if let Some(v) = a.vgg_weights.clone() {
         cfg.vgg_weights = Some(v);
