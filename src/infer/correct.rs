@@ -143,6 +143,26 @@ pub fn correct_all<C: Correct + ?Sized>(
     correct(c, pair, schedule, &|| false)
 }
 
+/// The frames of a corrector whose units are frames (one output row per unit, in schedule
+/// order): the outputs concatenated, checked against the schedule. `what` names the corrector
+/// in the internal error.
+pub(crate) fn frames_in_order(
+    prep: &Prepared,
+    outs: &[Tensor],
+    schedule: &Schedule,
+    what: &str,
+) -> Result<Tensor> {
+    let out = Tensor::f_cat(outs, 0)?;
+    if out.size()[0] as usize != schedule.len() || prep.units != schedule.len() {
+        return Err(Error::Internal(format!(
+            "{} {what} frames for a {}-frame schedule",
+            out.size()[0],
+            schedule.len()
+        )));
+    }
+    Ok(out)
+}
+
 /// Checks that a corrector returned one output per part.
 pub(crate) fn one_per_part(outs: &[Tensor], parts: usize) -> Result<()> {
     if outs.len() != parts {

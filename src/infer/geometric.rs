@@ -2,7 +2,7 @@
 //! velocity fields (the flows between the two views, SELFDRSC-free), and a unit is one frame.
 //! Pairs are not batched together (each has its own fields); the engine runs them one by one.
 
-use super::correct::{one_per_part, Batching, Correct, Prepared};
+use super::correct::{frames_in_order, one_per_part, Batching, Correct, Prepared};
 use crate::geometric::{GeometricCorrector, Velocities};
 use crate::model_info::ModelInfo;
 use crate::pair::{check_size, RsPair};
@@ -99,14 +99,6 @@ impl Correct for Geometric {
     }
 
     fn assemble(&self, prep: &Prepared, outs: &[Tensor], schedule: &Schedule) -> Result<Tensor> {
-        let out = Tensor::f_cat(outs, 0)?;
-        if out.size()[0] as usize != schedule.len() || prep.units != schedule.len() {
-            return Err(Error::Internal(format!(
-                "{} geometric frames for a {}-frame schedule",
-                out.size()[0],
-                schedule.len()
-            )));
-        }
-        Ok(out)
+        frames_in_order(prep, outs, schedule, "geometric")
     }
 }

@@ -3,7 +3,7 @@
 //! (its sample positions from the corrected velocities, the blend head, the plain-Rust sampler).
 //! Pairs are not batched together (each has its own fields), as for the geometric corrector.
 
-use super::correct::{one_per_part, Batching, Correct, Prepared};
+use super::correct::{frames_in_order, one_per_part, Batching, Correct, Prepared};
 use crate::device::device_name;
 use crate::flow::dis::Flow;
 use crate::flow::plane::{planes_from_tensor, planes_to_tensor, Plane};
@@ -136,14 +136,6 @@ impl Correct for GuidedCorrector {
     }
 
     fn assemble(&self, prep: &Prepared, outs: &[Tensor], schedule: &Schedule) -> Result<Tensor> {
-        let out = Tensor::f_cat(outs, 0)?;
-        if out.size()[0] as usize != schedule.len() || prep.units != schedule.len() {
-            return Err(Error::Internal(format!(
-                "{} guided frames for a {}-frame schedule",
-                out.size()[0],
-                schedule.len()
-            )));
-        }
-        Ok(out)
+        frames_in_order(prep, outs, schedule, "guided")
     }
 }

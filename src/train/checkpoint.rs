@@ -2,11 +2,15 @@
 //! `last.optim.safetensors` (AdamW moments), `last.teacher.safetensors` (a momentum teacher)
 //! and `state.json`, each written atomically, and `--resume` reading them back exactly.
 
+use super::optim::AdamW;
 use super::trainer::{Net, Trainer};
 use crate::weights::{self, write_atomic, WeightsFile};
 use crate::{Error, Result};
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
+use std::path::Path;
+use tch::Device;
 
 /// What `state.json` holds (besides the two safetensors files) to resume exactly.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -19,12 +23,58 @@ pub struct TrainState {
     pub best_psnr: Option<f64>,
 }
 
+/// Reads `out/state.json`.
+pub(super) fn read_state(out: &Path) -> Result<TrainState> {
+    let sp = out.join("state.json");
+    let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
+    serde_json::from_str(&text)
+        .map_err(|e| Error::InvalidArgument(format!("{}: {e}", sp.display())))
+}
+
+/// Writes `out/state.json` atomically.
+pub(super) fn write_state(out: &Path, st: &TrainState) -> Result<()> {
+    let text = serde_json::to_string_pretty(st).map_err(|e| Error::Internal(e.to_string()))?;
+    write_atomic(&out.join("state.json"), text.as_bytes())
+}
+
+/// Writes the AdamW state to `out/last.optim.safetensors` atomically.
+pub(super) fn save_optim(out: &Path, opt: &AdamW) -> Result<()> {
+    let (opt_step, tensors) = opt.state();
+    let mut meta = HashMap::new();
+    meta.insert("drsc.optim_step".to_string(), opt_step.to_string());
+    let bytes = weights::to_bytes(&tensors, &meta, false)?;
+    write_atomic(&out.join("last.optim.safetensors"), &bytes)
+}
+
+/// Restores the AdamW state and the sampler position saved with `st` in `out`.
+pub(super) fn restore_optim_and_rng(
+    out: &Path,
+    st: &TrainState,
+    opt: &mut AdamW,
+    rng: &mut ChaCha8Rng,
+    device: Device,
+) -> Result<()> {
+    let o = WeightsFile::read(&out.join("last.optim.safetensors"))?;
+    let opt_step: i64 = o
+        .metadata
+        .get("drsc.optim_step")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(st.step as i64);
+    opt.load_state(opt_step, o.tensors, device);
+    let pos: u128 = st.rng_word_pos.parse().map_err(|_| {
+        Error::InvalidArgument(format!(
+            "{}: bad rng_word_pos",
+            out.join("state.json").display()
+        ))
+    })?;
+    rng.set_word_pos(pos);
+    Ok(())
+}
+
 impl Trainer {
     pub(super) fn resume(&mut self) -> Result<()> {
         let sp = self.out.join("state.json");
-        let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
-        let st: TrainState = serde_json::from_str(&text)
-            .map_err(|e| Error::InvalidArgument(format!("{}: {e}", sp.display())))?;
+        let st = read_state(&self.out)?;
         if st.stage != self.cfg.stage.number() || st.seed != self.cfg.seed {
             return Err(Error::InvalidArgument(format!(
                 "{} is from stage {} seed {}, the config says stage {} seed {}",
@@ -44,18 +94,7 @@ impl Trainer {
         if let (Some(t), true) = (&self.teacher, self.cfg.distill.momentum < 1.0) {
             WeightsFile::read(&self.out.join("last.teacher.safetensors"))?.apply(&t.vs)?;
         }
-        let o = WeightsFile::read(&self.out.join("last.optim.safetensors"))?;
-        let opt_step: i64 = o
-            .metadata
-            .get("drsc.optim_step")
-            .and_then(|s| s.parse().ok())
-            .unwrap_or(st.step as i64);
-        self.opt.load_state(opt_step, o.tensors, self.device);
-        let pos: u128 = st
-            .rng_word_pos
-            .parse()
-            .map_err(|_| Error::InvalidArgument(format!("{}: bad rng_word_pos", sp.display())))?;
-        self.rng.set_word_pos(pos);
+        restore_optim_and_rng(&self.out, &st, &mut self.opt, &mut self.rng, self.device)?;
         self.step = st.step;
         self.best_psnr = st.best_psnr;
         tracing::info!(step = self.step, "resumed");
@@ -83,11 +122,7 @@ impl Trainer {
     /// state last, so a crash in between leaves the previous consistent triple's state behind
     /// the newer weights at worst).
     pub fn checkpoint(&self) -> Result<()> {
-        let (opt_step, tensors) = self.opt.state();
-        let mut meta = HashMap::new();
-        meta.insert("drsc.optim_step".to_string(), opt_step.to_string());
-        let bytes = weights::to_bytes(&tensors, &meta, false)?;
-        write_atomic(&self.out.join("last.optim.safetensors"), &bytes)?;
+        save_optim(&self.out, &self.opt)?;
         self.save_model("last.safetensors")?;
         if let (Some(t), true) = (&self.teacher, self.cfg.distill.momentum < 1.0) {
             // A momentum teacher changes: keep it for --resume.
@@ -106,7 +141,6 @@ impl Trainer {
             rng_word_pos: self.rng.get_word_pos().to_string(),
             best_psnr: self.best_psnr,
         };
-        let text = serde_json::to_string_pretty(&st).map_err(|e| Error::Internal(e.to_string()))?;
-        write_atomic(&self.out.join("state.json"), text.as_bytes())
+        write_state(&self.out, &st)
     }
 }

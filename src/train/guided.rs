@@ -13,11 +13,11 @@
 //! Files in `--out`, written atomically: `last.safetensors` (the model), `last.optim.safetensors`,
 //! `state.json`, `best.safetensors` (best validation PSNR, GT data), `log.jsonl`, `config.toml`.
 
-use super::checkpoint::TrainState;
+use super::checkpoint::{read_state, restore_optim_and_rng, save_optim, write_state, TrainState};
 use super::config::{GuidedObjective, TrainConfig};
 use super::losses::census;
 use super::optim::{clip_grad_norm, cosine_lr, AdamW};
-use super::trainer::{StepLog, ValidLog};
+use super::trainer::{append_jsonl, StepLog, ValidLog};
 use crate::data::readers::{self, Dataset, Sample};
 use crate::eval::score_frames;
 use crate::geometric::GeometricCorrector;
@@ -32,7 +32,6 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use std::collections::{BTreeMap, HashMap};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
@@ -424,11 +423,7 @@ impl GuidedTrainer {
     }
 
     fn checkpoint(&self) -> Result<()> {
-        let (opt_step, tensors) = self.opt.state();
-        let mut meta = HashMap::new();
-        meta.insert("drsc.optim_step".to_string(), opt_step.to_string());
-        let bytes = weights::to_bytes(&tensors, &meta, false)?;
-        write_atomic(&self.out.join("last.optim.safetensors"), &bytes)?;
+        save_optim(&self.out, &self.opt)?;
         self.save_model("last.safetensors")?;
         let st = TrainState {
             step: self.step,
@@ -437,15 +432,12 @@ impl GuidedTrainer {
             rng_word_pos: self.rng.get_word_pos().to_string(),
             best_psnr: self.best_psnr,
         };
-        let text = serde_json::to_string_pretty(&st).map_err(|e| Error::Internal(e.to_string()))?;
-        write_atomic(&self.out.join("state.json"), text.as_bytes())
+        write_state(&self.out, &st)
     }
 
     fn resume(&mut self) -> Result<()> {
         let sp = self.out.join("state.json");
-        let text = std::fs::read_to_string(&sp).map_err(|e| Error::io(&sp, e))?;
-        let st: TrainState = serde_json::from_str(&text)
-            .map_err(|e| Error::InvalidArgument(format!("{}: {e}", sp.display())))?;
+        let st = read_state(&self.out)?;
         if st.stage != STAGE || st.seed != self.cfg.seed {
             return Err(Error::InvalidArgument(format!(
                 "{} is not from a guided run with seed {}",
@@ -460,18 +452,7 @@ impl GuidedTrainer {
             }
         }
         w.apply(&self.model.vs)?;
-        let o = WeightsFile::read(&self.out.join("last.optim.safetensors"))?;
-        let opt_step: i64 = o
-            .metadata
-            .get("drsc.optim_step")
-            .and_then(|s| s.parse().ok())
-            .unwrap_or(st.step as i64);
-        self.opt.load_state(opt_step, o.tensors, Device::Cpu);
-        let pos: u128 = st
-            .rng_word_pos
-            .parse()
-            .map_err(|_| Error::InvalidArgument(format!("{}: bad rng_word_pos", sp.display())))?;
-        self.rng.set_word_pos(pos);
+        restore_optim_and_rng(&self.out, &st, &mut self.opt, &mut self.rng, Device::Cpu)?;
         self.step = st.step;
         self.best_psnr = st.best_psnr;
         tracing::info!(step = self.step, "resumed");
@@ -479,14 +460,7 @@ impl GuidedTrainer {
     }
 
     fn append_log(&self, line: &impl Serialize) -> Result<()> {
-        let path = self.out.join("log.jsonl");
-        let mut f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&path)
-            .map_err(|e| Error::io(&path, e))?;
-        let text = serde_json::to_string(line).map_err(|e| Error::Internal(e.to_string()))?;
-        writeln!(f, "{text}").map_err(|e| Error::io(&path, e))
+        append_jsonl(&self.out.join("log.jsonl"), line)
     }
 
     /// Trains until `cfg.steps` (or `max_steps` more), logging, validating and checkpointing.

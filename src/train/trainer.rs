@@ -77,6 +77,17 @@ pub fn flow_estimator(cfg: &TrainConfig, device: Device) -> Result<Box<dyn FlowE
     })
 }
 
+/// Appends `line` as one JSON line to `path` (a run's `log.jsonl`).
+pub(super) fn append_jsonl(path: &Path, line: &impl Serialize) -> Result<()> {
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(path)
+        .map_err(|e| Error::io(path, e))?;
+    let text = serde_json::to_string(line).map_err(|e| Error::Internal(e.to_string()))?;
+    writeln!(f, "{text}").map_err(|e| Error::io(path, e))
+}
+
 /// A network and its var store.
 #[derive(Debug)]
 pub struct Net {
@@ -408,14 +419,7 @@ impl Trainer {
     }
 
     fn append_log(&self, line: &impl Serialize) -> Result<()> {
-        let path = self.out.join("log.jsonl");
-        let mut f = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&path)
-            .map_err(|e| Error::io(&path, e))?;
-        let text = serde_json::to_string(line).map_err(|e| Error::Internal(e.to_string()))?;
-        writeln!(f, "{text}").map_err(|e| Error::io(&path, e))
+        append_jsonl(&self.out.join("log.jsonl"), line)
     }
 
     /// Trains until `cfg.steps` (or `max_steps` more steps, whichever is first), logging,
