@@ -439,5 +439,23 @@ mod tests {
             Path::new(""),
         );
         assert!(e.unwrap_err().to_string().contains("stage 1"));
+        // Guided runs: their own checks, named by key.
+        let g = "corrector = \"guided\"\n[guided]\n";
+        let e = TrainConfig::from_toml(&format!("{g}times = 0\n"), Path::new(""));
+        assert!(e.unwrap_err().to_string().contains("guided.times"));
+        let e = TrainConfig::from_toml(&format!("{g}times = 10\n"), Path::new(""));
+        assert!(e.unwrap_err().to_string().contains("guided.times"));
+        let e = TrainConfig::from_toml(&format!("{g}census = -1\n"), Path::new(""));
+        assert!(e.unwrap_err().to_string().contains("guided.census"));
+        let e = TrainConfig::from_toml(&format!("{g}objective = \"magic\"\n"), Path::new(""));
+        assert!(e.is_err(), "unknown objective");
+        let ok = TrainConfig::from_toml(
+            &format!("{g}objective = \"self-supervised\"\n"),
+            Path::new(""),
+        );
+        assert_eq!(
+            ok.unwrap().guided.objective,
+            GuidedObjective::SelfSupervised
+        );
     }
 }
