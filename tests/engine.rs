@@ -65,6 +65,7 @@ fn job(frames: usize, deadline: Option<Instant>) -> Job {
         b2t: img,
         schedule: Schedule::uniform(frames).unwrap(),
         deadline,
+        method: None,
     }
 }
 

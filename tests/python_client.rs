@@ -301,6 +301,26 @@ fn rest_upload_returns_frames_and_manifest_and_surfaces_json_errors() {
         assert_png(&out.join(f["file"].as_str().unwrap()), (64, 64));
     }
 
+    // Per-request options: the server's alternative corrector (the embedded network beside
+    // `--method geometric`), with the server's rig turned off.
+    let out2 = dir.path().join("out2");
+    let extra = [
+        "--out",
+        s(&out2),
+        "--frames",
+        "3",
+        "--method",
+        "network",
+        "--rig",
+        "none",
+    ];
+    let summary = ok_json(
+        &py("drsc_client.py", &[&args[..], &extra[..]].concat()),
+        "drsc_client.py rest --method network",
+    );
+    assert_eq!(summary["frames"], 3);
+    let m = read_json(&out2.join("frames.json"));
+    assert_eq!(m["model"]["method"], "network", "{m}");
     // A bad request: the server's JSON error, surfaced as ApiError with status, code, message.
     let code = format!(
         r#"

@@ -41,6 +41,7 @@ impl Raw {
             encoding: v1::Encoding::RawRgb8 as i32,
             drop_policy: policy as i32,
             window,
+            ..Default::default()
         }))
         .await;
         match self.recv().await {
@@ -162,6 +163,8 @@ async fn frames_come_in_order_with_absolute_timestamps() {
         window: 3,
         pace: None,
         token: None,
+        method: None,
+        rig: None,
     };
     let r = stream::run(&s.ws_url(), pairs.clone(), &opts)
         .await
@@ -505,6 +508,7 @@ async fn session_loop_over_channels_with_a_fake_engine() {
         encoding: v1::Encoding::RawRgb8 as i32,
         drop_policy: v1::DropPolicy::Block as i32,
         window: 2,
+        ..Default::default()
     };
     send(client_message::Msg::Config(config.clone()));
     assert!(matches!(

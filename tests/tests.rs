@@ -23,6 +23,7 @@ mod python_client;
 mod rig;
 mod server_auth;
 mod server_memory;
+mod server_options;
 mod server_rest;
 mod server_tls;
 mod server_ws;

@@ -1,9 +1,12 @@
 //! The web page end to end in headless Chromium (Debian's `chromium`), driven over the Chrome
-//! DevTools Protocol: pick a t2b and a b2t file, press Correct, wait for the frames, assert
-//! they are decoded and shown, and step through them.
+//! DevTools Protocol: the method menu from `/v1/models`; pick a t2b and a b2t file, choose a
+//! method, press Correct, wait for the frames, step through them, move the wipe; a rig.json
+//! that undoes a mirrored b2t; the built-in sample; the live mode streaming two local videos
+//! over the WebSocket.
 //!
-//! Chromium must be installed (`apt-get install -y chromium`; `.ci/run` does it). Where it is
-//! not, the test fails — unless DRSC_SKIP_BROWSER_TEST=1 is set outside CI.
+//! Chromium must be installed (`apt-get install -y chromium`; `.ci/run` does it), and ffmpeg
+//! for the live mode's videos. Where Chromium is not, the test fails — unless
+//! DRSC_SKIP_BROWSER_TEST=1 is set outside CI.
 
 use crate::common::server::*;
 use futures_util::{SinkExt, StreamExt};
@@ -156,6 +159,13 @@ impl Cdp {
         .await;
     }
 
+    async fn text(&mut self, id: &str) -> String {
+        let v = self
+            .eval(&format!("document.getElementById('{id}').textContent"))
+            .await;
+        v.as_str().unwrap_or_default().to_string()
+    }
+
     async fn wait_for(&mut self, expr: &str, what: &str) -> Value {
         for _ in 0..600 {
             let v = self.eval(expr).await;
@@ -164,12 +174,36 @@ impl Cdp {
             }
             tokio::time::sleep(Duration::from_millis(100)).await;
         }
-        let status = self
-            .eval("document.getElementById('status').textContent")
-            .await;
-        panic!("timed out waiting for {what}; page status: {status}");
+        let status = self.text("status").await;
+        let live = self.text("live-status").await;
+        panic!("timed out waiting for {what}; page status: {status:?}, live: {live:?}");
     }
 }
+
+/// `png` mirrored left to right.
+fn mirrored(png: &[u8]) -> Vec<u8> {
+    let img = image::load_from_memory(png).unwrap().to_rgb8();
+    let mut c = std::io::Cursor::new(Vec::new());
+    image::imageops::flip_horizontal(&img)
+        .write_to(&mut c, image::ImageFormat::Png)
+        .unwrap();
+    c.into_inner()
+}
+
+/// A 48x40, 10 fps, 6-frame VP8 WebM test pattern (`ffmpeg`'s testsrc, shifted by `seed`).
+fn webm(path: &std::path::Path, seed: u32) {
+    let ok = Command::new("ffmpeg")
+        .args(["-loglevel", "error", "-y", "-f", "lavfi", "-i"])
+        .arg(format!("testsrc=size=48x40:rate=10,hue=h={}", seed * 40))
+        .args(["-t", "0.6", "-c:v", "libvpx", "-b:v", "1M"])
+        .arg(path)
+        .status()
+        .expect("ffmpeg is needed for the live-mode videos (apt-get install -y ffmpeg)");
+    assert!(ok.success(), "ffmpeg failed");
+}
+
+/// The `src` of every thumbnail in the strip (data: URLs of the frames' PNGs).
+const STRIP_SRCS: &str = "[...document.querySelectorAll('#strip img')].map(i => i.src)";
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn web_page_uploads_a_pair_and_plays_the_frames() {
@@ -184,11 +218,27 @@ async fn web_page_uploads_a_pair_and_plays_the_frames() {
              or DRSC_CHROMIUM=/path/to/chrome; DRSC_SKIP_BROWSER_TEST=1 skips it outside CI)"
         );
     };
-    let s = TestServer::ready(Opts::default()).await;
+    let mut opts = Opts {
+        alternative: true,
+        ..Opts::default()
+    };
+    // The built-in sample is 320x256.
+    opts.server.limits.max_pixels = 320 * 256;
+    let s = TestServer::ready(opts).await;
     let dir = tempfile::tempdir().unwrap();
     let (t2b, b2t) = (dir.path().join("a_t2b.png"), dir.path().join("a_b2t.png"));
+    let b2t_png = png(48, 40, 2);
     std::fs::write(&t2b, png(48, 40, 1)).unwrap();
-    std::fs::write(&b2t, png(48, 40, 2)).unwrap();
+    std::fs::write(&b2t, &b2t_png).unwrap();
+    let raw_b2t = dir.path().join("a_b2t_mirrored.png");
+    std::fs::write(&raw_b2t, mirrored(&b2t_png)).unwrap();
+    let rig = dir.path().join("rig.json");
+    let mut r = drsc::rig::Rig::identity((48, 40));
+    r.orientation = drsc::rig::Orientation::FlipHorizontal;
+    r.save(&rig).unwrap();
+    let (v_t2b, v_b2t) = (dir.path().join("t2b.webm"), dir.path().join("b2t.webm"));
+    webm(&v_t2b, 0);
+    webm(&v_b2t, 1);
 
     let (_browser, url) = tokio::task::spawn_blocking(move || launch(&bin))
         .await
@@ -216,6 +266,21 @@ async fn web_page_uploads_a_pair_and_plays_the_frames() {
         "the page to load",
     )
     .await;
+    // The method menu lists what the server runs.
+    cdp.wait_for(
+        "document.getElementById('method').options.length === 3",
+        "the method menu",
+    )
+    .await;
+    let methods = cdp
+        .eval("[...document.getElementById('method').options].map(o => o.value)")
+        .await;
+    assert_eq!(methods, json!(["auto", "network", "geometric"]));
+    let info = cdp.text("server-info").await;
+    assert!(
+        info.starts_with("Serving network") && info.contains("also geometric"),
+        "{info}"
+    );
 
     cdp.set_file("#t2b", &t2b).await;
     cdp.set_file("#b2t", &b2t).await;
@@ -225,51 +290,120 @@ async fn web_page_uploads_a_pair_and_plays_the_frames() {
         "the input previews",
     )
     .await;
-    cdp.eval("document.getElementById('frames').value = '5'; document.getElementById('run').click(); true")
-        .await;
-    cdp.wait_for(
-        "(() => { const imgs = [...document.querySelectorAll('#frames img')]; \
-          return imgs.length === 5 && imgs.every(i => i.complete && i.naturalWidth === 48 && i.naturalHeight === 40) \
-            && !document.getElementById('result').hidden \
-            && document.getElementById('frame').naturalWidth === 48; })()",
-        "five decoded frames on the page",
+    cdp.eval(
+        "document.getElementById('frames').value = '5'; \
+         document.getElementById('method').value = 'geometric'; \
+         document.getElementById('run').click(); true",
     )
     .await;
-    let status = cdp
-        .eval("document.getElementById('status').textContent")
-        .await;
+    let five = "(() => { const imgs = [...document.querySelectorAll('#strip img')]; \
+          return imgs.length === 5 && imgs.every(i => i.complete && i.naturalWidth === 48 && i.naturalHeight === 40) \
+            && !document.getElementById('result').hidden \
+            && document.getElementById('frame').naturalWidth === 48 \
+            && document.getElementById('status').textContent.startsWith('5 frames'); })()";
+    cdp.wait_for(five, "five decoded frames on the page").await;
+    let status = cdp.text("status").await;
+    assert!(status.starts_with("5 frames, 48x40"), "{status}");
+    let timings = cdp.text("timings").await;
     assert!(
-        status.as_str().unwrap().starts_with("5 frames, 48x40"),
-        "{status}"
+        timings.starts_with("method geometric · rig none · server: decode")
+            && timings.contains("engine"),
+        "{timings}"
     );
+    let aligned = cdp.eval(STRIP_SRCS).await;
     // Frame stepping: scrub to frame 4, then step forward to 5.
     cdp.eval(
         "const s = document.getElementById('scrub'); s.value = 3; \
          s.dispatchEvent(new Event('input')); true",
     )
     .await;
-    let info = cdp
-        .eval("document.getElementById('frame-info').textContent")
-        .await;
-    assert!(info.as_str().unwrap().starts_with("frame 4/5"), "{info}");
+    let info = cdp.text("frame-info").await;
+    assert!(info.starts_with("frame 4/5"), "{info}");
     cdp.eval("document.getElementById('next').click(); true")
         .await;
-    let info = cdp
-        .eval("document.getElementById('frame-info').textContent")
-        .await;
-    assert!(
-        info.as_str().unwrap().starts_with("frame 5/5 (t = 1.000"),
-        "{info}"
-    );
+    let info = cdp.text("frame-info").await;
+    assert!(info.starts_with("frame 5/5 (t = 1.000"), "{info}");
     let shown = cdp
-        .eval("document.getElementById('frame').src === document.querySelectorAll('#frames img')[4].src")
+        .eval("document.getElementById('frame').src === document.querySelectorAll('#strip img')[4].src")
         .await;
     assert_eq!(shown, json!(true));
+    let caption = cdp
+        .eval("document.querySelectorAll('#strip figcaption')[2].textContent")
+        .await;
+    assert_eq!(caption, json!("t = 0.500"));
+    // The wipe: the GS frame is clipped at the line, the input shows left of it.
+    cdp.eval(
+        "const w = document.getElementById('wipe'); w.value = 30; \
+         w.dispatchEvent(new Event('input')); \
+         const c = document.getElementById('compare-with'); c.value = 'b2t'; \
+         c.dispatchEvent(new Event('change')); true",
+    )
+    .await;
+    let clip = cdp
+        .eval("document.getElementById('frame').style.clipPath")
+        .await;
+    assert_eq!(clip, json!("inset(0px 0px 0px 30%)"));
+    cdp.wait_for(
+        "document.getElementById('base').naturalWidth === 48",
+        "the input under the wipe",
+    )
+    .await;
+
+    // A mirrored b2t with the rig.json that undoes it: the same frames as the aligned pair.
+    cdp.set_file("#b2t", &raw_b2t).await;
+    cdp.set_file("#rig", &rig).await;
+    cdp.wait_for(
+        "document.getElementById('rig-info').textContent.includes('flip_horizontal')",
+        "the rig file to be read",
+    )
+    .await;
+    cdp.eval("document.getElementById('status').textContent = ''; document.getElementById('run').click(); true")
+        .await;
+    cdp.wait_for(five, "the calibrated frames").await;
+    let timings = cdp.text("timings").await;
+    assert!(timings.contains("rig applied"), "{timings}");
+    assert_eq!(cdp.eval(STRIP_SRCS).await, aligned);
+    cdp.eval("document.getElementById('rig-clear').click(); true")
+        .await;
+
+    // The built-in sample, corrected at once.
+    cdp.eval("document.getElementById('status').textContent = ''; document.getElementById('sample').click(); true")
+        .await;
+    cdp.wait_for(
+        "document.getElementById('status').textContent.startsWith('5 frames, 320x256') && \
+         document.getElementById('preview-t2b').naturalWidth === 320 && \
+         [...document.querySelectorAll('#strip img')].every(i => i.naturalWidth === 320)",
+        "the sample's frames",
+    )
+    .await;
+
+    // Live mode: two 6-frame videos streamed over the WebSocket, one GS frame per pair.
+    cdp.set_file("#live-t2b", &v_t2b).await;
+    cdp.set_file("#live-b2t", &v_b2t).await;
+    cdp.eval(
+        "document.getElementById('live-fps').value = '10'; \
+         document.getElementById('live-start').click(); true",
+    )
+    .await;
+    cdp.wait_for(
+        "document.getElementById('live-status').textContent.includes('finished') && \
+         document.getElementById('live-frame').naturalWidth === 48",
+        "the live stream to finish",
+    )
+    .await;
+    let live = cdp.text("live-status").await;
+    assert!(
+        live.starts_with("6/6 pairs corrected, 6 GS frames"),
+        "{live}"
+    );
     // DRSC_WEB_SCREENSHOT=FILE.png keeps a picture of the page, for a human look.
     if let Ok(path) = std::env::var("DRSC_WEB_SCREENSHOT") {
         use base64::Engine as _;
         let shot = cdp
-            .call("Page.captureScreenshot", json!({"format": "png"}))
+            .call(
+                "Page.captureScreenshot",
+                json!({"format": "png", "captureBeyondViewport": true}),
+            )
             .await;
         let bytes = base64::engine::general_purpose::STANDARD
             .decode(shot["data"].as_str().unwrap())

@@ -159,6 +159,20 @@ def _read(img: ImageInput, what: str) -> bytes:
         raise DrscError(f"{what}: cannot read {img}: {e}") from e
 
 
+def _rig_text(rig: Optional[Union[str, os.PathLike]]) -> Optional[str]:
+    """A ``rig`` option as sent: ``None`` (the server's ``--rig``), ``"none"``, the JSON text of
+    a rig.json, or the path of one (read here)."""
+    if rig is None:
+        return None
+    text = str(rig)
+    if text == "none" or text.lstrip().startswith("{"):
+        return text
+    try:
+        return Path(text).read_text()
+    except OSError as e:
+        raise DrscError(f"rig: cannot read {text}: {e}") from e
+
+
 def _mime(data: bytes) -> str:
     if data.startswith(b"\x89PNG"):
         return "image/png"
@@ -217,14 +231,23 @@ def correct_pair(
     token: Optional[str] = None,
     timeout: float = 120.0,
     session: Optional[requests.Session] = None,
+    method: Optional[str] = None,
+    rig: Optional[Union[str, os.PathLike]] = None,
 ) -> RestResult:
     """``POST {url}/v1/correct`` with parts ``t2b``, ``b2t`` (PNG or JPEG paths or bytes) and
     the timing as form fields; reads the zip answer (``frame_NNN.png`` + ``frames.json``).
+    ``method``: the server corrector (``geometric``, ``network``, ``guided``; default the
+    server's); ``rig``: a rig.json path or text, or ``"none"`` (default the server's ``--rig``).
 
     Raises :class:`ApiError` with the server's code and message for any error answer."""
     a, b = _read(t2b, "t2b"), _read(b2t, "b2t")
     fields = (timing or Timing()).form_fields()
     fields["format"] = "zip"
+    if method:
+        fields["method"] = method
+    rig_text = _rig_text(rig)
+    if rig_text is not None:
+        fields["rig"] = rig_text
     http = session or requests
     r = http.post(
         url.rstrip("/") + "/v1/correct",
@@ -364,6 +387,8 @@ def stream_pairs(
     on_pair: Optional[Callable[[PairResult], None]] = None,
     keep_frames: bool = True,
     open_timeout: float = 30.0,
+    method: Optional[str] = None,
+    rig: Optional[Union[str, os.PathLike]] = None,
 ) -> StreamReport:
     """Streams ``pairs`` over ``GET /v1/stream`` and collects every answer.
 
@@ -372,7 +397,7 @@ def stream_pairs(
     stale pairs. ``pace_s`` waits that long between pairs (a live camera). ``pairs`` is read
     only when a pair may be sent, so a generator that decodes video holds one pair at a time.
     ``on_pair`` gets each answered pair as it completes; with ``keep_frames`` False the report
-    keeps outcomes but not frames.
+    keeps outcomes but not frames. ``method`` and ``rig`` as in :func:`correct_pair`.
 
     Raises :class:`ApiError` when the server refuses the upgrade (HTTP status and JSON error)
     or the Config (``bad_config``)."""
@@ -384,6 +409,8 @@ def stream_pairs(
     config.encoding = ENCODINGS[encoding]
     config.drop_policy = POLICIES[policy]
     config.window = int(window)
+    config.method = method or ""
+    config.rig = _rig_text(rig) or ""
     t0 = time.monotonic()
     try:
         with ws_connect(
@@ -743,6 +770,8 @@ def stream_videos(
     policy: str = "block",
     window: int = 0,
     token: Optional[str] = None,
+    method: Optional[str] = None,
+    rig: Optional[Union[str, os.PathLike]] = None,
 ) -> dict:
     """Streams two recorded RS videos (same size and frame rate) pair by pair and writes the
     GS video ``out`` plus ``<stem>.frames.json`` beside it (per GS frame: the pair, its scan
@@ -803,7 +832,7 @@ def stream_videos(
         report = stream_pairs(
             source(), timing, url=url, encoding="raw", policy=policy, window=window,
             pace_s=(1.0 / float(a.fps)) if live else None, token=token,
-            on_pair=on_pair, keep_frames=False,
+            on_pair=on_pair, keep_frames=False, method=method, rig=rig,
         )
     summary = {
         "pairs_sent": len(report.pairs),
@@ -846,6 +875,13 @@ def _timing_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--readout-us", type=float, help="per-row readout time, microseconds")
     p.add_argument("--token", default=os.environ.get("DRSC_TOKEN"),
                    help="API token (default: $DRSC_TOKEN), sent as Authorization: Bearer")
+    p.add_argument("--method", choices=["auto", "geometric", "network", "guided"],
+                   default="auto", help="server corrector (default: the server's)")
+    p.add_argument("--rig", help="rig.json for b2t, or 'none' (default: the server's --rig)")
+
+
+def _method(a: argparse.Namespace) -> Optional[str]:
+    return None if a.method == "auto" else a.method
 
 
 def _timing(a: argparse.Namespace) -> Timing:
@@ -892,7 +928,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     a = _parser().parse_args(argv)
     try:
         if a.cmd == "rest":
-            res = correct_pair(a.t2b, a.b2t, _timing(a), url=a.url, token=a.token)
+            res = correct_pair(a.t2b, a.b2t, _timing(a), url=a.url, token=a.token,
+                               method=_method(a), rig=a.rig)
             out = write_rest_result(res, a.out)
             print(json.dumps({"frames": len(res.frames), "width": res.width,
                               "height": res.height, "out": str(out),
@@ -904,12 +941,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                 return 2
             summary = stream_videos(a.t2b_video, a.b2t_video, a.out, _timing(a), url=a.url,
                                     codec=a.codec, crf=a.crf, live=a.live, policy=a.policy,
-                                    window=a.window, token=a.token)
+                                    window=a.window, token=a.token, method=_method(a),
+                                    rig=a.rig)
             print(json.dumps(summary))
             errors = summary["errors"]
         else:
             report = stream_folder(a.pairs, _timing(a), url=a.url, encoding=a.encoding,
                                    policy=a.policy, window=a.window, token=a.token,
+                                   method=_method(a), rig=a.rig,
                                    capture_interval_us=a.capture_interval_us, live=a.live)
             written = write_stream_result(report, a.out)
             errors = report.errors + [f"pair {p.seq}: {p.code}: {p.message}"

@@ -24,6 +24,15 @@ pub struct ServeArgs {
     /// model); `geometric`: always the geometric corrector.
     #[arg(long, value_enum, env = "DRSC_METHOD", default_value = "auto")]
     pub method: MethodArg,
+    /// Serve only the `--method` corrector. By default the server also runs the alternative a
+    /// request may ask for with `method`: the geometric corrector beside a learned model, and
+    /// the learned model (`--model`, else the embedded one) beside the geometric corrector.
+    #[arg(long, env = "DRSC_SINGLE_METHOD")]
+    pub single_method: bool,
+    /// Rig calibration (`drsc calibrate`'s rig.json) applied to every b2t image, unless a
+    /// request gives its own (`rig`) or `rig=none`.
+    #[arg(long, env = "DRSC_RIG")]
+    pub rig: Option<std::path::PathBuf>,
     /// Serve UNTRAINED deterministic weights of this preset instead of a model file: only to
     /// try the API and measure speed (the frames are not corrected images).
     #[arg(long, value_enum, env = "DRSC_DEMO_WEIGHTS", conflicts_with = "model")]
@@ -144,6 +153,12 @@ impl ServeArgs {
                 max_sessions: self.max_ws_sessions,
                 max_session_bytes: self.ws_max_session_mb.saturating_mul(1 << 20),
             },
+            rig: self
+                .rig
+                .as_deref()
+                .map(crate::rig::Rig::load)
+                .transpose()?
+                .map(Arc::new),
         };
         Ok((engine, server))
     }
@@ -164,6 +179,17 @@ impl ServeArgs {
         Arc::new(move |worker| spec.build(worker))
     }
 
+    /// The primary factory, then one per alternative corrector (none with `--single-method`).
+    pub fn factories(&self) -> Vec<Factory> {
+        let mut out = vec![self.factory()];
+        if !self.single_method {
+            for spec in self.spec().alternatives() {
+                out.push(Arc::new(move |worker| spec.build(worker)));
+            }
+        }
+        out
+    }
+
     /// `--method` with `auto` resolved.
     pub fn resolved_method(&self) -> Method {
         self.spec().resolved_method()
@@ -182,9 +208,23 @@ pub fn run(a: ServeArgs) -> Result<()> {
         (Some(c), Some(k)) => Some(server::tls::acceptor(c, k)?),
         _ => None,
     };
-    let factory = a.factory();
-    // Fail fast, with the loader's message, before binding anything (no model, bad file).
-    drop(factory(0)?);
+    let factories = a.factories();
+    // Fail fast, with the loader's message, before binding anything (no model, bad file). An
+    // alternative that cannot load is left out with a warning: the primary still serves.
+    drop(factories[0](0)?);
+    let factories: Vec<Factory> = factories
+        .into_iter()
+        .enumerate()
+        .filter(|(i, f)| {
+            *i == 0
+                || f(0)
+                    .map_err(
+                        |e| tracing::warn!(error = %e, "an alternative corrector is not offered"),
+                    )
+                    .is_ok()
+        })
+        .map(|(_, f)| f)
+        .collect();
     if let Some(note) = a.spec().auto_note() {
         tracing::warn!("{note}");
     }
@@ -192,9 +232,9 @@ pub fn run(a: ServeArgs) -> Result<()> {
         tracing::warn!("serving UNTRAINED demo weights: output frames are not real corrections");
     }
     let metrics = Metrics::new().map_err(|e| Error::Internal(e.to_string()))?;
-    let engine = Engine::start(
+    let engine = Engine::start_with(
         engine_cfg,
-        factory,
+        factories,
         Hooks::default(),
         metrics.engine.clone(),
     )

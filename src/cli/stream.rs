@@ -71,6 +71,36 @@ pub struct StreamArgs {
     /// API token for servers started with --api-keys-file (sent as Authorization: Bearer).
     #[arg(long, env = "DRSC_TOKEN", hide_env_values = true)]
     pub token: Option<String>,
+    /// The server's corrector for this stream: auto (the server's), geometric, network or
+    /// guided (GET /v1/models lists what it runs).
+    #[arg(long, default_value = "auto")]
+    pub method: String,
+    /// Rig calibration (rig.json from `drsc calibrate`) the server applies to b2t; `none`
+    /// turns off the server's --rig.
+    #[arg(long)]
+    pub rig: Option<String>,
+}
+
+impl StreamArgs {
+    /// `--method` as sent (`None` for auto).
+    fn method(&self) -> Option<String> {
+        (self.method != "auto").then(|| self.method.clone())
+    }
+
+    /// `--rig` as sent: `none`, or the file's JSON, checked here so that a bad file fails
+    /// before connecting.
+    fn rig(&self) -> Result<Option<String>> {
+        match self.rig.as_deref() {
+            None => Ok(None),
+            Some("none") => Ok(Some("none".into())),
+            Some(path) => {
+                let rig = crate::rig::Rig::load(std::path::Path::new(path))?;
+                Ok(Some(
+                    serde_json::to_string(&rig).map_err(|e| Error::Internal(e.to_string()))?,
+                ))
+            }
+        }
+    }
 }
 
 fn policy(p: PolicyArg) -> v1::DropPolicy {
@@ -99,6 +129,8 @@ fn run_videos(a: &StreamArgs, t2b: &std::path::Path, b2t: &std::path::Path) -> R
         window: a.window,
         live: a.live,
         token: a.token.clone(),
+        method: a.method(),
+        rig: a.rig()?,
     };
     let s = runtime()?.block_on(client::video::stream_videos(&a.url, &job))?;
     println!(
@@ -155,6 +187,8 @@ pub fn run(a: StreamArgs) -> Result<()> {
             .live
             .then(|| Duration::from_secs_f64(a.capture_interval_us / 1e6)),
         token: a.token.clone(),
+        method: a.method(),
+        rig: a.rig()?,
     };
     let report = runtime()?.block_on(stream::run(&a.url, pairs, &opts))?;
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;

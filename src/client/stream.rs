@@ -34,6 +34,10 @@ pub struct StreamOptions {
     pub pace: Option<Duration>,
     /// API token, sent as `Authorization: Bearer` (servers with `--api-keys-file`).
     pub token: Option<String>,
+    /// The server corrector by method (`geometric`, `network`, `guided`); `None`: the server's.
+    pub method: Option<String>,
+    /// Rig calibration: `none`, or the JSON text of a rig.json; `None`: the server's `--rig`.
+    pub rig: Option<String>,
 }
 
 /// A received frame.
@@ -142,6 +146,8 @@ pub async fn run_source(
         encoding: opts.encoding as i32,
         drop_policy: opts.policy as i32,
         window: opts.window,
+        method: opts.method.clone().unwrap_or_default(),
+        rig: opts.rig.clone().unwrap_or_default(),
     })))
     .await
     .map_err(net)?;

@@ -32,6 +32,9 @@ pub struct VideoStream {
     pub live: bool,
     /// API token for servers started with `--api-keys-file`.
     pub token: Option<String>,
+    /// Server corrector and rig calibration, as in [`StreamOptions`].
+    pub method: Option<String>,
+    pub rig: Option<String>,
 }
 
 /// The stream's outcome.
@@ -120,6 +123,8 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
             .live
             .then(|| Duration::from_secs_f64(1.0 / fps.as_f64())),
         token: job.token.clone(),
+        method: job.method.clone(),
+        rig: job.rig.clone(),
     };
     let mut written = 0u64;
     let on_pair = |p: &PairResult| -> Result<()> {

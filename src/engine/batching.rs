@@ -15,12 +15,23 @@ use crate::{Error, Result};
 use std::time::Instant;
 use tch::{Kind, Tensor};
 
-/// Padded `(Hp, Wp)` of an image: the batching key.
-pub fn batch_key(h: usize, w: usize) -> (i64, i64) {
-    (
-        geometry::padded_size(h as i64, SIZE_MULTIPLE),
-        geometry::padded_size(w as i64, SIZE_MULTIPLE),
-    )
+/// What jobs must share to run together: the corrector (index among the engine's correctors,
+/// 0 = the primary) and the padded `(Hp, Wp)` of the images.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub struct BatchKey {
+    pub corrector: usize,
+    pub size: (i64, i64),
+}
+
+/// The batching key of an `h`×`w` job for corrector `corrector`.
+pub fn batch_key(corrector: usize, h: usize, w: usize) -> BatchKey {
+    BatchKey {
+        corrector,
+        size: (
+            geometry::padded_size(h as i64, SIZE_MULTIPLE),
+            geometry::padded_size(w as i64, SIZE_MULTIPLE),
+        ),
+    }
 }
 
 /// One run: consecutive units of one job each, `(job, first unit, count)`, at most

@@ -38,6 +38,9 @@ pub struct Job {
     /// After this instant the result is useless: queued work is skipped and answered
     /// [`EngineError::DeadlineExceeded`].
     pub deadline: Option<Instant>,
+    /// Which of the engine's correctors runs it, by [`ModelInfo::method`] (`geometric`,
+    /// `network`, `guided`); `None`: the primary one (what `--method` chose).
+    pub method: Option<String>,
 }
 
 /// The frames of one job.
@@ -85,6 +88,9 @@ pub enum EngineError {
     /// The inputs were rejected by the network code (e.g. too small).
     #[error("{0}")]
     Invalid(String),
+    /// The job asked for a corrector this engine does not run.
+    #[error("method {asked:?} is not served here; this server runs: {served}")]
+    UnknownMethod { asked: String, served: String },
     /// The worker failed (libtorch error, panic, out of memory); it is being rebuilt.
     #[error("inference failed: {0}")]
     WorkerFailed(String),
@@ -109,8 +115,11 @@ pub struct Health {
 /// What the engine runs, for `GET /v1/models`.
 #[derive(Debug, Clone, Serialize)]
 pub struct EngineInfo {
-    /// The model of the first loaded replica (all replicas load the same weights).
+    /// The primary corrector of the first loaded replica (all replicas load the same
+    /// weights): what a job without a method runs.
     pub model: Option<ModelInfo>,
+    /// Every corrector a job may ask for by method (the primary first).
+    pub methods: Vec<ModelInfo>,
     pub workers: usize,
     pub threads_per_worker: Option<usize>,
     pub max_batch: usize,

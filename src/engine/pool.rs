@@ -1,14 +1,14 @@
 //! [`Engine`]: `workers` OS threads, each owning one model replica, fed by one bounded queue.
 //!
-//! Each worker: builds its [`Correct`] replica (network or geometric corrector) with the
-//! factory (on its own thread, with its own intra-op thread count), runs a warm-up pair, reports
-//! ready, then loops taking batches. A batch that fails (libtorch error or panic) answers its
+//! Each worker: builds its replica — one [`Correct`] per factory, the primary corrector first and
+//! any alternatives a job may name by method — with the factories (on its own thread, with its
+//! own intra-op thread count), runs a warm-up pair through each, reports ready, then loops taking batches. A batch that fails (libtorch error or panic) answers its
 //! jobs with [`EngineError::WorkerFailed`]; the worker drops its replica, counts a restart and
 //! builds a new one. On [`Infer::close`] the workers finish the queue and exit; when the drain
 //! deadline passes they stop running jobs at the next unit boundary, and [`Engine::join`] (also
 //! run on drop) waits for the threads, so libtorch is never torn down under a running worker.
 
-use super::batching::{batch_key, run_batch};
+use super::batching::{batch_key, run_batch, BatchKey};
 use super::queue::Queue;
 use super::stats::EngineMetrics;
 use super::{EngineError, EngineInfo, Health, Infer, Job, Ticket};
@@ -26,6 +26,10 @@ use std::time::{Duration, Instant};
 
 /// Builds a worker's replica; called on the worker thread with the worker index.
 pub type Factory = Arc<dyn Fn(usize) -> Result<Box<dyn Correct>> + Send + Sync>;
+
+/// One worker's correctors: the primary one (jobs without a method) first, then the
+/// alternatives a job may ask for by method.
+type Replica = Vec<Box<dyn Correct>>;
 
 /// What a [`Hooks::before_batch`] hook tells the worker.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -83,13 +87,15 @@ impl Default for EngineConfig {
 struct Shared {
     cfg: EngineConfig,
     queue: Arc<Queue>,
-    factory: Factory,
+    /// The primary corrector's factory first, then the alternatives'.
+    factories: Vec<Factory>,
     hooks: Hooks,
     metrics: EngineMetrics,
     ready: Vec<AtomicBool>,
     restarts: AtomicU64,
     stopping: AtomicBool,
-    model: Mutex<Option<ModelInfo>>,
+    /// What the first warmed-up replica runs, one entry per factory; `None` before.
+    methods: Mutex<Option<Vec<ModelInfo>>>,
     /// Workers still running; `exited` is notified when one ends.
     alive: Mutex<usize>,
     exited: Condvar,
@@ -112,7 +118,8 @@ impl std::fmt::Debug for Engine {
 }
 
 impl Engine {
-    /// Starts the workers. Returns at once; [`Infer::health`] says when they are ready.
+    /// Starts the workers with one corrector each. Returns at once; [`Infer::health`] says
+    /// when they are ready.
     ///
     /// # Errors
     /// When a worker thread cannot be spawned.
@@ -122,6 +129,28 @@ impl Engine {
         hooks: Hooks,
         metrics: EngineMetrics,
     ) -> std::io::Result<Arc<Self>> {
+        Self::start_with(cfg, vec![factory], hooks, metrics)
+    }
+
+    /// Starts the workers, each with one corrector per factory: the first serves jobs without
+    /// a method ([`Job::method`]), the others the jobs that name theirs. Factories should build
+    /// correctors of distinct methods (a repeated method is reachable only through the first).
+    ///
+    /// # Errors
+    /// When a worker thread cannot be spawned.
+    ///
+    /// # Panics
+    /// When `factories` is empty.
+    pub fn start_with(
+        cfg: EngineConfig,
+        factories: Vec<Factory>,
+        hooks: Hooks,
+        metrics: EngineMetrics,
+    ) -> std::io::Result<Arc<Self>> {
+        assert!(
+            !factories.is_empty(),
+            "an engine needs at least one corrector"
+        );
         let workers = cfg.workers.max(1);
         let threads = Some(
             cfg.threads
@@ -135,12 +164,12 @@ impl Engine {
             queue: Arc::new(Queue::new(cfg.queue_capacity, metrics.clone())),
             ready: (0..workers).map(|_| AtomicBool::new(false)).collect(),
             cfg: EngineConfig { workers, ..cfg },
-            factory,
+            factories,
             hooks,
             metrics,
             restarts: AtomicU64::new(0),
             stopping: AtomicBool::new(false),
-            model: Mutex::new(None),
+            methods: Mutex::new(None),
             alive: Mutex::new(workers),
             exited: Condvar::new(),
         });
@@ -209,16 +238,30 @@ impl Infer for Engine {
         }
         // Accept once any replica has warmed up: a worker being rebuilt after a failure takes
         // queued work when it is back, so the server keeps serving through restarts.
-        if self
-            .shared
-            .model
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .is_none()
-        {
-            return Err(EngineError::NotReady);
-        }
-        let key = batch_key(job.t2b.height, job.t2b.width);
+        let corrector = {
+            let methods = self
+                .shared
+                .methods
+                .lock()
+                .unwrap_or_else(|p| p.into_inner());
+            let Some(methods) = methods.as_ref() else {
+                return Err(EngineError::NotReady);
+            };
+            match &job.method {
+                None => 0,
+                Some(m) => methods.iter().position(|i| &i.method == m).ok_or_else(|| {
+                    EngineError::UnknownMethod {
+                        asked: m.clone(),
+                        served: methods
+                            .iter()
+                            .map(|i| i.method.as_str())
+                            .collect::<Vec<_>>()
+                            .join(", "),
+                    }
+                })?,
+            }
+        };
+        let key = batch_key(corrector, job.t2b.height, job.t2b.width);
         let calls = job.schedule.calls.len();
         self.shared.queue.push(key, calls, job)
     }
@@ -227,7 +270,7 @@ impl Infer for Engine {
         let workers_ready = self.workers_ready();
         let warmed = self
             .shared
-            .model
+            .methods
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .is_some();
@@ -245,13 +288,16 @@ impl Infer for Engine {
 
     fn info(&self) -> EngineInfo {
         let c = &self.shared.cfg;
+        let methods = self
+            .shared
+            .methods
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone()
+            .unwrap_or_default();
         EngineInfo {
-            model: self
-                .shared
-                .model
-                .lock()
-                .unwrap_or_else(|p| p.into_inner())
-                .clone(),
+            model: methods.first().cloned(),
+            methods,
             workers: c.workers,
             threads_per_worker: c.threads,
             max_batch: c.max_batch,
@@ -303,17 +349,21 @@ fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
         .unwrap_or_else(|| "panic".into())
 }
 
-/// Builds the replica and runs the warm-up pair.
-fn build_replica(idx: usize, s: &Shared) -> std::result::Result<Box<dyn Correct>, String> {
+/// Builds the replica (every corrector) and runs the warm-up pair through each.
+fn build_replica(idx: usize, s: &Shared) -> std::result::Result<Replica, String> {
     tch::set_num_threads(s.cfg.threads.unwrap_or(1).max(1) as i32);
-    let built = catch_unwind(AssertUnwindSafe(|| -> Result<Box<dyn Correct>> {
-        let c = (s.factory)(idx)?;
+    let built = catch_unwind(AssertUnwindSafe(|| -> Result<Replica> {
         let (h, w) = s.cfg.warmup_size;
         let rgb: Vec<u8> = (0..3 * h * w).map(|i| (i % 97) as u8).collect();
         let img = Pixels::from_rgb8(w, h, rgb)?;
         let pair = RsPair::from_pixels(&img, &img)?;
-        let _warm = crate::infer::correct_all(c.as_ref(), &pair, &Schedule::uniform(3)?)?;
-        Ok(c)
+        let mut replica = Replica::with_capacity(s.factories.len());
+        for factory in &s.factories {
+            let c = factory(idx)?;
+            let _warm = crate::infer::correct_all(c.as_ref(), &pair, &Schedule::uniform(3)?)?;
+            replica.push(c);
+        }
+        Ok(replica)
     }));
     match built {
         Ok(Ok(c)) => Ok(c),
@@ -328,7 +378,7 @@ fn worker_main(idx: usize, s: &Shared) {
         if s.stopping.load(Ordering::SeqCst) || (s.queue.is_closed() && s.queue.len() == 0) {
             return;
         }
-        let corrector = match build_replica(idx, s) {
+        let replica = match build_replica(idx, s) {
             Ok(c) => c,
             Err(e) => {
                 tracing::error!(worker = idx, error = %e, "model load/warm-up failed; retrying");
@@ -340,21 +390,20 @@ fn worker_main(idx: usize, s: &Shared) {
         backoff = Duration::from_millis(100);
         s.ready[idx].store(true, Ordering::SeqCst);
         {
-            let mut m = s.model.lock().unwrap_or_else(|p| p.into_inner());
+            let mut m = s.methods.lock().unwrap_or_else(|p| p.into_inner());
             if m.is_none() {
-                *m = Some(corrector.info());
+                *m = Some(replica.iter().map(|c| c.info()).collect());
             }
         }
         s.metrics.workers_ready.inc();
         tracing::info!(worker = idx, "worker ready");
         loop {
             // Correctors that do not batch across pairs take one job at a time.
-            let take = if corrector.batching().across_pairs {
-                s.cfg.max_batch
-            } else {
-                1
+            let take = |key: BatchKey| match replica.get(key.corrector) {
+                Some(c) if c.batching().across_pairs => s.cfg.max_batch,
+                _ => 1,
             };
-            let Some(batch) = s.queue.next_batch(take, s.cfg.batch_delay) else {
+            let Some(batch) = s.queue.next_batch(&take, s.cfg.batch_delay) else {
                 s.ready[idx].store(false, Ordering::SeqCst);
                 s.metrics.workers_ready.dec();
                 return;
@@ -371,6 +420,12 @@ fn worker_main(idx: usize, s: &Shared) {
                         panic!("injected worker failure");
                     }
                 }
+                // Every job of a batch has the same key, so the same corrector; submit only
+                // queues indices the replica has.
+                let which = batch.first().map_or(0, |e| e.key.corrector);
+                let corrector = replica
+                    .get(which)
+                    .ok_or_else(|| crate::Error::Internal(format!("no corrector {which}")))?;
                 run_batch(
                     corrector.as_ref(),
                     &batch,
@@ -400,7 +455,7 @@ fn worker_main(idx: usize, s: &Shared) {
             s.metrics.workers_ready.dec();
             s.restarts.fetch_add(1, Ordering::SeqCst);
             s.metrics.worker_restarts.inc();
-            drop(corrector);
+            drop(replica);
             continue 'replica;
         }
     }

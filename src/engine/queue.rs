@@ -3,6 +3,7 @@
 //! A `std::sync::Mutex` + `Condvar` suffices: workers are OS threads that block on the condvar,
 //! and the async side only pushes or removes entries (never waits while holding the lock).
 
+use super::batching::BatchKey;
 use super::stats::EngineMetrics;
 use super::{EngineError, Job, Output};
 use std::collections::VecDeque;
@@ -20,8 +21,8 @@ pub(crate) type Reply = oneshot::Sender<Result<Output, EngineError>>;
 #[derive(Debug)]
 pub(crate) struct Entry {
     pub id: u64,
-    /// Padded `(Hp, Wp)`: jobs with the same key can share a forward batch.
-    pub key: (i64, i64),
+    /// Jobs with the same key can share a run: see [`BatchKey`].
+    pub key: BatchKey,
     /// Network calls of the job.
     pub calls: usize,
     pub job: Job,
@@ -78,7 +79,7 @@ impl Queue {
     /// Appends a job and returns its ticket.
     pub fn push(
         self: &Arc<Self>,
-        key: (i64, i64),
+        key: BatchKey,
         calls: usize,
         job: Job,
     ) -> Result<Ticket, EngineError> {
@@ -152,10 +153,14 @@ impl Queue {
     }
 
     /// Blocks until a batch is due and takes it: the oldest job plus later jobs of the same
-    /// size, up to `max_calls` network calls, once `max_calls` are waiting or the oldest job has
-    /// waited `delay` (the Triton rule: preferred batch size, max queue delay). Jobs past their
-    /// deadline are answered and skipped. `None` once the queue is closed and empty.
-    pub fn next_batch(&self, max_calls: usize, delay: Duration) -> Option<Vec<Entry>> {
+    /// key, up to `max_calls(key)` network calls, once that many are waiting or the oldest job
+    /// has waited `delay` (the Triton rule: preferred batch size, max queue delay). Jobs past
+    /// their deadline are answered and skipped. `None` once the queue is closed and empty.
+    pub fn next_batch(
+        &self,
+        max_calls: &dyn Fn(BatchKey) -> usize,
+        delay: Duration,
+    ) -> Option<Vec<Entry>> {
         let mut st = self.lock();
         loop {
             self.expire(&mut st);
@@ -167,6 +172,7 @@ impl Queue {
                 continue;
             };
             let key = first.key;
+            let max_calls = max_calls(key).max(1);
             let due = first.enqueued + delay;
             let waiting: usize = st.q.iter().filter(|e| e.key == key).map(|e| e.calls).sum();
             let now = Instant::now();
@@ -204,7 +210,7 @@ impl Queue {
 }
 
 /// Takes the first job and following jobs with the same key while the batch has room.
-fn take_batch(q: &mut VecDeque<Entry>, key: (i64, i64), max_calls: usize) -> Vec<Entry> {
+fn take_batch(q: &mut VecDeque<Entry>, key: BatchKey, max_calls: usize) -> Vec<Entry> {
     let mut taken = Vec::new();
     let mut calls = 0;
     let mut i = 0;
@@ -290,6 +296,13 @@ mod tests {
     use crate::imageio::Pixels;
     use crate::schedule::Schedule;
 
+    fn key(h: i64, w: i64) -> BatchKey {
+        BatchKey {
+            corrector: 0,
+            size: (h, w),
+        }
+    }
+
     fn job(n: usize) -> Job {
         let img = Pixels::from_rgb8(8, 8, vec![0; 3 * 64]).unwrap();
         Job {
@@ -297,41 +310,45 @@ mod tests {
             b2t: img,
             schedule: Schedule::uniform(n).unwrap(),
             deadline: None,
+            method: None,
         }
     }
 
     #[test]
     fn bounded_cancellable_and_batched_by_size() {
         let q = Arc::new(Queue::new(3, EngineMetrics::unregistered()));
-        let a = q.push((32, 32), 2, job(4)).unwrap();
-        let b = q.push((64, 32), 1, job(3)).unwrap();
-        let c = q.push((32, 32), 2, job(4)).unwrap();
+        let a = q.push(key(32, 32), 2, job(4)).unwrap();
+        let b = q.push(key(64, 32), 1, job(3)).unwrap();
+        let c = q.push(key(32, 32), 2, job(4)).unwrap();
         assert_eq!(
-            q.push((32, 32), 1, job(3)).unwrap_err(),
+            q.push(key(32, 32), 1, job(3)).unwrap_err(),
             EngineError::QueueFull { capacity: 3 }
         );
         drop(b); // the client went away: its slot is free at once
         assert_eq!(q.len(), 2);
-        let _d = q.push((64, 32), 1, job(3)).unwrap();
+        let _d = q.push(key(64, 32), 1, job(3)).unwrap();
         // The oldest job and the next of the same size share a batch; the other size waits.
-        let batch = q.next_batch(4, Duration::ZERO).unwrap();
+        let batch = q.next_batch(&|_| 4, Duration::ZERO).unwrap();
         assert_eq!(
             batch.iter().map(|e| e.key).collect::<Vec<_>>(),
-            vec![(32, 32); 2]
+            vec![key(32, 32); 2]
         );
         assert_eq!(q.len(), 1);
         drop((a, c));
         q.close();
-        assert!(q.push((32, 32), 1, job(3)).is_err());
-        assert_eq!(q.next_batch(4, Duration::ZERO).unwrap()[0].key, (64, 32));
-        assert!(q.next_batch(4, Duration::ZERO).is_none());
+        assert!(q.push(key(32, 32), 1, job(3)).is_err());
+        assert_eq!(
+            q.next_batch(&|_| 4, Duration::ZERO).unwrap()[0].key,
+            key(64, 32)
+        );
+        assert!(q.next_batch(&|_| 4, Duration::ZERO).is_none());
     }
 
     #[test]
     fn a_dropped_ticket_flags_its_running_job() {
         let q = Arc::new(Queue::new(2, EngineMetrics::unregistered()));
-        let t = q.push((32, 32), 1, job(3)).unwrap();
-        let batch = q.next_batch(1, Duration::ZERO).unwrap();
+        let t = q.push(key(32, 32), 1, job(3)).unwrap();
+        let batch = q.next_batch(&|_| 1, Duration::ZERO).unwrap();
         assert_eq!(batch[0].stop_reason(Instant::now()), None);
         drop(t); // the client went away while a worker runs the job
         assert_eq!(
@@ -345,9 +362,9 @@ mod tests {
         let q = Arc::new(Queue::new(4, EngineMetrics::unregistered()));
         let mut late = job(3);
         late.deadline = Some(Instant::now());
-        let mut t = q.push((32, 32), 1, late).unwrap();
+        let mut t = q.push(key(32, 32), 1, late).unwrap();
         q.close();
-        assert!(q.next_batch(1, Duration::ZERO).is_none());
+        assert!(q.next_batch(&|_| 1, Duration::ZERO).is_none());
         let rt = tokio::runtime::Builder::new_current_thread()
             .build()
             .unwrap();

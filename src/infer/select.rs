@@ -162,6 +162,31 @@ impl CorrectorSpec {
         self.method.resolve_with(self.explicit_kind(), embedded)
     }
 
+    /// The other correctors a server can offer beside this one (a request's `method`): the
+    /// geometric corrector beside a learned one, and the learned model the weights hold (the
+    /// named file, else the embedded default) beside the geometric corrector.
+    pub fn alternatives(&self) -> Vec<CorrectorSpec> {
+        let primary = self.resolved_method();
+        let learned = self
+            .explicit_kind()
+            .or_else(WeightsKind::embedded)
+            .map(WeightsKind::method);
+        let mut out = Vec::new();
+        if primary != Method::Geometric {
+            out.push(Self {
+                method: Method::Geometric,
+                ..self.clone()
+            });
+        }
+        if let Some(m) = learned.filter(|&m| m != primary) {
+            out.push(Self {
+                method: m,
+                ..self.clone()
+            });
+        }
+        out
+    }
+
     /// Why `auto` chose the geometric corrector, for the log (`None` when it did not).
     pub fn auto_note(&self) -> Option<String> {
         if self.method != Method::Auto || self.resolved_method() != Method::Geometric {

@@ -21,6 +21,7 @@
 //! aligned b2t.
 
 mod align;
+mod warp;
 
 pub use align::{estimate, Calibration};
 

@@ -10,6 +10,7 @@ use super::{ApiError, AppState};
 use crate::engine::{Job, Ticket};
 use crate::imageio;
 use crate::pair::check_size;
+use crate::rig::Rig;
 use crate::timing::TimingSpec;
 use axum::body::Bytes;
 use axum::http::StatusCode;
@@ -28,7 +29,10 @@ pub struct Submission {
     pub expect_size: Option<(usize, usize)>,
     /// After this instant the work is useless.
     pub deadline: Instant,
-    // Per-request options to come (the rig calibration, `--rig`) are fields here.
+    /// The corrector by method (`None`: the server's primary one).
+    pub method: Option<String>,
+    /// The rig calibration to align b2t with (already resolved against the server's `--rig`).
+    pub rig: Option<Arc<Rig>>,
 }
 
 /// A pair handed to the engine.
@@ -180,6 +184,9 @@ pub async fn admit(state: &AppState, s: Submission) -> Result<Admitted, ApiError
         }
     }
     check_size(h, w)?;
+    if let Some(rig) = &s.rig {
+        rig.check_size((w, h))?;
+    }
     let n = s.timing.frame_count(h)?;
     if n > limits.max_frames {
         return Err(ApiError::too_large(format!(
@@ -192,12 +199,14 @@ pub async fn admit(state: &AppState, s: Submission) -> Result<Admitted, ApiError
         .budget
         .reserve(w.saturating_mul(h).saturating_mul(n.saturating_add(2)))?;
     let t = Instant::now();
-    let (t2b, b2t) = (s.t2b, s.b2t);
+    let (t2b, b2t, rig) = (s.t2b, s.b2t, s.rig);
     let (t2b, b2t) = tokio::task::spawn_blocking(move || {
-        Ok::<_, crate::Error>((
-            imageio::decode_pixels(&t2b, "t2b")?,
-            imageio::decode_pixels(&b2t, "b2t")?,
-        ))
+        let b2t = imageio::decode_pixels(&b2t, "b2t")?;
+        let b2t = match &rig {
+            Some(rig) => rig.apply_pixels(&b2t)?,
+            None => b2t,
+        };
+        Ok::<_, crate::Error>((imageio::decode_pixels(&t2b, "t2b")?, b2t))
     })
     .await
     .map_err(|e| ApiError::internal(format!("decoding stopped: {e}")))??;
@@ -207,6 +216,7 @@ pub async fn admit(state: &AppState, s: Submission) -> Result<Admitted, ApiError
         b2t,
         schedule,
         deadline: Some(s.deadline),
+        method: s.method,
     })?;
     Ok(Admitted {
         ticket,

@@ -32,7 +32,7 @@ pub struct ErrorBody {
 
 #[derive(Debug, Serialize, utoipa::ToSchema)]
 pub struct ErrorDetail {
-    /// Machine-readable: bad_request, invalid_image, size_changed, too_large,
+    /// Machine-readable: bad_request, bad_method, bad_rig, invalid_image, size_changed, too_large,
     /// unsupported_format, decode, unauthorized, overloaded, not_ready, shutting_down,
     /// too_many_sessions, timeout, internal, not_found, method_not_allowed, uri_too_long,
     /// unsupported_media_type.
@@ -112,6 +112,9 @@ impl From<EngineError> for ApiError {
             // Only reachable when a requester is gone; a status for the log.
             EngineError::Cancelled => Self::new(StatusCode::REQUEST_TIMEOUT, "cancelled", msg),
             EngineError::Invalid(_) => Self::new(StatusCode::BAD_REQUEST, "invalid_image", msg),
+            EngineError::UnknownMethod { .. } => {
+                Self::new(StatusCode::BAD_REQUEST, "bad_method", msg)
+            }
             EngineError::WorkerFailed(_) => Self::internal(msg),
         }
     }

@@ -7,6 +7,7 @@
 //!   metrics middleware. [`web`]: the embedded web page. [`openapi`]: `GET /openapi.json`.
 //! * [`admit`]: the one admission path of REST and WebSocket pairs (probe, size match, limits,
 //!   schedule, pixel budget, decode, submit).
+//! * [`options`]: the per-request `method` and `rig` options of REST and WebSocket.
 //! * [`auth`]: bearer tokens from `--api-keys-file` on `/v1/*`. [`body`]: draining unread
 //!   request bodies so that early errors reach the client. [`tls`]: the rustls listener.
 //! * [`error`]: [`ApiError`], the JSON error every route returns, and the middleware that turns
@@ -22,6 +23,7 @@ pub mod error;
 pub mod health;
 pub mod metrics;
 pub mod openapi;
+pub mod options;
 pub mod rest;
 pub mod tls;
 pub mod web;
@@ -112,6 +114,9 @@ pub struct ServerConfig {
     /// holds W·H·(2 + N). A pair beyond the budget gets 429 (413 if it exceeds the whole budget).
     pub max_inflight_pixels: usize,
     pub ws: WsConfig,
+    /// The rig calibration applied to every b2t image unless a request gives its own or
+    /// `rig=none` (`--rig`).
+    pub rig: Option<Arc<crate::rig::Rig>>,
 }
 
 /// The default `--max-inflight-pixels`: one request at the default limits (4096², 64 frames)
@@ -127,6 +132,7 @@ impl Default for ServerConfig {
             max_concurrent_requests: 256,
             max_inflight_pixels: DEFAULT_MAX_INFLIGHT_PIXELS,
             ws: WsConfig::default(),
+            rig: None,
         }
     }
 }

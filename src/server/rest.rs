@@ -2,6 +2,7 @@
 
 use super::admit::{admit, Submission};
 use super::encode::{self, Format};
+use super::options::{parse_method, RigChoice};
 use super::{ApiError, AppState};
 use crate::engine::{EngineError, EngineInfo};
 use crate::timing::{parse_times, FramesJson, Names, RawTiming};
@@ -66,6 +67,12 @@ pub struct CorrectParams {
     readout_us: Option<f64>,
     /// zip | multipart | apng | gif | json (overrides Accept).
     format: Option<String>,
+    /// auto (default: the server's corrector) | geometric | network | guided; `GET /v1/models`
+    /// lists what this server runs (`methods`).
+    method: Option<String>,
+    /// A rig calibration: the JSON text of a `rig.json` (as a form field or a file part), or
+    /// `none` to skip the server's `--rig`.
+    rig: Option<String>,
 }
 
 /// Parameters as given, before validation.
@@ -73,6 +80,8 @@ pub struct CorrectParams {
 struct RawParams {
     timing: RawTiming,
     format: Option<String>,
+    method: Option<Option<String>>,
+    rig: Option<RigChoice>,
 }
 
 fn parse_num<T: std::str::FromStr>(name: &str, v: &str) -> Result<T, ApiError> {
@@ -90,13 +99,17 @@ impl RawParams {
             "fps" if t.fps.is_none() => t.fps = Some(parse_num(name, value)?),
             "readout_us" if t.readout_us.is_none() => t.readout_us = Some(parse_num(name, value)?),
             "format" if self.format.is_none() => self.format = Some(value.to_string()),
+            "method" if self.method.is_none() => self.method = Some(parse_method(value)?),
+            "rig" if self.rig.is_none() => self.rig = Some(RigChoice::parse(value)?),
             // The API token (read by the auth layer), accepted here as a query parameter only.
             "token" if from_query => {}
-            "frames" | "times" | "fps" | "readout_us" | "format" => return Err(dup()),
+            "frames" | "times" | "fps" | "readout_us" | "format" | "method" | "rig" => {
+                return Err(dup())
+            }
             other => {
                 return Err(ApiError::bad_request(format!(
                     "unknown parameter {other:?} (expected t2b, b2t, frames, times, fps, \
-                     readout_us, format)"
+                     readout_us, format, method, rig)"
                 )))
             }
         }
@@ -216,6 +229,11 @@ async fn handle(
         ),
     };
     let timing = std::mem::take(&mut params.timing).validate(Names::API)?;
+    let method = params.method.flatten();
+    let rig = params
+        .rig
+        .unwrap_or_default()
+        .resolve(state.cfg.rig.as_ref());
     let admitted = admit(
         state,
         Submission {
@@ -224,17 +242,16 @@ async fn handle(
             timing: timing.clone(),
             expect_size: None,
             deadline,
+            method: method.clone(),
+            rig: rig.clone(),
         },
     )
     .await?;
     let decode_time = admitted.decode_time;
     // Dropping this future (client gone, deadline) drops the ticket: queued work is freed.
     let out = admitted.ticket.await?;
-    let model = state
-        .engine
-        .info()
-        .model
-        .ok_or_else(|| ApiError::internal("engine reports no model"))?;
+    let model = served_model(state, method.as_deref())?;
+    let method_name = model.method.clone();
     let manifest = FramesJson::new((out.width, out.height), &timing, model, &out.times);
     let t = Instant::now();
     let (out, encoded) = tokio::task::spawn_blocking(move || {
@@ -262,6 +279,11 @@ async fn handle(
         );
     }
     put("x-drsc-frames", out.frames.len().to_string());
+    put("x-drsc-method", method_name);
+    put(
+        "x-drsc-rig",
+        if rig.is_some() { "applied" } else { "none" }.into(),
+    );
     put("x-drsc-engine-ms", ms(out.timing.engine));
     put("x-drsc-queue-ms", ms(out.timing.queue_wait));
     put("x-drsc-decode-ms", ms(decode_time));
@@ -281,6 +303,19 @@ async fn handle(
     Ok(resp)
 }
 
+/// The corrector that ran a job asking for `method` (`None`: the primary one).
+pub(crate) fn served_model(
+    state: &AppState,
+    method: Option<&str>,
+) -> Result<crate::model_info::ModelInfo, ApiError> {
+    let info = state.engine.info();
+    let found = match method {
+        None => info.model,
+        Some(m) => info.methods.into_iter().find(|i| i.method == m),
+    };
+    found.ok_or_else(|| ApiError::internal("engine reports no model"))
+}
+
 /// `GET /v1/models`: the engine's [`EngineInfo`] (model, workers, batching, queue) and the
 /// server's limits.
 #[derive(Debug, Serialize, utoipa::ToSchema)]
@@ -296,6 +331,10 @@ pub struct ModelsBody {
     pub max_inflight_pixels: usize,
     /// Whether `/v1/*` requires an API token.
     pub auth_required: bool,
+    /// The server's `--rig` calibration, applied to every b2t image unless a request says
+    /// otherwise (`null`: none).
+    #[schema(value_type = Object)]
+    pub rig: Option<crate::rig::Rig>,
 }
 
 /// The loaded model and how it is served.
@@ -310,5 +349,6 @@ pub async fn models(State(state): State<AppState>) -> Json<ModelsBody> {
         max_body_bytes: l.max_body_bytes,
         max_inflight_pixels: state.cfg.max_inflight_pixels,
         auth_required: state.keys.is_some(),
+        rig: state.cfg.rig.as_deref().cloned(),
     })
 }

@@ -25,10 +25,12 @@
 
 use super::admit::{admit, Admitted, PixelPermit, Submission};
 use super::encode::EncodeResult;
+use super::options::{parse_method, RigChoice};
 use super::{ApiError, AppState};
 use crate::engine::{EngineError, Output};
 use crate::proto::v1::{self, client_message, config, server_message, ServerMessage};
 use crate::proto::SUBPROTOCOL_V1;
+use crate::rig::Rig;
 use crate::timing::{Names, RawTiming, TimingSpec};
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
@@ -98,6 +100,9 @@ struct StreamConfig {
     encoding: v1::Encoding,
     policy: v1::DropPolicy,
     window: u32,
+    /// The corrector by method (`None`: the server's).
+    method: Option<String>,
+    rig: Option<Arc<Rig>>,
 }
 
 /// Where a pair in flight stands.
@@ -492,19 +497,19 @@ impl Session {
         match self.validate(c) {
             Ok(cfg) => {
                 let window = cfg.window;
+                let served = super::rest::served_model(&self.state, cfg.method.as_deref()).ok();
+                let rig = cfg.rig.is_some();
                 self.cfg = Some(cfg);
-                let model = self
-                    .state
-                    .engine
-                    .info()
-                    .model
-                    .map(|m| format!("{} ({})", m.source, m.preset))
+                let (model, method) = served
+                    .map(|m| (format!("{} ({})", m.source, m.preset), m.method))
                     .unwrap_or_default();
                 ServerMessage {
                     msg: Some(server_message::Msg::Ready(v1::Ready {
                         window,
                         model,
                         max_frames: self.state.cfg.limits.max_frames as u32,
+                        method,
+                        rig,
                     })),
                 }
             }
@@ -544,11 +549,27 @@ impl Session {
             w => w.min(ws.max_window),
         }
         .max(1);
+        let method = parse_method(&c.method).map_err(|e| e.message)?;
+        if let Some(m) = &method {
+            let methods = self.state.engine.info().methods;
+            if !methods.iter().any(|i| &i.method == m) {
+                let served: Vec<&str> = methods.iter().map(|i| i.method.as_str()).collect();
+                return Err(format!(
+                    "method {m:?} is not served here; this server runs: {}",
+                    served.join(", ")
+                ));
+            }
+        }
+        let rig = RigChoice::parse(&c.rig)
+            .map_err(|e| e.message)?
+            .resolve(self.state.cfg.rig.as_ref());
         Ok(StreamConfig {
             timing,
             encoding,
             policy,
             window,
+            method,
+            rig,
         })
     }
 
@@ -655,6 +676,8 @@ impl Session {
             timing: cfg.timing.clone(),
             expect_size: self.size,
             deadline: Instant::now() + state.cfg.request_timeout,
+            method: cfg.method.clone(),
+            rig: cfg.rig.clone(),
         };
         let fut = async move { admit(&state, sub).await };
         let pending = Pending {

@@ -199,25 +199,13 @@ pub fn peak_rss_mb() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
-/// Applies the rig (if any) to an interleaved 8-bit b2t frame.
-fn align_b2t(rig: Option<&Rig>, rgb: Vec<u8>, w: usize, h: usize) -> Result<Vec<u8>> {
-    let Some(rig) = rig else {
-        return Ok(rgb);
-    };
-    let _g = tch::no_grad_guard();
-    let t = tch::Tensor::from_slice(&rgb)
-        .view([h as i64, w as i64, 3])
-        .permute([2, 0, 1])
-        .to_kind(tch::Kind::Float)
-        / 255.0;
-    let out = (rig.apply(&t) * 255.0)
-        .round()
-        .clamp(0.0, 255.0)
-        .to_kind(tch::Kind::Uint8)
-        .permute([1, 2, 0])
-        .contiguous()
-        .view([-1]);
-    Ok(Vec::<u8>::try_from(out)?)
+/// The b2t frame, aligned by the rig if there is one.
+fn align_b2t(rig: Option<&Rig>, rgb: Vec<u8>, w: usize, h: usize) -> Result<Pixels> {
+    let raw = Pixels::from_rgb8(w, h, rgb)?;
+    match rig {
+        Some(rig) => rig.apply_pixels(&raw),
+        None => Ok(raw),
+    }
 }
 
 /// Sink of GS frames: the encoder or the PNG folder.
@@ -360,9 +348,10 @@ pub fn correct_video(
                 (Some(a), Some(b)) => {
                     let job = Job {
                         t2b: Pixels::from_rgb8(w, h, a)?,
-                        b2t: Pixels::from_rgb8(w, h, align_b2t(job.rig.as_ref(), b, w, h)?)?,
+                        b2t: align_b2t(job.rig.as_ref(), b, w, h)?,
                         schedule: schedule.clone(),
                         deadline: None,
+                        method: None,
                     };
                     let ticket = engine.submit(job).map_err(|e| engine_error(next_pair, e))?;
                     inflight.push_back((next_pair, ticket));

@@ -67,6 +67,7 @@ impl Infer for FakeEngine {
     fn info(&self) -> EngineInfo {
         EngineInfo {
             model: Some(ModelInfo::geometric(tch::Device::Cpu)),
+            methods: vec![ModelInfo::geometric(tch::Device::Cpu)],
             workers: 1,
             threads_per_worker: None,
             max_batch: 1,

@@ -80,6 +80,9 @@ pub struct Opts {
     pub geometric: bool,
     /// `/v1/*` requires a token from this file (watched for changes).
     pub api_keys: Option<std::path::PathBuf>,
+    /// Workers also run the other corrector (geometric beside the network, the network beside
+    /// the geometric), which a request names with `method`.
+    pub alternative: bool,
 }
 
 impl Default for Opts {
@@ -111,11 +114,13 @@ impl Default for Opts {
                     max_sessions: 16,
                     max_session_bytes: 64 << 20,
                 },
+                rig: None,
             },
             fail_batches: 0,
             hold_warmup: None,
             geometric: false,
             api_keys: None,
+            alternative: false,
         }
     }
 }
@@ -157,8 +162,19 @@ impl TestServer {
             }
             Ok(Box::new(tiny_corrector(max_batch)))
         });
+        let mut factories = vec![factory];
+        if opts.alternative {
+            factories.push(Arc::new(move |_| {
+                Ok(if geometric {
+                    Box::new(tiny_corrector(max_batch)) as Box<dyn Correct>
+                } else {
+                    Box::new(drsc::infer::Geometric::default())
+                })
+            }));
+        }
         let metrics = Metrics::new().unwrap();
-        let engine = Engine::start(opts.engine, factory, hooks, metrics.engine.clone()).unwrap();
+        let engine =
+            Engine::start_with(opts.engine, factories, hooks, metrics.engine.clone()).unwrap();
         let mut state = AppState::new(engine.clone(), opts.server, metrics);
         if let Some(path) = &opts.api_keys {
             let keys = Arc::new(drsc::server::auth::ApiKeys::load(path).unwrap());

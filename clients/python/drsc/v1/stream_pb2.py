@@ -24,39 +24,39 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x14\x64rsc/v1/stream.proto\x12\x07\x64rsc.v1\"u\n\rClientMessage\x12!\n\x06\x63onfig\x18\x01 \x01(\x0b\x32\x0f.drsc.v1.ConfigH\x00\x12\x1d\n\x04pair\x18\x02 \x01(\x0b\x32\r.drsc.v1.PairH\x00\x12\x1b\n\x03\x65nd\x18\x03 \x01(\x0b\x32\x0c.drsc.v1.EndH\x00\x42\x05\n\x03msg\"\xc7\x01\n\x06\x43onfig\x12\x10\n\x06\x66rames\x18\x01 \x01(\rH\x00\x12\x1f\n\x05times\x18\x02 \x01(\x0b\x32\x0e.drsc.v1.TimesH\x00\x12\r\n\x03\x66ps\x18\x03 \x01(\x01H\x00\x12\x12\n\nreadout_us\x18\x04 \x01(\x01\x12#\n\x08\x65ncoding\x18\x05 \x01(\x0e\x32\x11.drsc.v1.Encoding\x12(\n\x0b\x64rop_policy\x18\x06 \x01(\x0e\x32\x13.drsc.v1.DropPolicy\x12\x0e\n\x06window\x18\x07 \x01(\rB\x08\n\x06timing\"\x16\n\x05Times\x12\r\n\x05times\x18\x01 \x03(\x01\"D\n\x04Pair\x12\x0b\n\x03seq\x18\x01 \x01(\x04\x12\x15\n\rcapture_ts_ns\x18\x02 \x01(\x03\x12\x0b\n\x03t2b\x18\x03 \x01(\x0c\x12\x0b\n\x03\x62\x32t\x18\x04 \x01(\x0c\"\x05\n\x03\x45nd\"\xe9\x01\n\rServerMessage\x12\x1f\n\x05ready\x18\x01 \x01(\x0b\x32\x0e.drsc.v1.ReadyH\x00\x12\x1f\n\x05\x66rame\x18\x02 \x01(\x0b\x32\x0e.drsc.v1.FrameH\x00\x12&\n\tpair_done\x18\x03 \x01(\x0b\x32\x11.drsc.v1.PairDoneH\x00\x12#\n\x07\x64ropped\x18\x04 \x01(\x0b\x32\x10.drsc.v1.DroppedH\x00\x12\x1f\n\x05\x65rror\x18\x05 \x01(\x0b\x32\x0e.drsc.v1.ErrorH\x00\x12!\n\x06\x63redit\x18\x06 \x01(\x0b\x32\x0f.drsc.v1.CreditH\x00\x42\x05\n\x03msg\":\n\x05Ready\x12\x0e\n\x06window\x18\x01 \x01(\r\x12\r\n\x05model\x18\x02 \x01(\t\x12\x12\n\nmax_frames\x18\x03 \x01(\r\"\xad\x01\n\x05\x46rame\x12\x0b\n\x03seq\x18\x01 \x01(\x04\x12\r\n\x05index\x18\x02 \x01(\r\x12\x0c\n\x04time\x18\x03 \x01(\x01\x12\x14\n\x0ctimestamp_ns\x18\x04 \x01(\x03\x12\x11\n\toffset_us\x18\x05 \x01(\x01\x12\r\n\x05width\x18\x06 \x01(\r\x12\x0e\n\x06height\x18\x07 \x01(\r\x12#\n\x08\x65ncoding\x18\x08 \x01(\x0e\x32\x11.drsc.v1.Encoding\x12\r\n\x05image\x18\t \x01(\x0c\":\n\x08PairDone\x12\x0b\n\x03seq\x18\x01 \x01(\x04\x12\x0e\n\x06\x66rames\x18\x02 \x01(\r\x12\x11\n\tengine_ms\x18\x03 \x01(\x01\"&\n\x07\x44ropped\x12\x0b\n\x03seq\x18\x01 \x01(\x04\x12\x0e\n\x06reason\x18\x02 \x01(\t\"@\n\x05\x45rror\x12\x10\n\x03seq\x18\x01 \x01(\x04H\x00\x88\x01\x01\x12\x0c\n\x04\x63ode\x18\x02 \x01(\t\x12\x0f\n\x07message\x18\x03 \x01(\tB\x06\n\x04_seq\"\x19\n\x06\x43redit\x12\x0f\n\x07\x63redits\x18\x01 \x01(\r*F\n\x08\x45ncoding\x12\x10\n\x0c\x45NCODING_PNG\x10\x00\x12\x11\n\rENCODING_JPEG\x10\x01\x12\x15\n\x11\x45NCODING_RAW_RGB8\x10\x02*@\n\nDropPolicy\x12\x15\n\x11\x44ROP_POLICY_BLOCK\x10\x00\x12\x1b\n\x17\x44ROP_POLICY_DROP_OLDEST\x10\x01\x62\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x14\x64rsc/v1/stream.proto\x12\x07\x64rsc.v1\"u\n\rClientMessage\x12!\n\x06\x63onfig\x18\x01 \x01(\x0b\x32\x0f.drsc.v1.ConfigH\x00\x12\x1d\n\x04pair\x18\x02 \x01(\x0b\x32\r.drsc.v1.PairH\x00\x12\x1b\n\x03\x65nd\x18\x03 \x01(\x0b\x32\x0c.drsc.v1.EndH\x00\x42\x05\n\x03msg\"\xe4\x01\n\x06\x43onfig\x12\x10\n\x06\x66rames\x18\x01 \x01(\rH\x00\x12\x1f\n\x05times\x18\x02 \x01(\x0b\x32\x0e.drsc.v1.TimesH\x00\x12\r\n\x03\x66ps\x18\x03 \x01(\x01H\x00\x12\x12\n\nreadout_us\x18\x04 \x01(\x01\x12#\n\x08\x65ncoding\x18\x05 \x01(\x0e\x32\x11.drsc.v1.Encoding\x12(\n\x0b\x64rop_policy\x18\x06 \x01(\x0e\x32\x13.drsc.v1.DropPolicy\x12\x0e\n\x06window\x18\x07 \x01(\r\x12\x0e\n\x06method\x18\x08 \x01(\t\x12\x0b\n\x03rig\x18\t \x01(\tB\x08\n\x06timing\"\x16\n\x05Times\x12\r\n\x05times\x18\x01 \x03(\x01\"D\n\x04Pair\x12\x0b\n\x03seq\x18\x01 \x01(\x04\x12\x15\n\rcapture_ts_ns\x18\x02 \x01(\x03\x12\x0b\n\x03t2b\x18\x03 \x01(\x0c\x12\x0b\n\x03\x62\x32t\x18\x04 \x01(\x0c\"\x05\n\x03\x45nd\"\xe9\x01\n\rServerMessage\x12\x1f\n\x05ready\x18\x01 \x01(\x0b\x32\x0e.drsc.v1.ReadyH\x00\x12\x1f\n\x05\x66rame\x18\x02 \x01(\x0b\x32\x0e.drsc.v1.FrameH\x00\x12&\n\tpair_done\x18\x03 \x01(\x0b\x32\x11.drsc.v1.PairDoneH\x00\x12#\n\x07\x64ropped\x18\x04 \x01(\x0b\x32\x10.drsc.v1.DroppedH\x00\x12\x1f\n\x05\x65rror\x18\x05 \x01(\x0b\x32\x0e.drsc.v1.ErrorH\x00\x12!\n\x06\x63redit\x18\x06 \x01(\x0b\x32\x0f.drsc.v1.CreditH\x00\x42\x05\n\x03msg\"W\n\x05Ready\x12\x0e\n\x06window\x18\x01 \x01(\r\x12\r\n\x05model\x18\x02 \x01(\t\x12\x12\n\nmax_frames\x18\x03 \x01(\r\x12\x0e\n\x06method\x18\x04 \x01(\t\x12\x0b\n\x03rig\x18\x05 \x01(\x08\"\xad\x01\n\x05\x46rame\x12\x0b\n\x03seq\x18\x01 \x01(\x04\x12\r\n\x05index\x18\x02 \x01(\r\x12\x0c\n\x04time\x18\x03 \x01(\x01\x12\x14\n\x0ctimestamp_ns\x18\x04 \x01(\x03\x12\x11\n\toffset_us\x18\x05 \x01(\x01\x12\r\n\x05width\x18\x06 \x01(\r\x12\x0e\n\x06height\x18\x07 \x01(\r\x12#\n\x08\x65ncoding\x18\x08 \x01(\x0e\x32\x11.drsc.v1.Encoding\x12\r\n\x05image\x18\t \x01(\x0c\":\n\x08PairDone\x12\x0b\n\x03seq\x18\x01 \x01(\x04\x12\x0e\n\x06\x66rames\x18\x02 \x01(\r\x12\x11\n\tengine_ms\x18\x03 \x01(\x01\"&\n\x07\x44ropped\x12\x0b\n\x03seq\x18\x01 \x01(\x04\x12\x0e\n\x06reason\x18\x02 \x01(\t\"@\n\x05\x45rror\x12\x10\n\x03seq\x18\x01 \x01(\x04H\x00\x88\x01\x01\x12\x0c\n\x04\x63ode\x18\x02 \x01(\t\x12\x0f\n\x07message\x18\x03 \x01(\tB\x06\n\x04_seq\"\x19\n\x06\x43redit\x12\x0f\n\x07\x63redits\x18\x01 \x01(\r*F\n\x08\x45ncoding\x12\x10\n\x0c\x45NCODING_PNG\x10\x00\x12\x11\n\rENCODING_JPEG\x10\x01\x12\x15\n\x11\x45NCODING_RAW_RGB8\x10\x02*@\n\nDropPolicy\x12\x15\n\x11\x44ROP_POLICY_BLOCK\x10\x00\x12\x1b\n\x17\x44ROP_POLICY_DROP_OLDEST\x10\x01\x62\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'drsc.v1.stream_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_ENCODING']._serialized_start=1120
-  _globals['_ENCODING']._serialized_end=1190
-  _globals['_DROPPOLICY']._serialized_start=1192
-  _globals['_DROPPOLICY']._serialized_end=1256
+  _globals['_ENCODING']._serialized_start=1178
+  _globals['_ENCODING']._serialized_end=1248
+  _globals['_DROPPOLICY']._serialized_start=1250
+  _globals['_DROPPOLICY']._serialized_end=1314
   _globals['_CLIENTMESSAGE']._serialized_start=33
   _globals['_CLIENTMESSAGE']._serialized_end=150
   _globals['_CONFIG']._serialized_start=153
-  _globals['_CONFIG']._serialized_end=352
-  _globals['_TIMES']._serialized_start=354
-  _globals['_TIMES']._serialized_end=376
-  _globals['_PAIR']._serialized_start=378
-  _globals['_PAIR']._serialized_end=446
-  _globals['_END']._serialized_start=448
-  _globals['_END']._serialized_end=453
-  _globals['_SERVERMESSAGE']._serialized_start=456
-  _globals['_SERVERMESSAGE']._serialized_end=689
-  _globals['_READY']._serialized_start=691
-  _globals['_READY']._serialized_end=749
-  _globals['_FRAME']._serialized_start=752
-  _globals['_FRAME']._serialized_end=925
-  _globals['_PAIRDONE']._serialized_start=927
-  _globals['_PAIRDONE']._serialized_end=985
-  _globals['_DROPPED']._serialized_start=987
-  _globals['_DROPPED']._serialized_end=1025
-  _globals['_ERROR']._serialized_start=1027
-  _globals['_ERROR']._serialized_end=1091
-  _globals['_CREDIT']._serialized_start=1093
-  _globals['_CREDIT']._serialized_end=1118
+  _globals['_CONFIG']._serialized_end=381
+  _globals['_TIMES']._serialized_start=383
+  _globals['_TIMES']._serialized_end=405
+  _globals['_PAIR']._serialized_start=407
+  _globals['_PAIR']._serialized_end=475
+  _globals['_END']._serialized_start=477
+  _globals['_END']._serialized_end=482
+  _globals['_SERVERMESSAGE']._serialized_start=485
+  _globals['_SERVERMESSAGE']._serialized_end=718
+  _globals['_READY']._serialized_start=720
+  _globals['_READY']._serialized_end=807
+  _globals['_FRAME']._serialized_start=810
+  _globals['_FRAME']._serialized_end=983
+  _globals['_PAIRDONE']._serialized_start=985
+  _globals['_PAIRDONE']._serialized_end=1043
+  _globals['_DROPPED']._serialized_start=1045
+  _globals['_DROPPED']._serialized_end=1083
+  _globals['_ERROR']._serialized_start=1085
+  _globals['_ERROR']._serialized_end=1149
+  _globals['_CREDIT']._serialized_start=1151
+  _globals['_CREDIT']._serialized_end=1176
 # @@protoc_insertion_point(module_scope)

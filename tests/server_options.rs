@@ -1,0 +1,311 @@
+//! Per-request correction options over REST and WebSocket: `method` (a corrector the server runs
+//! beside its primary one) and `rig` (a calibration for b2t: the request's own, the server's
+//! `--rig`, or `none`).
+
+use crate::common::server::*;
+use base64::Engine as _;
+use drsc::proto::v1::{self, client_message, server_message, ClientMessage, ServerMessage};
+use drsc::rig::{Orientation, Rig};
+use futures_util::{SinkExt, StreamExt};
+use prost::Message as _;
+use std::sync::Arc;
+use std::time::Duration;
+use tokio_tungstenite::tungstenite::{client::IntoClientRequest, Message};
+
+const W: u32 = 48;
+const H: u32 = 40;
+
+fn client() -> reqwest::Client {
+    reqwest::Client::builder()
+        .timeout(Duration::from_secs(60))
+        .build()
+        .unwrap()
+}
+
+/// `png` mirrored left to right: what a beam-splitter's reflected camera records.
+fn mirrored(png: &[u8]) -> Vec<u8> {
+    let img = image::load_from_memory(png).unwrap().to_rgb8();
+    let flipped = image::imageops::flip_horizontal(&img);
+    let mut c = std::io::Cursor::new(Vec::new());
+    flipped.write_to(&mut c, image::ImageFormat::Png).unwrap();
+    c.into_inner()
+}
+
+fn mirror_rig() -> Rig {
+    let mut rig = Rig::identity((W as usize, H as usize));
+    rig.orientation = Orientation::FlipHorizontal;
+    rig
+}
+
+/// One `format=json` request: its status, `x-drsc-method`, `x-drsc-rig` and decoded frames
+/// (or the error body).
+struct Answer {
+    status: u16,
+    method: String,
+    rig: String,
+    frames: Vec<Vec<u8>>,
+    body: serde_json::Value,
+}
+
+async fn correct(s: &TestServer, fields: &[(&str, String)], t2b: &[u8], b2t: &[u8]) -> Answer {
+    let mut f = form(t2b.to_vec(), b2t.to_vec());
+    for (k, v) in fields {
+        f = f.text(k.to_string(), v.clone());
+    }
+    let resp = client()
+        .post(s.url("/v1/correct?frames=3&format=json"))
+        .multipart(f)
+        .send()
+        .await
+        .unwrap();
+    let status = resp.status().as_u16();
+    let header = |k: &str| {
+        resp.headers()
+            .get(k)
+            .and_then(|v| v.to_str().ok())
+            .unwrap_or("")
+            .to_string()
+    };
+    let (method, rig) = (header("x-drsc-method"), header("x-drsc-rig"));
+    let body: serde_json::Value = resp.json().await.unwrap();
+    let frames = body["frames"]
+        .as_array()
+        .map(|fs| {
+            fs.iter()
+                .map(|f| {
+                    let png = base64::engine::general_purpose::STANDARD
+                        .decode(f["png_base64"].as_str().unwrap())
+                        .unwrap();
+                    decode_rgb8(&png).2
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    Answer {
+        status,
+        method,
+        rig,
+        frames,
+        body,
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_picks_a_corrector_the_server_runs() {
+    let s = TestServer::ready(Opts {
+        alternative: true,
+        ..Opts::default()
+    })
+    .await;
+    let models: serde_json::Value = client()
+        .get(s.url("/v1/models"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let methods: Vec<&str> = models["methods"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|m| m["method"].as_str().unwrap())
+        .collect();
+    assert_eq!(methods, ["network", "geometric"], "{models}");
+    assert_eq!(models["model"]["method"], "network");
+
+    let (a, b) = (png(W, H, 1), png(W, H, 2));
+    let primary = correct(&s, &[], &a, &b).await;
+    assert_eq!((primary.status, primary.method.as_str()), (200, "network"));
+    let auto = correct(&s, &[("method", "auto".into())], &a, &b).await;
+    assert_eq!(auto.frames, primary.frames);
+    let geo = correct(&s, &[("method", "geometric".into())], &a, &b).await;
+    assert_eq!((geo.status, geo.method.as_str()), (200, "geometric"));
+    assert_eq!(geo.body["model"]["method"], "geometric", "frames.json");
+    // The geometric corrector's frames, not the network's: the same as running it directly.
+    let pair = drsc::infer::RsPair::from_images(
+        &drsc::imageio::decode(&a, "t2b").unwrap(),
+        &drsc::imageio::decode(&b, "b2t").unwrap(),
+    )
+    .unwrap();
+    let direct = drsc::infer::correct_all(
+        &drsc::infer::Geometric::default(),
+        &pair,
+        &drsc::infer::Schedule::uniform(3).unwrap(),
+    )
+    .unwrap();
+    let direct = drsc::engine::batching::to_rgb8(&direct, H as usize, W as usize).unwrap();
+    assert_eq!(geo.frames, direct);
+    assert_ne!(geo.frames, primary.frames);
+
+    let missing = correct(&s, &[("method", "guided".into())], &a, &b).await;
+    assert_eq!(missing.status, 400);
+    assert_eq!(missing.body["error"]["code"], "bad_method");
+    let msg = missing.body["error"]["message"].as_str().unwrap();
+    assert!(
+        msg.contains("guided") && msg.contains("network, geometric"),
+        "{msg}"
+    );
+    let bad = correct(&s, &[("method", "best".into())], &a, &b).await;
+    assert_eq!(bad.status, 400);
+    assert!(bad.body["error"]["message"]
+        .as_str()
+        .unwrap()
+        .contains("\"best\""));
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rig_calibration_aligns_b2t_per_request_or_server_wide() {
+    let s = TestServer::ready(Opts {
+        geometric: true,
+        ..Opts::default()
+    })
+    .await;
+    let (a, b) = (png(W, H, 3), png(W, H, 4));
+    let raw_b = mirrored(&b);
+    let rig = serde_json::to_string(&mirror_rig()).unwrap();
+    let aligned = correct(&s, &[], &a, &b).await;
+    assert_eq!((aligned.status, aligned.rig.as_str()), (200, "none"));
+    let calibrated = correct(&s, &[("rig", rig.clone())], &a, &raw_b).await;
+    assert_eq!(
+        (calibrated.status, calibrated.rig.as_str()),
+        (200, "applied")
+    );
+    assert_eq!(
+        calibrated.frames, aligned.frames,
+        "the rig undoes the mirror"
+    );
+    let uncalibrated = correct(&s, &[], &a, &raw_b).await;
+    assert_ne!(uncalibrated.frames, aligned.frames);
+
+    // A rig for another frame size, and one that is not a rig.json: 400 naming the problem.
+    let other = serde_json::to_string(&Rig::identity((64, 48))).unwrap();
+    let wrong = correct(&s, &[("rig", other)], &a, &raw_b).await;
+    assert_eq!(wrong.status, 400);
+    let msg = wrong.body["error"]["message"].as_str().unwrap();
+    assert!(msg.contains("64x48") && msg.contains("48x40"), "{msg}");
+    let junk = correct(&s, &[("rig", "{\"version\": 1}".into())], &a, &raw_b).await;
+    assert_eq!(junk.status, 400);
+    assert_eq!(junk.body["error"]["code"], "bad_rig");
+    s.stop().await;
+
+    // The server's --rig applies to every pair unless a request says rig=none.
+    let mut opts = Opts {
+        geometric: true,
+        ..Opts::default()
+    };
+    opts.server.rig = Some(Arc::new(mirror_rig()));
+    let s = TestServer::ready(opts).await;
+    let served = correct(&s, &[], &a, &raw_b).await;
+    assert_eq!(served.rig, "applied");
+    assert_eq!(served.frames, aligned.frames);
+    let off = correct(&s, &[("rig", "none".into())], &a, &raw_b).await;
+    assert_eq!(off.rig, "none");
+    assert_eq!(off.frames, uncalibrated.frames);
+    let models: serde_json::Value = client()
+        .get(s.url("/v1/models"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(models["rig"]["orientation"], "flip_horizontal", "{models}");
+    s.stop().await;
+}
+
+async fn ws_config(s: &TestServer, method: &str, rig: &str) -> (Option<v1::Ready>, WsConn) {
+    let mut req = s.ws_url().into_client_request().unwrap();
+    req.headers_mut()
+        .insert("sec-websocket-protocol", "drsc.v1".parse().unwrap());
+    let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
+    let cfg = ClientMessage {
+        msg: Some(client_message::Msg::Config(v1::Config {
+            timing: Some(v1::config::Timing::Frames(3)),
+            encoding: v1::Encoding::RawRgb8 as i32,
+            method: method.into(),
+            rig: rig.into(),
+            ..Default::default()
+        })),
+    };
+    ws.send(Message::Binary(cfg.encode_to_vec().into()))
+        .await
+        .unwrap();
+    match next(&mut ws).await.msg {
+        Some(server_message::Msg::Ready(r)) => (Some(r), ws),
+        Some(server_message::Msg::Error(e)) => {
+            assert_eq!(e.code, "bad_config", "{e:?}");
+            (None, ws)
+        }
+        other => panic!("expected Ready or Error, got {other:?}"),
+    }
+}
+
+type WsConn =
+    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+async fn next(ws: &mut WsConn) -> ServerMessage {
+    loop {
+        let m = tokio::time::timeout(Duration::from_secs(30), ws.next())
+            .await
+            .expect("a server message within 30 s")
+            .expect("the stream is open")
+            .unwrap();
+        if let Message::Binary(b) = m {
+            return ServerMessage::decode(b.as_ref()).unwrap();
+        }
+    }
+}
+
+/// Sends one pair and returns its frames (raw RGB8).
+async fn ws_pair(ws: &mut WsConn, t2b: &[u8], b2t: &[u8]) -> Vec<Vec<u8>> {
+    let pair = ClientMessage {
+        msg: Some(client_message::Msg::Pair(v1::Pair {
+            seq: 1,
+            capture_ts_ns: 0,
+            t2b: t2b.to_vec(),
+            b2t: b2t.to_vec(),
+        })),
+    };
+    ws.send(Message::Binary(pair.encode_to_vec().into()))
+        .await
+        .unwrap();
+    let mut frames = Vec::new();
+    loop {
+        match next(ws).await.msg {
+            Some(server_message::Msg::Frame(f)) => frames.push(f.image),
+            Some(server_message::Msg::PairDone(_)) => return frames,
+            Some(server_message::Msg::Error(e)) => panic!("pair refused: {e:?}"),
+            _ => {}
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_config_names_its_method_and_rig() {
+    let s = TestServer::ready(Opts {
+        alternative: true,
+        ..Opts::default()
+    })
+    .await;
+    let (a, b) = (png(W, H, 5), png(W, H, 6));
+    let rig = serde_json::to_string(&mirror_rig()).unwrap();
+    let (ready, mut plain) = ws_config(&s, "geometric", "").await;
+    let ready = ready.expect("Ready");
+    assert_eq!((ready.method.as_str(), ready.rig), ("geometric", false));
+    let reference = ws_pair(&mut plain, &a, &b).await;
+    assert_eq!(reference.len(), 3);
+
+    let (ready, mut calibrated) = ws_config(&s, "geometric", &rig).await;
+    assert!(ready.expect("Ready").rig);
+    assert_eq!(ws_pair(&mut calibrated, &a, &mirrored(&b)).await, reference);
+
+    let (ready, mut network) = ws_config(&s, "", "").await;
+    assert_eq!(ready.expect("Ready").method, "network");
+    assert_ne!(ws_pair(&mut network, &a, &b).await, reference);
+
+    assert!(ws_config(&s, "guided", "").await.0.is_none(), "not served");
+    assert!(ws_config(&s, "", "{}").await.0.is_none(), "not a rig.json");
+    s.stop().await;
+}
