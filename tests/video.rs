@@ -273,9 +273,11 @@ fn correct_video_memory_stays_flat_on_a_long_clip() {
     let (long_mb, long_frames) = peak(&long, "long");
     assert_eq!((short_frames, long_frames), (short_n as u64, long_n as u64));
     // Holding the 900 extra pairs' decoded inputs would take 900 × 2 × 64·48·3 B = 16.6 MB as
-    // 8-bit and 4 × that as f32; their GS frames another 8.3 MB. Observed: +9 MB for the 900
-    // extra pairs on a loaded machine (about one GS frame per pair: under investigation), so
-    // the bound catches a leak of the inputs, not yet of the outputs.
+    // 8-bit and 4 × that as f32; their GS frames another 8.3 MB. Observed with the release
+    // binary (idle machine, 1 thread, MALLOC_ARENA_MAX=2): 219.5 MB for 150 pairs, 223.1 MB
+    // for 1050, 223.6 MB for 2050 — the growth is the allocator settling, and it stops (a
+    // leak of one frame per pair would add another 9 MB from 1050 to 2050). The debug binary
+    // has seen +9 MB from 150 to 1050 on a loaded machine, hence the margin.
     assert!(
         long_mb < short_mb + 16.0,
         "peak RSS {long_mb:.1} MB for {long_n} pairs vs {short_mb:.1} MB for {short_n}"
