@@ -22,19 +22,15 @@ fn client() -> reqwest::Client {
         .unwrap()
 }
 
-/// `png` mirrored left to right: what a beam-splitter's reflected camera records.
-fn mirrored(png: &[u8]) -> Vec<u8> {
-    let img = image::load_from_memory(png).unwrap().to_rgb8();
-    let flipped = image::imageops::flip_horizontal(&img);
-    let mut c = std::io::Cursor::new(Vec::new());
-    flipped.write_to(&mut c, image::ImageFormat::Png).unwrap();
-    c.into_inner()
-}
-
 fn mirror_rig() -> Rig {
     let mut rig = Rig::identity((W as usize, H as usize));
     rig.orientation = Orientation::FlipHorizontal;
     rig
+}
+
+async fn models(s: &TestServer) -> serde_json::Value {
+    let r = client().get(s.url("/v1/models")).send().await.unwrap();
+    r.json().await.unwrap()
 }
 
 /// One `format=json` request: its status, `x-drsc-method`, `x-drsc-rig` and decoded frames
@@ -97,14 +93,7 @@ async fn a_request_picks_a_corrector_the_server_runs() {
         ..Opts::default()
     })
     .await;
-    let models: serde_json::Value = client()
-        .get(s.url("/v1/models"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let models = models(&s).await;
     let methods: Vec<&str> = models["methods"]
         .as_array()
         .unwrap()
@@ -203,14 +192,7 @@ async fn a_rig_calibration_aligns_b2t_per_request_or_server_wide() {
     let off = correct(&s, &[("rig", "none".into())], &a, &raw_b).await;
     assert_eq!(off.rig, "none");
     assert_eq!(off.frames, uncalibrated.frames);
-    let models: serde_json::Value = client()
-        .get(s.url("/v1/models"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let models = models(&s).await;
     assert_eq!(models["rig"]["orientation"], "flip_horizontal", "{models}");
     s.stop().await;
 }

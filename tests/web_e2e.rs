@@ -180,16 +180,6 @@ impl Cdp {
     }
 }
 
-/// `png` mirrored left to right.
-fn mirrored(png: &[u8]) -> Vec<u8> {
-    let img = image::load_from_memory(png).unwrap().to_rgb8();
-    let mut c = std::io::Cursor::new(Vec::new());
-    image::imageops::flip_horizontal(&img)
-        .write_to(&mut c, image::ImageFormat::Png)
-        .unwrap();
-    c.into_inner()
-}
-
 /// A 48x40, 10 fps, 6-frame VP8 WebM test pattern (`ffmpeg`'s testsrc, shifted by `seed`).
 fn webm(path: &std::path::Path, seed: u32) {
     let ok = Command::new("ffmpeg")

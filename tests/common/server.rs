@@ -248,6 +248,16 @@ pub fn png(w: u32, h: u32, seed: u32) -> Vec<u8> {
     c.into_inner()
 }
 
+/// `png` mirrored left to right: what a beam-splitter's reflected camera records.
+pub fn mirrored(png: &[u8]) -> Vec<u8> {
+    let img = image::load_from_memory(png).unwrap().to_rgb8();
+    let mut c = std::io::Cursor::new(Vec::new());
+    image::imageops::flip_horizontal(&img)
+        .write_to(&mut c, image::ImageFormat::Png)
+        .unwrap();
+    c.into_inner()
+}
+
 /// The frames the engine must produce for a pair, computed directly (`[N]` RGB8 buffers).
 pub fn expected_frames(t2b: &[u8], b2t: &[u8], schedule: &Schedule) -> Vec<Vec<u8>> {
     let a = drsc::imageio::decode(t2b, "t2b").unwrap();
