@@ -27,6 +27,29 @@ fn serve_with_a_missing_model_file_fails_fast_naming_it() {
     );
 }
 
+#[test]
+fn serve_with_a_bad_rig_file_fails_fast_naming_it_and_the_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let rig = dir.path().join("rig.json");
+    std::fs::write(&rig, "{\"version\": 1, \"size\": [64, 48]}").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_drsc"))
+        .args(["serve", "--listen", "127.0.0.1:0", "--method", "geometric"])
+        .arg("--rig")
+        .arg(&rig)
+        .env_remove("DRSC_RIG")
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(3), "bad input exits 3");
+    let err = String::from_utf8_lossy(&out.stderr);
+    let line = err.lines().last().unwrap_or("");
+    assert!(
+        line.starts_with("drsc: error:")
+            && line.contains("rig.json")
+            && line.contains("orientation"),
+        "{err}"
+    );
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn stream_command_writes_the_frames_of_a_folder_of_pairs() {
     let s = TestServer::ready(Opts::default()).await;

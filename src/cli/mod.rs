@@ -120,7 +120,7 @@ pub const EXIT_OK: i32 = 0;
 /// Exit status for a usage error: bad flags or flag values (clap's own errors use it too), a
 /// device the machine lacks.
 pub const EXIT_USAGE: i32 = 2;
-/// Exit status for bad input: an image, weights, data or key file that cannot be used or
+/// Exit status for bad input: an image, weights, data, key or rig file that cannot be used or
 /// read, an address that cannot be bound.
 pub const EXIT_INPUT: i32 = 3;
 /// Exit status of an internal failure (libtorch, a bug), also when it ends the process
@@ -137,6 +137,7 @@ pub fn exit_code(e: &crate::Error) -> i32 {
         | Error::Decode { .. }
         | Error::Weights { .. }
         | Error::NoModel(_)
+        | Error::Rig { .. }
         | Error::Io { .. } => EXIT_INPUT,
         _ => EXIT_INTERNAL,
     }
