@@ -22,6 +22,7 @@
 //! * [`imageio`]: decoding (8/16-bit PNG, JPEG, gray or RGB) and encoding frames.
 //! * [`device`]: run-time CPU/CUDA selection.
 //! * [`threads`]: thread budgets (cores from cgroup quotas, split across workers).
+//! * [`alloc`]: allocator tunables for the tensor-heavy batch jobs.
 //! * [`timing`]: frame-time requests (`frames | times | fps + readout_us`) and `frames.json`.
 //! * [`video`]: video in and out through ffmpeg (probe, streaming decoder and encoder).
 //! * [`rig`]: rig calibration (`rig.json`: orientation, homography, gain/offset), estimation
@@ -34,6 +35,7 @@
 //!   and the load generator behind `drsc stream` and `drsc loadtest`.
 //! * [`cli`]: the `drsc` command line (thin; all logic lives in the modules above).
 
+pub mod alloc;
 pub mod cli;
 pub mod client;
 pub mod data;

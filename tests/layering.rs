@@ -8,6 +8,7 @@ use std::path::{Path, PathBuf};
 /// Layer of each top-level module; a module may only refer to modules of lower layers.
 const LAYERS: &[(&str, u32)] = &[
     ("error", 0),
+    ("alloc", 0),
     ("device", 0),
     ("threads", 0),
     ("proto", 0),

@@ -61,6 +61,7 @@ pub struct EvalArgs {
 }
 
 pub fn run(a: EvalArgs) -> Result<()> {
+    crate::alloc::keep_freed_memory();
     let mut data = match readers::open_split(&a.data, "test") {
         Some(d) => d?,
         None => readers::open(&a.data)?,

@@ -32,8 +32,8 @@ pub fn psnr(a: &Tensor, b: &Tensor, border: i64) -> f64 {
     20.0 * (255.0 / mse.sqrt()).log10()
 }
 
-/// The 11×11 Gaussian window (σ = 1.5) as `cv2.getGaussianKernel` ⊗ its transpose.
-fn window(device: tch::Device) -> Tensor {
+/// The 11-tap Gaussian (σ = 1.5) of `cv2.getGaussianKernel`, `[11]` f64.
+fn gaussian(device: tch::Device) -> Tensor {
     let k: Vec<f64> = (0..11)
         .map(|i| {
             let d = i as f64 - 5.0;
@@ -41,7 +41,12 @@ fn window(device: tch::Device) -> Tensor {
         })
         .collect();
     let s: f64 = k.iter().sum();
-    let g = Tensor::from_slice(&k).to_device(device) / s;
+    Tensor::from_slice(&k).to_device(device) / s
+}
+
+/// The 11×11 Gaussian window (σ = 1.5) as `cv2.getGaussianKernel` ⊗ its transpose.
+fn window(device: tch::Device) -> Tensor {
+    let g = gaussian(device);
     g.view([11, 1])
         .matmul(&g.view([1, 11]))
         .view([1, 1, 11, 11])
@@ -68,7 +73,8 @@ pub fn ssim(a: &Tensor, b: &Tensor, border: i64) -> f64 {
 /// PSNR and SSIM of every frame of `pred` against `gt` (both `[N, C, H, W]` in [0, 1]) in one
 /// pass: the same protocol as [`psnr`] and [`ssim`] (8-bit quantisation, border, MATLAB SSIM),
 /// with the SSIM convolutions batched over frames and channels in f32 (variances from data
-/// shifted by 128 so that f32 keeps them to ~1e-6 of [`ssim`]'s f64 values).
+/// shifted by 128 so that f32 keeps them to ~1e-6 of [`ssim`]'s f64 values) and separable (the
+/// window is the outer product of a 1-D Gaussian: 22 instead of 121 multiply-adds a pixel).
 pub fn psnr_ssim_frames(pred: &Tensor, gt: &Tensor, border: i64) -> (Vec<f64>, Vec<f64>) {
     let s = pred.size();
     let (n, c) = (s[0], s[1]);
@@ -92,8 +98,12 @@ pub fn psnr_ssim_frames(pred: &Tensor, gt: &Tensor, border: i64) -> (Vec<f64>, V
     let (h, w) = (cs[2], cs[3]);
     let flat = |x: &Tensor| x.to_kind(Kind::Float).reshape([n * c, 1, h, w]);
     let (a, b) = (flat(&a), flat(&b));
-    let win = window(a.device()).to_kind(Kind::Float);
-    let f = |x: &Tensor| x.conv2d(&win, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1);
+    let g = gaussian(a.device()).to_kind(Kind::Float);
+    let (gx, gy) = (g.view([1, 1, 1, 11]), g.view([1, 1, 11, 1]));
+    let f = |x: &Tensor| {
+        x.conv2d(&gx, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1)
+            .conv2d(&gy, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1)
+    };
     let (c1, c2) = ((0.01f64 * 255.0).powi(2), (0.03f64 * 255.0).powi(2));
     let (mu1, mu2) = (f(&a), f(&b));
     let (a0, b0) = (&a - 128.0, &b - 128.0);

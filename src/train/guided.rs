@@ -113,19 +113,6 @@ fn load(s: &Sample, with_gt: bool) -> Result<Loaded> {
     })
 }
 
-/// Keeps freed memory in the process instead of returning every large block to the system:
-/// a step allocates and frees hundreds of multi-megabyte tensors, and glibc's default (fresh
-/// `mmap` per block, zeroed page by page on first touch) made steps 3× slower (9.1 s vs 3.0 s
-/// for 4 pairs, measured on the 2-core CPU).
-fn keep_freed_memory() {
-    // SAFETY: mallopt only changes allocator tunables; called before the training threads start.
-    unsafe {
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 512 << 20);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
-        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
-    }
-}
-
 /// `x` without a `border`-pixel frame (the whole image when it is too small).
 fn inner(x: &Tensor, border: i64) -> Tensor {
     let s = x.size();
@@ -141,7 +128,7 @@ impl GuidedTrainer {
     /// Sets up a run in `out` (created); `resume` continues it exactly.
     pub fn new(cfg: TrainConfig, out: &Path, resume: bool) -> Result<Self> {
         cfg.validate()?;
-        keep_freed_memory();
+        crate::alloc::keep_freed_memory();
         if let Some(t) = cfg.threads {
             tch::set_num_threads(t.max(1) as i32);
         }
