@@ -18,13 +18,17 @@ fn serve_with_a_missing_model_file_fails_fast_naming_it() {
         .env_remove("DRSC_DEMO_WEIGHTS")
         .output()
         .unwrap();
+    let line = bad_input_error(&out);
+    assert!(line.contains("missing.safetensors"), "{line}");
+}
+
+/// The last stderr line of a command that must exit 3 (bad input) with `drsc: error: …`.
+fn bad_input_error(out: &std::process::Output) -> String {
     assert_eq!(out.status.code(), Some(3), "bad input exits 3");
     let err = String::from_utf8_lossy(&out.stderr);
-    let line = err.lines().last().unwrap_or("");
-    assert!(
-        line.starts_with("drsc: error:") && line.contains("missing.safetensors"),
-        "{err}"
-    );
+    let line = err.lines().last().unwrap_or("").to_string();
+    assert!(line.starts_with("drsc: error:"), "{err}");
+    line
 }
 
 #[test]
@@ -39,14 +43,10 @@ fn serve_with_a_bad_rig_file_fails_fast_naming_it_and_the_problem() {
         .env_remove("DRSC_RIG")
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(3), "bad input exits 3");
-    let err = String::from_utf8_lossy(&out.stderr);
-    let line = err.lines().last().unwrap_or("");
+    let line = bad_input_error(&out);
     assert!(
-        line.starts_with("drsc: error:")
-            && line.contains("rig.json")
-            && line.contains("orientation"),
-        "{err}"
+        line.contains("rig.json") && line.contains("orientation"),
+        "{line}"
     );
 }
 

@@ -127,6 +127,24 @@ pub struct EngineInfo {
     pub queue_capacity: usize,
 }
 
+/// The index of the corrector running `method` among `methods` (the engine's, primary first).
+///
+/// # Errors
+/// [`EngineError::UnknownMethod`] naming the methods there are.
+pub fn find_method(methods: &[ModelInfo], method: &str) -> Result<usize, EngineError> {
+    methods
+        .iter()
+        .position(|i| i.method == method)
+        .ok_or_else(|| EngineError::UnknownMethod {
+            asked: method.to_string(),
+            served: methods
+                .iter()
+                .map(|i| i.method.as_str())
+                .collect::<Vec<_>>()
+                .join(", "),
+        })
+}
+
 /// The engine as the server sees it. Object-safe, so tests can substitute a fake.
 pub trait Infer: Send + Sync + 'static {
     /// Queues a job without blocking.

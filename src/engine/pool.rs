@@ -249,16 +249,7 @@ impl Infer for Engine {
             };
             match &job.method {
                 None => 0,
-                Some(m) => methods.iter().position(|i| &i.method == m).ok_or_else(|| {
-                    EngineError::UnknownMethod {
-                        asked: m.clone(),
-                        served: methods
-                            .iter()
-                            .map(|i| i.method.as_str())
-                            .collect::<Vec<_>>()
-                            .join(", "),
-                    }
-                })?,
+                Some(m) => super::find_method(methods, m)?,
             }
         };
         let key = batch_key(corrector, job.t2b.height, job.t2b.width);

@@ -551,14 +551,8 @@ impl Session {
         .max(1);
         let method = parse_method(&c.method).map_err(|e| e.message)?;
         if let Some(m) = &method {
-            let methods = self.state.engine.info().methods;
-            if !methods.iter().any(|i| &i.method == m) {
-                let served: Vec<&str> = methods.iter().map(|i| i.method.as_str()).collect();
-                return Err(format!(
-                    "method {m:?} is not served here; this server runs: {}",
-                    served.join(", ")
-                ));
-            }
+            crate::engine::find_method(&self.state.engine.info().methods, m)
+                .map_err(|e| e.to_string())?;
         }
         let rig = RigChoice::parse(&c.rig)
             .map_err(|e| e.message)?
