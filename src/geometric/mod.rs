@@ -34,7 +34,11 @@ pub struct GeometricParams {
     pub flow: DisParams,
     /// `|1 − 2a − f_y/(H−1)|` below this gives no velocity evidence.
     pub min_factor: f64,
-    /// Smoothing of the velocity field, as a fraction of the (reduced) image diagonal.
+    /// Smoothing of the velocity field, as a fraction of the (reduced) image diagonal (σ at
+    /// least 0.3 px). The default, 0.0014 (σ ≈ 0.5 px at 256², 0.56 px on the 320×240 flow grid
+    /// of a 640×480 pair), keeps the DIS flow's motion boundaries: measured with `drsc eval`
+    /// against 0.01 (σ ≈ 3.6 px), +1.7 dB on occluding objects and +0.1 on camera motion on the
+    /// standard synthetic test split, +1.1 / −0.02 dB on the `--hard` one.
     pub smooth: f64,
     /// Fixed-point iterations for the sample position (the map contracts by `|v_y|/(H−1)` per
     /// step, a few hundredths for real motions: three steps leave ≪ 0.1 px).
@@ -54,7 +58,7 @@ impl Default for GeometricParams {
         Self {
             flow: DisParams::default(),
             min_factor: 0.05,
-            smooth: 0.01,
+            smooth: 0.0014,
             steps: 3,
             blend_tau: 0.05,
             max_side: 320,
@@ -205,6 +209,27 @@ impl GeometricCorrector {
             || sample::offsets(&v.0, (w, h), grid, t, false, steps),
             || sample::offsets(&v.1, (w, h), grid, t, true, steps),
         )
+    }
+
+    /// Both views' sample offsets `q − p` for time `t` at the full-resolution positions
+    /// `(xs[i], ys[j])` of a `w × h` frame (the pair given to [`Self::velocities`]): the flow
+    /// from the GS frame at `t` to each RS image, `(t2b, b2t)` on a `xs.len() × ys.len()` grid.
+    pub fn offsets_at(
+        &self,
+        v: &Velocities,
+        (w, h): (usize, usize),
+        xs: &[f32],
+        ys: &[f32],
+        t: f64,
+    ) -> (Flow, Flow) {
+        let (va, vb) = (flow_of(&v.t2b), flow_of(&v.b2t));
+        let (steps, t) = (self.params.steps, t as f32);
+        par::install(|| {
+            rayon::join(
+                || sample::offsets_at(&va, (w, h), xs, ys, t, false, steps),
+                || sample::offsets_at(&vb, (w, h), xs, ys, t, true, steps),
+            )
+        })
     }
 
     /// GS frame at normalised time `t`, `[1, 3, H, W]` (the pair given to [`Self::velocities`]).

@@ -21,19 +21,33 @@ pub fn offsets(
     b2t: bool,
     steps: usize,
 ) -> Flow {
-    let (lw, lh) = (gw, gh);
-    let (sx, sy) = (w as f32 / lw as f32, h as f32 / lh as f32);
+    let (sx, sy) = (w as f32 / gw as f32, h as f32 / gh as f32);
+    let xs: Vec<f32> = (0..gw).map(|x| (x as f32 + 0.5) * sx - 0.5).collect();
+    let ys: Vec<f32> = (0..gh).map(|y| (y as f32 + 0.5) * sy - 0.5).collect();
+    offsets_at(v, (w, h), &xs, &ys, t, b2t, steps)
+}
+
+/// [`offsets`] at the full-resolution positions `(xs[i], ys[j])` of a `xs.len() × ys.len()`
+/// grid (any placement, e.g. the half-resolution grid of a training patch).
+pub fn offsets_at(
+    v: &Flow,
+    (w, h): (usize, usize),
+    xs: &[f32],
+    ys: &[f32],
+    t: f32,
+    b2t: bool,
+    steps: usize,
+) -> Flow {
+    let (lw, lh) = (xs.len(), ys.len());
     let (vx, vy) = (w as f32 / v.u.w as f32, h as f32 / v.u.h as f32);
     let hm = (h as f32 - 1.0).max(1.0);
     let mut du = vec![0.0f32; lw * lh];
     let mut dv = vec![0.0f32; lw * lh];
-    du.par_chunks_mut(lw)
-        .zip(dv.par_chunks_mut(lw))
-        .enumerate()
-        .for_each(|(yl, (ur, vr))| {
-            let py = (yl as f32 + 0.5) * sy - 0.5;
-            for xl in 0..lw {
-                let px = (xl as f32 + 0.5) * sx - 0.5;
+    du.par_chunks_mut(lw.max(1))
+        .zip(dv.par_chunks_mut(lw.max(1)))
+        .zip(ys.par_iter())
+        .for_each(|((ur, vr), &py)| {
+            for (xl, &px) in xs.iter().enumerate() {
                 let (mut dx, mut dy) = (0.0f32, 0.0f32);
                 for _ in 0..steps {
                     let (qx, qy) = (px + dx, py + dy);

@@ -58,7 +58,8 @@ pub fn velocity(
     let cu = Plane { w, h, data: cu };
     let cv = Plane { w, h, data: cv };
     let diag = ((w * w + h * h) as f32).sqrt();
-    let sigma = (p.smooth as f32 * diag).max(1.0);
+    // Below ~0.3 px the blur is the identity; the floor keeps the kernel well formed.
+    let sigma = (p.smooth as f32 * diag).max(0.3);
     let (num_u, (num_v, den)) = rayon::join(
         || cu.blur(sigma),
         || rayon::join(|| cv.blur(sigma), || c.blur(sigma)),
