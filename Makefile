@@ -4,7 +4,7 @@
 CARGO ?= cargo
 ARGS ?=
 
-.PHONY: setup build serve test fmt lint bench data default-model guided-model clean-libtorch setup-cuda build-cuda deploy-check
+.PHONY: setup build serve test fmt lint bench data default-model guided-model selfdrsc-lite clean-libtorch setup-cuda build-cuda deploy-check
 
 setup:
 	@bash scripts/setup-libtorch.sh
@@ -36,6 +36,11 @@ default-model: setup
 # Trains the geometry-guided corrector (models/guided.md; about 40 min on 2 cores).
 guided-model: setup
 	bash scripts/train-guided-model.sh
+
+# Trains the lite SelfDRSC network: warm-up, stage 1, stage 2 (models/selfdrsc-lite.md; about
+# 55 min on 2 cores).
+selfdrsc-lite: setup
+	bash scripts/train-selfdrsc-lite.sh
 
 fmt:
 	$(CARGO) fmt --all

@@ -4,6 +4,8 @@
 use drsc::data::synth::{synth_from_images, SynthConfig};
 use drsc::eval::report::{evaluate, Subject};
 use drsc::infer::{Geometric, Model, NetworkCorrector};
+use drsc::train::optim::AdamW;
+use drsc::train::trainer::Targets;
 use drsc::train::{TrainConfig, Trainer};
 use std::path::{Path, PathBuf};
 use tch::Device;
@@ -204,4 +206,68 @@ fn smoke_config_trains_and_resumes_exactly() {
         );
     }
     assert!(rep.markdown().contains("**mean**"));
+}
+
+#[test]
+fn warmup_stage_pulls_the_flows_to_the_geometric_offsets_and_needs_gt() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = dataset(tmp.path());
+    let mut cfg = smoke_config(&data);
+    cfg.stage = drsc::train::Stage::Warmup;
+    cfg.warmup.max_side = 64;
+    cfg.validate_every = 0;
+    cfg.optim.lr = 1e-3;
+    let out = tmp.path().join("w");
+    let mut t = Trainer::new(cfg.clone(), &out, false).unwrap();
+    t.run(Some(4), |l| {
+        assert!(l.losses["flow"].is_finite() && l.losses["flow"] > 0.0);
+        assert!(l.losses["charbonnier"].is_finite());
+    })
+    .unwrap();
+    // On one fixed batch, optimiser steps on the warm-up loss pull the network's flows towards
+    // the geometric targets and its frames towards the GT (the gradient path of both terms).
+    let (batch, targets) = t.sample_batch_with_targets().unwrap();
+    assert!(matches!(targets, Targets::Warmup(_)));
+    let params: std::collections::BTreeMap<String, tch::Tensor> =
+        t.model.vs.variables().into_iter().collect();
+    let mut opt = AdamW::new(t.cfg.optim.adamw);
+    let mut terms = vec![];
+    for _ in 0..40 {
+        for p in params.values() {
+            let mut g = p.grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+        }
+        let l = t.losses_with(&batch, &targets);
+        l.total.backward();
+        opt.step(&params, 1e-3);
+        let v: std::collections::HashMap<_, _> = l.values().into_iter().collect();
+        terms.push((v["flow"], v["charbonnier"]));
+    }
+    let (f0, c0) = terms[0];
+    let (f1, c1) = terms[terms.len() - 1];
+    eprintln!("fixed batch: flow {f0} -> {f1}, frames {c0} -> {c1}");
+    assert!(f1 < 0.85 * f0, "flow term did not fall: {terms:?}");
+    assert!(c1 < c0, "GT frame term did not fall: {terms:?}");
+    let text = std::fs::read_to_string(out.join("log.jsonl")).unwrap();
+    assert!(text.contains("\"flow\"") && text.contains("\"stage\":0"));
+    // The warm-up checkpoint starts stage 1 (the published objective, no flow term).
+    let mut c1 = smoke_config(&data);
+    c1.init = Some(out.join("last.safetensors"));
+    c1.validate_every = 0;
+    let mut t = Trainer::new(c1, &tmp.path().join("s1"), false).unwrap();
+    t.run(Some(1), |l| assert!(!l.losses.contains_key("flow")))
+        .unwrap();
+
+    // Data without GT frames: a clear error naming the folder, before any step.
+    let seq = std::fs::read_dir(data.join("train"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.join("GS").is_dir())
+        .unwrap();
+    std::fs::remove_dir_all(seq.join("GS")).unwrap();
+    let e = Trainer::new(cfg, &tmp.path().join("nogt"), false).unwrap_err();
+    let msg = e.to_string();
+    assert!(msg.contains("GT") && msg.contains("warmup"), "{msg}");
 }

@@ -216,6 +216,36 @@ pub fn read_bgr(path: &Path) -> Result<Tensor> {
     Ok(img.to_tensor().flip([0]))
 }
 
+/// GT frames `idx` of a sample (grid indices into its 9 GT times), `[idx.len(), 3, H, W]` BGR.
+///
+/// # Errors
+/// A sample without GT frames (named), an unreadable frame, or frames whose size differs from
+/// `(w, h)`.
+pub fn load_gt_frames(s: &Sample, idx: &[usize], (w, h): (i64, i64)) -> Result<Tensor> {
+    let frames = idx
+        .iter()
+        .map(|&k| {
+            let p = s.gs.get(k).ok_or_else(|| {
+                Error::InvalidArgument(format!(
+                    "{}: no GT frame {k} (this stage needs data with GT, e.g. from drsc synth)",
+                    s.t2b.display()
+                ))
+            })?;
+            let f = read_bgr(p)?;
+            if f.size()[1..] != [h, w] {
+                return Err(Error::InvalidImage(format!(
+                    "{}: {}x{} GT frame for a {w}x{h} RS pair",
+                    p.display(),
+                    f.size()[2],
+                    f.size()[1]
+                )));
+            }
+            Ok(f)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(Tensor::stack(&frames, 0))
+}
+
 /// A loaded sample: `x` `[2, 3, H, W]` = `[t2b, b2t]` BGR, and the GT `[9, 3, H, W]` if any.
 #[derive(Debug)]
 pub struct Loaded {

@@ -15,6 +15,11 @@ use std::path::{Path, PathBuf};
 /// Training stage.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Stage {
+    /// Supervised warm-up on synthetic GT ([`WarmupConfig`]): the GT frames, plus the geometric
+    /// corrector's per-view sample offsets as targets of the network's flows. Not part of the
+    /// published recipe; it starts stage 1 from motion instead of from the "blend" plateau.
+    #[serde(rename = "warmup")]
+    Warmup,
     /// Self-supervised BDWarping losses from scratch.
     #[serde(rename = "1")]
     One,
@@ -26,6 +31,7 @@ pub enum Stage {
 impl Stage {
     pub fn number(self) -> u8 {
         match self {
+            Stage::Warmup => 0,
             Stage::One => 1,
             Stage::Two => 2,
         }
@@ -137,6 +143,37 @@ impl Default for DistillConfig {
     }
 }
 
+/// `[warmup]`: the supervised warm-up stage (`stage = "warmup"`, data with GT frames).
+///
+/// Loss = `frames·C(E, G) + census·P(E, G) + flow·Σ_l w_l·|F_l − D|`: `E` the network's three
+/// frames, `G` the GT frames at the same grid indices (0, m, 8), `F_l` the four flow estimates
+/// (`w` = 1/8, 1/4, 1/2, 1 from coarse to final), `D` the geometric corrector's sample offsets of
+/// each view at the three slot times (the flow from the GS frame to that RS image, computed from
+/// the two RS inputs of the full frame), at the flows' half resolution.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct WarmupConfig {
+    /// Weight of the Charbonnier term against the GT frames.
+    pub frames: f64,
+    /// Weight of the structure (census/perceptual) term against the GT frames.
+    pub census: f64,
+    /// Weight of the flow term (L1 in half-resolution pixels).
+    pub flow: f64,
+    /// The geometric corrector estimates its flow at this longer side at most.
+    pub max_side: i64,
+}
+
+impl Default for WarmupConfig {
+    fn default() -> Self {
+        Self {
+            frames: 1.0,
+            census: 0.1,
+            flow: 0.05,
+            max_side: 256,
+        }
+    }
+}
+
 /// `[pseudo]`: pseudo-targets from the training-free geometric corrector. No ground truth is
 /// involved: the targets are computed from the two RS inputs alone, so training stays
 /// self-supervised. They pull a fresh network out of the trivial "blend the inputs" solution that
@@ -244,8 +281,9 @@ pub struct TrainConfig {
     pub flow: FlowConfig,
     pub distill: DistillConfig,
     pub pseudo: PseudoConfig,
+    pub warmup: WarmupConfig,
     pub guided: GuidedTrainConfig,
-    /// Stage 1: start from these weights instead of the seeded initialisation (ignored when
+    /// Warm-up and stage 1: start from these weights instead of the seeded initialisation (ignored when
     /// resuming).
     pub init: Option<PathBuf>,
 }
@@ -272,6 +310,7 @@ impl Default for TrainConfig {
             flow: FlowConfig::default(),
             distill: DistillConfig::default(),
             pseudo: PseudoConfig::default(),
+            warmup: WarmupConfig::default(),
             guided: GuidedTrainConfig::default(),
             init: None,
         }
@@ -370,8 +409,23 @@ impl TrainConfig {
                 self.pseudo.max_side
             ));
         }
-        if self.stage == Stage::Two && self.pseudo.weight > 0.0 {
-            return bad("pseudo-targets are for stage 1; stage 2 distils its own teacher".into());
+        if self.stage != Stage::One && self.pseudo.weight > 0.0 {
+            return bad("pseudo-targets are for stage 1; stage 2 distils its own teacher and the warm-up has GT".into());
+        }
+        if self.stage == Stage::Warmup {
+            let w = &self.warmup;
+            let ok = |x: f64| x >= 0.0 && x.is_finite();
+            if !(ok(w.frames) && ok(w.census) && ok(w.flow)) || w.frames + w.census + w.flow <= 0.0
+            {
+                return bad(format!(
+                    "warmup.frames = {}, warmup.census = {}, warmup.flow = {}: each must be ≥ 0 and \
+                     one of them > 0",
+                    w.frames, w.census, w.flow
+                ));
+            }
+            if w.max_side < 32 {
+                return bad(format!("warmup.max_side = {}: must be ≥ 32", w.max_side));
+            }
         }
         if self.flow.estimator == FlowKind::Pwc && self.flow.pwc_weights.is_none() {
             return bad(
@@ -386,7 +440,7 @@ impl TrainConfig {
     /// The side of the patch the trained network sees.
     pub fn student_patch(&self) -> usize {
         match self.stage {
-            Stage::One => self.data.patch,
+            Stage::Warmup | Stage::One => self.data.patch,
             Stage::Two => self.data.patch - 2 * self.distill.crop,
         }
     }
@@ -439,6 +493,21 @@ mod tests {
             Path::new(""),
         );
         assert!(e.unwrap_err().to_string().contains("stage 1"));
+        // The warm-up stage: its weights are checked, pseudo-targets are refused.
+        let w = format!("stage = \"warmup\"\n{flow}");
+        let ok = TrainConfig::from_toml(&format!("{w}[warmup]\nflow = 0.1\n"), Path::new(""));
+        assert_eq!(ok.unwrap().warmup.flow, 0.1);
+        let e = TrainConfig::from_toml(&format!("{w}[warmup]\nflow = -1\n"), Path::new(""));
+        assert!(e.unwrap_err().to_string().contains("warmup.flow"));
+        let e = TrainConfig::from_toml(
+            &format!("{w}[warmup]\nframes = 0\ncensus = 0\nflow = 0\n"),
+            Path::new(""),
+        );
+        assert!(e.is_err(), "all warm-up weights zero");
+        let e = TrainConfig::from_toml(&format!("{w}[warmup]\nmax_side = 8\n"), Path::new(""));
+        assert!(e.unwrap_err().to_string().contains("warmup.max_side"));
+        let e = TrainConfig::from_toml(&format!("{w}[pseudo]\nweight = 1\n"), Path::new(""));
+        assert!(e.unwrap_err().to_string().contains("pseudo"));
         // Guided runs: their own checks, named by key.
         let g = "corrector = \"guided\"\n[guided]\n";
         let e = TrainConfig::from_toml(&format!("{g}times = 0\n"), Path::new(""));

@@ -6,6 +6,7 @@
 //! * [`objective`]: one step's forward pass and weighted loss terms (stage 1).
 //! * [`optim`]: AdamW, gradient clipping, the cosine schedule.
 //! * [`distill`]: stage 2 (self-distillation with a frozen or momentum teacher).
+//! * [`warmup`]: the supervised warm-up stage (synthetic GT frames, geometric flow targets).
 //! * [`pseudo`]: optional stage-1 pseudo-targets from the geometric corrector (no GT).
 //! * [`guided`]: the geometry-guided corrector (supervised on synthetic GT, or self-supervised).
 //! * [`trainer`]: the loop, logs, checkpoints, validation and exact resumption.
@@ -20,6 +21,7 @@ pub mod objective;
 pub mod optim;
 pub mod pseudo;
 pub mod trainer;
+pub mod warmup;
 
 pub use config::{Stage, TrainConfig};
 pub use guided::GuidedTrainer;

@@ -80,6 +80,8 @@ pub struct LossTerms {
     pub variation: Tensor,
     /// Stage 2 only: the weighted distillation part (already included above).
     pub distill: Option<Tensor>,
+    /// Warm-up only: the weighted flow-supervision term (included in `total`).
+    pub flow: Option<Tensor>,
     /// The backpropagated total.
     pub total: Tensor,
 }
@@ -96,6 +98,9 @@ impl LossTerms {
         ];
         if let Some(d) = &self.distill {
             out.push(("distill", v(d)));
+        }
+        if let Some(f) = &self.flow {
+            out.push(("flow", v(f)));
         }
         out
     }
@@ -171,6 +176,7 @@ impl Objective {
                 perceptual: perc,
                 variation: var,
                 distill,
+                flow: None,
                 total,
             },
         }

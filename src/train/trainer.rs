@@ -16,6 +16,7 @@ use super::losses::StructureLoss;
 use super::objective::{Batch, LossTerms, Objective};
 use super::optim::{clip_grad_norm, cosine_lr, AdamW};
 use super::pseudo::PseudoTargets;
+use super::warmup::{self, FlowTargets, WarmupTargets};
 use crate::data::patches::{patch_at, random_patch};
 use crate::data::readers::{self, Dataset};
 use crate::eval::score_frames;
@@ -125,6 +126,19 @@ pub struct Trainer {
     pub(super) cache: HashMap<usize, Tensor>,
     /// Stage-1 pseudo-targets (`[pseudo] weight > 0`).
     pub(super) pseudo: Option<PseudoTargets>,
+    /// The warm-up's flow targets (`stage = "warmup"`).
+    pub(super) warmup: Option<FlowTargets>,
+}
+
+/// What a batch is compared with besides its own inputs.
+#[derive(Debug)]
+pub enum Targets {
+    /// The published objectives (stage 1 without pseudo-targets, stage 2).
+    None,
+    /// Stage-1 pseudo-targets `[B, 9, P, P]`.
+    Pseudo(Tensor),
+    /// The warm-up's GT frames and flow targets.
+    Warmup(WarmupTargets),
 }
 
 fn find_data(root: &Path) -> Result<(Dataset, Option<Dataset>)> {
@@ -160,7 +174,15 @@ impl Trainer {
         // Seeded per-parameter streams, independent of libtorch's global generator (which any
         // other thread of the process may draw from).
         crate::init::fill_seeded(&model.vs, cfg.seed, crate::net::param_kind);
-        if let (Some(path), Stage::One, false) = (&cfg.init, cfg.stage, resume) {
+        if cfg.stage == Stage::Warmup && !train.has_gt() {
+            return Err(Error::InvalidArgument(format!(
+                "stage \"warmup\" trains on GT frames, and {} has pairs without them (use data \
+                 from drsc synth, or start at stage 1)",
+                cfg.data.path.display()
+            )));
+        }
+        let init_stage = matches!(cfg.stage, Stage::Warmup | Stage::One);
+        if let (Some(path), true, false) = (&cfg.init, init_stage, resume) {
             let w = WeightsFile::read(path)?;
             let icfg = w.resolve_config(Some(cfg.preset))?;
             model = Net::new(icfg, device);
@@ -191,6 +213,7 @@ impl Trainer {
             weights.distill_perceptual *= cfg.pseudo.weight;
             PseudoTargets::new(cfg.pseudo.max_side)
         });
+        let warmup = (cfg.stage == Stage::Warmup).then(|| FlowTargets::new(cfg.warmup.max_side));
         let obj = Objective {
             flow: flow_estimator(&cfg, device)?,
             structure: StructureLoss::new(cfg.vgg_weights.as_deref(), device)?,
@@ -211,6 +234,7 @@ impl Trainer {
             valid,
             cache: HashMap::new(),
             pseudo,
+            warmup,
         };
         if resume {
             t.resume()?;
@@ -251,9 +275,10 @@ impl Trainer {
         Ok(self.sample_batch_with_targets()?.0)
     }
 
-    /// [`Trainer::sample_batch`] with the pseudo-targets `[B, 9, P, P]` when configured.
-    pub fn sample_batch_with_targets(&mut self) -> Result<(Batch, Option<Tensor>)> {
-        let (mut xs, mut es, mut ps, mut ts) = (vec![], vec![], vec![], vec![]);
+    /// [`Trainer::sample_batch`] with the targets of the configured objective: pseudo-targets,
+    /// or the warm-up's GT frames (grid indices 0, m, 8 of each patch) and flow targets.
+    pub fn sample_batch_with_targets(&mut self) -> Result<(Batch, Targets)> {
+        let (mut xs, mut es, mut ps, mut ts, mut fs) = (vec![], vec![], vec![], vec![], vec![]);
         for _ in 0..self.cfg.data.batch {
             let i = self.rng.gen_range(0..self.train.len());
             let x = self.frames(i)?;
@@ -261,11 +286,34 @@ impl Trainer {
             if let Some(pt) = self.pseudo.as_mut() {
                 ts.push(pt.targets(i, &x, &p)?);
             }
+            if let Some(ft) = self.warmup.as_mut() {
+                let cpu = x.to_device(Device::Cpu);
+                fs.push(ft.targets(i, &cpu, &p));
+                let s = cpu.size();
+                let side = self.cfg.data.patch as i64;
+                let gt = readers::load_gt_frames(
+                    &self.train.samples[i],
+                    &[0, p.m, crate::data::patches::GRID - 1],
+                    (s[3], s[2]),
+                )?
+                .narrow(2, p.top as i64, side)
+                .narrow(3, p.left as i64, side)
+                .reshape([9, side, side]);
+                ts.push(gt);
+            }
             xs.push(p.x);
             es.push(p.enc);
             ps.push(p.prior);
         }
-        let targets = (!ts.is_empty()).then(|| Tensor::stack(&ts, 0).to_device(self.device));
+        let stack = |v: &[Tensor]| Tensor::stack(v, 0).to_device(self.device);
+        let targets = match (ts.is_empty(), fs.is_empty()) {
+            (true, _) => Targets::None,
+            (false, true) => Targets::Pseudo(stack(&ts)),
+            (false, false) => Targets::Warmup(WarmupTargets {
+                frames: stack(&ts),
+                flows: stack(&fs),
+            }),
+        };
         Ok((
             Batch {
                 x: Tensor::stack(&xs, 0),
@@ -279,12 +327,16 @@ impl Trainer {
     /// The loss terms on `b` (stage 2: teacher targets and the student crop included; stage 1:
     /// the pseudo-targets when given).
     pub fn losses(&self, b: &Batch) -> LossTerms {
-        self.losses_with(b, None)
+        self.losses_with(b, &Targets::None)
     }
 
-    fn losses_with(&self, b: &Batch, pseudo: Option<&Tensor>) -> LossTerms {
-        let run = || match (&self.teacher, self.cfg.stage) {
-            (Some(t), Stage::Two) => {
+    /// The loss terms on `b` against `targets` (the warm-up's, or stage-1 pseudo-targets).
+    pub fn losses_with(&self, b: &Batch, targets: &Targets) -> LossTerms {
+        let run = || match (&self.teacher, self.cfg.stage, targets) {
+            (_, Stage::Warmup, Targets::Warmup(t)) => {
+                warmup::step(&self.model.net, b, t, &self.cfg.warmup, &self.obj.structure)
+            }
+            (Some(t), Stage::Two, _) => {
                 distill::step(
                     &self.obj,
                     &self.model.net,
@@ -294,7 +346,8 @@ impl Trainer {
                 )
                 .losses
             }
-            _ => self.obj.step(&self.model.net, b, pseudo).losses,
+            (_, _, Targets::Pseudo(p)) => self.obj.step(&self.model.net, b, Some(p)).losses,
+            _ => self.obj.step(&self.model.net, b, None).losses,
         };
         let bf16 = self.cfg.precision == TrainPrecision::Bf16 && self.device.is_cuda();
         if bf16 {
@@ -310,7 +363,7 @@ impl Trainer {
         self.step += 1;
         let o = &self.cfg.optim;
         let lr = cosine_lr(o.lr, o.eta_min, o.period, self.step);
-        let (b, pseudo) = self.sample_batch_with_targets()?;
+        let (b, targets) = self.sample_batch_with_targets()?;
         let params = self.model.params();
         for p in params.values() {
             let mut g = p.grad();
@@ -318,7 +371,7 @@ impl Trainer {
                 let _ = g.zero_();
             }
         }
-        let l = self.losses_with(&b, pseudo.as_ref());
+        let l = self.losses_with(&b, &targets);
         l.total.backward();
         let gn = clip_grad_norm(&params, self.cfg.optim.clip);
         self.opt.step(&params, lr);

@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# Reproduces models/selfdrsc-lite.safetensors (see models/selfdrsc-lite.md), the lite SelfDRSC
+# network: photos → synthetic dual RS data → supervised warm-up (GT frames, geometric flow
+# targets) → stage 1 (self-supervised BDWarping, as published) → stage 2 (self-distillation) →
+# float16 export → evaluation on the held-out test split, recorded in the model file (what
+# `--method auto` reads). Each stage resumes where it stopped: rerun the script after an
+# interruption. On a CUDA machine (device = "auto") the same script runs on the GPU.
+# Usage: scripts/train-selfdrsc-lite.sh   (about 55 min on 2 CPU cores; `make selfdrsc-lite`)
+set -euo pipefail
+cd "$(dirname "$0")/.."
+WARMUP_STEPS=${WARMUP_STEPS:-1000}
+STAGE1_STEPS=${STAGE1_STEPS:-150}
+STAGE2_STEPS=${STAGE2_STEPS:-60}
+bash scripts/setup-libtorch.sh
+cargo build --release --locked
+drsc=./target/release/drsc
+bash scripts/fetch-photos.sh
+if [ ! -f .data/synth/synth.json ]; then
+  "$drsc" synth --images .data/photos --out .data/synth --sequences 300 --pairs-per-seq 4 \
+    --objects 0.6 --max-motion 20 --seed 1 --no-flows
+fi
+# Steps already done by a run (0 before it starts).
+done_steps() {
+  python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["step"])' "$1/state.json" 2>/dev/null || echo 0
+}
+run_stage() { # config, out, steps
+  local have
+  have=$(done_steps "$2")
+  if [ "$have" -lt "$3" ]; then
+    local resume=()
+    [ "$have" -gt 0 ] && resume=(--resume)
+    "$drsc" train --config "$1" --out "$2" "${resume[@]}" --max-steps $(($3 - have))
+  fi
+}
+run_stage configs/lite-warmup.toml runs/lite-warmup "$WARMUP_STEPS"
+run_stage configs/lite-stage1-warm.toml runs/lite-stage1-warm "$STAGE1_STEPS"
+run_stage configs/lite-stage2-warm.toml runs/lite-stage2-warm "$STAGE2_STEPS"
+mkdir -p models
+"$drsc" convert runs/lite-stage2-warm/last.safetensors models/selfdrsc-lite.safetensors --half
+"$drsc" eval --data .data/synth --model models/selfdrsc-lite.safetensors \
+  --compare warmup=runs/lite-warmup/last.safetensors --compare stage1=runs/lite-stage1-warm/last.safetensors \
+  --json models/selfdrsc-lite-eval.json --markdown models/selfdrsc-lite-eval.md --record
