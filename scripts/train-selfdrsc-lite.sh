@@ -8,7 +8,7 @@
 # Usage: scripts/train-selfdrsc-lite.sh   (about 55 min on 2 CPU cores; `make selfdrsc-lite`)
 set -euo pipefail
 cd "$(dirname "$0")/.."
-WARMUP_STEPS=${WARMUP_STEPS:-1000}
+WARMUP_STEPS=${WARMUP_STEPS:-600}
 STAGE1_STEPS=${STAGE1_STEPS:-150}
 STAGE2_STEPS=${STAGE2_STEPS:-60}
 bash scripts/setup-libtorch.sh
