@@ -6,16 +6,8 @@
 # rerun the script after an interruption. Usage: scripts/train-guided-model.sh (about 40 min on
 # 2 CPU cores; `make guided-model`).
 set -euo pipefail
-cd "$(dirname "$0")/.."
 STEPS=${STEPS:-1500}
-bash scripts/setup-libtorch.sh
-cargo build --release --locked
-drsc=./target/release/drsc
-bash scripts/fetch-photos.sh
-if [ ! -f .data/synth/synth.json ]; then
-  "$drsc" synth --images .data/photos --out .data/synth --sequences 300 --pairs-per-seq 4 \
-    --objects 0.6 --max-motion 20 --seed 1 --no-flows
-fi
+source "$(dirname "$0")/train-common.sh"
 if [ ! -f .data/synth-hard/synth.json ]; then
   "$drsc" synth --images .data/photos --out .data/synth-hard --sequences 150 --pairs-per-seq 4 \
     --objects 0.7 --max-motion 20 --hard --seed 1 --no-flows
@@ -31,13 +23,7 @@ for split in train valid; do
   done
 done
 out=runs/guided
-have=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["step"])' "$out/state.json" 2>/dev/null || echo 0)
-if [ "$have" -lt "$STEPS" ]; then
-  resume=()
-  [ "$have" -gt 0 ] && resume=(--resume)
-  "$drsc" train --config configs/guided-supervised.toml --out "$out" "${resume[@]}" \
-    --max-steps $((STEPS - have))
-fi
+run_stage configs/guided-supervised.toml "$out" "$STEPS"
 mkdir -p models
 # The last step (validation on 16 mixed pairs is too noisy to pick a checkpoint).
 cp "$out/last.safetensors" models/guided.safetensors

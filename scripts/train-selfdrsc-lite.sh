@@ -7,31 +7,10 @@
 # interruption. On a CUDA machine (device = "auto") the same script runs on the GPU.
 # Usage: scripts/train-selfdrsc-lite.sh   (about 55 min on 2 CPU cores; `make selfdrsc-lite`)
 set -euo pipefail
-cd "$(dirname "$0")/.."
 WARMUP_STEPS=${WARMUP_STEPS:-600}
 STAGE1_STEPS=${STAGE1_STEPS:-150}
 STAGE2_STEPS=${STAGE2_STEPS:-60}
-bash scripts/setup-libtorch.sh
-cargo build --release --locked
-drsc=./target/release/drsc
-bash scripts/fetch-photos.sh
-if [ ! -f .data/synth/synth.json ]; then
-  "$drsc" synth --images .data/photos --out .data/synth --sequences 300 --pairs-per-seq 4 \
-    --objects 0.6 --max-motion 20 --seed 1 --no-flows
-fi
-# Steps already done by a run (0 before it starts).
-done_steps() {
-  python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["step"])' "$1/state.json" 2>/dev/null || echo 0
-}
-run_stage() { # config, out, steps
-  local have
-  have=$(done_steps "$2")
-  if [ "$have" -lt "$3" ]; then
-    local resume=()
-    [ "$have" -gt 0 ] && resume=(--resume)
-    "$drsc" train --config "$1" --out "$2" "${resume[@]}" --max-steps $(($3 - have))
-  fi
-}
+source "$(dirname "$0")/train-common.sh"
 run_stage configs/lite-warmup.toml runs/lite-warmup "$WARMUP_STEPS"
 run_stage configs/lite-stage1-warm.toml runs/lite-stage1-warm "$STAGE1_STEPS"
 run_stage configs/lite-stage2-warm.toml runs/lite-stage2-warm "$STAGE2_STEPS"
