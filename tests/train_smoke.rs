@@ -4,7 +4,7 @@
 use drsc::data::synth::{synth_from_images, SynthConfig};
 use drsc::eval::report::{evaluate, Subject};
 use drsc::infer::{Geometric, Model, NetworkCorrector};
-use drsc::train::optim::AdamW;
+use drsc::train::optim::{zero_grad, AdamW};
 use drsc::train::trainer::Targets;
 use drsc::train::{TrainConfig, Trainer};
 use std::path::{Path, PathBuf};
@@ -233,12 +233,7 @@ fn warmup_stage_pulls_the_flows_to_the_geometric_offsets_and_needs_gt() {
     let mut opt = AdamW::new(t.cfg.optim.adamw);
     let mut terms = vec![];
     for _ in 0..40 {
-        for p in params.values() {
-            let mut g = p.grad();
-            if g.defined() {
-                let _ = g.zero_();
-            }
-        }
+        zero_grad(&params);
         let l = t.losses_with(&batch, &targets);
         l.total.backward();
         opt.step(&params, 1e-3);

@@ -28,6 +28,14 @@ pub struct Patch {
     pub left: usize,
 }
 
+impl Patch {
+    /// The grid indices of the network's three output slots: 0, `m`, `GRID − 1` (the GT frames
+    /// and geometric times its outputs are compared with).
+    pub fn slots(&self) -> [usize; 3] {
+        [0, self.m, GRID - 1]
+    }
+}
+
 /// `[6, h, w]`: the encoding for grid index `m`, rows `top..top+h` of a frame of height `h_full`.
 pub fn encoding_crop(
     h_full: usize,

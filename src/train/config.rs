@@ -283,8 +283,8 @@ pub struct TrainConfig {
     pub pseudo: PseudoConfig,
     pub warmup: WarmupConfig,
     pub guided: GuidedTrainConfig,
-    /// Warm-up and stage 1: start from these weights instead of the seeded initialisation (ignored when
-    /// resuming).
+    /// Warm-up and stage 1: start from these weights instead of the seeded initialisation
+    /// (ignored when resuming).
     pub init: Option<PathBuf>,
 }
 

@@ -16,7 +16,7 @@
 use super::checkpoint::{read_state, restore_optim_and_rng, save_optim, write_state, TrainState};
 use super::config::{GuidedObjective, TrainConfig};
 use super::losses::census;
-use super::optim::{clip_grad_norm, cosine_lr, AdamW};
+use super::optim::{clip_grad_norm, cosine_lr, zero_grad, AdamW};
 use super::trainer::{append_jsonl, StepLog, ValidLog};
 use crate::data::readers::{self, Dataset, Sample};
 use crate::eval::score_frames;
@@ -310,12 +310,7 @@ impl GuidedTrainer {
         let o = self.cfg.optim.clone();
         let lr = cosine_lr(o.lr, o.eta_min, o.period, self.step);
         let params = self.params();
-        for p in params.values() {
-            let mut g = p.grad();
-            if g.defined() {
-                let _ = g.zero_();
-            }
-        }
+        zero_grad(&params);
         let n = self.cfg.data.batch;
         let (mut total, mut ch, mut ce) = (0.0, 0.0, 0.0);
         for _ in 0..n {

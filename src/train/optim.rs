@@ -127,6 +127,16 @@ pub fn grad_norm(params: &BTreeMap<String, Tensor>) -> f64 {
     sq.sqrt()
 }
 
+/// Zeroes the accumulated gradient of every parameter that has one (before a backward pass).
+pub fn zero_grad(params: &BTreeMap<String, Tensor>) {
+    for p in params.values() {
+        let mut g = p.grad();
+        if g.defined() {
+            let _ = g.zero_();
+        }
+    }
+}
+
 /// `clip_grad_norm_(params, max_norm)`: scales every gradient by `min(1, max/(norm + 1e-6))`.
 /// Returns the norm before clipping.
 pub fn clip_grad_norm(params: &BTreeMap<String, Tensor>, max_norm: f64) -> f64 {

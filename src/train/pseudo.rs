@@ -60,7 +60,7 @@ impl PseudoTargets {
         };
         let side = p.x.size()[3];
         let mut frames = Vec::with_capacity(3);
-        for unit in [0, p.m, GRID - 1] {
+        for unit in p.slots() {
             let f = self.corrector.run(&[(prep, unit..unit + 1)])?;
             let f = rgb_to_bgr(&f[0].squeeze_dim(0), 0)
                 .narrow(1, p.top as i64, side)

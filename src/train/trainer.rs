@@ -14,7 +14,7 @@ use super::config::{Stage, TrainConfig, TrainPrecision};
 use super::distill;
 use super::losses::StructureLoss;
 use super::objective::{Batch, LossTerms, Objective};
-use super::optim::{clip_grad_norm, cosine_lr, AdamW};
+use super::optim::{clip_grad_norm, cosine_lr, zero_grad, AdamW};
 use super::pseudo::PseudoTargets;
 use super::warmup::{self, FlowTargets, WarmupTargets};
 use crate::data::patches::{patch_at, random_patch};
@@ -287,18 +287,13 @@ impl Trainer {
                 ts.push(pt.targets(i, &x, &p)?);
             }
             if let Some(ft) = self.warmup.as_mut() {
-                let cpu = x.to_device(Device::Cpu);
-                fs.push(ft.targets(i, &cpu, &p));
-                let s = cpu.size();
+                fs.push(ft.targets(i, &x, &p));
+                let s = x.size();
                 let side = self.cfg.data.patch as i64;
-                let gt = readers::load_gt_frames(
-                    &self.train.samples[i],
-                    &[0, p.m, crate::data::patches::GRID - 1],
-                    (s[3], s[2]),
-                )?
-                .narrow(2, p.top as i64, side)
-                .narrow(3, p.left as i64, side)
-                .reshape([9, side, side]);
+                let gt = readers::load_gt_frames(&self.train.samples[i], &p.slots(), (s[3], s[2]))?
+                    .narrow(2, p.top as i64, side)
+                    .narrow(3, p.left as i64, side)
+                    .reshape([9, side, side]);
                 ts.push(gt);
             }
             xs.push(p.x);
@@ -365,12 +360,7 @@ impl Trainer {
         let lr = cosine_lr(o.lr, o.eta_min, o.period, self.step);
         let (b, targets) = self.sample_batch_with_targets()?;
         let params = self.model.params();
-        for p in params.values() {
-            let mut g = p.grad();
-            if g.defined() {
-                let _ = g.zero_();
-            }
-        }
+        zero_grad(&params);
         let l = self.losses_with(&b, &targets);
         l.total.backward();
         let gn = clip_grad_norm(&params, self.cfg.optim.clip);

@@ -52,8 +52,8 @@ impl FlowTargets {
         }
     }
 
-    /// `[12, P/2, P/2]` flow targets of patch `p` of training pair `i` (full frames `x`
-    /// `[2, 3, H, W]`, BGR, on the CPU): each view's offsets at the three slot times (rows 0,
+    /// `[12, P/2, P/2]` flow targets (on the CPU) of patch `p` of training pair `i` (full frames
+    /// `x` `[2, 3, H, W]`, BGR, on any device; read only on the pair's first use): each view's offsets at the three slot times (rows 0,
     /// `ref_m`, H−1 of the full frame), evaluated at the full-frame positions of the patch's
     /// half-resolution grid and halved.
     pub fn targets(&mut self, i: usize, x: &Tensor, p: &Patch) -> Tensor {
@@ -61,7 +61,7 @@ impl FlowTargets {
         let (h, w) = (s[2] as usize, s[3] as usize);
         let corrector = &self.corrector;
         let v = self.cache.entry(i).or_insert_with(|| {
-            let rgb = bgr_to_rgb(x, 1);
+            let rgb = bgr_to_rgb(&x.to_device(tch::Device::Cpu), 1);
             corrector.velocities(&rgb.narrow(0, 0, 1), &rgb.narrow(0, 1, 1))
         });
         let half = p.x.size()[3] as usize / 2;
@@ -76,7 +76,7 @@ impl FlowTargets {
         let rows = ref_rows(h, GRID);
         let mut t2b = Vec::with_capacity(6);
         let mut b2t = Vec::with_capacity(6);
-        for k in [0, p.m, GRID - 1] {
+        for k in p.slots() {
             let (a, b) = corrector.offsets_at(v, (w, h), &xs, &ys, rows[k] / last);
             for (dst, f) in [(&mut t2b, a), (&mut b2t, b)] {
                 for plane in [f.u, f.v] {
