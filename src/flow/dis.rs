@@ -105,9 +105,10 @@ pub fn dis_flow(a: &Plane, b: &Plane, p: &DisParams) -> Flow {
             Some(f) => f.resize(la.w, la.h),
             None => Flow::zeros(la.w, la.h),
         };
-        let mut f = level(la, lb, init, p);
+        let ga = gradients(la);
+        let mut f = level(la, lb, &ga, init, p);
         for _ in 0..p.refine {
-            f = refine(la, lb, &f, p.refine_alpha);
+            f = refine(la, &ga, lb, &f, p.refine_alpha);
         }
         flow = Some(f);
     }
@@ -137,32 +138,30 @@ fn origins(n: usize, patch: usize, stride: usize) -> Vec<usize> {
     v
 }
 
-/// Sobel gradients (÷8) with replicate borders.
+/// Sobel gradients (÷8) with replicate borders, `(∂x, ∂y)`.
 fn gradients(img: &Plane) -> (Plane, Plane) {
     let (w, h) = (img.w, img.h);
-    let at = |x: isize, y: isize| {
-        img.at(
-            x.clamp(0, w as isize - 1) as usize,
-            y.clamp(0, h as isize - 1) as usize,
-        )
-    };
-    let gx = Plane::from_fn(w, h, |x, y| {
-        let (x, y) = (x as isize, y as isize);
-        (at(x + 1, y - 1) + 2.0 * at(x + 1, y) + at(x + 1, y + 1)
-            - at(x - 1, y - 1)
-            - 2.0 * at(x - 1, y)
-            - at(x - 1, y + 1))
-            / 8.0
-    });
-    let gy = Plane::from_fn(w, h, |x, y| {
-        let (x, y) = (x as isize, y as isize);
-        (at(x - 1, y + 1) + 2.0 * at(x, y + 1) + at(x + 1, y + 1)
-            - at(x - 1, y - 1)
-            - 2.0 * at(x, y - 1)
-            - at(x + 1, y - 1))
-            / 8.0
-    });
-    (gx, gy)
+    let mut gx = vec![0.0f32; w * h];
+    let mut gy = vec![0.0f32; w * h];
+    if w == 0 || h == 0 {
+        return (Plane { w, h, data: gx }, Plane { w, h, data: gy });
+    }
+    gx.par_chunks_mut(w)
+        .zip(gy.par_chunks_mut(w))
+        .enumerate()
+        .for_each(|(y, (ox, oy))| {
+            let (up, mid, down) = (
+                img.row(y.saturating_sub(1)),
+                img.row(y),
+                img.row((y + 1).min(h - 1)),
+            );
+            for x in 0..w {
+                let (l, r) = (x.saturating_sub(1), (x + 1).min(w - 1));
+                ox[x] = (up[r] + 2.0 * mid[r] + down[r] - up[l] - 2.0 * mid[l] - down[l]) / 8.0;
+                oy[x] = (down[l] + 2.0 * down[x] + down[r] - up[l] - 2.0 * up[x] - up[r]) / 8.0;
+            }
+        });
+    (Plane { w, h, data: gx }, Plane { w, h, data: gy })
 }
 
 /// `b` sampled at the patch at `(x0, y0)` shifted by `u`, into `out` (`patch²`, row-major).
@@ -192,10 +191,9 @@ fn warped_patch(b: &Plane, x0: usize, y0: usize, n: usize, u: [f32; 2], out: &mu
     }
 }
 
-/// One patch's template: values, mean, mean-free gradients and the inverse Gauss–Newton matrix.
+/// One patch's template: values, mean-free gradients and the inverse Gauss–Newton matrix.
 struct Template {
     t: Vec<f32>,
-    mean: f32,
     gx: Vec<f32>,
     gy: Vec<f32>,
     inv: Option<[f32; 3]>,
@@ -212,7 +210,6 @@ impl Template {
             py.extend_from_slice(&gy.data[r..r + n]);
         }
         let k = (n * n) as f32;
-        let mean = t.iter().sum::<f32>() / k;
         let (mx, my) = (px.iter().sum::<f32>() / k, py.iter().sum::<f32>() / k);
         px.iter_mut().for_each(|g| *g -= mx);
         py.iter_mut().for_each(|g| *g -= my);
@@ -227,32 +224,66 @@ impl Template {
         let inv = (det > 1e-10 * k * k).then(|| [hyy / det, -hxy / det, hxx / det]);
         Self {
             t,
-            mean,
             gx: px,
             gy: py,
             inv,
         }
     }
 
-    /// Mean-normalised SSD of the warped patch `w`; also the brightness offset.
+    /// `[Σd, Σd², Σgx·d, Σgy·d]` of `d = w − t` over the warped patch `w`, in eight independent
+    /// lanes (vectorised, and no serial chain of additions bounds the speed). Since the
+    /// gradients are mean-free, `Σgx·d` is also their product with the mean-normalised residual.
     #[inline]
-    fn ssd(&self, w: &[f32]) -> (f32, f32) {
-        let dm = w.iter().sum::<f32>() / w.len() as f32 - self.mean;
-        let s = w
+    fn moments(&self, w: &[f32]) -> [f32; 4] {
+        const L: usize = 8;
+        let mut acc = [[0.0f32; L]; 4];
+        let whole = w.len() / L * L;
+        let lanes = w[..whole]
+            .chunks_exact(L)
+            .zip(self.t[..whole].chunks_exact(L))
+            .zip(
+                self.gx[..whole]
+                    .chunks_exact(L)
+                    .zip(self.gy[..whole].chunks_exact(L)),
+            );
+        for ((wc, tc), (xc, yc)) in lanes {
+            for l in 0..L {
+                let d = wc[l] - tc[l];
+                acc[0][l] += d;
+                acc[1][l] += d * d;
+                acc[2][l] += xc[l] * d;
+                acc[3][l] += yc[l] * d;
+            }
+        }
+        let mut m = acc.map(|a| a.iter().sum::<f32>());
+        let rest = w[whole..]
             .iter()
-            .zip(&self.t)
-            .map(|(&w, &t)| (w - t - dm) * (w - t - dm))
-            .sum();
-        (s, dm)
+            .zip(&self.t[whole..])
+            .zip(self.gx[whole..].iter().zip(&self.gy[whole..]));
+        for ((&wv, &tv), (&xv, &yv)) in rest {
+            let d = wv - tv;
+            m[0] += d;
+            m[1] += d * d;
+            m[2] += xv * d;
+            m[3] += yv * d;
+        }
+        m
     }
 }
 
+/// The mean-normalised SSD `Σ(d − d̄)²` and the brightness offset `d̄` from [`Template::moments`]
+/// of an `len`-pixel patch.
+#[inline]
+fn ssd(m: &[f32; 4], len: usize) -> (f32, f32) {
+    let dm = m[0] / len as f32;
+    ((m[1] - m[0] * dm).max(0.0), dm)
+}
+
 /// Patch search + densification at one level, starting from the dense `init`.
-fn level(a: &Plane, b: &Plane, init: Flow, p: &DisParams) -> Flow {
+fn level(a: &Plane, b: &Plane, (gx, gy): &(Plane, Plane), init: Flow, p: &DisParams) -> Flow {
     let n = p.patch.min(a.w).min(a.h).max(1);
     let xs = origins(a.w, n, p.stride.max(1));
     let ys = origins(a.h, n, p.stride.max(1));
-    let (gx, gy) = gradients(a);
     let nx = xs.len();
     // Stripes of STRIPE patch rows run in parallel (a fixed size: the result does not depend
     // on the thread count). Inside a stripe, a forward raster pass that propagates from the
@@ -269,11 +300,15 @@ fn level(a: &Plane, b: &Plane, init: Flow, p: &DisParams) -> Flow {
             let mut buf = vec![0.0f32; n * n];
             let rows = fl.len() / nx;
             let mut cands = Vec::with_capacity(3);
+            // Both passes use each patch's template: built once.
+            let tpls: Vec<Template> = (0..rows * nx)
+                .map(|i| Template::new(a, gx, gy, xs[i % nx], ys[s * STRIPE + i / nx], n))
+                .collect();
             for r in 0..rows {
                 let y0 = ys[s * STRIPE + r];
                 for c in 0..nx {
                     let x0 = xs[c];
-                    let tpl = Template::new(a, &gx, &gy, x0, y0, n);
+                    let tpl = &tpls[r * nx + c];
                     let (cx, cy) = (x0 + n / 2, y0 + n / 2);
                     cands.clear();
                     cands.push([init.u.at(cx, cy), init.v.at(cx, cy)]);
@@ -283,7 +318,7 @@ fn level(a: &Plane, b: &Plane, init: Flow, p: &DisParams) -> Flow {
                     if r > 0 {
                         cands.push(fl[(r - 1) * nx + c]);
                     }
-                    let (u, dm) = search(&tpl, b, x0, y0, n, &cands, it_fwd, &mut buf);
+                    let (u, dm) = search(tpl, b, x0, y0, n, &cands, it_fwd, &mut buf);
                     fl[r * nx + c] = u;
                     off[r * nx + c] = dm;
                 }
@@ -295,7 +330,7 @@ fn level(a: &Plane, b: &Plane, init: Flow, p: &DisParams) -> Flow {
                 let y0 = ys[s * STRIPE + r];
                 for c in (0..nx).rev() {
                     let x0 = xs[c];
-                    let tpl = Template::new(a, &gx, &gy, x0, y0, n);
+                    let tpl = &tpls[r * nx + c];
                     cands.clear();
                     cands.push(fl[r * nx + c]);
                     if c + 1 < nx {
@@ -304,7 +339,7 @@ fn level(a: &Plane, b: &Plane, init: Flow, p: &DisParams) -> Flow {
                     if r + 1 < rows {
                         cands.push(fl[(r + 1) * nx + c]);
                     }
-                    let (u, dm) = search(&tpl, b, x0, y0, n, &cands, it_bwd, &mut buf);
+                    let (u, dm) = search(tpl, b, x0, y0, n, &cands, it_bwd, &mut buf);
                     fl[r * nx + c] = u;
                     off[r * nx + c] = dm;
                 }
@@ -326,51 +361,51 @@ fn search(
     iterations: usize,
     buf: &mut [f32],
 ) -> ([f32; 2], f32) {
-    let mut best = (cands[0], f32::INFINITY, 0.0f32);
+    let len = n * n;
+    // (flow, SSD, offset, moments) of the best position so far.
+    let mut best = (cands[0], f32::INFINITY, 0.0f32, [0.0f32; 4]);
     for &c in cands {
         warped_patch(b, x0, y0, n, c, buf);
-        let (s, dm) = tpl.ssd(buf);
+        let m = tpl.moments(buf);
+        let (s, dm) = ssd(&m, len);
         if s < best.1 {
-            best = (c, s, dm);
+            best = (c, s, dm, m);
         }
     }
-    let start = best.0;
+    let (start, start_dm) = (best.0, best.2);
     let Some(inv) = tpl.inv else {
-        return (best.0, best.2);
+        return (start, start_dm);
     };
     let mut u = start;
+    // The start's moments are known: the first step needs no warp.
+    let mut m = best.3;
     for it in 0..=iterations {
-        warped_patch(b, x0, y0, n, u, buf);
-        let dm = buf.iter().sum::<f32>() / buf.len() as f32 - tpl.mean;
-        let (mut s, mut bx, mut by) = (0.0f32, 0.0f32, 0.0f32);
-        #[allow(clippy::needless_range_loop)] // four arrays in lockstep
-        for k in 0..buf.len() {
-            let r = buf[k] - tpl.t[k] - dm;
-            s += r * r;
-            bx += tpl.gx[k] * r;
-            by += tpl.gy[k] * r;
-        }
-        if s < best.1 {
-            best = (u, s, dm);
+        if it > 0 {
+            warped_patch(b, x0, y0, n, u, buf);
+            m = tpl.moments(buf);
+            let (s, dm) = ssd(&m, len);
+            if s < best.1 {
+                best = (u, s, dm, m);
+            }
         }
         if it == iterations {
             break;
         }
+        let (bx, by) = (m[2], m[3]);
         let du = [inv[0] * bx + inv[1] * by, inv[1] * bx + inv[2] * by];
         u = [u[0] - du[0], u[1] - du[1]];
         if du[0] * du[0] + du[1] * du[1] < 1e-4 {
             warped_patch(b, x0, y0, n, u, buf);
-            let (s, dm) = tpl.ssd(buf);
+            let (s, dm) = ssd(&tpl.moments(buf), len);
             if s < best.1 {
-                best = (u, s, dm);
+                best = (u, s, dm, m);
             }
             break;
         }
     }
     let d = [best.0[0] - start[0], best.0[1] - start[1]];
     if d[0] * d[0] + d[1] * d[1] > (n * n) as f32 {
-        warped_patch(b, x0, y0, n, start, buf);
-        return (start, tpl.ssd(buf).1);
+        return (start, start_dm);
     }
     (best.0, best.2)
 }
@@ -387,6 +422,10 @@ fn cover(origins: &[usize], len: usize, n: usize) -> Vec<(usize, usize)> {
 }
 
 /// Patch flows → dense flow by photometric-error-weighted averaging.
+///
+/// Row by row: every patch covering the row adds its flow to the pixels of its segment, each
+/// weighted by its photometric fit there. A patch shifts all its pixels by the same flow, so a
+/// segment is one bilinear pass with fixed weights (no per-pixel clamping inside the image).
 fn densify(
     a: &Plane,
     b: &Plane,
@@ -397,7 +436,6 @@ fn densify(
     offsets: &[f32],
 ) -> Flow {
     let (w, h) = (a.w, a.h);
-    let cx = cover(xs, w, n);
     let cy = cover(ys, h, n);
     let nx = xs.len();
     let mut u = vec![0.0f32; w * h];
@@ -407,23 +445,41 @@ fn densify(
         .enumerate()
         .for_each(|(y, (ur, vr))| {
             let (r0, r1) = cy[y];
-            for x in 0..w {
-                let (c0, c1) = cx[x];
-                let i0 = a.at(x, y);
-                let (mut su, mut sv, mut sw) = (0.0f32, 0.0f32, 0.0f32);
-                for r in r0..=r1 {
-                    for c in c0..=c1 {
-                        let k = r * nx + c;
-                        let f = flows[k];
-                        let d = b.sample(x as f32 + f[0], y as f32 + f[1]) - i0 - offsets[k];
+            let arow = a.row(y);
+            let mut sw = vec![0.0f32; w];
+            for r in r0..=r1 {
+                for (c, &x0) in xs.iter().enumerate() {
+                    let k = r * nx + c;
+                    let (f, off) = (flows[k], offsets[k]);
+                    let mut add = |x: usize, val: f32| {
+                        let d = val - arow[x] - off;
                         let wt = 1.0 / (255.0 * d.abs()).max(1.0);
-                        su += wt * f[0];
-                        sv += wt * f[1];
-                        sw += wt;
+                        ur[x] += wt * f[0];
+                        vr[x] += wt * f[1];
+                        sw[x] += wt;
+                    };
+                    let (bx, by) = (x0 as f32 + f[0], y as f32 + f[1]);
+                    if bx >= 0.0 && by >= 0.0 && (bx as usize) + n < w && (by as usize) + 1 < h {
+                        let (ix, iy) = (bx as usize, by as usize);
+                        let (fx, fy) = (bx - ix as f32, by - iy as f32);
+                        let t = &b.data[iy * w + ix..iy * w + ix + n + 1];
+                        let d = &b.data[(iy + 1) * w + ix..(iy + 1) * w + ix + n + 1];
+                        for i in 0..n {
+                            let top = t[i] + fx * (t[i + 1] - t[i]);
+                            let bot = d[i] + fx * (d[i + 1] - d[i]);
+                            add(x0 + i, top + fy * (bot - top));
+                        }
+                    } else {
+                        for i in 0..n {
+                            let x = x0 + i;
+                            add(x, b.sample(x as f32 + f[0], by));
+                        }
                     }
                 }
-                ur[x] = su / sw;
-                vr[x] = sv / sw;
+            }
+            for ((u, v), &s) in ur.iter_mut().zip(vr.iter_mut()).zip(&sw) {
+                *u /= s;
+                *v /= s;
             }
         });
     Flow {
@@ -433,33 +489,34 @@ fn densify(
 }
 
 /// One refinement step: re-linearise brightness constancy at `f`, robust data and edge-aware
-/// smoothness weights, then Jacobi iterations of the resulting linear system.
-fn refine(a: &Plane, b: &Plane, f: &Flow, alpha: f32) -> Flow {
+/// smoothness weights, then Jacobi iterations of the resulting linear system. `ga`: the
+/// gradients of `a`.
+fn refine(a: &Plane, ga: &(Plane, Plane), b: &Plane, f: &Flow, alpha: f32) -> Flow {
     let (w, h) = (a.w, a.h);
     if w < 3 || h < 3 {
         return f.clone();
     }
     let eps = 1e-3f32;
-    // Warped second image and its gradients averaged with the first's.
+    let n = w * h;
+    // Warped second image and its gradients (averaged with the first's below).
     let bw = Plane::from_fn(w, h, |x, y| {
         b.sample(x as f32 + f.u.at(x, y), y as f32 + f.v.at(x, y))
     });
-    let (ax, ay) = gradients(a);
     let (bx, by) = gradients(&bw);
-    let ix = ax.zip(&bx, |p, q| 0.5 * (p + q));
-    let iy = ay.zip(&by, |p, q| 0.5 * (p + q));
-    let it = bw.zip(a, |p, q| p - q);
-    // Data weight (Charbonnier at the current flow) and smoothness weight per pixel.
-    let wd = it.map(|d| 1.0 / (d * d + eps * eps).sqrt());
-    let at = |p: &Plane, x: usize, y: usize| p.at(x.min(w - 1), y.min(h - 1));
+    // Edge-aware smoothness weight per pixel at the current flow.
     let ws = Plane::from_fn(w, h, |x, y| {
-        let ux = at(&f.u, x + 1, y) - f.u.at(x, y);
-        let uy = at(&f.u, x, y + 1) - f.u.at(x, y);
-        let vx = at(&f.v, x + 1, y) - f.v.at(x, y);
-        let vy = at(&f.v, x, y + 1) - f.v.at(x, y);
+        let k = y * w + x;
+        let (kr, kd) = (
+            if x + 1 < w { k + 1 } else { k },
+            if y + 1 < h { k + w } else { k },
+        );
+        let (fu, fv) = (&f.u.data, &f.v.data);
+        let (ux, uy) = (fu[kr] - fu[k], fu[kd] - fu[k]);
+        let (vx, vy) = (fv[kr] - fv[k], fv[kd] - fv[k]);
         alpha / (ux * ux + uy * uy + vx * vx + vy * vy + eps * eps).sqrt()
     });
-    // Edge weights to the right and down neighbour (mean of the two pixels' weights).
+    // Edge weights to the right and down neighbour (mean of the two pixels' weights; 0 past
+    // the border).
     let er = Plane::from_fn(w, h, |x, y| {
         if x + 1 < w {
             0.5 * (ws.at(x, y) + ws.at(x + 1, y))
@@ -474,8 +531,52 @@ fn refine(a: &Plane, b: &Plane, f: &Flow, alpha: f32) -> Flow {
             0.0
         }
     });
-    let mut du = vec![0.0f32; w * h];
-    let mut dv = vec![0.0f32; w * h];
+    // Per pixel, the constant part of the Jacobi update: with data weight `d` (Charbonnier at
+    // the current flow), averaged gradient `g`, temporal difference `gt` and the sum `sw` of
+    // its edge weights, `[d·g gᵀ + sw·I] δ = Σ e·(f_n + δ_n − f) − d·g·gt`; we keep the
+    // inverse matrix and the right-hand side without the neighbours' `δ_n`.
+    let mut consts = vec![[0.0f32; 5]; n];
+    consts.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+        for (x, c) in row.iter_mut().enumerate() {
+            let k = y * w + x;
+            let gx = 0.5 * (ga.0.data[k] + bx.data[k]);
+            let gy = 0.5 * (ga.1.data[k] + by.data[k]);
+            let gt = bw.data[k] - a.data[k];
+            let d = 1.0 / (gt * gt + eps * eps).sqrt();
+            let (fu, fv) = (&f.u.data, &f.v.data);
+            let (mut su, mut sv, mut sw) = (0.0f32, 0.0f32, 0.0f32);
+            let mut add = |kn: usize, e: f32| {
+                su += e * (fu[kn] - fu[k]);
+                sv += e * (fv[kn] - fv[k]);
+                sw += e;
+            };
+            if x > 0 {
+                add(k - 1, er.data[k - 1]);
+            }
+            if x + 1 < w {
+                add(k + 1, er.data[k]);
+            }
+            if y > 0 {
+                add(k - w, ed.data[k - w]);
+            }
+            if y + 1 < h {
+                add(k + w, ed.data[k]);
+            }
+            let (a11, a12, a22) = (d * gx * gx + sw, d * gx * gy, d * gy * gy + sw);
+            let det = a11 * a22 - a12 * a12;
+            if det.abs() > 1e-12 {
+                *c = [
+                    a22 / det,
+                    -a12 / det,
+                    a11 / det,
+                    su - d * gx * gt,
+                    sv - d * gy * gt,
+                ];
+            }
+        }
+    });
+    let mut du = vec![0.0f32; n];
+    let mut dv = vec![0.0f32; n];
     let (mut nu, mut nv) = (du.clone(), dv.clone());
     for _ in 0..REFINE_JACOBI {
         nu.par_chunks_mut(w)
@@ -484,33 +585,30 @@ fn refine(a: &Plane, b: &Plane, f: &Flow, alpha: f32) -> Flow {
             .for_each(|(y, (ou, ov))| {
                 for x in 0..w {
                     let k = y * w + x;
-                    let (mut su, mut sv, mut sw) = (0.0f32, 0.0f32, 0.0f32);
-                    let mut add = |kn: usize, e: f32| {
-                        su += e * (f.u.data[kn] + du[kn] - f.u.data[k]);
-                        sv += e * (f.v.data[kn] + dv[kn] - f.v.data[k]);
-                        sw += e;
-                    };
+                    let [i11, i12, i22, cu, cv] = consts[k];
+                    let (mut su, mut sv) = (cu, cv);
                     if x > 0 {
-                        add(k - 1, er.data[k - 1]);
+                        let e = er.data[k - 1];
+                        su += e * du[k - 1];
+                        sv += e * dv[k - 1];
                     }
                     if x + 1 < w {
-                        add(k + 1, er.data[k]);
+                        let e = er.data[k];
+                        su += e * du[k + 1];
+                        sv += e * dv[k + 1];
                     }
                     if y > 0 {
-                        add(k - w, ed.data[k - w]);
+                        let e = ed.data[k - w];
+                        su += e * du[k - w];
+                        sv += e * dv[k - w];
                     }
                     if y + 1 < h {
-                        add(k + w, ed.data[k]);
+                        let e = ed.data[k];
+                        su += e * du[k + w];
+                        sv += e * dv[k + w];
                     }
-                    let (gx, gy, gt, d) = (ix.data[k], iy.data[k], it.data[k], wd.data[k]);
-                    // The 2×2 system [d·g gᵀ + sw·I] δ = s − d·g·gt, solved exactly per pixel.
-                    let (a11, a12, a22) = (d * gx * gx + sw, d * gx * gy, d * gy * gy + sw);
-                    let (r1, r2) = (su - d * gx * gt, sv - d * gy * gt);
-                    let det = a11 * a22 - a12 * a12;
-                    if det.abs() > 1e-12 {
-                        ou[x] = (a22 * r1 - a12 * r2) / det;
-                        ov[x] = (a11 * r2 - a12 * r1) / det;
-                    }
+                    ou[x] = i11 * su + i12 * sv;
+                    ov[x] = i12 * su + i22 * sv;
                 }
             });
         std::mem::swap(&mut du, &mut nu);
@@ -578,6 +676,45 @@ mod tests {
         for y in 10..54 {
             assert!(f.u.at(30, y).abs() < 0.5, "left {}", f.u.at(30, y));
             assert!((f.u.at(66, y) - 4.0).abs() < 0.5, "right {}", f.u.at(66, y));
+        }
+    }
+
+    /// The one-pass moments give the mean-normalised SSD, the brightness offset and the
+    /// Gauss–Newton right-hand side of the direct formulas (patch sizes with and without a
+    /// remainder past the eight lanes).
+    #[test]
+    fn patch_moments_match_the_direct_sums() {
+        let a = texture(40, 40, 0.0, 0.0);
+        let b = texture(40, 40, 1.3, -0.7).map(|v| v + 0.08);
+        let (gx, gy) = gradients(&a);
+        for n in [5usize, 8, 12] {
+            let tpl = Template::new(&a, &gx, &gy, 9, 11, n);
+            let mut buf = vec![0.0f32; n * n];
+            warped_patch(&b, 9, 11, n, [0.4, -0.3], &mut buf);
+            let m = tpl.moments(&buf);
+            let (s, dm) = ssd(&m, n * n);
+            let dm_direct =
+                buf.iter().zip(&tpl.t).map(|(w, t)| w - t).sum::<f32>() / (n * n) as f32;
+            let r: Vec<f32> = buf
+                .iter()
+                .zip(&tpl.t)
+                .map(|(w, t)| w - t - dm_direct)
+                .collect();
+            let s_direct: f32 = r.iter().map(|r| r * r).sum();
+            let bx: f32 = r.iter().zip(&tpl.gx).map(|(r, g)| r * g).sum();
+            let by: f32 = r.iter().zip(&tpl.gy).map(|(r, g)| r * g).sum();
+            assert!(
+                (dm - dm_direct).abs() < 1e-6,
+                "n {n}: offset {dm} vs {dm_direct}"
+            );
+            assert!(
+                (s - s_direct).abs() < 1e-4 * s_direct.max(1e-3),
+                "n {n}: {s} vs {s_direct}"
+            );
+            assert!(
+                (m[2] - bx).abs() < 1e-5 && (m[3] - by).abs() < 1e-5,
+                "n {n}: gradient terms"
+            );
         }
     }
 

@@ -126,14 +126,24 @@ impl Plane {
         let (w, h) = (self.w, self.h);
         let clampx = |x: isize| x.clamp(0, w as isize - 1) as usize;
         let mut tmp = vec![0.0f32; w * h];
+        let ru = r as usize;
         tmp.par_chunks_mut(w).enumerate().for_each(|(y, out)| {
             let src = self.row(y);
             for (x, o) in out.iter_mut().enumerate() {
-                let mut acc = 0.0;
-                for (j, &kv) in k.iter().enumerate() {
-                    acc += kv * src[clampx(x as isize + j as isize - r)];
-                }
-                *o = acc;
+                *o = if x >= ru && x + ru < w {
+                    // Interior: the window without clamping.
+                    src[x - ru..=x + ru]
+                        .iter()
+                        .zip(&k)
+                        .map(|(&s, &kv)| kv * s)
+                        .sum()
+                } else {
+                    let mut acc = 0.0;
+                    for (j, &kv) in k.iter().enumerate() {
+                        acc += kv * src[clampx(x as isize + j as isize - r)];
+                    }
+                    acc
+                };
             }
         });
         let mut data = vec![0.0f32; w * h];
@@ -225,27 +235,38 @@ fn box_pass(p: &Plane, r: usize) -> Plane {
             acc += get(x as isize + r as isize + 1) - get(x as isize - r as isize);
         }
     });
-    // Vertical: running sums over rows, one column strip per task.
-    let mut data = vec![0.0f32; w * h];
-    let cols = 64;
+    // Vertical: running sums down the rows, one column strip per task, a whole strip row at a
+    // time (contiguous, vectorised).
+    let cols = 128;
     let strips: Vec<usize> = (0..w.div_ceil(cols)).collect();
     let parts: Vec<(usize, Vec<f32>)> = strips
         .par_iter()
         .map(|&s| {
             let (x0, x1) = (s * cols, ((s + 1) * cols).min(w));
             let cw = x1 - x0;
+            let row = |y: isize| {
+                let y = y.clamp(0, h as isize - 1) as usize;
+                &tmp[y * w + x0..y * w + x1]
+            };
+            let mut acc = vec![0.0f32; cw];
+            for y in -(r as isize)..=r as isize {
+                acc.iter_mut().zip(row(y)).for_each(|(a, &v)| *a += v);
+            }
             let mut out = vec![0.0f32; cw * h];
-            let get = |y: isize, x: usize| tmp[y.clamp(0, h as isize - 1) as usize * w + x];
-            for x in x0..x1 {
-                let mut acc: f32 = (-(r as isize)..=r as isize).map(|y| get(y, x)).sum();
-                for y in 0..h {
-                    out[y * cw + x - x0] = acc * inv;
-                    acc += get(y as isize + r as isize + 1, x) - get(y as isize - r as isize, x);
+            for (y, o) in out.chunks_exact_mut(cw).enumerate() {
+                o.iter_mut().zip(&acc).for_each(|(o, &a)| *o = a * inv);
+                let (add, sub) = (
+                    row(y as isize + r as isize + 1),
+                    row(y as isize - r as isize),
+                );
+                for ((a, &p), &m) in acc.iter_mut().zip(add).zip(sub) {
+                    *a += p - m;
                 }
             }
             (x0, out)
         })
         .collect();
+    let mut data = vec![0.0f32; w * h];
     for (x0, out) in parts {
         let cw = out.len() / h.max(1);
         for y in 0..h {

@@ -258,22 +258,18 @@ impl GeometricCorrector {
         let (w, h) = (a[0].w, a[0].h);
         let v = (flow_of(&v.t2b), flow_of(&v.b2t));
         let tau = self.params.blend_tau as f32;
-        let mut out = Vec::with_capacity(times.len() * 3 * w * h);
-        for &t in times {
+        let (pa, pb) =
+            par::install(|| rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)));
+        let mut out = vec![0.0f32; times.len() * 3 * w * h];
+        for (&t, frame) in times.iter().zip(out.chunks_mut(3 * w * h)) {
             let (da, db) = par::install(|| self.offsets((w, h), &v, t));
             // The correction runs on this thread (libtorch tensors are not `Sync`).
             let planes = correct.map(|c| c(&da, &db, t));
-            let frame = par::install(|| match &planes {
-                Some([l, r, g, bl]) => {
-                    let corr = sample::BlendPlanes {
-                        logit: l,
-                        residual: [r, g, bl],
-                    };
-                    sample::render_corrected(&a, &b, &da, &db, t as f32, tau, Some(corr))
-                }
-                None => sample::render(&a, &b, &da, &db, t as f32, tau),
+            let corr = planes.as_ref().map(|[l, r, g, bl]| sample::BlendPlanes {
+                logit: l,
+                residual: [r, g, bl],
             });
-            out.extend(frame);
+            par::install(|| sample::render_into(&pa, &pb, &da, &db, t as f32, tau, corr, frame));
         }
         let (w, h) = (w as i64, h as i64);
         Tensor::from_slice(&out)

@@ -104,7 +104,107 @@ pub struct BlendPlanes<'a> {
     pub residual: [&'a Plane; 3],
 }
 
+/// A view's weight below this fraction of the other's changes the frame by less than this
+/// (relative), far below 8-bit quantisation: the view is not sampled.
+const NEGLIGIBLE: f32 = 1e-6;
+
+/// Table steps per unit of `(a − t)/τ` in the exposure-weight tables.
+const LUT_STEPS: f32 = 256.0;
+
+/// A view's exposure-time weight `exp(−((a(y) − t)/τ)²) + 1e-4` as a function of the sampled row
+/// `y` (continuous), tabulated over the exposure time `a` every `τ/256` and interpolated
+/// linearly: the weight depends on the position only through the row, the interpolation error
+/// is below 4e-6 (the curvature of `e^{−e²}` is at most 2), and a frame needs a few thousand
+/// `exp` instead of two per pixel.
+struct RowWeights {
+    lut: Vec<f32>,
+    /// Table index per row.
+    per_row: f32,
+}
+
+impl RowWeights {
+    fn new(h: usize, t: f32, tau: f32, b2t: bool) -> Self {
+        let per_a = (LUT_STEPS / tau.max(1e-4)).min(1e6);
+        let n = per_a.ceil() as usize + 2;
+        let lut = (0..n)
+            .map(|i| {
+                let a = (i as f32 / per_a).min(1.0);
+                let a = if b2t { 1.0 - a } else { a };
+                let e = (a - t) / tau;
+                // The argument bounded at −30: e^{−30} ≈ 1e-13 is already far below the floor.
+                (-(e * e).min(30.0)).exp() + 1e-4
+            })
+            .collect();
+        Self {
+            lut,
+            per_row: per_a / (h as f32 - 1.0).max(1.0),
+        }
+    }
+
+    /// The weight at row `y` ∈ [0, H − 1].
+    #[inline]
+    fn at(&self, y: f32) -> f32 {
+        let s = y * self.per_row;
+        let i = (s as usize).min(self.lut.len() - 2);
+        let f = s - i as f32;
+        self.lut[i] + f * (self.lut[i + 1] - self.lut[i])
+    }
+}
+
+/// An RGB image with the channels of each pixel side by side (`[r, g, b, 0]`), so that one
+/// bilinear tap reads one 16-byte value and the three channels are interpolated together.
+pub struct Packed {
+    w: usize,
+    h: usize,
+    px: Vec<[f32; 4]>,
+}
+
+impl Packed {
+    /// Packs `[R, G, B]` planes of one size.
+    pub fn new(img: &[Plane; 3]) -> Self {
+        let (w, h) = (img[0].w, img[0].h);
+        let mut px = vec![[0.0f32; 4]; w * h];
+        px.par_chunks_mut(w.max(1))
+            .enumerate()
+            .for_each(|(y, row)| {
+                let (r, g, b) = (img[0].row(y), img[1].row(y), img[2].row(y));
+                for (x, p) in row.iter_mut().enumerate() {
+                    *p = [r[x], g[x], b[x], 0.0];
+                }
+            });
+        Self { w, h, px }
+    }
+
+    /// Bilinear RGB at the position `(qx, qy)`, already clamped to the image.
+    #[inline]
+    fn at(&self, qx: f32, qy: f32) -> [f32; 4] {
+        let (w, h) = (self.w, self.h);
+        let (ix, iy) = (qx as usize, qy as usize);
+        let (sx, sy) = (qx - ix as f32, qy - iy as f32);
+        let k0 = iy * w + ix;
+        let k1 = if iy + 1 < h { k0 + w } else { k0 };
+        let dx1 = usize::from(ix + 1 < w);
+        let (p00, p01, p10, p11) = (
+            self.px[k0],
+            self.px[k0 + dx1],
+            self.px[k1],
+            self.px[k1 + dx1],
+        );
+        let mut out = [0.0f32; 4];
+        for c in 0..4 {
+            let top = p00[c] + sx * (p01[c] - p00[c]);
+            let bot = p10[c] + sx * (p11[c] - p10[c]);
+            out[c] = top + sy * (bot - top);
+        }
+        out
+    }
+}
+
 /// [`render`] with an optional [`BlendPlanes`] correction (same grid as `da`).
+///
+/// Per pixel, each view's exposure-time weight is computed first; a view whose weight is below
+/// [`NEGLIGIBLE`] of the other's is not sampled (away from the middle rows one view carries the
+/// frame), which halves the memory reads of most pixels.
 pub fn render_corrected(
     a: &[Plane; 3],
     b: &[Plane; 3],
@@ -115,11 +215,39 @@ pub fn render_corrected(
     corr: Option<BlendPlanes<'_>>,
 ) -> Vec<f32> {
     let (w, h) = (a[0].w, a[0].h);
-    let hm = (h as f32 - 1.0).max(1.0);
+    let mut out = vec![0.0f32; 3 * w * h];
+    let (a, b) = rayon::join(|| Packed::new(a), || Packed::new(b));
+    render_into(&a, &b, da, db, t, tau, corr, &mut out);
+    out
+}
+
+/// [`render_corrected`] of [`Packed`] views into `out` (`3·W·H`, planar RGB), which it
+/// overwrites.
+#[allow(clippy::too_many_arguments)]
+pub fn render_into(
+    a: &Packed,
+    b: &Packed,
+    da: &Flow,
+    db: &Flow,
+    t: f32,
+    tau: f32,
+    corr: Option<BlendPlanes<'_>>,
+    out: &mut [f32],
+) {
+    let (w, h) = (a.w, a.h);
+    assert_eq!((b.w, b.h), (w, h), "render_into: views of different sizes");
+    assert_eq!(
+        out.len(),
+        3 * w * h,
+        "render_into: output of the wrong size"
+    );
+    let (wt_a, wt_b) = (
+        RowWeights::new(h, t, tau, false),
+        RowWeights::new(h, t, tau, true),
+    );
     let (lw, lh) = (da.u.w, da.u.h);
     let tx = table(w, lw);
     let ty = table(h, lh);
-    let mut out = vec![0.0f32; 3 * w * h];
     let (r, gb) = out.split_at_mut(w * h);
     let (g, bl) = gb.split_at_mut(w * h);
     let (wm, hmax) = ((w - 1) as f32, (h - 1) as f32);
@@ -129,54 +257,61 @@ pub fn render_corrected(
         .for_each(|(y, (rr, (gr, br)))| {
             let (y0, y1, fy) = ty[y];
             // The offsets of this row, interpolated vertically once: [view][component][lw].
-            let lerp_row = |p: &Plane| -> Vec<f32> {
+            let lerp_row = |p: &Plane, o: &mut Vec<f32>| {
                 let (r0, r1) = (p.row(y0), p.row(y1));
-                r0.iter().zip(r1).map(|(&a, &b)| a + fy * (b - a)).collect()
+                o.clear();
+                o.extend(r0.iter().zip(r1).map(|(&a, &b)| a + fy * (b - a)));
             };
-            let rows: Vec<Vec<f32>> = [&da.u, &da.v, &db.u, &db.v]
-                .iter()
-                .map(|p| lerp_row(p))
-                .collect();
+            let mut rows: [Vec<f32>; 4] = Default::default();
+            for (o, p) in rows.iter_mut().zip([&da.u, &da.v, &db.u, &db.v]) {
+                lerp_row(p, o);
+            }
             // [logit, r, g, b] of this row, when corrected.
-            let crow: Option<Vec<Vec<f32>>> = corr.map(|c| {
-                [c.logit, c.residual[0], c.residual[1], c.residual[2]]
-                    .iter()
-                    .map(|p| lerp_row(p))
-                    .collect()
+            let crow: Option<[Vec<f32>; 4]> = corr.map(|c| {
+                let mut rows: [Vec<f32>; 4] = Default::default();
+                for (o, p) in
+                    rows.iter_mut()
+                        .zip([c.logit, c.residual[0], c.residual[1], c.residual[2]])
+                {
+                    lerp_row(p, o);
+                }
+                rows
             });
             let at_x = |r: &[f32], x0: usize, x1: usize, fx: f32| r[x0] + fx * (r[x1] - r[x0]);
             let yf = y as f32;
+            let [ref au, ref av, ref bu, ref bv] = rows;
             for x in 0..w {
                 let (x0, x1, fx) = tx[x];
-                let mut acc = [0.0f32; 3];
-                let mut wsum = 0.0f32;
                 // e^{L/2}: 1 exactly without a correction (or with L = 0).
                 let k = crow
                     .as_ref()
                     .map_or(1.0, |c| (0.5 * at_x(&c[0], x0, x1, fx)).exp());
-                for (view, img, b2t) in [(0usize, a, false), (2, b, true)] {
-                    let (ru, rv) = (&rows[view], &rows[view + 1]);
-                    let dx = ru[x0] + fx * (ru[x1] - ru[x0]);
-                    let dy = rv[x0] + fx * (rv[x1] - rv[x0]);
-                    let qx = (x as f32 + dx).max(0.0).min(wm);
-                    let qy = (yf + dy).max(0.0).min(hmax);
-                    let at = qy / hm;
-                    let at = if b2t { 1.0 - at } else { at };
-                    let e = (at - t) / tau;
-                    let wt = (-e * e).exp() + 1e-4;
-                    let wt = if b2t { wt / k } else { wt * k };
-                    let (ix, iy) = (qx as usize, qy as usize);
-                    let (sx, sy) = (qx - ix as f32, qy - iy as f32);
-                    let ix1 = if ix + 1 < w { ix + 1 } else { ix };
-                    let iy1 = if iy + 1 < h { iy + 1 } else { iy };
-                    let (k0, k1) = (iy * w, iy1 * w);
-                    for (c, p) in img.iter().enumerate() {
-                        let d = &p.data;
-                        let top = d[k0 + ix] + sx * (d[k0 + ix1] - d[k0 + ix]);
-                        let bot = d[k1 + ix] + sx * (d[k1 + ix1] - d[k1 + ix]);
-                        acc[c] += wt * (top + sy * (bot - top));
+                let xf = x as f32;
+                let qa = (
+                    (xf + at_x(au, x0, x1, fx)).max(0.0).min(wm),
+                    (yf + at_x(av, x0, x1, fx)).max(0.0).min(hmax),
+                );
+                let qb = (
+                    (xf + at_x(bu, x0, x1, fx)).max(0.0).min(wm),
+                    (yf + at_x(bv, x0, x1, fx)).max(0.0).min(hmax),
+                );
+                let wa = wt_a.at(qa.1) * k;
+                let wb = wt_b.at(qb.1) / k;
+                let mut acc = [0.0f32; 4];
+                let mut wsum = 0.0f32;
+                if wa >= NEGLIGIBLE * wb {
+                    let s = a.at(qa.0, qa.1);
+                    for (o, v) in acc.iter_mut().zip(s) {
+                        *o += wa * v;
                     }
-                    wsum += wt;
+                    wsum += wa;
+                }
+                if wb >= NEGLIGIBLE * wa {
+                    let s = b.at(qb.0, qb.1);
+                    for (o, v) in acc.iter_mut().zip(s) {
+                        *o += wb * v;
+                    }
+                    wsum += wb;
                 }
                 let inv = 1.0 / wsum;
                 let res = crow.as_ref().map_or([0.0; 3], |c| {
@@ -191,5 +326,95 @@ pub fn render_corrected(
                 br[x] = (acc[2] * inv + res[2]).clamp(0.0, 1.0);
             }
         });
-    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The tabulated weights match `exp(−((a − t)/τ)²) + 1e-4` on any row, for short and tall
+    /// frames and narrow and wide tolerances.
+    #[test]
+    fn row_weight_tables_match_the_exact_gaussian() {
+        for (h, t, tau) in [
+            (64usize, 0.5f32, 0.05f32),
+            (480, 0.1, 0.05),
+            (33, 0.9, 0.01),
+        ] {
+            for b2t in [false, true] {
+                let lut = RowWeights::new(h, t, tau, b2t);
+                for k in 0..=997 {
+                    let y = (h - 1) as f32 * k as f32 / 997.0;
+                    let a = y / (h - 1) as f32;
+                    let a = if b2t { 1.0 - a } else { a };
+                    let exact = (-((a - t) / tau).powi(2)).exp() + 1e-4;
+                    let got = lut.at(y);
+                    assert!(
+                        (got - exact).abs() < 1e-5,
+                        "h {h} t {t} y {y}: {got} vs {exact}"
+                    );
+                }
+            }
+        }
+    }
+
+    /// The renderer equals the blend written out per pixel (both views always sampled, exact
+    /// weights) to well below 8-bit quantisation, with and without a correction.
+    #[test]
+    fn render_matches_the_per_pixel_formula() {
+        let (w, h) = (37usize, 29usize);
+        let tex = |k: f32| {
+            [0.0f32, 1.0, 2.0].map(|c| {
+                Plane::from_fn(w, h, |x, y| {
+                    0.5 + 0.4 * ((x as f32 * 0.37 + k + c) * (y as f32 * 0.21 - c)).sin()
+                })
+            })
+        };
+        let (a, b) = (tex(0.0), tex(1.3));
+        let grid = (11usize, 9usize);
+        let field = |s: f32| Flow {
+            u: Plane::from_fn(grid.0, grid.1, |x, y| s * (x as f32 - 4.0) + 0.3 * y as f32),
+            v: Plane::from_fn(grid.0, grid.1, |x, y| s * (y as f32 - 3.0) - 0.2 * x as f32),
+        };
+        let (da, db) = (field(0.7), field(-0.5));
+        let logit = Plane::from_fn(grid.0, grid.1, |x, y| 0.3 * x as f32 - 0.2 * y as f32);
+        let res = Plane::from_fn(grid.0, grid.1, |x, _| 0.01 * x as f32);
+        let (t, tau) = (0.4f32, 0.05f32);
+        for corr in [
+            None,
+            Some(BlendPlanes {
+                logit: &logit,
+                residual: [&res, &res, &res],
+            }),
+        ] {
+            let out = render_corrected(&a, &b, &da, &db, t, tau, corr);
+            let up = |p: &Plane| p.resize(w, h);
+            let (au, av, bu, bv) = (up(&da.u), up(&da.v), up(&db.u), up(&db.v));
+            let (lg, rs) = (up(&logit), up(&res));
+            for y in 0..h {
+                for x in 0..w {
+                    let k = corr.map_or(1.0, |_| (0.5 * lg.at(x, y)).exp());
+                    let view = |img: &[Plane; 3], u: &Plane, v: &Plane, b2t: bool, k: f32| {
+                        let qx = (x as f32 + u.at(x, y)).clamp(0.0, (w - 1) as f32);
+                        let qy = (y as f32 + v.at(x, y)).clamp(0.0, (h - 1) as f32);
+                        let at = qy / (h - 1) as f32;
+                        let at = if b2t { 1.0 - at } else { at };
+                        let wt = ((-((at - t) / tau).powi(2)).exp() + 1e-4) * k;
+                        (wt, img.each_ref().map(|p| p.sample(qx, qy)))
+                    };
+                    let (wa, sa) = view(&a, &au, &av, false, k);
+                    let (wb, sb) = view(&b, &bu, &bv, true, 1.0 / k);
+                    for c in 0..3 {
+                        let r = corr.map_or(0.0, |_| rs.at(x, y));
+                        let want = ((wa * sa[c] + wb * sb[c]) / (wa + wb) + r).clamp(0.0, 1.0);
+                        let got = out[c * w * h + y * w + x];
+                        assert!(
+                            (got - want).abs() < 1e-4,
+                            "({x}, {y}, {c}): {got} vs {want}"
+                        );
+                    }
+                }
+            }
+        }
+    }
 }

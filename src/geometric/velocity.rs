@@ -46,9 +46,14 @@ pub fn velocity(
                 }
                 let (qx, qy) = (x as f32 + fx, y as f32 + fy);
                 let photo = (src.at(x, y) - dst.sample(qx, qy)).abs();
-                let (bx, by) = (back.u.sample(qx, qy), back.v.sample(qx, qy));
+                let (bx, by) = back.u.sample2(&back.v, qx, qy);
                 let fb = (fx + bx) * (fx + bx) + (fy + by) * (fy + by);
-                let reliab = (-(photo / 0.05) * (photo / 0.05) - fb).exp();
+                let e = (photo / 0.05) * (photo / 0.05) + fb;
+                // e^{−30} ≈ 1e-13: no evidence (and libm's slow underflow path avoided).
+                if e > 30.0 {
+                    continue;
+                }
+                let reliab = (-e).exp();
                 cr[x] = factor * factor * reliab;
                 ur[x] = factor * reliab * fx;
                 vr[x] = factor * reliab * fy;
