@@ -62,6 +62,13 @@ pub struct BenchArgs {
     /// Also write the results as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Time the geometric path on this pair (with `--b2t`) instead of the synthetic one at
+    /// `--sizes`: the flow's cost depends on the content.
+    #[arg(long, requires = "b2t")]
+    pub t2b: Option<PathBuf>,
+    /// The b2t image of `--t2b`.
+    #[arg(long, requires = "t2b")]
+    pub b2t: Option<PathBuf>,
 }
 
 #[derive(Debug, Serialize)]
@@ -83,6 +90,8 @@ struct Row {
 struct GeometricRow {
     width: i64,
     height: i64,
+    /// `synthetic`, or the t2b file the pair was read from.
+    pair: String,
     threads: i32,
     /// Per-pair step: images out of their tensors, both flows, both velocity fields.
     read_ms: f64,
@@ -157,8 +166,8 @@ fn guided_row(w: i64, h: i64, runs: usize) -> Result<GuidedRow> {
     })
 }
 
-fn geometric_row(w: i64, h: i64, runs: usize) -> GeometricRow {
-    let pair = synthetic_pair(h, w);
+fn geometric_row(pair: &RsPair, source: &str, runs: usize) -> GeometricRow {
+    let (_, h, w) = pair.t2b.size3().unwrap_or((3, 0, 0));
     let (a, b) = (pair.t2b.unsqueeze(0), pair.b2t.unsqueeze(0));
     let g = GeometricCorrector::default();
     let n9: Vec<f64> = (0..9).map(|k| k as f64 / 8.0).collect();
@@ -184,6 +193,7 @@ fn geometric_row(w: i64, h: i64, runs: usize) -> GeometricRow {
     GeometricRow {
         width: w,
         height: h,
+        pair: source.to_owned(),
         threads: tch::get_num_threads(),
         read_ms: median(read),
         flow_ms: median(flow),
@@ -316,8 +326,19 @@ pub fn run(a: BenchArgs) -> Result<()> {
             "\n| geometric | threads | read | flow | velocity | sampling/frame | pair, 9 frames | pair, 1 frame | pairs/s (9 / 1) |"
         );
         println!("|---|---|---|---|---|---|---|---|---|");
-        for &(w, h) in &sizes {
-            let r = geometric_row(w, h, a.runs);
+        let pairs: Vec<(RsPair, String)> = match (&a.t2b, &a.b2t) {
+            (Some(t), Some(b)) => {
+                let pair =
+                    RsPair::from_images(&crate::imageio::read(t)?, &crate::imageio::read(b)?)?;
+                vec![(pair, t.display().to_string())]
+            }
+            _ => sizes
+                .iter()
+                .map(|&(w, h)| (synthetic_pair(h, w), "synthetic".to_owned()))
+                .collect(),
+        };
+        for (pair, source) in &pairs {
+            let r = geometric_row(pair, source, a.runs);
             println!(
                 "| {}x{} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} / {:.1} |",
                 r.width,
