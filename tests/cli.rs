@@ -299,3 +299,52 @@ fn convert_reads_original_checkpoints() {
         "nope.pth",
     );
 }
+
+/// `drsc bench --t2b/--b2t` times the geometric path on the given pair (its size and file in the
+/// JSON), and a missing file is a clean error naming it.
+#[test]
+fn bench_times_the_geometric_path_on_a_given_pair() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path();
+    let (a, b) = (d.join("a.png"), d.join("b.png"));
+    write_png(&a, 72, 48, 1);
+    write_png(&b, 72, 48, 2);
+    let json = d.join("bench.json");
+    let r = drsc(&[
+        "bench",
+        "--paths",
+        "geometric",
+        "--t2b",
+        s(&a),
+        "--b2t",
+        s(&b),
+        "--runs",
+        "1",
+        "--json",
+        s(&json),
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    let rows = v["geometric"].as_array().expect("geometric rows");
+    assert_eq!(rows.len(), 1, "{v}");
+    assert_eq!(
+        (rows[0]["width"].as_i64(), rows[0]["height"].as_i64()),
+        (Some(72), Some(48))
+    );
+    assert_eq!(rows[0]["pair"].as_str(), Some(s(&a)));
+    assert!(
+        rows[0]["ms_per_pair_9"].as_f64().is_some_and(|t| t > 0.0),
+        "{v}"
+    );
+    let missing = d.join("nope.png");
+    let r = drsc(&[
+        "bench",
+        "--paths",
+        "geometric",
+        "--t2b",
+        s(&missing),
+        "--b2t",
+        s(&b),
+    ]);
+    assert_fails(&r, "nope.png");
+}
