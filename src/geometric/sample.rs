@@ -4,7 +4,9 @@
 //! that view's row exposure time). The fixed point is iterated on the reduced grid of the
 //! velocity field or coarser (the field is smooth there by construction), its offset `q − p` is upsampled
 //! bilinearly, and one full-resolution pass samples both views and blends them by how close
-//! each one's exposure time at `q` is to `t`.
+//! each one's exposure time at `q` is to `t` (a view whose weight is negligible beside the
+//! other's is not read; the weights come from a per-row table, the pixels from RGB-packed
+//! copies of the views: [`Packed`]).
 
 use crate::flow::dis::Flow;
 use crate::flow::plane::Plane;
