@@ -43,6 +43,14 @@ fn write_png(path: &Path, w: u32, h: u32, seed: u32) {
     img.save(path).unwrap();
 }
 
+/// A t2b/b2t pair of `w × h` test images, `a.png` and `b.png` in `d`.
+fn write_pair(d: &Path, w: u32, h: u32) -> (PathBuf, PathBuf) {
+    let (a, b) = (d.join("a.png"), d.join("b.png"));
+    write_png(&a, w, h, 1);
+    write_png(&b, w, h, 2);
+    (a, b)
+}
+
 fn tiny_model(dir: &Path, preset: Preset) -> PathBuf {
     let m = Model::deterministic(preset.config(), 1.0, Device::Cpu);
     let path = dir.join(format!("{preset}.safetensors"));
@@ -64,9 +72,7 @@ fn s(p: &Path) -> &str {
 fn correct_writes_frames_and_json() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let (a, b) = (d.join("a.png"), d.join("b.png"));
-    write_png(&a, 56, 40, 1);
-    write_png(&b, 56, 40, 2);
+    let (a, b) = write_pair(d, 56, 40);
     let model = tiny_model(d, Preset::Lite);
     let out = d.join("out");
     let r = drsc(&[
@@ -168,14 +174,8 @@ fn correct_writes_frames_and_json() {
 fn correct_rejects_bad_input_with_one_line() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let (a, b, small, other) = (
-        d.join("a.png"),
-        d.join("b.png"),
-        d.join("s.png"),
-        d.join("o.png"),
-    );
-    write_png(&a, 40, 32, 1);
-    write_png(&b, 40, 32, 2);
+    let (a, b) = write_pair(d, 40, 32);
+    let (small, other) = (d.join("s.png"), d.join("o.png"));
     write_png(&small, 4, 4, 3);
     write_png(&other, 48, 32, 4);
     let text = d.join("t.png");
@@ -306,23 +306,22 @@ fn convert_reads_original_checkpoints() {
 fn bench_times_the_geometric_path_on_a_given_pair() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let (a, b) = (d.join("a.png"), d.join("b.png"));
-    write_png(&a, 72, 48, 1);
-    write_png(&b, 72, 48, 2);
+    let (a, b) = write_pair(d, 72, 48);
     let json = d.join("bench.json");
-    let r = drsc(&[
-        "bench",
-        "--paths",
-        "geometric",
-        "--t2b",
-        s(&a),
-        "--b2t",
-        s(&b),
-        "--runs",
-        "1",
-        "--json",
-        s(&json),
-    ]);
+    let bench = |t2b: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "bench",
+            "--paths",
+            "geometric",
+            "--t2b",
+            s(t2b),
+            "--b2t",
+            s(&b),
+        ];
+        args.extend_from_slice(extra);
+        drsc(&args)
+    };
+    let r = bench(&a, &["--runs", "1", "--json", s(&json)]);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
     let rows = v["geometric"].as_array().expect("geometric rows");
@@ -337,14 +336,6 @@ fn bench_times_the_geometric_path_on_a_given_pair() {
         "{v}"
     );
     let missing = d.join("nope.png");
-    let r = drsc(&[
-        "bench",
-        "--paths",
-        "geometric",
-        "--t2b",
-        s(&missing),
-        "--b2t",
-        s(&b),
-    ]);
+    let r = bench(&missing, &[]);
     assert_fails(&r, "nope.png");
 }

@@ -167,7 +167,8 @@ fn guided_row(w: i64, h: i64, runs: usize) -> Result<GuidedRow> {
 }
 
 fn geometric_row(pair: &RsPair, source: &str, runs: usize) -> GeometricRow {
-    let (_, h, w) = pair.t2b.size3().unwrap_or((3, 0, 0));
+    let (h, w) = pair.size();
+    let (h, w) = (h as i64, w as i64);
     let (a, b) = (pair.t2b.unsqueeze(0), pair.b2t.unsqueeze(0));
     let g = GeometricCorrector::default();
     let n9: Vec<f64> = (0..9).map(|k| k as f64 / 8.0).collect();

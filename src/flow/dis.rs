@@ -164,6 +164,21 @@ fn gradients(img: &Plane) -> (Plane, Plane) {
     (Plane { w, h, data: gx }, Plane { w, h, data: gy })
 }
 
+/// `out.len()` pixels of `b` from column `ix + fx`, row `iy + fy`, with fixed bilinear weights
+/// (one shift for the whole run). The caller keeps the run inside the image:
+/// `ix + out.len() < b.w`, `iy + 1 < b.h`.
+#[inline]
+fn bilinear_row(b: &Plane, (ix, iy): (usize, usize), (fx, fy): (f32, f32), out: &mut [f32]) {
+    let n = out.len();
+    let r0 = &b.data[iy * b.w + ix..iy * b.w + ix + n + 1];
+    let r1 = &b.data[(iy + 1) * b.w + ix..(iy + 1) * b.w + ix + n + 1];
+    for (i, o) in out.iter_mut().enumerate() {
+        let top = r0[i] + fx * (r0[i + 1] - r0[i]);
+        let bot = r1[i] + fx * (r1[i + 1] - r1[i]);
+        *o = top + fy * (bot - top);
+    }
+}
+
 /// `b` sampled at the patch at `(x0, y0)` shifted by `u`, into `out` (`patch²`, row-major).
 #[inline]
 fn warped_patch(b: &Plane, x0: usize, y0: usize, n: usize, u: [f32; 2], out: &mut [f32]) {
@@ -172,15 +187,8 @@ fn warped_patch(b: &Plane, x0: usize, y0: usize, n: usize, u: [f32; 2], out: &mu
     if bx >= 0.0 && by >= 0.0 && (bx as usize) + n < b.w && (by as usize) + n < b.h {
         let (ix, iy) = (bx as usize, by as usize);
         let (fx, fy) = (bx - ix as f32, by - iy as f32);
-        for j in 0..n {
-            let r0 = &b.data[(iy + j) * b.w + ix..(iy + j) * b.w + ix + n + 1];
-            let r1 = &b.data[(iy + j + 1) * b.w + ix..(iy + j + 1) * b.w + ix + n + 1];
-            let o = &mut out[j * n..(j + 1) * n];
-            for i in 0..n {
-                let top = r0[i] + fx * (r0[i + 1] - r0[i]);
-                let bot = r1[i] + fx * (r1[i + 1] - r1[i]);
-                o[i] = top + fy * (bot - top);
-            }
+        for (j, o) in out[..n * n].chunks_exact_mut(n).enumerate() {
+            bilinear_row(b, (ix, iy + j), (fx, fy), o);
         }
     } else {
         for j in 0..n {
@@ -447,6 +455,7 @@ fn densify(
             let (r0, r1) = cy[y];
             let arow = a.row(y);
             let mut sw = vec![0.0f32; w];
+            let mut seg = vec![0.0f32; n];
             for r in r0..=r1 {
                 for (c, &x0) in xs.iter().enumerate() {
                     let k = r * nx + c;
@@ -461,13 +470,9 @@ fn densify(
                     let (bx, by) = (x0 as f32 + f[0], y as f32 + f[1]);
                     if bx >= 0.0 && by >= 0.0 && (bx as usize) + n < w && (by as usize) + 1 < h {
                         let (ix, iy) = (bx as usize, by as usize);
-                        let (fx, fy) = (bx - ix as f32, by - iy as f32);
-                        let t = &b.data[iy * w + ix..iy * w + ix + n + 1];
-                        let d = &b.data[(iy + 1) * w + ix..(iy + 1) * w + ix + n + 1];
-                        for i in 0..n {
-                            let top = t[i] + fx * (t[i + 1] - t[i]);
-                            let bot = d[i] + fx * (d[i + 1] - d[i]);
-                            add(x0 + i, top + fy * (bot - top));
+                        bilinear_row(b, (ix, iy), (bx - ix as f32, by - iy as f32), &mut seg);
+                        for (i, &val) in seg.iter().enumerate() {
+                            add(x0 + i, val);
                         }
                     } else {
                         for i in 0..n {

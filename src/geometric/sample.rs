@@ -90,16 +90,9 @@ fn table(m: usize, n: usize) -> Vec<(usize, usize, f32)> {
         .collect()
 }
 
-/// The GS frame at `t`: both views (`[R, G, B]` planes of the full frame) sampled at their
-/// offsets `da`, `db` (reduced grid) and blended with exposure-time tolerance `tau`; `[3, H, W]`
-/// RGB in [0, 1], planar.
-pub fn render(a: &[Plane; 3], b: &[Plane; 3], da: &Flow, db: &Flow, t: f32, tau: f32) -> Vec<f32> {
-    render_corrected(a, b, da, db, t, tau, None)
-}
-
 /// A learned correction of the blend, on the offset grid (the guided corrector's head): a logit
 /// `L` that scales the t2b weight by `e^{L/2}` and the b2t weight by `e^{−L/2}`, and an RGB
-/// residual added before clamping. Zero planes leave the frame bit-identical to [`render`].
+/// residual added before clamping. Zero planes leave the frame bit-identical to no correction.
 #[derive(Debug, Clone, Copy)]
 pub struct BlendPlanes<'a> {
     pub logit: &'a Plane,
@@ -202,11 +195,10 @@ impl Packed {
     }
 }
 
-/// [`render`] with an optional [`BlendPlanes`] correction (same grid as `da`).
-///
-/// Per pixel, each view's exposure-time weight is computed first; a view whose weight is below
-/// [`NEGLIGIBLE`] of the other's is not sampled (away from the middle rows one view carries the
-/// frame), which halves the memory reads of most pixels.
+/// The GS frame at `t`: both views (`[R, G, B]` planes of the full frame) sampled at their
+/// offsets `da`, `db` (reduced grid) and blended with exposure-time tolerance `tau`, with an
+/// optional [`BlendPlanes`] correction (same grid as `da`); `[3, H, W]` RGB in [0, 1], planar.
+/// Packs the views first ([`render_into`] renders already packed ones).
 pub fn render_corrected(
     a: &[Plane; 3],
     b: &[Plane; 3],
@@ -225,6 +217,10 @@ pub fn render_corrected(
 
 /// [`render_corrected`] of [`Packed`] views into `out` (`3·W·H`, planar RGB), which it
 /// overwrites.
+///
+/// Per pixel, each view's exposure-time weight is computed first; a view whose weight is below
+/// [`NEGLIGIBLE`] of the other's is not sampled (away from the middle rows one view carries the
+/// frame), which halves the memory reads of most pixels.
 #[allow(clippy::too_many_arguments)]
 pub fn render_into(
     a: &Packed,
@@ -259,29 +255,16 @@ pub fn render_into(
         .for_each(|(y, (rr, (gr, br)))| {
             let (y0, y1, fy) = ty[y];
             // The offsets of this row, interpolated vertically once: [view][component][lw].
-            let lerp_row = |p: &Plane, o: &mut Vec<f32>| {
+            let lerp_row = |p: &Plane| -> Vec<f32> {
                 let (r0, r1) = (p.row(y0), p.row(y1));
-                o.clear();
-                o.extend(r0.iter().zip(r1).map(|(&a, &b)| a + fy * (b - a)));
+                r0.iter().zip(r1).map(|(&a, &b)| a + fy * (b - a)).collect()
             };
-            let mut rows: [Vec<f32>; 4] = Default::default();
-            for (o, p) in rows.iter_mut().zip([&da.u, &da.v, &db.u, &db.v]) {
-                lerp_row(p, o);
-            }
+            let [au, av, bu, bv] = [&da.u, &da.v, &db.u, &db.v].map(lerp_row);
             // [logit, r, g, b] of this row, when corrected.
-            let crow: Option<[Vec<f32>; 4]> = corr.map(|c| {
-                let mut rows: [Vec<f32>; 4] = Default::default();
-                for (o, p) in
-                    rows.iter_mut()
-                        .zip([c.logit, c.residual[0], c.residual[1], c.residual[2]])
-                {
-                    lerp_row(p, o);
-                }
-                rows
-            });
+            let crow: Option<[Vec<f32>; 4]> =
+                corr.map(|c| [c.logit, c.residual[0], c.residual[1], c.residual[2]].map(lerp_row));
             let at_x = |r: &[f32], x0: usize, x1: usize, fx: f32| r[x0] + fx * (r[x1] - r[x0]);
             let yf = y as f32;
-            let [ref au, ref av, ref bu, ref bv] = rows;
             for x in 0..w {
                 let (x0, x1, fx) = tx[x];
                 // e^{L/2}: 1 exactly without a correction (or with L = 0).
@@ -290,12 +273,12 @@ pub fn render_into(
                     .map_or(1.0, |c| (0.5 * at_x(&c[0], x0, x1, fx)).exp());
                 let xf = x as f32;
                 let qa = (
-                    (xf + at_x(au, x0, x1, fx)).max(0.0).min(wm),
-                    (yf + at_x(av, x0, x1, fx)).max(0.0).min(hmax),
+                    (xf + at_x(&au, x0, x1, fx)).max(0.0).min(wm),
+                    (yf + at_x(&av, x0, x1, fx)).max(0.0).min(hmax),
                 );
                 let qb = (
-                    (xf + at_x(bu, x0, x1, fx)).max(0.0).min(wm),
-                    (yf + at_x(bv, x0, x1, fx)).max(0.0).min(hmax),
+                    (xf + at_x(&bu, x0, x1, fx)).max(0.0).min(wm),
+                    (yf + at_x(&bv, x0, x1, fx)).max(0.0).min(hmax),
                 );
                 let wa = wt_a.at(qa.1) * k;
                 let wb = wt_b.at(qb.1) / k;
