@@ -141,16 +141,9 @@ impl Pixels {
     /// As a `[3, H, W]` f32 RGB tensor in [0, 1] on the CPU (`v/255` or `v/65535`, exactly as
     /// [`decode`] computes [`RgbImage`]).
     pub fn to_tensor(&self) -> Tensor {
-        let (h, w) = (self.height as i64, self.width as i64);
-        let t = match &self.samples {
-            Samples::U8(v) => Tensor::from_slice(v).to_kind(Kind::Float) / 255.0,
-            Samples::U16(v) => {
-                // libtorch has no u16 tensors from slices here: widen to i32 first.
-                let wide: Vec<i32> = v.iter().map(|&x| x as i32).collect();
-                Tensor::from_slice(&wide).to_kind(Kind::Float) / 65535.0
-            }
-        };
-        t.view([h, w, 3]).permute([2, 0, 1]).contiguous()
+        // Converted here rather than by libtorch ops (cast, divide, permute): one pass, and no
+        // intra-op thread pool woken for the geometric corrector, which runs on its own.
+        self.to_rgb().to_tensor()
     }
 
     /// As planar f32 ([`RgbImage`]).

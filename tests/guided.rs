@@ -138,3 +138,32 @@ fn model_files_say_what_they_hold() {
     assert_eq!(spec.resolved_method(), drsc::infer::Method::Guided);
     assert_eq!(spec.build(0).unwrap().info().method, "guided");
 }
+
+/// What the server sends (`run_rgb8`, in the engine's chunks) is the 8-bit rounding of what
+/// `correct` returns, for the geometric corrector and for a guided model whose corrections are
+/// far from zero.
+#[test]
+fn eight_bit_frames_are_the_rounded_float_frames() {
+    let pair = scene_pair(64, 80);
+    let sched = Schedule::from_times(&[0.0, 0.2, 0.5, 0.7, 1.0]).unwrap();
+    let model = GuidedModel::new(GuidedConfig::default(), Device::Cpu);
+    perturb(&model.vs, 0.05);
+    let guided = GuidedCorrector::new(model, "perturbed");
+    let geo = Geometric::default();
+    for c in [&geo as &dyn Correct, &guided] {
+        assert!(c.renders_rgb8(), "{}", c.info().method);
+        let prep = c.prepare(&pair, &sched).unwrap();
+        let mut frames = Vec::new();
+        for r in [0..2, 2..5] {
+            let mut parts = c.run_rgb8(&[(&prep, r)]).unwrap();
+            assert_eq!(parts.len(), 1);
+            frames.append(&mut parts[0]);
+        }
+        let float = c.correct(&pair, &sched).unwrap();
+        let want = drsc::engine::batching::to_rgb8(&float, 64, 80).unwrap();
+        assert_eq!(frames.len(), 5);
+        assert!(frames == want, "{}: 8-bit frames differ", c.info().method);
+        // And the frames are not trivially equal (a blank or copied frame would be caught).
+        assert_ne!(frames[0], frames[4]);
+    }
+}

@@ -9,6 +9,7 @@ use super::queue::Entry;
 use super::stats::EngineMetrics;
 use super::{EngineError, Output, Timing};
 use crate::geometry::{self, SIZE_MULTIPLE};
+use crate::infer::correct::one_per_part;
 use crate::infer::{Correct, Prepared};
 use crate::pair::RsPair;
 use crate::{Error, Result};
@@ -130,6 +131,9 @@ pub(crate) fn run_batch(
     };
     let total_units: usize = units.iter().sum();
     let mut rows: Vec<Vec<Tensor>> = entries.iter().map(|_| Vec::new()).collect();
+    // Correctors that render 8-bit frames themselves: the frames of each job, as they come.
+    let rgb8 = corrector.renders_rgb8();
+    let mut bytes: Vec<Vec<Vec<u8>>> = entries.iter().map(|_| Vec::new()).collect();
     for chunk in plan {
         let now = Instant::now();
         let stop = stopping();
@@ -148,6 +152,7 @@ pub(crate) fn run_batch(
                 results[j] = Some(Err(why));
                 preps[j] = None;
                 rows[j].clear();
+                bytes[j].clear();
             }
         }
         let parts: Vec<(&Prepared, std::ops::Range<usize>)> = chunk
@@ -163,23 +168,43 @@ pub(crate) fn run_batch(
             .map(|&(j, _, _)| j)
             .collect();
         let t = Instant::now();
-        let outs = corrector.run(&parts)?;
+        if rgb8 {
+            let outs = corrector.run_rgb8(&parts)?;
+            one_per_part(outs.len(), parts.len())?;
+            for (j, o) in owners.into_iter().zip(outs) {
+                bytes[j].extend(o);
+            }
+        } else {
+            let outs = corrector.run(&parts)?;
+            one_per_part(outs.len(), parts.len())?;
+            for (j, o) in owners.into_iter().zip(outs) {
+                rows[j].push(o);
+            }
+        }
         metrics.network_call.observe(t.elapsed().as_secs_f64());
         metrics
             .batch_size
             .observe(parts.iter().map(|(_, r)| r.len()).sum::<usize>() as f64);
-        for (j, o) in owners.into_iter().zip(outs) {
-            rows[j].push(o);
-        }
     }
     for (i, e) in entries.iter().enumerate() {
         if results[i].is_some() {
             continue;
         }
         let Some(p) = preps[i].as_ref() else { continue };
-        let frames = corrector.assemble(p, &rows[i], &e.job.schedule)?;
         let (h, w) = p.size;
-        let frames = to_rgb8(&frames, h, w)?;
+        let frames = if rgb8 {
+            let frames = std::mem::take(&mut bytes[i]);
+            if frames.len() != e.job.schedule.len() || frames.iter().any(|f| f.len() != h * w * 3) {
+                return Err(Error::Internal(format!(
+                    "the corrector rendered {} frames for a {}-frame schedule",
+                    frames.len(),
+                    e.job.schedule.len()
+                )));
+            }
+            frames
+        } else {
+            to_rgb8(&corrector.assemble(p, &rows[i], &e.job.schedule)?, h, w)?
+        };
         metrics.gs_frames.inc_by(frames.len() as u64);
         results[i] = Some(Ok(Output {
             width: w,
@@ -201,21 +226,47 @@ pub(crate) fn run_batch(
 }
 
 /// `[N, 3, H, W]` RGB in [0, 1] → N interleaved 8-bit RGB buffers (`round(255·v)`, clamped).
+///
+/// One copy out of the tensor and one pass per frame in plain Rust (rows in parallel on the
+/// calling thread's pool): libtorch's clamp, scale, round, cast and permute were five passes
+/// over the frames, a fifth of the geometric corrector's time per pair.
 pub fn to_rgb8(frames: &Tensor, h: usize, w: usize) -> Result<Vec<Vec<u8>>> {
-    let n = frames.size()[0] as usize;
-    let bytes = frames
-        .clamp(0.0, 1.0)
-        .f_mul_scalar(255.0)?
-        .round()
-        .to_kind(Kind::Uint8)
-        .permute([0, 2, 3, 1])
+    use rayon::prelude::*;
+    let s = frames.size();
+    if s.len() != 4 || s[1] != 3 || s[2] as usize != h || s[3] as usize != w {
+        return Err(Error::Internal(format!(
+            "frames of shape {s:?}, expected [N, 3, {h}, {w}]"
+        )));
+    }
+    let n = s[0] as usize;
+    let per = h * w;
+    let mut planar = vec![0.0f32; n * 3 * per];
+    frames
         .to_device(tch::Device::Cpu)
-        .contiguous();
-    let flat = Vec::<u8>::try_from(bytes.view([-1]))?;
-    let per = h * w * 3;
-    Ok((0..n)
-        .map(|i| flat[i * per..(i + 1) * per].to_vec())
-        .collect())
+        .to_kind(Kind::Float)
+        .contiguous()
+        .f_copy_data(&mut planar, n * 3 * per)?;
+    let byte = crate::geometric::sample::to_byte;
+    let mut out: Vec<Vec<u8>> = (0..n).map(|_| vec![0u8; per * 3]).collect();
+    crate::flow::par::install(|| {
+        out.iter_mut()
+            .zip(planar.chunks(3 * per))
+            .for_each(|(rgb, src)| {
+                let (r, gb) = src.split_at(per);
+                let (g, b) = gb.split_at(per);
+                rgb.par_chunks_mut(3 * w.max(1))
+                    .enumerate()
+                    .for_each(|(y, row)| {
+                        let o = y * w;
+                        for (x, px) in row.chunks_exact_mut(3).enumerate() {
+                            px[0] = byte(r[o + x]);
+                            px[1] = byte(g[o + x]);
+                            px[2] = byte(b[o + x]);
+                        }
+                    });
+            });
+    });
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -242,5 +293,25 @@ mod tests {
             plan_per_job(&[3, 0, 2], 2),
             vec![vec![(0, 0, 2)], vec![(0, 2, 1)], vec![(2, 0, 2)]]
         );
+    }
+
+    #[test]
+    fn frames_to_rgb8_interleave_and_round() {
+        use tch::{Device, Kind, Tensor};
+        // Two 2×3 frames: channel c of pixel i is (i + 10c + 30n)/60, one value above 1.
+        let v: Vec<f32> = (0..36).map(|k| k as f32 / 34.0).collect();
+        let t = Tensor::from_slice(&v).view([2, 3, 2, 3]);
+        let out = super::to_rgb8(&t, 2, 3).unwrap();
+        assert_eq!(out.len(), 2);
+        for n in 0..2 {
+            for i in 0..6 {
+                for c in 0..3 {
+                    let x = v[n * 18 + c * 6 + i];
+                    assert_eq!(out[n][3 * i + c], (x.clamp(0.0, 1.0) * 255.0).round() as u8);
+                }
+            }
+        }
+        let bad = Tensor::zeros([1, 3, 4, 4], (Kind::Float, Device::Cpu));
+        assert!(super::to_rgb8(&bad, 4, 5).is_err());
     }
 }

@@ -95,6 +95,32 @@ pub struct Velocities {
     pub b2t: Tensor,
 }
 
+/// A pair ready to render ([`GeometricCorrector::prepare_views`]): both views RGB-packed and
+/// both velocity fields (reduced grid, full-resolution pixels per readout) as planes.
+pub struct PairViews {
+    /// `(W, H)` of the frames.
+    pub size: (usize, usize),
+    t2b: sample::Packed,
+    b2t: sample::Packed,
+    /// `(t2b, b2t)` velocities.
+    v: (Flow, Flow),
+}
+
+impl std::fmt::Debug for PairViews {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PairViews")
+            .field("size", &self.size)
+            .finish()
+    }
+}
+
+fn velocity_tensors((va, vb): &(Flow, Flow)) -> Velocities {
+    Velocities {
+        t2b: planes_to_tensor(&[&va.u, &va.v], Device::Cpu),
+        b2t: planes_to_tensor(&[&vb.u, &vb.v], Device::Cpu),
+    }
+}
+
 fn flow_of(t: &Tensor) -> Flow {
     let mut p = planes_from_tensor(t).unwrap_or_default().into_iter();
     match (p.next(), p.next()) {
@@ -150,10 +176,41 @@ impl GeometricCorrector {
         let read_ms = t0.elapsed().as_secs_f64() * 1e3;
         let (v, mut times) = par::install(|| self.velocities_of(&a, &b));
         times.read_ms = read_ms;
-        (v, times)
+        (velocity_tensors(&v), times)
     }
 
-    fn velocities_of(&self, a: &[Plane; 3], b: &[Plane; 3]) -> (Velocities, PrepareTimes) {
+    /// The per-pair step of a pair that is to be rendered here: the images are read once, for
+    /// both the velocities and the packed views ([`Self::render`]).
+    pub fn prepare_views(&self, t2b: &Tensor, b2t: &Tensor) -> PairViews {
+        let (a, b) = (rgb(t2b), rgb(b2t));
+        par::install(|| {
+            let ((v, _), (pa, pb)) = rayon::join(
+                || self.velocities_of(&a, &b),
+                || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)),
+            );
+            PairViews {
+                size: (a[0].w, a[0].h),
+                t2b: pa,
+                b2t: pb,
+                v,
+            }
+        })
+    }
+
+    /// [`PairViews`] of a pair whose velocities are already known.
+    pub fn views_with(&self, t2b: &Tensor, b2t: &Tensor, v: &Velocities) -> PairViews {
+        let (a, b) = (rgb(t2b), rgb(b2t));
+        let (pa, pb) =
+            par::install(|| rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)));
+        PairViews {
+            size: (a[0].w, a[0].h),
+            t2b: pa,
+            b2t: pb,
+            v: (flow_of(&v.t2b), flow_of(&v.b2t)),
+        }
+    }
+
+    fn velocities_of(&self, a: &[Plane; 3], b: &[Plane; 3]) -> ((Flow, Flow), PrepareTimes) {
         let t0 = Instant::now();
         let (w, h) = (a[0].w, a[0].h);
         let scale = (self.params.max_side as f64 / w.max(h) as f64).min(1.0);
@@ -188,11 +245,7 @@ impl GeometricCorrector {
             u: v.u.map(|x| x * kx),
             v: v.v.map(|y| y * ky),
         };
-        let (va, vb) = (full(va), full(vb));
-        let v = Velocities {
-            t2b: planes_to_tensor(&[&va.u, &va.v], Device::Cpu),
-            b2t: planes_to_tensor(&[&vb.u, &vb.v], Device::Cpu),
-        };
+        let v = (full(va), full(vb));
         let times = PrepareTimes {
             read_ms: 0.0,
             flow_ms: (t1 - t0).as_secs_f64() * 1e3,
@@ -254,32 +307,98 @@ impl GeometricCorrector {
         times: &[f64],
         correct: Option<&Correction<'_>>,
     ) -> Tensor {
-        let (a, b) = (rgb(t2b), rgb(b2t));
-        let (w, h) = (a[0].w, a[0].h);
-        let v = (flow_of(&v.t2b), flow_of(&v.b2t));
-        let tau = self.params.blend_tau as f32;
-        let (pa, pb) =
-            par::install(|| rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)));
-        let mut out = vec![0.0f32; times.len() * 3 * w * h];
-        for (&t, frame) in times.iter().zip(out.chunks_mut(3 * w * h)) {
-            let (da, db) = par::install(|| self.offsets((w, h), &v, t));
-            // The correction runs on this thread (libtorch tensors are not `Sync`).
-            let planes = correct.map(|c| c(&da, &db, t));
-            let corr = planes.as_ref().map(|[l, r, g, bl]| sample::BlendPlanes {
-                logit: l,
-                residual: [r, g, bl],
-            });
-            par::install(|| sample::render_into(&pa, &pb, &da, &db, t as f32, tau, corr, frame));
-        }
-        let (w, h) = (w as i64, h as i64);
-        Tensor::from_slice(&out)
-            .view([times.len() as i64, 3, h, w])
+        let views = self.views_with(t2b, b2t, v);
+        self.render_tensor(&views, times, correct)
             .to_device(t2b.device())
+    }
+
+    /// The frames at `times` of a prepared pair → `[N, 3, H, W]` on the CPU.
+    pub fn render_tensor(
+        &self,
+        p: &PairViews,
+        times: &[f64],
+        correct: Option<&Correction<'_>>,
+    ) -> Tensor {
+        let (w, h) = p.size;
+        let mut out = vec![0.0f32; times.len() * 3 * w * h];
+        self.render(p, times, correct, &mut out);
+        Tensor::from_slice(&out).view([times.len() as i64, 3, h as i64, w as i64])
+    }
+
+    /// Renders the frames at `times` of a prepared pair into `out` (`[N, 3, H, W]` planar RGB,
+    /// `N = times.len()`), with an optional blend correction per frame.
+    ///
+    /// # Panics
+    /// When `out` does not hold exactly `N` frames of the pair's size.
+    pub fn render(
+        &self,
+        p: &PairViews,
+        times: &[f64],
+        correct: Option<&Correction<'_>>,
+        out: &mut [f32],
+    ) {
+        let (w, h) = p.size;
+        assert_eq!(
+            out.len(),
+            times.len() * 3 * w * h,
+            "render: output of the wrong size"
+        );
+        let tau = self.params.blend_tau as f32;
+        for (&t, frame) in times.iter().zip(out.chunks_mut(3 * w * h)) {
+            self.render_frame(p, t, correct, |da, db, corr| {
+                sample::render_into(&p.t2b, &p.b2t, da, db, t as f32, tau, corr, frame)
+            });
+        }
+    }
+
+    /// The frames at `times` of a prepared pair as interleaved 8-bit RGB (`3·W·H` bytes each,
+    /// `round(255·v)`), with an optional blend correction per frame: what the server sends,
+    /// without a float frame in between.
+    pub fn render_rgb8(
+        &self,
+        p: &PairViews,
+        times: &[f64],
+        correct: Option<&Correction<'_>>,
+    ) -> Vec<Vec<u8>> {
+        let (w, h) = p.size;
+        let tau = self.params.blend_tau as f32;
+        times
+            .iter()
+            .map(|&t| {
+                let mut frame = vec![0u8; 3 * w * h];
+                self.render_frame(p, t, correct, |da, db, corr| {
+                    sample::render_into_rgb8(
+                        &p.t2b, &p.b2t, da, db, t as f32, tau, corr, &mut frame,
+                    )
+                });
+                frame
+            })
+            .collect()
+    }
+
+    /// One frame at `t`: its offsets, its correction, then `draw(offsets of t2b, of b2t,
+    /// correction)` on this thread's pool.
+    fn render_frame(
+        &self,
+        p: &PairViews,
+        t: f64,
+        correct: Option<&Correction<'_>>,
+        draw: impl FnOnce(&Flow, &Flow, Option<sample::BlendPlanes<'_>>) + Send,
+    ) {
+        let (da, db) = par::install(|| self.offsets(p.size, &p.v, t));
+        // The correction runs on this thread (libtorch tensors are not `Sync`).
+        let planes = correct.map(|c| c(&da, &db, t));
+        let corr = planes.as_ref().map(|[l, r, g, bl]| sample::BlendPlanes {
+            logit: l,
+            residual: [r, g, bl],
+        });
+        par::install(|| draw(&da, &db, corr));
     }
 
     /// GS frames of the pair `t2b`, `b2t` (`[1, 3, H, W]` RGB) at `times` → `[N, 3, H, W]`.
     pub fn frames(&self, t2b: &Tensor, b2t: &Tensor, times: &[f64]) -> Tensor {
-        let v = self.velocities(t2b, b2t);
-        self.frames_with(t2b, b2t, &v, times)
+        let views = self.prepare_views(t2b, b2t);
+        self.render_tensor(&views, times, None)
+            .to_device(t2b.device())
     }
 }

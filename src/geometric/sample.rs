@@ -171,7 +171,7 @@ impl Packed {
     }
 
     /// Bilinear RGB at the position `(qx, qy)`, already clamped to the image.
-    #[inline]
+    #[inline(always)]
     fn at(&self, qx: f32, qy: f32) -> [f32; 4] {
         let (w, h) = (self.w, self.h);
         let (ix, iy) = (qx as usize, qy as usize);
@@ -233,84 +233,180 @@ pub fn render_into(
     out: &mut [f32],
 ) {
     let (w, h) = (a.w, a.h);
-    assert_eq!((b.w, b.h), (w, h), "render_into: views of different sizes");
     assert_eq!(
         out.len(),
         3 * w * h,
         "render_into: output of the wrong size"
     );
-    let (wt_a, wt_b) = (
-        RowWeights::new(h, t, tau, false),
-        RowWeights::new(h, t, tau, true),
-    );
-    let (lw, lh) = (da.u.w, da.u.h);
-    let tx = table(w, lw);
-    let ty = table(h, lh);
+    let f = Frame::new(a, b, da, db, t, tau, corr);
     let (r, gb) = out.split_at_mut(w * h);
     let (g, bl) = gb.split_at_mut(w * h);
-    let (wm, hmax) = ((w - 1) as f32, (h - 1) as f32);
     r.par_chunks_mut(w)
         .zip(g.par_chunks_mut(w).zip(bl.par_chunks_mut(w)))
         .enumerate()
         .for_each(|(y, (rr, (gr, br)))| {
-            let (y0, y1, fy) = ty[y];
-            // The offsets of this row, interpolated vertically once: [view][component][lw].
-            let lerp_row = |p: &Plane| -> Vec<f32> {
-                let (r0, r1) = (p.row(y0), p.row(y1));
-                r0.iter().zip(r1).map(|(&a, &b)| a + fy * (b - a)).collect()
-            };
-            let [au, av, bu, bv] = [&da.u, &da.v, &db.u, &db.v].map(lerp_row);
-            // [logit, r, g, b] of this row, when corrected.
-            let crow: Option<[Vec<f32>; 4]> =
-                corr.map(|c| [c.logit, c.residual[0], c.residual[1], c.residual[2]].map(lerp_row));
-            let at_x = |r: &[f32], x0: usize, x1: usize, fx: f32| r[x0] + fx * (r[x1] - r[x0]);
-            let yf = y as f32;
-            for x in 0..w {
-                let (x0, x1, fx) = tx[x];
-                // e^{L/2}: 1 exactly without a correction (or with L = 0).
-                let k = crow
-                    .as_ref()
-                    .map_or(1.0, |c| (0.5 * at_x(&c[0], x0, x1, fx)).exp());
-                let xf = x as f32;
-                let qa = (
-                    (xf + at_x(&au, x0, x1, fx)).max(0.0).min(wm),
-                    (yf + at_x(&av, x0, x1, fx)).max(0.0).min(hmax),
-                );
-                let qb = (
-                    (xf + at_x(&bu, x0, x1, fx)).max(0.0).min(wm),
-                    (yf + at_x(&bv, x0, x1, fx)).max(0.0).min(hmax),
-                );
-                let wa = wt_a.at(qa.1) * k;
-                let wb = wt_b.at(qb.1) / k;
-                let mut acc = [0.0f32; 4];
-                let mut wsum = 0.0f32;
-                if wa >= NEGLIGIBLE * wb {
-                    let s = a.at(qa.0, qa.1);
-                    for (o, v) in acc.iter_mut().zip(s) {
-                        *o += wa * v;
-                    }
-                    wsum += wa;
-                }
-                if wb >= NEGLIGIBLE * wa {
-                    let s = b.at(qb.0, qb.1);
-                    for (o, v) in acc.iter_mut().zip(s) {
-                        *o += wb * v;
-                    }
-                    wsum += wb;
-                }
-                let inv = 1.0 / wsum;
-                let res = crow.as_ref().map_or([0.0; 3], |c| {
-                    [
-                        at_x(&c[1], x0, x1, fx),
-                        at_x(&c[2], x0, x1, fx),
-                        at_x(&c[3], x0, x1, fx),
-                    ]
-                });
-                rr[x] = (acc[0] * inv + res[0]).clamp(0.0, 1.0);
-                gr[x] = (acc[1] * inv + res[1]).clamp(0.0, 1.0);
-                br[x] = (acc[2] * inv + res[2]).clamp(0.0, 1.0);
-            }
+            f.row(y, |x, [cr, cg, cb]| {
+                rr[x] = cr;
+                gr[x] = cg;
+                br[x] = cb;
+            });
         });
+}
+
+/// [`render_into`] writing interleaved 8-bit RGB (`3·W·H` bytes, `round(255·v)`), what the
+/// server sends: no float frame is stored.
+#[allow(clippy::too_many_arguments)]
+pub fn render_into_rgb8(
+    a: &Packed,
+    b: &Packed,
+    da: &Flow,
+    db: &Flow,
+    t: f32,
+    tau: f32,
+    corr: Option<BlendPlanes<'_>>,
+    out: &mut [u8],
+) {
+    let (w, h) = (a.w, a.h);
+    assert_eq!(
+        out.len(),
+        3 * w * h,
+        "render_into_rgb8: output of the wrong size"
+    );
+    let f = Frame::new(a, b, da, db, t, tau, corr);
+    out.par_chunks_mut(3 * w).enumerate().for_each(|(y, row)| {
+        f.row(y, |x, [cr, cg, cb]| {
+            row[3 * x] = to_byte(cr);
+            row[3 * x + 1] = to_byte(cg);
+            row[3 * x + 2] = to_byte(cb);
+        });
+    });
+}
+
+/// `round(255·v)` of `v` ∈ [0, 1] (already clamped), rounding half away from zero exactly as
+/// `f32::round` does, without its libm call (the portable x86-64 baseline has no rounding
+/// instruction): truncate `x + 0.5`, and step back where that sum was rounded up to the next
+/// integer.
+#[inline]
+pub fn to_byte(v: f32) -> u8 {
+    let x = v.clamp(0.0, 1.0) * 255.0;
+    let k = (x + 0.5) as u8;
+    // `k − ½` is exact, so is the comparison: `x` below it means the sum was rounded up.
+    if x < f32::from(k) - 0.5 {
+        k - 1
+    } else {
+        k
+    }
+}
+
+/// What one frame's rows are rendered from: the packed views, their offsets and exposure-weight
+/// tables, the upsampling tables of the offset grid and the optional correction.
+struct Frame<'a> {
+    a: &'a Packed,
+    b: &'a Packed,
+    da: &'a Flow,
+    db: &'a Flow,
+    corr: Option<BlendPlanes<'a>>,
+    wt_a: RowWeights,
+    wt_b: RowWeights,
+    tx: Vec<(usize, usize, f32)>,
+    ty: Vec<(usize, usize, f32)>,
+}
+
+impl<'a> Frame<'a> {
+    fn new(
+        a: &'a Packed,
+        b: &'a Packed,
+        da: &'a Flow,
+        db: &'a Flow,
+        t: f32,
+        tau: f32,
+        corr: Option<BlendPlanes<'a>>,
+    ) -> Self {
+        let (w, h) = (a.w, a.h);
+        assert_eq!((b.w, b.h), (w, h), "render: views of different sizes");
+        Self {
+            a,
+            b,
+            da,
+            db,
+            corr,
+            wt_a: RowWeights::new(h, t, tau, false),
+            wt_b: RowWeights::new(h, t, tau, true),
+            tx: table(w, da.u.w),
+            ty: table(h, da.u.h),
+        }
+    }
+
+    /// Renders row `y`: `put(x, rgb)` for every pixel, `rgb` clamped to [0, 1].
+    #[inline]
+    fn row(&self, y: usize, mut put: impl FnMut(usize, [f32; 3])) {
+        let (a, b, da, db) = (self.a, self.b, self.da, self.db);
+        let (w, h) = (a.w, a.h);
+        let (wm, hmax) = ((w - 1) as f32, (h - 1) as f32);
+        let (y0, y1, fy) = self.ty[y];
+        // The offsets of this row, interpolated vertically once: [view][component][lw].
+        let lerp_row = |p: &Plane| -> Vec<f32> {
+            let (r0, r1) = (p.row(y0), p.row(y1));
+            r0.iter().zip(r1).map(|(&a, &b)| a + fy * (b - a)).collect()
+        };
+        let [au, av, bu, bv] = [&da.u, &da.v, &db.u, &db.v].map(lerp_row);
+        // [logit, r, g, b] of this row, when corrected.
+        let crow: Option<[Vec<f32>; 4]> = self
+            .corr
+            .map(|c| [c.logit, c.residual[0], c.residual[1], c.residual[2]].map(lerp_row));
+        let at_x = |r: &[f32], x0: usize, x1: usize, fx: f32| r[x0] + fx * (r[x1] - r[x0]);
+        let yf = y as f32;
+        for x in 0..w {
+            let (x0, x1, fx) = self.tx[x];
+            // e^{L/2}: 1 exactly without a correction (or with L = 0).
+            let k = crow
+                .as_ref()
+                .map_or(1.0, |c| (0.5 * at_x(&c[0], x0, x1, fx)).exp());
+            let xf = x as f32;
+            let qa = (
+                (xf + at_x(&au, x0, x1, fx)).max(0.0).min(wm),
+                (yf + at_x(&av, x0, x1, fx)).max(0.0).min(hmax),
+            );
+            let qb = (
+                (xf + at_x(&bu, x0, x1, fx)).max(0.0).min(wm),
+                (yf + at_x(&bv, x0, x1, fx)).max(0.0).min(hmax),
+            );
+            let wa = self.wt_a.at(qa.1) * k;
+            let wb = self.wt_b.at(qb.1) / k;
+            let mut acc = [0.0f32; 4];
+            let mut wsum = 0.0f32;
+            if wa >= NEGLIGIBLE * wb {
+                let s = a.at(qa.0, qa.1);
+                for (o, v) in acc.iter_mut().zip(s) {
+                    *o += wa * v;
+                }
+                wsum += wa;
+            }
+            if wb >= NEGLIGIBLE * wa {
+                let s = b.at(qb.0, qb.1);
+                for (o, v) in acc.iter_mut().zip(s) {
+                    *o += wb * v;
+                }
+                wsum += wb;
+            }
+            let inv = 1.0 / wsum;
+            let res = crow.as_ref().map_or([0.0; 3], |c| {
+                [
+                    at_x(&c[1], x0, x1, fx),
+                    at_x(&c[2], x0, x1, fx),
+                    at_x(&c[3], x0, x1, fx),
+                ]
+            });
+            put(
+                x,
+                [
+                    (acc[0] * inv + res[0]).clamp(0.0, 1.0),
+                    (acc[1] * inv + res[1]).clamp(0.0, 1.0),
+                    (acc[2] * inv + res[2]).clamp(0.0, 1.0),
+                ],
+            );
+        }
+    }
 }
 
 #[cfg(test)]
@@ -399,6 +495,55 @@ mod tests {
                         );
                     }
                 }
+            }
+        }
+    }
+
+    /// `to_byte` is `f32::round` of `255·clamp(v)` everywhere: a sweep of 64 ulps around every
+    /// rounding boundary `(k + ½)/255`, the ends and outside [0, 1], and a dense grid.
+    #[test]
+    fn byte_rounding_is_exactly_f32_round() {
+        let exact = |v: f32| (v.clamp(0.0, 1.0) * 255.0).round() as u8;
+        let mut values = vec![-1.0f32, -0.0, 0.0, 1.0, 1.5, f32::NAN, f32::INFINITY];
+        for k in 0..255 {
+            let mid = (k as f32 + 0.5) / 255.0;
+            let bits = mid.to_bits();
+            values.extend((bits - 64..bits + 64).map(f32::from_bits));
+        }
+        values.extend((0..=1_000_000).map(|i| i as f32 / 1e6));
+        for v in values {
+            assert_eq!(to_byte(v), exact(v), "v = {v:e} ({:#x})", v.to_bits());
+        }
+    }
+
+    /// The 8-bit renderer writes `to_byte` of the float renderer's pixels, interleaved.
+    #[test]
+    fn rgb8_rendering_rounds_the_float_frame() {
+        let (w, h) = (23usize, 17usize);
+        let img = |k: f32| {
+            [0.0f32, 1.0, 2.0].map(|c| {
+                Plane::from_fn(w, h, |x, y| {
+                    0.5 + 0.5 * ((x as f32 + k) * 0.3 + c * y as f32).sin()
+                })
+            })
+        };
+        let (a, b) = (Packed::new(&img(0.0)), Packed::new(&img(2.0)));
+        let field = |s: f32| Flow {
+            u: Plane::from_fn(6, 5, |x, y| s * x as f32 - 0.4 * y as f32),
+            v: Plane::from_fn(6, 5, |x, y| s * y as f32 + 0.1 * x as f32),
+        };
+        let (da, db) = (field(0.9), field(-0.6));
+        let mut planar = vec![0.0f32; 3 * w * h];
+        render_into(&a, &b, &da, &db, 0.3, 0.05, None, &mut planar);
+        let mut bytes = vec![0u8; 3 * w * h];
+        render_into_rgb8(&a, &b, &da, &db, 0.3, 0.05, None, &mut bytes);
+        for i in 0..w * h {
+            for c in 0..3 {
+                assert_eq!(
+                    bytes[3 * i + c],
+                    to_byte(planar[c * w * h + i]),
+                    "pixel {i}, channel {c}"
+                );
             }
         }
     }

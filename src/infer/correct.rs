@@ -14,6 +14,7 @@ use crate::model_info::ModelInfo;
 use crate::pair::RsPair;
 use crate::schedule::Schedule;
 use crate::{Error, Result};
+use std::any::Any;
 use std::ops::Range;
 use tch::{Device, Tensor};
 
@@ -27,7 +28,6 @@ pub struct Batching {
 }
 
 /// A pair after [`Correct::prepare`]: what its units need, opaque to the caller.
-#[derive(Debug)]
 pub struct Prepared {
     /// Unpadded `(H, W)` of the pair.
     pub size: (usize, usize),
@@ -39,6 +39,21 @@ pub struct Prepared {
     /// The normalised time of each unit (network: the call's middle time; geometric: the
     /// frame's time).
     pub(crate) unit_times: Vec<f64>,
+    /// The corrector's per-pair state that is not a tensor (the geometric corrector: packed
+    /// views and velocity planes), read back with [`Prepared::state`].
+    state: Option<Box<dyn Any + Send>>,
+}
+
+impl std::fmt::Debug for Prepared {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Prepared")
+            .field("size", &self.size)
+            .field("units", &self.units)
+            .field("tensors", &self.tensors.len())
+            .field("unit_times", &self.unit_times)
+            .field("state", &self.state.is_some())
+            .finish()
+    }
 }
 
 impl Prepared {
@@ -55,7 +70,28 @@ impl Prepared {
             units,
             tensors,
             unit_times,
+            state: None,
         }
+    }
+
+    /// The same with the corrector's own per-pair `state` attached.
+    pub fn with_state<T: Any + Send>(mut self, state: T) -> Self {
+        self.state = Some(Box::new(state));
+        self
+    }
+
+    /// The state attached by [`Prepared::with_state`], or an internal error when there is none
+    /// of type `T` (a pair prepared by another corrector).
+    pub fn state<T: Any>(&self) -> Result<&T> {
+        self.state
+            .as_ref()
+            .and_then(|s| s.downcast_ref::<T>())
+            .ok_or_else(|| {
+                Error::Internal(format!(
+                    "prepared pair has no {} state",
+                    std::any::type_name::<T>()
+                ))
+            })
     }
 
     /// The corrector's per-pair tensors.
@@ -66,6 +102,13 @@ impl Prepared {
     /// The normalised time of each unit.
     pub fn unit_times(&self) -> &[f64] {
         &self.unit_times
+    }
+
+    /// The times of the units `r`, or an internal error when the range is not the pair's.
+    pub(crate) fn times_of(&self, r: &Range<usize>) -> Result<&[f64]> {
+        self.unit_times
+            .get(r.clone())
+            .ok_or_else(|| Error::Internal(format!("units {r:?} of a {}-unit pair", self.units)))
     }
 
     /// The tensor at `i`, or an internal error naming the corrector's broken invariant.
@@ -101,6 +144,26 @@ pub trait Correct: Send {
     /// all units of `prep`, in order (`outs` as [`Correct::run`] returned them, concatenated
     /// along dimension 0 by the caller or given in pieces).
     fn assemble(&self, prep: &Prepared, outs: &[Tensor], schedule: &Schedule) -> Result<Tensor>;
+
+    /// Whether the units are frames that [`Correct::run_rgb8`] renders straight to 8-bit RGB;
+    /// the engine, which sends 8-bit frames, then uses it instead of `run`, `assemble` and
+    /// rounding.
+    fn renders_rgb8(&self) -> bool {
+        false
+    }
+
+    /// [`Correct::run`] for a corrector that [`Correct::renders_rgb8`]: per part, its frames
+    /// (one per unit, in order) as interleaved 8-bit RGB, `3·W·H` bytes each, equal to
+    /// `round(255·v)` of the frames `assemble` gives.
+    ///
+    /// # Errors
+    /// [`Error::Internal`] from a corrector that does not render 8-bit frames.
+    fn run_rgb8(&self, parts: &[(&Prepared, Range<usize>)]) -> Result<Vec<Vec<Vec<u8>>>> {
+        let _ = parts;
+        Err(Error::Internal(
+            "this corrector does not render 8-bit frames".into(),
+        ))
+    }
 
     /// Corrects one pair ([`correct_all`]).
     fn correct(&self, pair: &RsPair, schedule: &Schedule) -> Result<Tensor> {
@@ -163,12 +226,11 @@ pub(crate) fn frames_in_order(
     Ok(out)
 }
 
-/// Checks that a corrector returned one output per part.
-pub(crate) fn one_per_part(outs: &[Tensor], parts: usize) -> Result<()> {
-    if outs.len() != parts {
+/// Checks that a corrector returned one output per part (`outs` outputs for `parts` parts).
+pub(crate) fn one_per_part(outs: usize, parts: usize) -> Result<()> {
+    if outs != parts {
         return Err(Error::Internal(format!(
-            "corrector returned {} outputs for {parts} parts",
-            outs.len()
+            "corrector returned {outs} outputs for {parts} parts"
         )));
     }
     Ok(())

@@ -1,9 +1,10 @@
 //! The training-free geometric corrector behind [`Correct`]: preparing a pair estimates its
-//! velocity fields (the flows between the two views, SELFDRSC-free), and a unit is one frame.
+//! velocity fields (the flows between the two views, SELFDRSC-free) and packs both views once
+//! ([`PairViews`], the prepared pair's state), and a unit is one frame rendered from them.
 //! Pairs are not batched together (each has its own fields); the engine runs them one by one.
 
 use super::correct::{frames_in_order, one_per_part, Batching, Correct, Prepared};
-use crate::geometric::{GeometricCorrector, Velocities};
+use crate::geometric::{GeometricCorrector, PairViews};
 use crate::model_info::ModelInfo;
 use crate::pair::{check_size, RsPair};
 use crate::schedule::Schedule;
@@ -72,30 +73,39 @@ impl Correct for Geometric {
             .to_device(self.device)
             .to_kind(Kind::Float)
             .unsqueeze(0);
-        let v = self.corrector.velocities(&a, &b);
-        Ok(Prepared {
-            size: (h, w),
-            units: schedule.len(),
-            tensors: vec![a, b, v.t2b, v.b2t],
-            unit_times: schedule.times.clone(),
-        })
+        let views = self.corrector.prepare_views(&a, &b);
+        Ok(Prepared::new((h, w), schedule.len(), vec![], schedule.times.clone()).with_state(views))
     }
 
     fn run(&self, parts: &[(&Prepared, Range<usize>)]) -> Result<Vec<Tensor>> {
         let mut outs = Vec::with_capacity(parts.len());
         for (p, r) in parts {
-            let (a, b) = (p.tensor(0)?, p.tensor(1)?);
-            let v = Velocities {
-                t2b: p.tensor(2)?.shallow_clone(),
-                b2t: p.tensor(3)?.shallow_clone(),
-            };
-            let times = p.unit_times.get(r.clone()).ok_or_else(|| {
-                Error::Internal(format!("units {r:?} of a {}-frame pair", p.units))
-            })?;
-            outs.push(self.corrector.frames_with(a, b, &v, times));
+            let views = p.state::<PairViews>()?;
+            let times = p.times_of(r)?;
+            outs.push(
+                self.corrector
+                    .render_tensor(views, times, None)
+                    .to_device(self.device),
+            );
         }
-        one_per_part(&outs, parts.len())?;
+        one_per_part(outs.len(), parts.len())?;
         Ok(outs)
+    }
+
+    fn renders_rgb8(&self) -> bool {
+        true
+    }
+
+    fn run_rgb8(&self, parts: &[(&Prepared, Range<usize>)]) -> Result<Vec<Vec<Vec<u8>>>> {
+        parts
+            .iter()
+            .map(|(p, r)| {
+                let times = p.times_of(r)?;
+                Ok(self
+                    .corrector
+                    .render_rgb8(p.state::<PairViews>()?, times, None))
+            })
+            .collect()
     }
 
     fn assemble(&self, prep: &Prepared, outs: &[Tensor], schedule: &Schedule) -> Result<Tensor> {

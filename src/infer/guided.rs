@@ -7,7 +7,7 @@ use super::correct::{frames_in_order, one_per_part, Batching, Correct, Prepared}
 use crate::device::device_name;
 use crate::flow::dis::Flow;
 use crate::flow::plane::{planes_from_tensor, planes_to_tensor, Plane};
-use crate::geometric::{GeometricCorrector, Velocities};
+use crate::geometric::{GeometricCorrector, PairViews, Velocities};
 use crate::guided::{GuidedModel, PairState, PRESET_NAME};
 use crate::model_info::ModelInfo;
 use crate::pair::{check_size, RsPair};
@@ -43,6 +43,28 @@ impl GuidedCorrector {
             v_b2t: p.tensor(3)?.shallow_clone(),
             features: p.tensor(4)?.shallow_clone(),
         })
+    }
+}
+
+impl GuidedCorrector {
+    /// The blend head of pair `s` as the renderer's per-frame correction.
+    fn correction<'a>(&'a self, s: &'a PairState) -> impl Fn(&Flow, &Flow, f64) -> [Plane; 4] + 'a {
+        move |da: &Flow, db: &Flow, t: f64| -> [Plane; 4] {
+            let tt = Tensor::from_slice(&[t as f32]);
+            let c = tch::no_grad(|| {
+                self.model
+                    .correction(s, &flow_tensor(da), &flow_tensor(db), &tt)
+            });
+            let planes =
+                planes_from_tensor(&Tensor::cat(&[c.logit, c.residual], 1)).unwrap_or_default();
+            match <[Plane; 4]>::try_from(planes) {
+                Ok(p) => p,
+                Err(_) => {
+                    let (w, h) = (da.u.w, da.u.h);
+                    std::array::from_fn(|_| Plane::filled(w, h, 0.0))
+                }
+            }
+        }
     }
 }
 
@@ -91,48 +113,48 @@ impl Correct for GuidedCorrector {
             .unsqueeze(0);
         let v = self.geometric.velocities(&a, &b);
         let s = tch::no_grad(|| self.model.pair(&a, &b, &v.t2b, &v.b2t));
+        // The views packed once, with the corrected velocities, for every frame of the pair.
+        let corrected = Velocities {
+            t2b: s.v_t2b.shallow_clone(),
+            b2t: s.v_b2t.shallow_clone(),
+        };
+        let views = self.geometric.views_with(&s.t2b, &s.b2t, &corrected);
         Ok(Prepared::new(
             (h, w),
             schedule.len(),
             vec![s.t2b, s.b2t, s.v_t2b, s.v_b2t, s.features],
             schedule.times.clone(),
-        ))
+        )
+        .with_state(views))
     }
 
     fn run(&self, parts: &[(&Prepared, Range<usize>)]) -> Result<Vec<Tensor>> {
         let mut outs = Vec::with_capacity(parts.len());
         for (p, r) in parts {
-            let s = self.state(p)?;
-            let times = p.unit_times.get(r.clone()).ok_or_else(|| {
-                Error::Internal(format!("units {r:?} of a {}-frame pair", p.units))
-            })?;
-            let v = Velocities {
-                t2b: s.v_t2b.shallow_clone(),
-                b2t: s.v_b2t.shallow_clone(),
-            };
-            let correct = |da: &Flow, db: &Flow, t: f64| -> [Plane; 4] {
-                let tt = Tensor::from_slice(&[t as f32]);
-                let c = tch::no_grad(|| {
-                    self.model
-                        .correction(&s, &flow_tensor(da), &flow_tensor(db), &tt)
-                });
-                let planes =
-                    planes_from_tensor(&Tensor::cat(&[c.logit, c.residual], 1)).unwrap_or_default();
-                match <[Plane; 4]>::try_from(planes) {
-                    Ok(p) => p,
-                    Err(_) => {
-                        let (w, h) = (da.u.w, da.u.h);
-                        std::array::from_fn(|_| Plane::filled(w, h, 0.0))
-                    }
-                }
-            };
-            outs.push(
-                self.geometric
-                    .frames_corrected(&s.t2b, &s.b2t, &v, times, Some(&correct)),
-            );
+            let (s, times) = (self.state(p)?, p.times_of(r)?);
+            let views = p.state::<PairViews>()?;
+            let correct = self.correction(&s);
+            outs.push(self.geometric.render_tensor(views, times, Some(&correct)));
         }
-        one_per_part(&outs, parts.len())?;
+        one_per_part(outs.len(), parts.len())?;
         Ok(outs)
+    }
+
+    fn renders_rgb8(&self) -> bool {
+        true
+    }
+
+    fn run_rgb8(&self, parts: &[(&Prepared, Range<usize>)]) -> Result<Vec<Vec<Vec<u8>>>> {
+        parts
+            .iter()
+            .map(|(p, r)| {
+                let (s, times) = (self.state(p)?, p.times_of(r)?);
+                let correct = self.correction(&s);
+                Ok(self
+                    .geometric
+                    .render_rgb8(p.state::<PairViews>()?, times, Some(&correct)))
+            })
+            .collect()
     }
 
     fn assemble(&self, prep: &Prepared, outs: &[Tensor], schedule: &Schedule) -> Result<Tensor> {

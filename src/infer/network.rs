@@ -126,12 +126,12 @@ impl Correct for NetworkCorrector {
 
     fn prepare(&self, pair: &RsPair, schedule: &Schedule) -> Result<Prepared> {
         let (x, enc) = self.padded_inputs(pair, &schedule.calls)?;
-        Ok(Prepared {
-            size: pair.size(),
-            units: schedule.calls.len(),
-            tensors: vec![x, enc],
-            unit_times: schedule.calls.iter().map(|c| c.mid.time()).collect(),
-        })
+        Ok(Prepared::new(
+            pair.size(),
+            schedule.calls.len(),
+            vec![x, enc],
+            schedule.calls.iter().map(|c| c.mid.time()).collect(),
+        ))
     }
 
     fn run(&self, parts: &[(&Prepared, Range<usize>)]) -> Result<Vec<Tensor>> {
@@ -154,7 +154,7 @@ impl Correct for NetworkCorrector {
                 o
             })
             .collect();
-        one_per_part(&outs, parts.len())?;
+        one_per_part(outs.len(), parts.len())?;
         Ok(outs)
     }
 
