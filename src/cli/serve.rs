@@ -268,7 +268,7 @@ pub fn run(a: ServeArgs) -> Result<()> {
                     .map_err(|e| Error::io(listen.to_string(), e))?;
                 server::serve(listener, state, shutdown_signal()).await
             }
-            None => server::serve(listener, state, shutdown_signal()).await,
+            None => server::serve_tcp(listener, state, shutdown_signal()).await,
         }
         .map_err(|e| Error::io(listen.to_string(), e))
     });

@@ -200,13 +200,20 @@ pub async fn admit(state: &AppState, s: Submission) -> Result<Admitted, ApiError
         .reserve(w.saturating_mul(h).saturating_mul(n.saturating_add(2)))?;
     let t = Instant::now();
     let (t2b, b2t, rig) = (s.t2b, s.b2t, s.rig);
+    // Both images at once (rayon's global pool, like the encoders): the pair's latency pays
+    // for one decode, not two.
     let (t2b, b2t) = tokio::task::spawn_blocking(move || {
-        let b2t = imageio::decode_pixels(&b2t, "b2t")?;
-        let b2t = match &rig {
-            Some(rig) => rig.apply_pixels(&b2t)?,
-            None => b2t,
-        };
-        Ok::<_, crate::Error>((imageio::decode_pixels(&t2b, "t2b")?, b2t))
+        let (t2b, b2t) = rayon::join(
+            || imageio::decode_pixels(&t2b, "t2b"),
+            || {
+                let b2t = imageio::decode_pixels(&b2t, "b2t")?;
+                match &rig {
+                    Some(rig) => rig.apply_pixels(&b2t),
+                    None => Ok(b2t),
+                }
+            },
+        );
+        Ok::<_, crate::Error>((t2b?, b2t?))
     })
     .await
     .map_err(|e| ApiError::internal(format!("decoding stopped: {e}")))??;

@@ -114,6 +114,16 @@ pub fn png_frame(rgb: &[u8], w: usize, h: usize) -> EncodeResult<Vec<u8>> {
     Ok(out)
 }
 
+/// Every frame of `out` as PNG, encoded in parallel (rayon's global pool; the frames are
+/// independent, so one response's latency no longer adds up its frames' encodings).
+pub fn png_frames(out: &Output) -> EncodeResult<Vec<Vec<u8>>> {
+    use rayon::prelude::*;
+    out.frames
+        .par_iter()
+        .map(|rgb| png_frame(rgb, out.width, out.height))
+        .collect()
+}
+
 /// One frame as JPEG (quality 90).
 pub fn jpeg_frame(rgb: &[u8], w: usize, h: usize) -> EncodeResult<Vec<u8>> {
     let mut out = Vec::new();
@@ -161,14 +171,12 @@ pub fn encode(out: &Output, manifest: &FramesJson, format: Format) -> EncodeResu
             let frames = manifest
                 .frames
                 .iter()
-                .zip(&out.frames)
-                .map(|(entry, rgb)| {
-                    Ok(JsonFrame {
-                        entry,
-                        png_base64: b64.encode(png_frame(rgb, w, h)?),
-                    })
+                .zip(png_frames(out)?)
+                .map(|(entry, png)| JsonFrame {
+                    entry,
+                    png_base64: b64.encode(png),
                 })
-                .collect::<EncodeResult<Vec<_>>>()?;
+                .collect();
             serde_json::to_vec(&JsonBody {
                 width: w,
                 height: h,
@@ -189,11 +197,10 @@ fn zip_body(out: &Output, manifest: &FramesJson) -> EncodeResult<Vec<u8>> {
     use zip::write::FileOptions;
     let mut z = zip::ZipWriter::new(Cursor::new(Vec::new()));
     let stored = FileOptions::default().compression_method(zip::CompressionMethod::Stored);
-    for (entry, rgb) in manifest.frames.iter().zip(&out.frames) {
+    for (entry, png) in manifest.frames.iter().zip(png_frames(out)?) {
         z.start_file(entry.file.as_str(), stored)
             .map_err(|e| enc_err("zip", e))?;
-        z.write_all(&png_frame(rgb, out.width, out.height)?)
-            .map_err(|e| enc_err("zip", e))?;
+        z.write_all(&png).map_err(|e| enc_err("zip", e))?;
     }
     z.start_file(
         "frames.json",
@@ -207,8 +214,7 @@ fn zip_body(out: &Output, manifest: &FramesJson) -> EncodeResult<Vec<u8>> {
 
 fn multipart_body(out: &Output, manifest: &FramesJson, boundary: &str) -> EncodeResult<Vec<u8>> {
     let mut body = Vec::new();
-    for (entry, rgb) in manifest.frames.iter().zip(&out.frames) {
-        let png = png_frame(rgb, out.width, out.height)?;
+    for (entry, png) in manifest.frames.iter().zip(png_frames(out)?) {
         let mut head = format!(
             "--{boundary}\r\nContent-Type: image/png\r\nContent-Disposition: attachment; \
              filename=\"{}\"\r\nContent-Length: {}\r\nX-Frame-Index: {}\r\nX-Frame-Time: {}\r\n",

@@ -309,6 +309,28 @@ pub fn app(state: AppState) -> Router {
         .with_state(state)
 }
 
+/// Turns off Nagle's algorithm on an accepted connection: a response's or a WebSocket
+/// frame's last segment leaves at once instead of waiting for the previous one's
+/// acknowledgement (live correction is latency-bound; the segments are large anyway).
+pub fn no_delay(stream: &mut tokio::net::TcpStream) {
+    if let Err(e) = stream.set_nodelay(true) {
+        tracing::debug!(error = %e, "cannot set TCP_NODELAY");
+    }
+}
+
+/// [`serve`] on a plain TCP listener, with [`no_delay`] on every connection.
+///
+/// # Errors
+/// I/O errors of the listener.
+pub async fn serve_tcp(
+    listener: tokio::net::TcpListener,
+    state: AppState,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    use axum::serve::ListenerExt;
+    serve(listener.tap_io(no_delay), state, shutdown).await
+}
+
 /// Serves `state` on `listener` until `shutdown` completes, then shuts down gracefully: stops
 /// accepting, fails readiness, lets in-flight requests and WebSocket sessions finish (sessions
 /// close with 1001), drains the engine — all within `drain_timeout`.
@@ -369,4 +391,20 @@ where
         .unwrap_or(false);
     tracing::info!(drained, "shutdown complete");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    /// Accepted connections leave Nagle's algorithm off (sockets start with it on).
+    #[tokio::test]
+    async fn accepted_connections_send_without_delay() {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let client = tokio::net::TcpStream::connect(addr).await.unwrap();
+        let (mut server, _) = listener.accept().await.unwrap();
+        assert!(!server.nodelay().unwrap());
+        super::no_delay(&mut server);
+        assert!(server.nodelay().unwrap());
+        drop(client);
+    }
 }

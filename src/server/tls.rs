@@ -74,7 +74,7 @@ impl TlsListener {
                     _ = tx.closed() => return,
                     a = tcp.accept() => a,
                 };
-                let (stream, addr) = match accepted {
+                let (mut stream, addr) = match accepted {
                     Ok(x) => x,
                     Err(e) => {
                         tracing::debug!(error = %e, "accept failed");
@@ -82,6 +82,7 @@ impl TlsListener {
                         continue;
                     }
                 };
+                super::no_delay(&mut stream);
                 let (acceptor, tx) = (acceptor.clone(), tx.clone());
                 tokio::spawn(async move {
                     match tokio::time::timeout(HANDSHAKE_TIMEOUT, acceptor.accept(stream)).await {

@@ -184,7 +184,7 @@ impl TestServer {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-        let handle = tokio::spawn(server::serve(listener, state.clone(), async move {
+        let handle = tokio::spawn(server::serve_tcp(listener, state.clone(), async move {
             let _ = rx.await;
         }));
         Self {
