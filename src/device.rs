@@ -61,3 +61,35 @@ pub fn device_name(d: Device) -> String {
         Device::Vulkan => "vulkan".into(),
     }
 }
+
+/// Whether this CPU computes bfloat16 natively (x86-64: AVX-512 BF16, which AMX CPUs have too,
+/// or AVX-NE-CONVERT; aarch64: the BF16 extension). Without it libtorch emulates bf16
+/// convolutions, measured 15× slower than f32 on an AVX2-only EPYC (lite preset, 128×128).
+pub fn cpu_has_native_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512bf16")
+            || std::arch::is_x86_feature_detected!("avxneconvert")
+    }
+    #[cfg(target_arch = "aarch64")]
+    {
+        std::arch::is_aarch64_feature_detected!("bf16")
+    }
+    #[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+    {
+        false
+    }
+}
+
+/// Warns (once per process) when bf16 is asked for on a CPU that only emulates it.
+pub fn warn_if_emulated_bf16(device: Device) {
+    static WARNED: std::sync::Once = std::sync::Once::new();
+    if device == Device::Cpu && !cpu_has_native_bf16() {
+        WARNED.call_once(|| {
+            tracing::warn!(
+                "bf16 on this CPU is emulated (no AVX-512 BF16, AMX or AVX-NE-CONVERT): expect the \
+                 network to run many times slower than with --precision f32"
+            );
+        });
+    }
+}

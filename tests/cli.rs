@@ -301,7 +301,7 @@ fn convert_reads_original_checkpoints() {
 }
 
 /// `drsc bench --t2b/--b2t` times the geometric path on the given pair (its size and file in the
-/// JSON), and a missing file is a clean error naming it.
+/// JSON), in process and through the engine, and a missing file is a clean error naming it.
 #[test]
 fn bench_times_the_geometric_path_on_a_given_pair() {
     let dir = tempfile::tempdir().unwrap();
@@ -331,10 +331,9 @@ fn bench_times_the_geometric_path_on_a_given_pair() {
         (Some(72), Some(48))
     );
     assert_eq!(rows[0]["pair"].as_str(), Some(s(&a)));
-    assert!(
-        rows[0]["ms_per_pair_9"].as_f64().is_some_and(|t| t > 0.0),
-        "{v}"
-    );
+    for key in ["ms_per_pair_9", "engine_ms_9", "engine_ms_1"] {
+        assert!(rows[0][key].as_f64().is_some_and(|t| t > 0.0), "{key}: {v}");
+    }
     let missing = d.join("nope.png");
     let r = bench(&missing, &[]);
     assert_fails(&r, "nope.png");

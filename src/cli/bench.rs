@@ -3,6 +3,7 @@
 //! JSON.
 
 use super::values::{DeviceArg, PrecisionArg, PresetArg};
+use crate::engine::{Engine, Factory};
 use crate::geometric::GeometricCorrector;
 use crate::infer::{Correct, Model, NetworkCorrector, Precision};
 use crate::net::Preset;
@@ -11,6 +12,7 @@ use crate::schedule::Schedule;
 use crate::{Error, Result};
 use serde::Serialize;
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::Instant;
 use tch::{Device, Kind, Tensor};
 
@@ -104,6 +106,10 @@ struct GeometricRow {
     ms_per_pair_1: f64,
     pairs_per_s_9: f64,
     pairs_per_s_1: f64,
+    /// The same pair through the server's engine (one worker, decoded 8-bit pixels in, 8-bit
+    /// frames out, as `X-Drsc-Engine-Ms` reports it), 9 frames and 1 frame.
+    engine_ms_9: f64,
+    engine_ms_1: f64,
 }
 
 /// The guided corrector's cost beside the geometric one's (medians, per pair, whole path).
@@ -120,6 +126,14 @@ struct GuidedRow {
     geometric_ms_1: f64,
     guided_ms_1: f64,
     extra_1: f64,
+    /// Both through the server's engine (8-bit frames out, [`engine_ms`]), and the guided
+    /// corrector's extra cost there.
+    engine_geometric_ms_9: f64,
+    engine_guided_ms_9: f64,
+    engine_extra_9: f64,
+    engine_geometric_ms_1: f64,
+    engine_guided_ms_1: f64,
+    engine_extra_1: f64,
 }
 
 #[derive(Debug, Serialize)]
@@ -152,6 +166,19 @@ fn guided_row(w: i64, h: i64, runs: usize) -> Result<GuidedRow> {
     };
     let (g9, q9) = (time(&geo, &s9)?, time(&guided, &s9)?);
     let (g1, q1) = (time(&geo, &s1)?, time(&guided, &s1)?);
+    let guided_factory: Factory = Arc::new(|_| {
+        let model = GuidedModel::new(GuidedConfig::default(), Device::Cpu);
+        Ok(Box::new(GuidedCorrector::new(model, "bench")) as Box<dyn Correct>)
+    });
+    let engine = |f: &Factory, s: &Schedule| engine_ms(f.clone(), &pair, &s.times, runs);
+    let (eg9, eq9) = (
+        engine(&geometric_factory(), &s9)?,
+        engine(&guided_factory, &s9)?,
+    );
+    let (eg1, eq1) = (
+        engine(&geometric_factory(), &s1)?,
+        engine(&guided_factory, &s1)?,
+    );
     Ok(GuidedRow {
         width: w,
         height: h,
@@ -163,10 +190,79 @@ fn guided_row(w: i64, h: i64, runs: usize) -> Result<GuidedRow> {
         geometric_ms_1: g1,
         guided_ms_1: q1,
         extra_1: q1 / g1 - 1.0,
+        engine_geometric_ms_9: eg9,
+        engine_guided_ms_9: eq9,
+        engine_extra_9: eq9 / eg9 - 1.0,
+        engine_geometric_ms_1: eg1,
+        engine_guided_ms_1: eq1,
+        engine_extra_1: eq1 / eg1 - 1.0,
     })
 }
 
-fn geometric_row(pair: &RsPair, source: &str, runs: usize) -> GeometricRow {
+/// The median engine time of `pair` at `times` through a one-worker [`Engine`] running
+/// `factory`'s corrector with this thread's libtorch thread count: the server's path without
+/// HTTP and codecs.
+fn engine_ms(factory: Factory, pair: &RsPair, times: &[f64], runs: usize) -> Result<f64> {
+    use crate::engine::{EngineConfig, EngineMetrics, Hooks, Infer, Job};
+    use crate::imageio::{Pixels, RgbImage};
+    let cfg = EngineConfig {
+        workers: 1,
+        threads: Some(tch::get_num_threads().max(1) as usize),
+        ..EngineConfig::default()
+    };
+    let engine = Engine::start(
+        cfg,
+        factory,
+        Hooks::default(),
+        EngineMetrics::unregistered(),
+    )
+    .map_err(|e| Error::Internal(format!("cannot start the engine: {e}")))?;
+    let t0 = Instant::now();
+    while !engine.health().ready {
+        if t0.elapsed().as_secs() > 120 {
+            return Err(Error::Internal(
+                "the engine did not warm up in 120 s".into(),
+            ));
+        }
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let (h, w) = pair.size();
+    let px = |t: &Tensor| -> Result<Pixels> {
+        Pixels::from_rgb8(w, h, RgbImage::from_tensor(t)?.to_rgb8())
+    };
+    let job = Job {
+        t2b: px(&pair.t2b)?,
+        b2t: px(&pair.b2t)?,
+        schedule: Schedule::from_times(times)?,
+        deadline: None,
+        method: None,
+    };
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .build()
+        .map_err(|e| Error::Internal(e.to_string()))?;
+    let mut ms = Vec::new();
+    for i in 0..=runs.max(1) {
+        let ticket = engine
+            .submit(job.clone())
+            .map_err(|e| Error::Internal(e.to_string()))?;
+        let out = rt
+            .block_on(ticket)
+            .map_err(|e| Error::Internal(e.to_string()))?;
+        if i > 0 {
+            // The first run warms the caches at this size.
+            ms.push(out.timing.engine.as_secs_f64() * 1e3);
+        }
+    }
+    engine.close();
+    Ok(median(ms))
+}
+
+/// A factory of the default geometric corrector.
+fn geometric_factory() -> Factory {
+    Arc::new(|_| Ok(Box::new(crate::infer::Geometric::default()) as Box<dyn Correct>))
+}
+
+fn geometric_row(pair: &RsPair, source: &str, runs: usize) -> Result<GeometricRow> {
     let (h, w) = pair.size();
     let (h, w) = (h as i64, w as i64);
     let (a, b) = (pair.t2b.unsqueeze(0), pair.b2t.unsqueeze(0));
@@ -191,7 +287,9 @@ fn geometric_row(pair: &RsPair, source: &str, runs: usize) -> GeometricRow {
         p1.push(t0.elapsed().as_secs_f64() * 1e3);
     }
     let (p9, p1) = (median(p9), median(p1));
-    GeometricRow {
+    let engine_ms_9 = engine_ms(geometric_factory(), pair, &n9, runs)?;
+    let engine_ms_1 = engine_ms(geometric_factory(), pair, &[0.5], runs)?;
+    Ok(GeometricRow {
         width: w,
         height: h,
         pair: source.to_owned(),
@@ -204,7 +302,9 @@ fn geometric_row(pair: &RsPair, source: &str, runs: usize) -> GeometricRow {
         ms_per_pair_1: p1,
         pairs_per_s_9: 1e3 / p9,
         pairs_per_s_1: 1e3 / p1,
-    }
+        engine_ms_9,
+        engine_ms_1,
+    })
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -324,9 +424,9 @@ pub fn run(a: BenchArgs) -> Result<()> {
     let mut geometric = Vec::new();
     if a.paths.contains(&BenchPath::Geometric) {
         println!(
-            "\n| geometric | threads | read | flow | velocity | sampling/frame | pair, 9 frames | pair, 1 frame | pairs/s (9 / 1) |"
+            "\n| geometric | threads | read | flow | velocity | sampling/frame | pair, 9 frames | pair, 1 frame | pairs/s (9 / 1) | engine, 9 / 1 frames |"
         );
-        println!("|---|---|---|---|---|---|---|---|---|");
+        println!("|---|---|---|---|---|---|---|---|---|---|");
         let pairs: Vec<(RsPair, String)> = match (&a.t2b, &a.b2t) {
             (Some(t), Some(b)) => {
                 let pair =
@@ -339,9 +439,9 @@ pub fn run(a: BenchArgs) -> Result<()> {
                 .collect(),
         };
         for (pair, source) in &pairs {
-            let r = geometric_row(pair, source, a.runs);
+            let r = geometric_row(pair, source, a.runs)?;
             println!(
-                "| {}x{} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} / {:.1} |",
+                "| {}x{} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} / {:.1} | {:.1} / {:.1} |",
                 r.width,
                 r.height,
                 r.threads,
@@ -352,7 +452,9 @@ pub fn run(a: BenchArgs) -> Result<()> {
                 r.ms_per_pair_9,
                 r.ms_per_pair_1,
                 r.pairs_per_s_9,
-                r.pairs_per_s_1
+                r.pairs_per_s_1,
+                r.engine_ms_9,
+                r.engine_ms_1
             );
             geometric.push(r);
         }
@@ -360,13 +462,13 @@ pub fn run(a: BenchArgs) -> Result<()> {
     let mut guided = Vec::new();
     if a.paths.contains(&BenchPath::Guided) {
         println!(
-            "\n| guided vs geometric | threads | geometric, 9 frames | guided, 9 frames | extra | geometric, 1 frame | guided, 1 frame | extra |"
+            "\n| guided vs geometric | threads | geometric, 9 frames | guided, 9 frames | extra | geometric, 1 frame | guided, 1 frame | extra | engine extra, 9 / 1 frames |"
         );
-        println!("|---|---|---|---|---|---|---|---|");
+        println!("|---|---|---|---|---|---|---|---|---|");
         for &(w, h) in &sizes {
             let r = guided_row(w, h, a.runs)?;
             println!(
-                "| {}x{} | {} | {:.1} ms | {:.1} ms | {:+.0} % | {:.1} ms | {:.1} ms | {:+.0} % |",
+                "| {}x{} | {} | {:.1} ms | {:.1} ms | {:+.0} % | {:.1} ms | {:.1} ms | {:+.0} % | {:+.0} % / {:+.0} % |",
                 r.width,
                 r.height,
                 r.threads,
@@ -375,7 +477,9 @@ pub fn run(a: BenchArgs) -> Result<()> {
                 100.0 * r.extra_9,
                 r.geometric_ms_1,
                 r.guided_ms_1,
-                100.0 * r.extra_1
+                100.0 * r.extra_1,
+                100.0 * r.engine_extra_9,
+                100.0 * r.engine_extra_1
             );
             guided.push(r);
         }

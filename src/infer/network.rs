@@ -53,6 +53,7 @@ impl NetworkCorrector {
     /// Network precision. Converting to bf16 changes the weights in place.
     pub fn with_precision(mut self, p: Precision) -> Self {
         if p == Precision::Bf16 && self.precision != Precision::Bf16 {
+            crate::device::warn_if_emulated_bf16(self.model.vs.device());
             self.model.vs.bfloat16();
         }
         self.precision = p;
