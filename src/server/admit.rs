@@ -200,19 +200,24 @@ pub async fn admit(state: &AppState, s: Submission) -> Result<Admitted, ApiError
         .reserve(w.saturating_mul(h).saturating_mul(n.saturating_add(2)))?;
     let t = Instant::now();
     let (t2b, b2t, rig) = (s.t2b, s.b2t, s.rig);
-    // Both images at once (rayon's global pool, like the encoders): the pair's latency pays
-    // for one decode, not two.
+    // Both images at once, b2t on a scoped thread: the pair's latency pays for one decode, not
+    // two. (Not rayon's pool: its idle threads spin for a while after the decode, just when the
+    // engine starts on the same cores.)
     let (t2b, b2t) = tokio::task::spawn_blocking(move || {
-        let (t2b, b2t) = rayon::join(
-            || imageio::decode_pixels(&t2b, "t2b"),
-            || {
+        let (t2b, b2t) = std::thread::scope(|sc| {
+            let b2t = sc.spawn(|| {
                 let b2t = imageio::decode_pixels(&b2t, "b2t")?;
                 match &rig {
                     Some(rig) => rig.apply_pixels(&b2t),
                     None => Ok(b2t),
                 }
-            },
-        );
+            });
+            let t2b = imageio::decode_pixels(&t2b, "t2b");
+            let b2t = b2t
+                .join()
+                .unwrap_or_else(|_| Err(crate::Error::Internal("the b2t decoder panicked".into())));
+            (t2b, b2t)
+        });
         Ok::<_, crate::Error>((t2b?, b2t?))
     })
     .await

@@ -114,14 +114,36 @@ pub fn png_frame(rgb: &[u8], w: usize, h: usize) -> EncodeResult<Vec<u8>> {
     Ok(out)
 }
 
-/// Every frame of `out` as PNG, encoded in parallel (rayon's global pool; the frames are
-/// independent, so one response's latency no longer adds up its frames' encodings).
+/// Every frame of `out` as PNG, encoded in parallel on scoped threads, one per available core
+/// at most (the frames are independent, so one response's latency no longer adds up its
+/// frames' encodings). Not rayon's pool: its idle threads spin for a while after the work,
+/// on the cores the engine's next job needs.
 pub fn png_frames(out: &Output) -> EncodeResult<Vec<Vec<u8>>> {
-    use rayon::prelude::*;
-    out.frames
-        .par_iter()
-        .map(|rgb| png_frame(rgb, out.width, out.height))
-        .collect()
+    let n = out.frames.len();
+    let threads = crate::threads::available_cores().clamp(1, n.max(1));
+    let per = n.div_ceil(threads).max(1);
+    let encode = |frames: &[Vec<u8>]| -> EncodeResult<Vec<Vec<u8>>> {
+        frames
+            .iter()
+            .map(|rgb| png_frame(rgb, out.width, out.height))
+            .collect()
+    };
+    let mut chunks = out.frames.chunks(per);
+    let first = chunks.next().unwrap_or(&[]);
+    std::thread::scope(|sc| {
+        let rest: Vec<_> = chunks.map(|c| sc.spawn(move || encode(c))).collect();
+        let mut all = encode(first)?;
+        for h in rest {
+            let part = h.join().unwrap_or_else(|_| {
+                Err(EncodeError {
+                    what: "png encoder",
+                    reason: "an encoder thread panicked".into(),
+                })
+            })?;
+            all.extend(part);
+        }
+        Ok(all)
+    })
 }
 
 /// One frame as JPEG (quality 90).
@@ -308,5 +330,40 @@ mod tests {
         assert_eq!(Format::from_accept("image/gif"), Format::Gif);
         assert_eq!(Format::from_param("MIXED").unwrap(), Format::Multipart);
         assert!(Format::from_param("tiff").is_err());
+    }
+
+    /// The frames come back in order, each the PNG of its own pixels, however many threads
+    /// share them (7 frames: more than the cores here, not a multiple of them).
+    #[test]
+    fn png_frames_keep_order_and_content() {
+        use crate::engine::{Output, Timing};
+        let (w, h) = (5usize, 3usize);
+        let frames: Vec<Vec<u8>> = (0..7u8)
+            .map(|k| {
+                (0..w * h * 3)
+                    .map(|i| (i as u8).wrapping_mul(k + 1))
+                    .collect()
+            })
+            .collect();
+        let out = Output {
+            width: w,
+            height: h,
+            frames: frames.clone(),
+            times: (0..7).map(|k| k as f64 / 6.0).collect(),
+            timing: Timing::default(),
+        };
+        let pngs = super::png_frames(&out).unwrap();
+        assert_eq!(pngs.len(), 7);
+        for (png, want) in pngs.iter().zip(&frames) {
+            let px = crate::imageio::decode_pixels(png, "frame").unwrap();
+            assert_eq!((px.width, px.height), (w, h));
+            assert_eq!(&px.to_rgb().to_rgb8(), want);
+        }
+        let none = Output {
+            frames: vec![],
+            times: vec![],
+            ..out
+        };
+        assert!(super::png_frames(&none).unwrap().is_empty());
     }
 }
