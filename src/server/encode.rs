@@ -114,29 +114,34 @@ pub fn png_frame(rgb: &[u8], w: usize, h: usize) -> EncodeResult<Vec<u8>> {
     Ok(out)
 }
 
-/// Every frame of `out` as PNG, encoded in parallel on scoped threads, one per available core
-/// at most (the frames are independent, so one response's latency no longer adds up its
-/// frames' encodings). Not rayon's pool: its idle threads spin for a while after the work,
-/// on the cores the engine's next job needs.
+/// Every frame of `out` as PNG ([`par_frames`]).
 pub fn png_frames(out: &Output) -> EncodeResult<Vec<Vec<u8>>> {
-    let n = out.frames.len();
+    par_frames(&out.frames, |rgb| png_frame(rgb, out.width, out.height))
+}
+
+/// `encode` of every frame, in order, in parallel on scoped threads, one per available core at
+/// most (the frames are independent, so one answer's latency no longer adds up its frames'
+/// encodings). Not rayon's pool: its idle threads spin for a while after the work, on the cores
+/// the engine's next job needs.
+pub fn par_frames<F>(frames: &[Vec<u8>], encode: F) -> EncodeResult<Vec<Vec<u8>>>
+where
+    F: Fn(&[u8]) -> EncodeResult<Vec<u8>> + Sync,
+{
+    let n = frames.len();
     let threads = crate::threads::available_cores().clamp(1, n.max(1));
     let per = n.div_ceil(threads).max(1);
-    let encode = |frames: &[Vec<u8>]| -> EncodeResult<Vec<Vec<u8>>> {
-        frames
-            .iter()
-            .map(|rgb| png_frame(rgb, out.width, out.height))
-            .collect()
+    let run = |part: &[Vec<u8>]| -> EncodeResult<Vec<Vec<u8>>> {
+        part.iter().map(|rgb| encode(rgb)).collect()
     };
-    let mut chunks = out.frames.chunks(per);
-    let first = chunks.next().unwrap_or(&[]);
+    let mut parts = frames.chunks(per);
+    let first = parts.next().unwrap_or(&[]);
     std::thread::scope(|sc| {
-        let rest: Vec<_> = chunks.map(|c| sc.spawn(move || encode(c))).collect();
-        let mut all = encode(first)?;
+        let rest: Vec<_> = parts.map(|c| sc.spawn(|| run(c))).collect();
+        let mut all = run(first)?;
         for h in rest {
             let part = h.join().unwrap_or_else(|_| {
                 Err(EncodeError {
-                    what: "png encoder",
+                    what: "frame encoder",
                     reason: "an encoder thread panicked".into(),
                 })
             })?;

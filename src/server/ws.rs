@@ -691,14 +691,15 @@ fn encode_frames(
     h: usize,
     enc: v1::Encoding,
 ) -> EncodeResult<Vec<Vec<u8>>> {
-    frames
-        .into_iter()
-        .map(|rgb| match enc {
-            v1::Encoding::Png => super::encode::png_frame(&rgb, w, h),
-            v1::Encoding::Jpeg => super::encode::jpeg_frame(&rgb, w, h),
-            v1::Encoding::RawRgb8 => Ok(rgb),
-        })
-        .collect()
+    match enc {
+        v1::Encoding::Png => {
+            super::encode::par_frames(&frames, |rgb| super::encode::png_frame(rgb, w, h))
+        }
+        v1::Encoding::Jpeg => {
+            super::encode::par_frames(&frames, |rgb| super::encode::jpeg_frame(rgb, w, h))
+        }
+        v1::Encoding::RawRgb8 => Ok(frames),
+    }
 }
 
 /// The messages answering a corrected pair: its frames, PairDone, a Credit.
