@@ -343,11 +343,8 @@ impl GeometricCorrector {
             times.len() * 3 * w * h,
             "render: output of the wrong size"
         );
-        let tau = self.params.blend_tau as f32;
         for (&t, frame) in times.iter().zip(out.chunks_mut(3 * w * h)) {
-            self.render_frame(p, t, correct, |da, db, corr| {
-                sample::render_into(&p.t2b, &p.b2t, da, db, t as f32, tau, corr, frame)
-            });
+            self.render_frame(p, t, correct, sample::FrameOut::Planar(frame));
         }
     }
 
@@ -361,29 +358,24 @@ impl GeometricCorrector {
         correct: Option<&Correction<'_>>,
     ) -> Vec<Vec<u8>> {
         let (w, h) = p.size;
-        let tau = self.params.blend_tau as f32;
         times
             .iter()
             .map(|&t| {
                 let mut frame = vec![0u8; 3 * w * h];
-                self.render_frame(p, t, correct, |da, db, corr| {
-                    sample::render_into_rgb8(
-                        &p.t2b, &p.b2t, da, db, t as f32, tau, corr, &mut frame,
-                    )
-                });
+                self.render_frame(p, t, correct, sample::FrameOut::Rgb8(&mut frame));
                 frame
             })
             .collect()
     }
 
-    /// One frame at `t`: its offsets, its correction, then `draw(offsets of t2b, of b2t,
-    /// correction)` on this thread's pool.
+    /// One frame at `t` into `out`: its offsets, its correction, the rendering on this
+    /// thread's pool.
     fn render_frame(
         &self,
         p: &PairViews,
         t: f64,
         correct: Option<&Correction<'_>>,
-        draw: impl FnOnce(&Flow, &Flow, Option<sample::BlendPlanes<'_>>) + Send,
+        out: sample::FrameOut<'_>,
     ) {
         let (da, db) = par::install(|| self.offsets(p.size, &p.v, t));
         // The correction runs on this thread (libtorch tensors are not `Sync`).
@@ -392,7 +384,8 @@ impl GeometricCorrector {
             logit: l,
             residual: [r, g, bl],
         });
-        par::install(|| draw(&da, &db, corr));
+        let tau = self.params.blend_tau as f32;
+        par::install(|| sample::render_into(&p.t2b, &p.b2t, &da, &db, t as f32, tau, corr, out));
     }
 
     /// GS frames of the pair `t2b`, `b2t` (`[1, 3, H, W]` RGB) at `times` → `[N, 3, H, W]`.

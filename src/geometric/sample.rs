@@ -211,16 +211,27 @@ pub fn render_corrected(
     let (w, h) = (a[0].w, a[0].h);
     let mut out = vec![0.0f32; 3 * w * h];
     let (a, b) = rayon::join(|| Packed::new(a), || Packed::new(b));
-    render_into(&a, &b, da, db, t, tau, corr, &mut out);
+    render_into(&a, &b, da, db, t, tau, corr, FrameOut::Planar(&mut out));
     out
 }
 
-/// [`render_corrected`] of [`Packed`] views into `out` (`3·W·H`, planar RGB), which it
-/// overwrites.
+/// Where [`render_into`] writes a frame (`W × H`), which it overwrites.
+pub enum FrameOut<'a> {
+    /// Planar RGB, `3·W·H` floats in [0, 1].
+    Planar(&'a mut [f32]),
+    /// Interleaved 8-bit RGB, `3·W·H` bytes, `round(255·v)` ([`to_byte`]): what the server
+    /// sends, without a float frame stored.
+    Rgb8(&'a mut [u8]),
+}
+
+/// [`render_corrected`] of [`Packed`] views into `out`.
 ///
 /// Per pixel, each view's exposure-time weight is computed first; a view whose weight is below
 /// [`NEGLIGIBLE`] of the other's is not sampled (away from the middle rows one view carries the
 /// frame), which halves the memory reads of most pixels.
+///
+/// # Panics
+/// When the views differ in size or `out` does not hold one frame of theirs.
 #[allow(clippy::too_many_arguments)]
 pub fn render_into(
     a: &Packed,
@@ -230,56 +241,45 @@ pub fn render_into(
     t: f32,
     tau: f32,
     corr: Option<BlendPlanes<'_>>,
-    out: &mut [f32],
+    out: FrameOut<'_>,
 ) {
     let (w, h) = (a.w, a.h);
-    assert_eq!(
-        out.len(),
-        3 * w * h,
-        "render_into: output of the wrong size"
-    );
     let f = Frame::new(a, b, da, db, t, tau, corr);
-    let (r, gb) = out.split_at_mut(w * h);
-    let (g, bl) = gb.split_at_mut(w * h);
-    r.par_chunks_mut(w)
-        .zip(g.par_chunks_mut(w).zip(bl.par_chunks_mut(w)))
-        .enumerate()
-        .for_each(|(y, (rr, (gr, br)))| {
-            f.row(y, |x, [cr, cg, cb]| {
-                rr[x] = cr;
-                gr[x] = cg;
-                br[x] = cb;
+    match out {
+        FrameOut::Planar(out) => {
+            assert_eq!(
+                out.len(),
+                3 * w * h,
+                "render_into: output of the wrong size"
+            );
+            let (r, gb) = out.split_at_mut(w * h);
+            let (g, bl) = gb.split_at_mut(w * h);
+            r.par_chunks_mut(w)
+                .zip(g.par_chunks_mut(w).zip(bl.par_chunks_mut(w)))
+                .enumerate()
+                .for_each(|(y, (rr, (gr, br)))| {
+                    f.row(y, |x, [cr, cg, cb]| {
+                        rr[x] = cr;
+                        gr[x] = cg;
+                        br[x] = cb;
+                    });
+                });
+        }
+        FrameOut::Rgb8(out) => {
+            assert_eq!(
+                out.len(),
+                3 * w * h,
+                "render_into: output of the wrong size"
+            );
+            out.par_chunks_mut(3 * w).enumerate().for_each(|(y, row)| {
+                f.row(y, |x, [cr, cg, cb]| {
+                    row[3 * x] = to_byte(cr);
+                    row[3 * x + 1] = to_byte(cg);
+                    row[3 * x + 2] = to_byte(cb);
+                });
             });
-        });
-}
-
-/// [`render_into`] writing interleaved 8-bit RGB (`3·W·H` bytes, `round(255·v)`), what the
-/// server sends: no float frame is stored.
-#[allow(clippy::too_many_arguments)]
-pub fn render_into_rgb8(
-    a: &Packed,
-    b: &Packed,
-    da: &Flow,
-    db: &Flow,
-    t: f32,
-    tau: f32,
-    corr: Option<BlendPlanes<'_>>,
-    out: &mut [u8],
-) {
-    let (w, h) = (a.w, a.h);
-    assert_eq!(
-        out.len(),
-        3 * w * h,
-        "render_into_rgb8: output of the wrong size"
-    );
-    let f = Frame::new(a, b, da, db, t, tau, corr);
-    out.par_chunks_mut(3 * w).enumerate().for_each(|(y, row)| {
-        f.row(y, |x, [cr, cg, cb]| {
-            row[3 * x] = to_byte(cr);
-            row[3 * x + 1] = to_byte(cg);
-            row[3 * x + 2] = to_byte(cb);
-        });
-    });
+        }
+    }
 }
 
 /// `round(255·v)` of `v` ∈ [0, 1] (already clamped), rounding half away from zero exactly as
@@ -534,9 +534,27 @@ mod tests {
         };
         let (da, db) = (field(0.9), field(-0.6));
         let mut planar = vec![0.0f32; 3 * w * h];
-        render_into(&a, &b, &da, &db, 0.3, 0.05, None, &mut planar);
+        render_into(
+            &a,
+            &b,
+            &da,
+            &db,
+            0.3,
+            0.05,
+            None,
+            FrameOut::Planar(&mut planar),
+        );
         let mut bytes = vec![0u8; 3 * w * h];
-        render_into_rgb8(&a, &b, &da, &db, 0.3, 0.05, None, &mut bytes);
+        render_into(
+            &a,
+            &b,
+            &da,
+            &db,
+            0.3,
+            0.05,
+            None,
+            FrameOut::Rgb8(&mut bytes),
+        );
         for i in 0..w * h {
             for c in 0..3 {
                 assert_eq!(
