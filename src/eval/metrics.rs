@@ -75,50 +75,135 @@ pub fn ssim(a: &Tensor, b: &Tensor, border: i64) -> f64 {
 /// with the SSIM convolutions batched over frames and channels in f32 (variances from data
 /// shifted by 128 so that f32 keeps them to ~1e-6 of [`ssim`]'s f64 values) and separable (the
 /// window is the outer product of a 1-D Gaussian: 22 instead of 121 multiply-adds a pixel).
+/// Scoring several predictions against one GT: [`Reference`].
 pub fn psnr_ssim_frames(pred: &Tensor, gt: &Tensor, border: i64) -> (Vec<f64>, Vec<f64>) {
-    let s = pred.size();
-    let (n, c) = (s[0], s[1]);
-    let a = crop(&quantize(pred), border);
-    let b = crop(&quantize(gt), border);
-    let mse = (&a - &b)
-        .square()
-        .mean_dim([1i64, 2, 3].as_slice(), false, Kind::Double);
-    let mse = Vec::<f64>::try_from(mse).unwrap_or_else(|_| vec![f64::NAN; n as usize]);
-    let psnrs = mse
-        .iter()
-        .map(|&m| {
-            if m == 0.0 {
-                f64::INFINITY
-            } else {
-                20.0 * (255.0 / m.sqrt()).log10()
-            }
-        })
-        .collect();
-    let cs = a.size();
-    let (h, w) = (cs[2], cs[3]);
-    let flat = |x: &Tensor| x.to_kind(Kind::Float).reshape([n * c, 1, h, w]);
-    let (a, b) = (flat(&a), flat(&b));
-    let g = gaussian(a.device()).to_kind(Kind::Float);
-    let (gx, gy) = (g.view([1, 1, 1, 11]), g.view([1, 1, 11, 1]));
-    let f = |x: &Tensor| {
-        x.conv2d(&gx, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1)
-            .conv2d(&gy, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1)
-    };
-    let (c1, c2) = ((0.01f64 * 255.0).powi(2), (0.03f64 * 255.0).powi(2));
-    let (mu1, mu2) = (f(&a), f(&b));
-    let (a0, b0) = (&a - 128.0, &b - 128.0);
-    let (m1, m2) = (&mu1 - 128.0, &mu2 - 128.0);
-    let s1 = f(&a0.square()) - m1.square();
-    let s2 = f(&b0.square()) - m2.square();
-    let s12 = f(&(&a0 * &b0)) - &m1 * &m2;
-    let map = ((&mu1 * &mu2 * 2.0 + c1) * (s12 * 2.0 + c2))
-        / ((mu1.square() + mu2.square() + c1) * (s1 + s2 + c2));
-    let per =
-        map.to_kind(Kind::Double)
-            .reshape([n, -1])
-            .mean_dim([1i64].as_slice(), false, Kind::Double);
-    let ssims = Vec::<f64>::try_from(per).unwrap_or_else(|_| vec![f64::NAN; n as usize]);
-    (psnrs, ssims)
+    Reference::new(gt, border).score(pred)
+}
+
+/// The GT side of [`psnr_ssim_frames`], computed once for every method scored against it: the
+/// quantised, cropped frames and their SSIM mean and variance (two of the five window
+/// convolutions a score needs).
+pub struct Reference {
+    border: i64,
+    /// Quantised, cropped GT `[N, C, h, w]` (f64, 0–255).
+    q: Tensor,
+    /// `[N·C, 1, h, w]` f32, the same shifted by −128.
+    b0: Tensor,
+    /// Window means `[N·C, 1, h − 10, w − 10]` of the GT, and of it shifted by −128.
+    mu2: Tensor,
+    m2: Tensor,
+    /// Window variance of the GT.
+    s2: Tensor,
+}
+
+/// The 1-D Gaussian as horizontal and vertical f32 kernels.
+fn separable(device: tch::Device) -> (Tensor, Tensor) {
+    let g = gaussian(device).to_kind(Kind::Float);
+    (g.view([1, 1, 1, 11]), g.view([1, 1, 11, 1]))
+}
+
+/// The 11×11 window mean of `x` `[B, 1, H, W]` ('valid'), separably.
+fn window_mean(x: &Tensor, (gx, gy): &(Tensor, Tensor)) -> Tensor {
+    x.conv2d(gx, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1)
+        .conv2d(gy, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1)
+}
+
+impl Reference {
+    /// The reference `gt` `[N, C, H, W]` in [0, 1] with `border` cropped.
+    pub fn new(gt: &Tensor, border: i64) -> Self {
+        let q = crop(&quantize(gt), border);
+        let s = q.size();
+        let b = q.to_kind(Kind::Float).reshape([s[0] * s[1], 1, s[2], s[3]]);
+        let k = separable(b.device());
+        let mu2 = window_mean(&b, &k);
+        let b0 = &b - 128.0;
+        let m2 = &mu2 - 128.0;
+        let s2 = window_mean(&b0.square(), &k) - m2.square();
+        Self {
+            border,
+            q,
+            b0,
+            mu2,
+            m2,
+            s2,
+        }
+    }
+
+    /// PSNR and SSIM of every frame of `pred` (`[N, C, H, W]` in [0, 1], the reference's shape).
+    pub fn score(&self, pred: &Tensor) -> (Vec<f64>, Vec<f64>) {
+        let s = pred.size();
+        let (n, c) = (s[0], s[1]);
+        let a = crop(&quantize(pred), self.border);
+        let mse = (&a - &self.q)
+            .square()
+            .mean_dim([1i64, 2, 3].as_slice(), false, Kind::Double);
+        let mse = Vec::<f64>::try_from(mse).unwrap_or_else(|_| vec![f64::NAN; n as usize]);
+        let psnrs = mse.iter().map(|&m| psnr_of_mse(m)).collect();
+        let cs = a.size();
+        let a = a.to_kind(Kind::Float).reshape([n * c, 1, cs[2], cs[3]]);
+        (psnrs, self.ssims(&a, n))
+    }
+
+    /// [`Reference::score`] of one still image `img` `[C, H, W]` against every reference frame
+    /// (the naive baselines: an RS input shown at every time), its quantisation and SSIM
+    /// statistics computed once instead of once per frame. Equal to scoring `img` repeated.
+    pub fn score_still(&self, img: &Tensor) -> (Vec<f64>, Vec<f64>) {
+        let rs = self.q.size();
+        let n = rs[0];
+        let a = crop(&quantize(img), self.border).unsqueeze(0);
+        let mse = (&a - &self.q)
+            .square()
+            .mean_dim([1i64, 2, 3].as_slice(), false, Kind::Double);
+        let mse = Vec::<f64>::try_from(mse).unwrap_or_else(|_| vec![f64::NAN; n as usize]);
+        let psnrs = mse.iter().map(|&m| psnr_of_mse(m)).collect();
+        let a = a.to_kind(Kind::Float).reshape([rs[1], 1, rs[2], rs[3]]);
+        (psnrs, self.ssims(&a, n))
+    }
+
+    /// The SSIM of each of the `n` frames from `a`: `[n·C, 1, h, w]` f32 quantised and cropped
+    /// like the reference, or `[C, 1, h, w]` for one image scored against every frame.
+    fn ssims(&self, a: &Tensor, n: i64) -> Vec<f64> {
+        let k = separable(a.device());
+        let (c1, c2) = ((0.01f64 * 255.0).powi(2), (0.03f64 * 255.0).powi(2));
+        let per_frame = |x: &Tensor| {
+            let s = x.size();
+            x.reshape([-1, self.channels(), s[2], s[3]])
+        };
+        let mu1 = per_frame(&window_mean(a, &k));
+        let a0 = a - 128.0;
+        let m1 = &mu1 - 128.0;
+        let s1 = per_frame(&window_mean(&a0.square(), &k)) - m1.square();
+        let (b0, mu2, m2, s2) = (
+            per_frame(&self.b0),
+            per_frame(&self.mu2),
+            per_frame(&self.m2),
+            per_frame(&self.s2),
+        );
+        // a0·b0 per frame (broadcast when `a` is one image), then its window mean.
+        let ab = (per_frame(&a0) * &b0).reshape([-1, 1, b0.size()[2], b0.size()[3]]);
+        let s12 = per_frame(&window_mean(&ab, &k)) - &m1 * &m2;
+        let map = ((&mu1 * &mu2 * 2.0 + c1) * (s12 * 2.0 + c2))
+            / ((mu1.square() + mu2.square() + c1) * (s1 + &s2 + c2));
+        let per = map.to_kind(Kind::Double).reshape([n, -1]).mean_dim(
+            [1i64].as_slice(),
+            false,
+            Kind::Double,
+        );
+        Vec::<f64>::try_from(per).unwrap_or_else(|_| vec![f64::NAN; n as usize])
+    }
+
+    fn channels(&self) -> i64 {
+        self.q.size()[1]
+    }
+}
+
+/// PSNR in dB of an 8-bit MSE (infinite for identical images).
+fn psnr_of_mse(m: f64) -> f64 {
+    if m == 0.0 {
+        f64::INFINITY
+    } else {
+        20.0 * (255.0 / m.sqrt()).log10()
+    }
 }
 
 #[cfg(test)]
@@ -165,5 +250,37 @@ mod tests {
         let (p, s) = psnr_ssim_frames(&gt, &gt, 0);
         assert!(p.iter().all(|v| v.is_infinite()));
         assert!(s.iter().all(|v| (v - 1.0).abs() < 1e-6));
+    }
+
+    /// A still image scored against every reference frame at once gives what scoring it
+    /// repeated frame by frame gives, and one reference serves several predictions.
+    #[test]
+    fn still_images_and_shared_references_score_as_the_frames_do() {
+        tch::manual_seed(5);
+        let gt = Tensor::rand([3, 3, 40, 36], (Kind::Float, Device::Cpu));
+        let still = (gt.get(1) + Tensor::randn([3, 40, 36], (Kind::Float, Device::Cpu)) * 0.1)
+            .clamp(0.0, 1.0);
+        let reference = Reference::new(&gt, 3);
+        let (p, s) = reference.score_still(&still);
+        let repeated = still.unsqueeze(0).expand_as(&gt);
+        let (pr, sr) = psnr_ssim_frames(&repeated, &gt, 3);
+        assert_eq!(p.len(), 3);
+        for k in 0..3 {
+            assert!(
+                (p[k] - pr[k]).abs() < 1e-12,
+                "psnr {k}: {} vs {}",
+                p[k],
+                pr[k]
+            );
+            assert!(
+                (s[k] - sr[k]).abs() < 1e-9,
+                "ssim {k}: {} vs {}",
+                s[k],
+                sr[k]
+            );
+        }
+        // The frame it is closest to scores best; the reference is reusable.
+        assert!(p[1] > p[0] && p[1] > p[2]);
+        assert_eq!(reference.score(&repeated), (pr, sr));
     }
 }

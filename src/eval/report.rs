@@ -2,7 +2,8 @@
 //! for the corrected methods (learned models, the geometric corrector) and the naive baselines
 //! (t2b as is, b2t as is, the mean of the pair), with timing.
 
-use super::score_frames;
+use super::metrics::Reference;
+use super::{score_against, score_still};
 use crate::data::readers::{load, Dataset, Sample};
 use crate::data::synth::read_scene_info;
 use crate::infer::{correct_all, Correct};
@@ -175,12 +176,19 @@ pub fn evaluate(
                 split.correct += dt;
             }
             let t = Instant::now();
-            let rep = |img: Tensor| img.unsqueeze(0).expand_as(&gt);
-            outs.push(rep(pair.t2b.shallow_clone()));
-            outs.push(rep(pair.b2t.shallow_clone()));
-            outs.push(rep((&pair.t2b + &pair.b2t) * 0.5));
-            for (m, o) in names.iter().zip(outs.iter()) {
-                let (p, q) = score_frames(o, &gt, border);
+            // The GT's quantisation and SSIM statistics, once for all methods; the baselines
+            // are still images, scored against every GT frame.
+            let reference = Reference::new(&gt, border);
+            let mut scores: Vec<(f64, f64)> =
+                outs.iter().map(|o| score_against(o, &reference)).collect();
+            for still in [
+                pair.t2b.shallow_clone(),
+                pair.b2t.shallow_clone(),
+                (&pair.t2b + &pair.b2t) * 0.5,
+            ] {
+                scores.push(score_still(&still, &reference));
+            }
+            for (m, &(p, q)) in names.iter().zip(scores.iter()) {
                 let add = |t: &mut Table, key: &str| {
                     t.entry(m.clone())
                         .or_default()
