@@ -87,12 +87,12 @@ pub struct Reference {
     border: i64,
     /// Quantised, cropped GT `[N, C, h, w]` (f64, 0–255).
     q: Tensor,
-    /// `[N·C, 1, h, w]` f32, the same shifted by −128.
+    /// The same in f32, shifted by −128, `[N, C, h, w]`.
     b0: Tensor,
-    /// Window means `[N·C, 1, h − 10, w − 10]` of the GT, and of it shifted by −128.
+    /// Window means of the GT, and of it shifted by −128, and its window variance,
+    /// `[N, C, h − 10, w − 10]`.
     mu2: Tensor,
     m2: Tensor,
-    /// Window variance of the GT.
     s2: Tensor,
 }
 
@@ -102,18 +102,22 @@ fn separable(device: tch::Device) -> (Tensor, Tensor) {
     (g.view([1, 1, 1, 11]), g.view([1, 1, 11, 1]))
 }
 
-/// The 11×11 window mean of `x` `[B, 1, H, W]` ('valid'), separably.
+/// The 11×11 window mean ('valid', separable) of every channel of `x` `[M, C, H, W]`.
 fn window_mean(x: &Tensor, (gx, gy): &(Tensor, Tensor)) -> Tensor {
-    x.conv2d(gx, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1)
-        .conv2d(gy, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1)
+    let s = x.size();
+    let m = x
+        .reshape([s[0] * s[1], 1, s[2], s[3]])
+        .conv2d(gx, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1)
+        .conv2d(gy, None::<Tensor>, [1, 1], [0, 0], [1, 1], 1);
+    let o = m.size();
+    m.reshape([s[0], s[1], o[2], o[3]])
 }
 
 impl Reference {
     /// The reference `gt` `[N, C, H, W]` in [0, 1] with `border` cropped.
     pub fn new(gt: &Tensor, border: i64) -> Self {
         let q = crop(&quantize(gt), border);
-        let s = q.size();
-        let b = q.to_kind(Kind::Float).reshape([s[0] * s[1], 1, s[2], s[3]]);
+        let b = q.to_kind(Kind::Float);
         let k = separable(b.device());
         let mu2 = window_mean(&b, &k);
         let b0 = &b - 128.0;
@@ -131,69 +135,48 @@ impl Reference {
 
     /// PSNR and SSIM of every frame of `pred` (`[N, C, H, W]` in [0, 1], the reference's shape).
     pub fn score(&self, pred: &Tensor) -> (Vec<f64>, Vec<f64>) {
-        let s = pred.size();
-        let (n, c) = (s[0], s[1]);
-        let a = crop(&quantize(pred), self.border);
-        let mse = (&a - &self.q)
-            .square()
-            .mean_dim([1i64, 2, 3].as_slice(), false, Kind::Double);
-        let mse = Vec::<f64>::try_from(mse).unwrap_or_else(|_| vec![f64::NAN; n as usize]);
-        let psnrs = mse.iter().map(|&m| psnr_of_mse(m)).collect();
-        let cs = a.size();
-        let a = a.to_kind(Kind::Float).reshape([n * c, 1, cs[2], cs[3]]);
-        (psnrs, self.ssims(&a, n))
+        self.score_quantized(&crop(&quantize(pred), self.border))
     }
 
     /// [`Reference::score`] of one still image `img` `[C, H, W]` against every reference frame
     /// (the naive baselines: an RS input shown at every time), its quantisation and SSIM
     /// statistics computed once instead of once per frame. Equal to scoring `img` repeated.
     pub fn score_still(&self, img: &Tensor) -> (Vec<f64>, Vec<f64>) {
-        let rs = self.q.size();
-        let n = rs[0];
-        let a = crop(&quantize(img), self.border).unsqueeze(0);
-        let mse = (&a - &self.q)
-            .square()
-            .mean_dim([1i64, 2, 3].as_slice(), false, Kind::Double);
-        let mse = Vec::<f64>::try_from(mse).unwrap_or_else(|_| vec![f64::NAN; n as usize]);
-        let psnrs = mse.iter().map(|&m| psnr_of_mse(m)).collect();
-        let a = a.to_kind(Kind::Float).reshape([rs[1], 1, rs[2], rs[3]]);
-        (psnrs, self.ssims(&a, n))
+        self.score_quantized(&crop(&quantize(img), self.border).unsqueeze(0))
     }
 
-    /// The SSIM of each of the `n` frames from `a`: `[n·C, 1, h, w]` f32 quantised and cropped
-    /// like the reference, or `[C, 1, h, w]` for one image scored against every frame.
-    fn ssims(&self, a: &Tensor, n: i64) -> Vec<f64> {
+    /// The scores of every reference frame against `a`, quantised and cropped like the
+    /// reference: `[N, C, h, w]`, or `[1, C, h, w]` for one image against every frame
+    /// (broadcast).
+    fn score_quantized(&self, a: &Tensor) -> (Vec<f64>, Vec<f64>) {
+        let n = self.q.size()[0];
+        let nan = || vec![f64::NAN; n as usize];
+        let mse = (a - &self.q)
+            .square()
+            .mean_dim([1i64, 2, 3].as_slice(), false, Kind::Double);
+        let psnrs = Vec::<f64>::try_from(mse)
+            .unwrap_or_else(|_| nan())
+            .into_iter()
+            .map(psnr_of_mse)
+            .collect();
+        let a = a.to_kind(Kind::Float);
         let k = separable(a.device());
         let (c1, c2) = ((0.01f64 * 255.0).powi(2), (0.03f64 * 255.0).powi(2));
-        let per_frame = |x: &Tensor| {
-            let s = x.size();
-            x.reshape([-1, self.channels(), s[2], s[3]])
-        };
-        let mu1 = per_frame(&window_mean(a, &k));
-        let a0 = a - 128.0;
+        let mu1 = window_mean(&a, &k);
+        let a0 = &a - 128.0;
         let m1 = &mu1 - 128.0;
-        let s1 = per_frame(&window_mean(&a0.square(), &k)) - m1.square();
-        let (b0, mu2, m2, s2) = (
-            per_frame(&self.b0),
-            per_frame(&self.mu2),
-            per_frame(&self.m2),
-            per_frame(&self.s2),
-        );
+        let s1 = window_mean(&a0.square(), &k) - m1.square();
         // a0·b0 per frame (broadcast when `a` is one image), then its window mean.
-        let ab = (per_frame(&a0) * &b0).reshape([-1, 1, b0.size()[2], b0.size()[3]]);
-        let s12 = per_frame(&window_mean(&ab, &k)) - &m1 * &m2;
-        let map = ((&mu1 * &mu2 * 2.0 + c1) * (s12 * 2.0 + c2))
-            / ((mu1.square() + mu2.square() + c1) * (s1 + &s2 + c2));
+        let s12 = window_mean(&(&a0 * &self.b0), &k) - &m1 * &self.m2;
+        let map = ((&mu1 * &self.mu2 * 2.0 + c1) * (s12 * 2.0 + c2))
+            / ((mu1.square() + self.mu2.square() + c1) * (s1 + &self.s2 + c2));
         let per = map.to_kind(Kind::Double).reshape([n, -1]).mean_dim(
             [1i64].as_slice(),
             false,
             Kind::Double,
         );
-        Vec::<f64>::try_from(per).unwrap_or_else(|_| vec![f64::NAN; n as usize])
-    }
-
-    fn channels(&self) -> i64 {
-        self.q.size()[1]
+        let ssims = Vec::<f64>::try_from(per).unwrap_or_else(|_| nan());
+        (psnrs, ssims)
     }
 }
 

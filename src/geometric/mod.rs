@@ -293,22 +293,8 @@ impl GeometricCorrector {
     /// GS frames at `times` from prepared velocities → `[N, 3, H, W]`; the images are read
     /// once for all frames.
     pub fn frames_with(&self, t2b: &Tensor, b2t: &Tensor, v: &Velocities, times: &[f64]) -> Tensor {
-        self.frames_corrected(t2b, b2t, v, times, None)
-    }
-
-    /// [`Self::frames_with`] with a blend correction per frame: `correct(da, db, t)` gets the
-    /// frame's sample offsets (offset grid) and returns `[logit, r, g, b]` planes on that grid
-    /// ([`sample::BlendPlanes`]).
-    pub fn frames_corrected(
-        &self,
-        t2b: &Tensor,
-        b2t: &Tensor,
-        v: &Velocities,
-        times: &[f64],
-        correct: Option<&Correction<'_>>,
-    ) -> Tensor {
         let views = self.views_with(t2b, b2t, v);
-        self.render_tensor(&views, times, correct)
+        self.render_tensor(&views, times, None)
             .to_device(t2b.device())
     }
 

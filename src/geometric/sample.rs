@@ -244,14 +244,14 @@ pub fn render_into(
     out: FrameOut<'_>,
 ) {
     let (w, h) = (a.w, a.h);
+    let len = match &out {
+        FrameOut::Planar(o) => o.len(),
+        FrameOut::Rgb8(o) => o.len(),
+    };
+    assert_eq!(len, 3 * w * h, "render_into: output of the wrong size");
     let f = Frame::new(a, b, da, db, t, tau, corr);
     match out {
         FrameOut::Planar(out) => {
-            assert_eq!(
-                out.len(),
-                3 * w * h,
-                "render_into: output of the wrong size"
-            );
             let (r, gb) = out.split_at_mut(w * h);
             let (g, bl) = gb.split_at_mut(w * h);
             r.par_chunks_mut(w)
@@ -266,11 +266,6 @@ pub fn render_into(
                 });
         }
         FrameOut::Rgb8(out) => {
-            assert_eq!(
-                out.len(),
-                3 * w * h,
-                "render_into: output of the wrong size"
-            );
             out.par_chunks_mut(3 * w).enumerate().for_each(|(y, row)| {
                 f.row(y, |x, [cr, cg, cb]| {
                     row[3 * x] = to_byte(cr);
@@ -282,7 +277,7 @@ pub fn render_into(
     }
 }
 
-/// `round(255·v)` of `v` ∈ [0, 1] (already clamped), rounding half away from zero exactly as
+/// `round(255·v)` of `v` clamped to [0, 1], rounding half away from zero exactly as
 /// `f32::round` does, without its libm call (the portable x86-64 baseline has no rounding
 /// instruction): truncate `x + 0.5`, and step back where that sum was rounded up to the next
 /// integer.

@@ -44,9 +44,7 @@ impl GuidedCorrector {
             features: p.tensor(4)?.shallow_clone(),
         })
     }
-}
 
-impl GuidedCorrector {
     /// The blend head of pair `s` as the renderer's per-frame correction.
     fn correction<'a>(&'a self, s: &'a PairState) -> impl Fn(&Flow, &Flow, f64) -> [Plane; 4] + 'a {
         move |da: &Flow, db: &Flow, t: f64| -> [Plane; 4] {
