@@ -4,7 +4,8 @@
 # of scripts/setup-libtorch.sh, used by deploy/Dockerfile.cuda and `make build-cuda`.
 #
 # The PyPI wheel torch==2.13.0 is the CUDA 13 build; its CUDA libraries come as nvidia-* wheels
-# (cuBLAS, cuDNN, NCCL, ...). We resolve torch's exact dependency set with pip (metadata only),
+# (cuBLAS, cuDNN, NCCL, ...). We resolve torch's exact dependency set with pip (metadata only:
+# the wheels' metadata is read over HTTP range requests, nothing is downloaded),
 # then download torch and the nvidia-* wheels (not triton, sympy & co.: Python-only) and unpack
 #   DIR/torch/{include,lib}   LIBTORCH=DIR/torch for the build (libtorch_cuda.so included)
 #   DIR/nvidia/*/lib          the CUDA libraries
@@ -49,9 +50,18 @@ for m in $(seq 5 28); do pyargs+=(--platform "manylinux_2_${m}_x86_64"); done
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 
-echo "setup-libtorch-cuda: resolving torch==$VERSION and its CUDA wheels" >&2
-"$python" -m pip install --quiet --dry-run --ignore-installed --target "$work/target" \
-  --report "$work/report.json" "${pyargs[@]}" "torch==$VERSION"
+# The resolution must fetch metadata only. `pip install --dry-run` downloads every wheel it
+# resolves (about 3 GB here, into $TMPDIR: a CI disk filled up on it), unless pip reads the wheels
+# lazily over HTTP range requests (fast-deps) and is recent (26.3.1 skips the download; 23.2, even
+# with fast-deps, does not). So the
+# resolver is a pinned pip in a throwaway venv, whatever pip the host has.
+RESOLVER_PIP=26.3.1
+echo "setup-libtorch-cuda: resolving torch==$VERSION and its CUDA wheels (pip $RESOLVER_PIP, metadata only)" >&2
+"$python" -m venv "$work/resolver"
+"$work/resolver/bin/python" -m pip install --quiet --disable-pip-version-check --no-cache-dir "pip==$RESOLVER_PIP"
+"$work/resolver/bin/python" -m pip install --quiet --disable-pip-version-check --no-cache-dir \
+  --use-feature=fast-deps --dry-run --ignore-installed --target "$work/target" \
+  --report "$work/report.json" "${pyargs[@]}" "torch==$VERSION" 2> >(grep -v 'lazily downloaded wheels' >&2)
 
 # torch + every nvidia-* package of the resolution, as exact pins.
 "$python" - "$work/report.json" "$VERSION" >"$work/pins.txt" <<'EOF'

@@ -19,6 +19,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 import traceback
 from pathlib import Path
 
@@ -82,6 +83,40 @@ def run(*cmd, input=None, cwd=None, check_rc=True) -> subprocess.CompletedProces
     p = subprocess.run(cmd, input=input, cwd=cwd, capture_output=True, text=True)
     if check_rc and p.returncode != 0:
         raise AssertionError(f"{' '.join(map(str, cmd))} exited {p.returncode}:\n{p.stdout}{p.stderr}")
+    return p
+
+
+def disk_used(path: Path) -> int:
+    """Bytes allocated under path (st_blocks: sparse files count for what they hold)."""
+    total = 0
+    for d, _, files in os.walk(path):
+        for f in files:
+            try:
+                total += os.lstat(os.path.join(d, f)).st_blocks * 512
+            except FileNotFoundError:
+                pass
+    return total
+
+
+def run_disk_bounded(cmd, limit_mb: int) -> subprocess.CompletedProcess:
+    """Runs cmd with a private TMPDIR and fails (killing it) once its files there exceed limit_mb."""
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, TMPDIR=tmp)
+        with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+            proc = subprocess.Popen(cmd, stdout=out, stderr=err, text=True, env=env)
+            peak = 0
+            while proc.poll() is None:
+                peak = max(peak, disk_used(Path(tmp)))
+                if peak > limit_mb << 20:
+                    proc.kill()
+                    proc.wait()
+                    raise AssertionError(f"{' '.join(cmd)} wrote over {limit_mb} MB of temporary files (a download?)")
+                time.sleep(0.25)
+            out.seek(0)
+            err.seek(0)
+            p = subprocess.CompletedProcess(cmd, proc.returncode, out.read(), err.read())
+    if p.returncode != 0:
+        raise AssertionError(f"{' '.join(cmd)} exited {p.returncode}:\n{p.stdout}{p.stderr}")
     return p
 
 
@@ -315,7 +350,10 @@ def _():
 def _():
     if OFFLINE:
         return "skipped: DRSC_DEPLOY_CHECK_OFFLINE=1"
-    p = run("bash", str(ROOT / "scripts/setup-libtorch-cuda.sh"), "--dry-run")
+    # Metadata only: the script's temporary files are watched, and a wheel download (torch's is
+    # ~900 MB; pip's lazy wheels are sparse files, so blocks are counted, not sizes) stops it here
+    # instead of filling the disk.
+    p = run_disk_bounded(["bash", str(ROOT / "scripts/setup-libtorch-cuda.sh"), "--dry-run"], limit_mb=200)
     pins = re.findall(r"^\s+(\S+)==(\S+)$", p.stderr, re.M)
     names = {n for n, _ in pins}
     expect(("torch", "2.13.0") in pins, f"torch pin missing: {p.stderr}")
