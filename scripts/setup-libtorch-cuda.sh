@@ -40,6 +40,8 @@ fi
 python=${PYTHON:-python3}
 command -v "$python" >/dev/null || { echo "setup-libtorch-cuda: $python not found (needed for pip)" >&2; exit 1; }
 command -v unzip >/dev/null || { echo "setup-libtorch-cuda: unzip not found (apt-get install unzip)" >&2; exit 1; }
+"$python" -c 'import venv, ensurepip' 2>/dev/null \
+  || { echo "setup-libtorch-cuda: $python cannot create a venv (apt-get install python3-venv)" >&2; exit 1; }
 
 # Wheels for CPython $PYVER on x86_64 glibc Linux, whatever the host's own Python is. The nvidia-*
 # wheels use many different manylinux tags (2_12 ... 2_28): accept them all, like pip does natively.
@@ -53,8 +55,8 @@ trap 'rm -rf "$work"' EXIT
 # The resolution must fetch metadata only. `pip install --dry-run` downloads every wheel it
 # resolves (about 3 GB here, into $TMPDIR: a CI disk filled up on it), unless pip reads the wheels
 # lazily over HTTP range requests (fast-deps) and is recent (26.3.1 skips the download; 23.2, even
-# with fast-deps, does not). So the
-# resolver is a pinned pip in a throwaway venv, whatever pip the host has.
+# with fast-deps, does not). So the resolver is a pinned pip in a throwaway venv, whatever pip
+# the host has.
 RESOLVER_PIP=26.3.1
 echo "setup-libtorch-cuda: resolving torch==$VERSION and its CUDA wheels (pip $RESOLVER_PIP, metadata only)" >&2
 "$python" -m venv "$work/resolver"

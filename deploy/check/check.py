@@ -201,6 +201,9 @@ for _variant, _setup, _make in (("cpu", "scripts/setup-libtorch.sh", "make build
         expect(" AS builder" in builder[0][1] and runtime[0][1].split()[0].endswith("-slim"), "stages")
         runs = " ".join(a for k, a in builder if k == "RUN")
         expect(f"bash {setup}" in runs and make in runs, f"builder does not run {setup} / {make}")
+        if variant == "cuda":
+            # The set-up script resolves with a pip in a venv: Debian needs python3-venv for it.
+            expect("python3-venv" in runs, "builder does not install python3-venv (the CUDA set-up needs a venv)")
         rt = {k: a for k, a in runtime}
         expect(rt.get("USER", "").split(":")[0] == str(RUNTIME_UID), "runtime USER is not 10001")
         expect(rt.get("EXPOSE") == str(PORT), "EXPOSE")
