@@ -37,7 +37,12 @@ fn perturb(vs: &nn::VarStore, scale: f64) {
 fn an_untrained_guided_model_renders_the_geometric_frames_exactly() {
     let pair = scene_pair(72, 88);
     let sched = Schedule::from_times(&[0.0, 0.3, 0.5, 0.875, 1.0]).unwrap();
-    let geo = Geometric::default().correct(&pair, &sched).unwrap();
+    // The guided model's base: the geometric corrector without motion hypotheses (its motion
+    // network takes their place).
+    let mut base = Geometric::default();
+    base.corrector.params = GuidedModel::new(GuidedConfig::default(), Device::Cpu).geo;
+    assert!(base.corrector.params.hypotheses.is_none());
+    let geo = base.correct(&pair, &sched).unwrap();
     for model in [
         GuidedModel::new(GuidedConfig::default(), Device::Cpu),
         GuidedModel::seeded(GuidedConfig::default(), 7, Device::Cpu),

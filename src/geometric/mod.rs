@@ -18,6 +18,7 @@
 //! changes within the readout, which is where the learned model should win.
 
 pub mod fill;
+pub mod hypotheses;
 pub mod sample;
 pub mod velocity;
 
@@ -51,6 +52,8 @@ pub struct GeometricParams {
     /// The sample positions' fixed point is solved on a grid of at most this many pixels on
     /// the long side and upsampled (the velocity field is smoother than this grid).
     pub offset_side: i64,
+    /// Motion hypotheses at motion boundaries ([`hypotheses`]); `None`: the fixed point alone.
+    pub hypotheses: Option<hypotheses::HypothesisParams>,
 }
 
 impl Default for GeometricParams {
@@ -63,6 +66,7 @@ impl Default for GeometricParams {
             blend_tau: 0.05,
             max_side: 320,
             offset_side: 160,
+            hypotheses: Some(hypotheses::HypothesisParams::default()),
         }
     }
 }
@@ -104,6 +108,10 @@ pub struct PairViews {
     b2t: sample::Packed,
     /// `(t2b, b2t)` velocities.
     v: (Flow, Flow),
+    /// `(t2b, b2t)` luma on the velocity grid (for [`hypotheses`]).
+    luma: (Plane, Plane),
+    /// `(t2b, b2t)` velocity [`hypotheses::kink`] on the velocity grid.
+    kink: (Plane, Plane),
 }
 
 impl std::fmt::Debug for PairViews {
@@ -174,7 +182,7 @@ impl GeometricCorrector {
         let t0 = Instant::now();
         let (a, b) = (rgb(t2b), rgb(b2t));
         let read_ms = t0.elapsed().as_secs_f64() * 1e3;
-        let (v, mut times) = par::install(|| self.velocities_of(&a, &b));
+        let (v, _, mut times) = par::install(|| self.velocities_of(&a, &b));
         times.read_ms = read_ms;
         (velocity_tensors(&v), times)
     }
@@ -184,15 +192,18 @@ impl GeometricCorrector {
     pub fn prepare_views(&self, t2b: &Tensor, b2t: &Tensor) -> PairViews {
         let (a, b) = (rgb(t2b), rgb(b2t));
         par::install(|| {
-            let ((v, _), (pa, pb)) = rayon::join(
+            let ((v, luma, _), (pa, pb)) = rayon::join(
                 || self.velocities_of(&a, &b),
                 || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)),
             );
+            let kink = self.kink(&v);
             PairViews {
                 size: (a[0].w, a[0].h),
                 t2b: pa,
                 b2t: pb,
                 v,
+                luma,
+                kink,
             }
         })
     }
@@ -200,37 +211,71 @@ impl GeometricCorrector {
     /// [`PairViews`] of a pair whose velocities are already known.
     pub fn views_with(&self, t2b: &Tensor, b2t: &Tensor, v: &Velocities) -> PairViews {
         let (a, b) = (rgb(t2b), rgb(b2t));
-        let (pa, pb) =
-            par::install(|| rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)));
+        let ((pa, pb), luma) = par::install(|| {
+            rayon::join(
+                || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)),
+                || rayon::join(|| self.small_luma(&a), || self.small_luma(&b)),
+            )
+        });
+        let v = (flow_of(&v.t2b), flow_of(&v.b2t));
+        let kink = par::install(|| self.kink(&v));
         PairViews {
             size: (a[0].w, a[0].h),
             t2b: pa,
             b2t: pb,
-            v: (flow_of(&v.t2b), flow_of(&v.b2t)),
+            v,
+            luma,
+            kink,
         }
     }
 
-    fn velocities_of(&self, a: &[Plane; 3], b: &[Plane; 3]) -> ((Flow, Flow), PrepareTimes) {
-        let t0 = Instant::now();
-        let (w, h) = (a[0].w, a[0].h);
+    /// Both velocity fields' [`hypotheses::kink`] (empty planes without hypotheses).
+    fn kink(&self, v: &(Flow, Flow)) -> (Plane, Plane) {
+        match &self.params.hypotheses {
+            Some(hp) => rayon::join(
+                || hypotheses::kink(&v.0, &hp.radii),
+                || hypotheses::kink(&v.1, &hp.radii),
+            ),
+            None => (Plane::filled(0, 0, 0.0), Plane::filled(0, 0, 0.0)),
+        }
+    }
+
+    /// The reduced grid `(sw, sh)` of a `w × h` frame and its scale (≤ 1).
+    fn reduced(&self, (w, h): (usize, usize)) -> ((usize, usize), f64) {
         let scale = (self.params.max_side as f64 / w.max(h) as f64).min(1.0);
-        let (sw, sh) = if scale < 1.0 {
+        if scale < 1.0 {
             (
-                ((w as f64 * scale).round() as usize).max(8),
-                ((h as f64 * scale).round() as usize).max(8),
+                (
+                    ((w as f64 * scale).round() as usize).max(8),
+                    ((h as f64 * scale).round() as usize).max(8),
+                ),
+                scale,
             )
         } else {
-            (w, h)
-        };
-        let small = |img: &[Plane; 3]| {
-            let g = luma(&img[0], &img[1], &img[2]);
-            if scale < 1.0 {
-                g.blur((0.5 / scale) as f32).resize(sw, sh)
-            } else {
-                g
-            }
-        };
-        let (ga, gb) = rayon::join(|| small(a), || small(b));
+            ((w, h), 1.0)
+        }
+    }
+
+    /// The luma of an RGB image on the reduced grid (anti-aliased).
+    fn small_luma(&self, img: &[Plane; 3]) -> Plane {
+        let ((sw, sh), scale) = self.reduced((img[0].w, img[0].h));
+        let g = luma(&img[0], &img[1], &img[2]);
+        if scale < 1.0 {
+            g.blur((0.5 / scale) as f32).resize(sw, sh)
+        } else {
+            g
+        }
+    }
+
+    fn velocities_of(
+        &self,
+        a: &[Plane; 3],
+        b: &[Plane; 3],
+    ) -> ((Flow, Flow), (Plane, Plane), PrepareTimes) {
+        let t0 = Instant::now();
+        let (w, h) = (a[0].w, a[0].h);
+        let ((sw, sh), _) = self.reduced((w, h));
+        let (ga, gb) = rayon::join(|| self.small_luma(a), || self.small_luma(b));
         // Both directions at once: t2b→b2t and b2t→t2b.
         let fp = &self.params.flow;
         let (f, g) = rayon::join(|| dis_flow(&ga, &gb, fp), || dis_flow(&gb, &ga, fp));
@@ -251,17 +296,22 @@ impl GeometricCorrector {
             flow_ms: (t1 - t0).as_secs_f64() * 1e3,
             velocity_ms: t1.elapsed().as_secs_f64() * 1e3,
         };
-        (v, times)
+        (v, (ga, gb), times)
     }
 
     /// Both views' sample offsets for time `t` on the offset grid.
-    fn offsets(&self, (w, h): (usize, usize), v: &(Flow, Flow), t: f64) -> (Flow, Flow) {
+    fn offsets(&self, p: &PairViews, t: f64) -> (Flow, Flow) {
+        let (w, h) = p.size;
         let (steps, t) = (self.params.steps, t as f32);
         let grid = self.params.offset_grid(w, h);
-        rayon::join(
-            || sample::offsets(&v.0, (w, h), grid, t, false, steps),
-            || sample::offsets(&v.1, (w, h), grid, t, true, steps),
-        )
+        let (da, db) = rayon::join(
+            || sample::offsets(&p.v.0, (w, h), grid, t, false, steps),
+            || sample::offsets(&p.v.1, (w, h), grid, t, true, steps),
+        );
+        match &self.params.hypotheses {
+            Some(hp) => hypotheses::select(&da, &db, &p.v, &p.luma, &p.kink, (w, h), t, hp),
+            None => (da, db),
+        }
     }
 
     /// Both views' sample offsets `q − p` for time `t` at the full-resolution positions
@@ -363,7 +413,7 @@ impl GeometricCorrector {
         correct: Option<&Correction<'_>>,
         out: sample::FrameOut<'_>,
     ) {
-        let (da, db) = par::install(|| self.offsets(p.size, &p.v, t));
+        let (da, db) = par::install(|| self.offsets(p, t));
         // The correction runs on this thread (libtorch tensors are not `Sync`).
         let planes = correct.map(|c| c(&da, &db, t));
         let corr = planes.as_ref().map(|[l, r, g, bl]| sample::BlendPlanes {

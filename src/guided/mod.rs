@@ -100,7 +100,12 @@ impl GuidedModel {
             motion,
             head,
             cfg,
-            geo: GeometricParams::default(),
+            // The motion network corrects the velocities itself, and its training renders
+            // through the fixed point alone (tensor path): serving renders the same way.
+            geo: GeometricParams {
+                hypotheses: None,
+                ..GeometricParams::default()
+            },
         }
     }
 

@@ -1,0 +1,425 @@
+//! Motion hypotheses at motion boundaries.
+//!
+//! The velocity field is estimated by patches and filled by normalized convolution, so at the
+//! edge of an independently moving object it is a mixture of the object's and the
+//! background's velocity: both views are then sampled with a velocity that belongs to neither,
+//! and the frame shows a smeared or doubled edge. The true velocity of a GS pixel there is
+//! (nearly) one of its neighbours' on either side of the edge, and under the true velocity the
+//! two views, read at their own exposure times, show the same scene point. So, per GS pixel of
+//! the offset grid, the velocities a few pixels away in eight directions (from both views'
+//! fields) are tried as constant-velocity hypotheses, and the one under which the two views
+//! agree best (luma difference after matching the views' mean exposure, summed over a 7×7
+//! window of offset-grid cells) replaces the fixed-point offsets where it agrees clearly better
+//! than they do. Only cells near a motion boundary are tested ([`kink`]: affine camera motion
+//! has none).
+//!
+//! Measured with `drsc eval` (geometric corrector, before → after): hard test split, objects
+//! 28.49 → 29.30 dB, camera 36.95 → 36.96, mean 31.31 → 31.85; standard split, objects 37.95 →
+//! 38.72, camera 49.66 → 49.64, mean 42.63 → 43.09; SSIM up on both. It costs 6–8 ms per
+//! frame at 640×480 on 2 cores (the README's "Motion hypotheses cost"), little on frames
+//! without motion boundaries.
+
+use crate::flow::dis::Flow;
+use crate::flow::plane::Plane;
+use rayon::prelude::*;
+
+/// Tunables of the hypothesis selection.
+#[derive(Debug, Clone, Copy)]
+pub struct HypothesisParams {
+    /// Distances (pixels of the velocity grid) at which neighbouring velocities are taken.
+    pub radii: [f32; 2],
+    /// Half-width (offset-grid cells) of the window over which disagreement is summed.
+    pub window: usize,
+    /// A hypothesis replaces the fixed point only where its disagreement is below this
+    /// fraction of the fixed point's.
+    pub ratio: f32,
+    /// … and below the fixed point's by at least this much (luma per pixel, summed costs are
+    /// averaged): flat regions, where every hypothesis agrees, keep the fixed point.
+    pub margin: f32,
+    /// Cells where no hypothesis can move either view's sample by more than this (pixels of
+    /// the velocity grid, so the threshold follows the frame's scale) keep the fixed point
+    /// without a test.
+    pub min_shift: f32,
+}
+
+impl Default for HypothesisParams {
+    fn default() -> Self {
+        Self {
+            radii: [6.0, 14.0],
+            window: 3,
+            ratio: 0.9,
+            margin: 0.001,
+            min_shift: 1.0,
+        }
+    }
+}
+
+/// Eight directions; the first four are one of each antipodal pair ([`kink`]).
+const D: f32 = std::f32::consts::FRAC_1_SQRT_2;
+const DIRS: [(f32, f32); 8] = [
+    (1.0, 0.0),
+    (0.0, 1.0),
+    (D, D),
+    (-D, D),
+    (-1.0, 0.0),
+    (0.0, -1.0),
+    (-D, -D),
+    (D, -D),
+];
+
+/// Both views' sample positions of the GS pixel `(px, py)` at time `t` under the constant
+/// velocity `(ux, uy)` (full-resolution pixels per readout): t2b row `y` is exposed at
+/// `y/hm`, b2t at `1 − y/hm`, so `q_y` solves a linear equation in each view.
+#[inline]
+fn positions(px: f32, py: f32, (ux, uy): (f32, f32), t: f32, hm: f32) -> ((f32, f32), (f32, f32)) {
+    let ka = 1.0 - uy / hm;
+    let kb = 1.0 + uy / hm;
+    // |v_y| < H per readout keeps both positive; a larger one is no valid hypothesis.
+    let qay = if ka > 0.05 { (py - uy * t) / ka } else { py };
+    let qby = if kb > 0.05 {
+        (py + uy * (1.0 - t)) / kb
+    } else {
+        py
+    };
+    let (a, b) = (qay / hm, 1.0 - qby / hm);
+    ((px + ux * (a - t), qay), (px + ux * (b - t), qby))
+}
+
+/// Where a field has a motion boundary within the hypotheses' reach: per point of the field's
+/// grid, the largest second difference `|v(x + δ) + v(x − δ) − 2·v(x)|` (max-norm) over the
+/// hypotheses' offsets `δ` (`radii` × four axes). It vanishes on affine motion (camera
+/// translation, rotation, zoom), where no neighbour offers a better velocity, and is about the
+/// velocity step where a neighbour lies across an edge.
+pub fn kink(v: &Flow, radii: &[f32]) -> Plane {
+    let offs: Vec<(isize, isize)> = radii
+        .iter()
+        .filter(|&&r| r > 0.0)
+        .flat_map(|&r| {
+            DIRS[..4]
+                .iter()
+                .map(move |&(dx, dy)| ((r * dx).round() as isize, (r * dy).round() as isize))
+        })
+        .collect();
+    let (w, h) = (v.u.w as isize, v.u.h as isize);
+    let at = |p: &Plane, x: isize, y: isize| {
+        p.at(x.clamp(0, w - 1) as usize, y.clamp(0, h - 1) as usize)
+    };
+    Plane::from_fn(v.u.w, v.u.h, |x, y| {
+        let (x, y) = (x as isize, y as isize);
+        offs.iter().fold(0.0f32, |m, &(dx, dy)| {
+            let d = |p: &Plane| {
+                (at(p, x + dx, y + dy) + at(p, x - dx, y - dy) - 2.0 * at(p, x, y)).abs()
+            };
+            m.max(d(&v.u)).max(d(&v.v))
+        })
+    })
+}
+
+/// Replaces the fixed-point offsets `da`, `db` (offset grid, full-resolution pixels) of the
+/// frame at `t` by the best-agreeing constant-velocity hypothesis where one agrees clearly
+/// better. `v`: `(t2b, b2t)` velocities, `luma`: both views' luma and `kink`: both fields'
+/// [`kink`], on the velocity grid; `(w, h)`: the frame.
+#[allow(clippy::too_many_arguments)]
+pub fn select(
+    da: &Flow,
+    db: &Flow,
+    v: &(Flow, Flow),
+    luma: &(Plane, Plane),
+    kink: &(Plane, Plane),
+    (w, h): (usize, usize),
+    t: f32,
+    p: &HypothesisParams,
+) -> (Flow, Flow) {
+    let (gw, gh) = (da.u.w, da.u.h);
+    let (vw, vh) = (v.0.u.w, v.0.u.h);
+    let hm = (h as f32 - 1.0).max(1.0);
+    let (sx, sy) = (w as f32 / gw as f32, h as f32 / gh as f32);
+    // Full-resolution position ↔ velocity grid.
+    let (kx, ky) = (vw as f32 / w as f32, vh as f32 / h as f32);
+    let to_v = |x: f32, y: f32| ((x + 0.5) * kx - 0.5, (y + 0.5) * ky - 0.5);
+    // `min_shift` in full-resolution pixels.
+    let min_shift = p.min_shift / kx.min(ky);
+    // The views' exposure may differ (an imperfect rig): their mean luma is matched, or every
+    // hypothesis that reads darker pixels would look more consistent.
+    let mean =
+        |p: &Plane| p.data.iter().map(|&x| f64::from(x)).sum::<f64>() / p.data.len().max(1) as f64;
+    let gain = (mean(&luma.0) / mean(&luma.1).max(1e-6)) as f32;
+    let (wm, hmax) = (w as f32 - 1.0, h as f32 - 1.0);
+    let inside = |q: (f32, f32)| q.0 >= 0.0 && q.0 <= wm && q.1 >= 0.0 && q.1 <= hmax;
+    // A sample off the image reads the clamped border, where two views agree for no reason:
+    // such a hypothesis scores as a full mismatch.
+    let cost = |qa: (f32, f32), qb: (f32, f32)| {
+        if !(inside(qa) && inside(qb)) {
+            return 1.0;
+        }
+        let (xa, ya) = to_v(qa.0, qa.1);
+        let (xb, yb) = to_v(qb.0, qb.1);
+        (luma.0.sample(xa, ya) - gain * luma.1.sample(xb, yb)).abs()
+    };
+    let radii: Vec<f32> = p.radii.iter().copied().filter(|&r| r > 0.0).collect();
+    let n_hyp = 1 + 2 * DIRS.len() * radii.len();
+    // Hypothesis slot `i ≥ 1` → (radius, direction, field).
+    let slot = |i: usize| {
+        let j = i - 1;
+        (
+            radii[j / (2 * DIRS.len())],
+            DIRS[(j / 2) % DIRS.len()],
+            j % 2,
+        )
+    };
+    let r = p.window;
+    // Cells where a hypothesis can matter: the velocity changes nearby, and the view is read
+    // far enough from its exposure time for that change to move its sample.
+    let active: Vec<bool> = (0..gw * gh)
+        .into_par_iter()
+        .map(|k| {
+            let (gx, gy) = (k % gw, k / gw);
+            let (px, py) = ((gx as f32 + 0.5) * sx - 0.5, (gy as f32 + 0.5) * sy - 0.5);
+            let (qa, qb) = (
+                (px + da.u.data[k], py + da.v.data[k]),
+                (px + db.u.data[k], py + db.v.data[k]),
+            );
+            let (xa, ya) = to_v(qa.0, qa.1);
+            let (xb, yb) = to_v(qb.0, qb.1);
+            let dv = kink.0.sample(xa, ya).max(kink.1.sample(xb, yb));
+            let lever = (qa.1 / hm - t).abs().max((1.0 - qb.1 / hm - t).abs()) + 0.05;
+            dv * lever > min_shift
+        })
+        .collect();
+    // … and their windows, whose costs are summed.
+    let needed = dilate(&active, gw, gh, r);
+    // Per grid cell: the hypotheses' velocities (slot 0 unused: the fixed point) and costs.
+    let cells = gw * gh;
+    let mut costs = vec![0.0f32; cells * n_hyp];
+    costs
+        .par_chunks_mut(gw * n_hyp)
+        .enumerate()
+        .for_each(|(gy, crow)| {
+            let py = (gy as f32 + 0.5) * sy - 0.5;
+            for gx in 0..gw {
+                let px = (gx as f32 + 0.5) * sx - 0.5;
+                let k = gy * gw + gx;
+                if !needed[k] {
+                    continue;
+                }
+                let qa = (px + da.u.data[k], py + da.v.data[k]);
+                let qb = (px + db.u.data[k], py + db.v.data[k]);
+                let base = gx * n_hyp;
+                let c0 = cost(qa, qb);
+                crow[base] = c0;
+                let (ca, cb) = (to_v(qa.0, qa.1), to_v(qb.0, qb.1));
+                // The velocities the fixed point used, and how far a velocity change moves the
+                // samples here: a hypothesis that moves neither by `min_shift` costs what the
+                // fixed point does (it cannot win) and is not rendered.
+                let u0a = v.0.u.sample2(&v.0.v, ca.0, ca.1);
+                let u0b = v.1.u.sample2(&v.1.v, cb.0, cb.1);
+                let lever = (qa.1 / hm - t).abs().max((1.0 - qb.1 / hm - t).abs()) + 0.05;
+                let near = |u: (f32, f32), w: (f32, f32)| {
+                    (u.0 - w.0).abs().max((u.1 - w.1).abs()) * lever < min_shift
+                };
+                let mut i = 1;
+                for &r in &radii {
+                    for &(dx, dy) in &DIRS {
+                        for (field, c) in [(&v.0, ca), (&v.1, cb)] {
+                            let u = field.u.sample2(&field.v, c.0 + r * dx, c.1 + r * dy);
+                            crow[base + i] = if near(u, u0a) && near(u, u0b) {
+                                c0
+                            } else {
+                                let (ha, hb) = positions(px, py, u, t, hm);
+                                cost(ha, hb)
+                            };
+                            i += 1;
+                        }
+                    }
+                }
+            }
+        });
+    // Window sums of each hypothesis' cost (same slot = same relative neighbour), separably:
+    // along the rows first (where any cell is needed), then down the columns at active cells.
+    let rows_of_active = dilate_rows(&active, gw, gh, r);
+    let mut hsum = vec![0.0f32; cells * n_hyp];
+    hsum.par_chunks_mut(gw * n_hyp)
+        .enumerate()
+        .for_each(|(gy, hrow)| {
+            if !needed[gy * gw..(gy + 1) * gw].iter().any(|&m| m) {
+                return;
+            }
+            let crow = &costs[gy * gw * n_hyp..(gy + 1) * gw * n_hyp];
+            for gx in 0..gw {
+                if !rows_of_active[gy * gw + gx] {
+                    continue;
+                }
+                let out = &mut hrow[gx * n_hyp..(gx + 1) * n_hyp];
+                for xx in gx.saturating_sub(r)..(gx + r + 1).min(gw) {
+                    let c = &crow[xx * n_hyp..(xx + 1) * n_hyp];
+                    out.iter_mut().zip(c).for_each(|(s, &c)| *s += c);
+                }
+            }
+        });
+    let mut du = da.u.data.clone();
+    let mut dv = da.v.data.clone();
+    let mut eu = db.u.data.clone();
+    let mut ev = db.v.data.clone();
+    du.par_chunks_mut(gw)
+        .zip(dv.par_chunks_mut(gw))
+        .zip(eu.par_chunks_mut(gw).zip(ev.par_chunks_mut(gw)))
+        .enumerate()
+        .for_each(|(gy, ((dur, dvr), (eur, evr)))| {
+            let py = (gy as f32 + 0.5) * sy - 0.5;
+            let mut sum = vec![0.0f32; n_hyp];
+            let rows = gy.saturating_sub(r)..(gy + r + 1).min(gh);
+            for gx in 0..gw {
+                if !active[gy * gw + gx] {
+                    continue;
+                }
+                sum.iter_mut().for_each(|s| *s = 0.0);
+                for yy in rows.clone() {
+                    let c = &hsum[(yy * gw + gx) * n_hyp..][..n_hyp];
+                    sum.iter_mut().zip(c).for_each(|(s, &c)| *s += c);
+                }
+                let cols = (gx + r + 1).min(gw) - gx.saturating_sub(r);
+                let n = (rows.len() * cols) as f32;
+                let (best, &bc) = sum[1..]
+                    .iter()
+                    .enumerate()
+                    .min_by(|a, b| a.1.total_cmp(b.1))
+                    .map(|(i, c)| (i + 1, c))
+                    .unwrap_or((0, &f32::INFINITY));
+                let c0 = sum[0];
+                if bc < p.ratio * c0 && (c0 - bc) / n > p.margin {
+                    let px = (gx as f32 + 0.5) * sx - 0.5;
+                    let k = gy * gw + gx;
+                    let (r, (dx, dy), f) = slot(best);
+                    let (field, (qx, qy)) = if f == 0 {
+                        (&v.0, (px + da.u.data[k], py + da.v.data[k]))
+                    } else {
+                        (&v.1, (px + db.u.data[k], py + db.v.data[k]))
+                    };
+                    let c = to_v(qx, qy);
+                    let u = field.u.sample2(&field.v, c.0 + r * dx, c.1 + r * dy);
+                    let (ha, hb) = positions(px, py, u, t, hm);
+                    dur[gx] = ha.0 - px;
+                    dvr[gx] = ha.1 - py;
+                    eur[gx] = hb.0 - px;
+                    evr[gx] = hb.1 - py;
+                }
+            }
+        });
+    let plane = |data| Plane { w: gw, h: gh, data };
+    (
+        Flow {
+            u: plane(du),
+            v: plane(dv),
+        },
+        Flow {
+            u: plane(eu),
+            v: plane(ev),
+        },
+    )
+}
+
+/// `mask` (`gw × gh`) dilated vertically by `r` cells.
+fn dilate_rows(mask: &[bool], gw: usize, gh: usize, r: usize) -> Vec<bool> {
+    (0..gw * gh)
+        .into_par_iter()
+        .map(|k| {
+            let (x, y) = (k % gw, k / gw);
+            (y.saturating_sub(r)..(y + r + 1).min(gh)).any(|yy| mask[yy * gw + x])
+        })
+        .collect()
+}
+
+/// `mask` (`gw × gh`) dilated by the square of half-width `r`.
+fn dilate(mask: &[bool], gw: usize, gh: usize, r: usize) -> Vec<bool> {
+    let horiz: Vec<bool> = (0..gw * gh)
+        .into_par_iter()
+        .map(|k| {
+            let (x, y) = (k % gw, k / gw);
+            mask[y * gw + x.saturating_sub(r)..y * gw + (x + r + 1).min(gw)]
+                .iter()
+                .any(|&m| m)
+        })
+        .collect();
+    (0..gw * gh)
+        .into_par_iter()
+        .map(|k| {
+            let (x, y) = (k % gw, k / gw);
+            (y.saturating_sub(r)..(y + r + 1).min(gh)).any(|yy| horiz[yy * gw + x])
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn flow(w: usize, h: usize, f: impl Fn(usize, usize) -> (f32, f32) + Sync) -> Flow {
+        Flow {
+            u: Plane::from_fn(w, h, |x, y| f(x, y).0),
+            v: Plane::from_fn(w, h, |x, y| f(x, y).1),
+        }
+    }
+
+    /// Affine motion (translation, rotation, zoom) has no kink; a velocity step has one of its
+    /// size within reach of the edge and none beyond.
+    #[test]
+    fn kink_marks_velocity_steps_not_affine_motion() {
+        let (w, h) = (48, 40);
+        let affine = flow(w, h, |x, y| {
+            (
+                3.0 + 0.05 * x as f32 - 0.02 * y as f32,
+                -1.0 + 0.02 * x as f32 + 0.05 * y as f32,
+            )
+        });
+        let k = kink(&affine, &[6.0, 14.0]);
+        // Away from the clamped borders the second differences of an affine field vanish.
+        for y in 15..h - 15 {
+            for x in 15..w - 15 {
+                assert!(k.at(x, y) < 1e-4, "{x},{y}: {}", k.at(x, y));
+            }
+        }
+        let step = flow(w, h, |x, _| if x < 24 { (8.0, 0.0) } else { (0.0, 0.0) });
+        let k = kink(&step, &[6.0, 14.0]);
+        assert!((k.at(20, 20) - 8.0).abs() < 1e-4, "{}", k.at(20, 20));
+        assert!((k.at(30, 20) - 8.0).abs() < 1e-4, "{}", k.at(30, 20));
+        assert_eq!(k.at(5, 20), 0.0, "beyond the largest radius");
+    }
+
+    /// Where the fixed point already makes both views agree (here: a static scene seen alike),
+    /// no hypothesis replaces it, whatever the field does nearby.
+    #[test]
+    fn agreeing_views_keep_the_fixed_point() {
+        let (w, h) = (64, 48);
+        let img = Plane::from_fn(w, h, |x, y| {
+            0.5 + 0.3 * ((x as f32 * 0.7).sin() * (y as f32 * 0.45).cos())
+        });
+        // Zero velocity on the left, a fast one on the right: the left cells see a kink.
+        let v = flow(w, h, |x, _| if x < 40 { (0.0, 0.0) } else { (10.0, 0.0) });
+        let zero = Flow {
+            u: Plane::filled(32, 24, 0.0),
+            v: Plane::filled(32, 24, 0.0),
+        };
+        let k = (kink(&v, &[6.0, 14.0]), kink(&v, &[6.0, 14.0]));
+        let (da, db) = select(
+            &zero,
+            &zero,
+            &(v.clone(), v),
+            &(img.clone(), img),
+            &k,
+            (w, h),
+            0.5,
+            &HypothesisParams::default(),
+        );
+        // Cells left of the step, whose window lies where both views agree exactly.
+        for gy in 0..24 {
+            for gx in 0..14 {
+                let i = gy * 32 + gx;
+                assert_eq!(
+                    (da.u.data[i], da.v.data[i], db.u.data[i], db.v.data[i]),
+                    (0.0, 0.0, 0.0, 0.0),
+                    "{gx},{gy}"
+                );
+            }
+        }
+    }
+}
