@@ -115,21 +115,43 @@ pub fn kink(v: &Flow, radii: &[f32]) -> Plane {
     })
 }
 
+/// What the test needs of a pair, computed once for all its frames (velocity grid).
+pub struct Boundaries {
+    /// `(t2b, b2t)` luma.
+    luma: (Plane, Plane),
+    /// Both velocity fields' [`kink`].
+    kink: (Plane, Plane),
+    /// t2b's mean luma over b2t's: the views' exposure may differ (an imperfect rig), and
+    /// unmatched, every hypothesis that reads darker pixels would look more consistent.
+    gain: f32,
+}
+
+impl Boundaries {
+    /// From the `(t2b, b2t)` velocities and lumas on the velocity grid.
+    pub fn new(v: &(Flow, Flow), luma: (Plane, Plane), p: &HypothesisParams) -> Self {
+        let kink = rayon::join(|| kink(&v.0, &p.radii), || kink(&v.1, &p.radii));
+        let mean = |p: &Plane| {
+            p.data.iter().map(|&x| f64::from(x)).sum::<f64>() / p.data.len().max(1) as f64
+        };
+        let gain = (mean(&luma.0) / mean(&luma.1).max(1e-6)) as f32;
+        Self { luma, kink, gain }
+    }
+}
+
 /// Replaces the fixed-point offsets `da`, `db` (offset grid, full-resolution pixels) of the
 /// frame at `t` by the best-agreeing constant-velocity hypothesis where one agrees clearly
-/// better. `v`: `(t2b, b2t)` velocities, `luma`: both views' luma and `kink`: both fields'
-/// [`kink`], on the velocity grid; `(w, h)`: the frame.
-#[allow(clippy::too_many_arguments)]
+/// better. `v`: `(t2b, b2t)` velocities on the velocity grid, `b`: the pair's [`Boundaries`];
+/// `(w, h)`: the frame.
 pub fn select(
     da: &Flow,
     db: &Flow,
     v: &(Flow, Flow),
-    luma: &(Plane, Plane),
-    kink: &(Plane, Plane),
+    b: &Boundaries,
     (w, h): (usize, usize),
     t: f32,
     p: &HypothesisParams,
 ) -> (Flow, Flow) {
+    let (luma, kink, gain) = (&b.luma, &b.kink, b.gain);
     let (gw, gh) = (da.u.w, da.u.h);
     let (vw, vh) = (v.0.u.w, v.0.u.h);
     let hm = (h as f32 - 1.0).max(1.0);
@@ -139,11 +161,6 @@ pub fn select(
     let to_v = |x: f32, y: f32| ((x + 0.5) * kx - 0.5, (y + 0.5) * ky - 0.5);
     // `min_shift` in full-resolution pixels.
     let min_shift = p.min_shift / kx.min(ky);
-    // The views' exposure may differ (an imperfect rig): their mean luma is matched, or every
-    // hypothesis that reads darker pixels would look more consistent.
-    let mean =
-        |p: &Plane| p.data.iter().map(|&x| f64::from(x)).sum::<f64>() / p.data.len().max(1) as f64;
-    let gain = (mean(&luma.0) / mean(&luma.1).max(1e-6)) as f32;
     let (wm, hmax) = (w as f32 - 1.0, h as f32 - 1.0);
     let inside = |q: (f32, f32)| q.0 >= 0.0 && q.0 <= wm && q.1 >= 0.0 && q.1 <= hmax;
     // A sample off the image reads the clamped border, where two views agree for no reason:
@@ -329,7 +346,8 @@ fn dilate_rows(mask: &[bool], gw: usize, gh: usize, r: usize) -> Vec<bool> {
         .collect()
 }
 
-/// `mask` (`gw × gh`) dilated by the square of half-width `r`.
+/// `mask` (`gw × gh`) dilated by the square of half-width `r`: along the rows, then
+/// [`dilate_rows`].
 fn dilate(mask: &[bool], gw: usize, gh: usize, r: usize) -> Vec<bool> {
     let horiz: Vec<bool> = (0..gw * gh)
         .into_par_iter()
@@ -340,13 +358,7 @@ fn dilate(mask: &[bool], gw: usize, gh: usize, r: usize) -> Vec<bool> {
                 .any(|&m| m)
         })
         .collect();
-    (0..gw * gh)
-        .into_par_iter()
-        .map(|k| {
-            let (x, y) = (k % gw, k / gw);
-            (y.saturating_sub(r)..(y + r + 1).min(gh)).any(|yy| horiz[yy * gw + x])
-        })
-        .collect()
+    dilate_rows(&horiz, gw, gh, r)
 }
 
 #[cfg(test)]
@@ -399,17 +411,10 @@ mod tests {
             u: Plane::filled(32, 24, 0.0),
             v: Plane::filled(32, 24, 0.0),
         };
-        let k = (kink(&v, &[6.0, 14.0]), kink(&v, &[6.0, 14.0]));
-        let (da, db) = select(
-            &zero,
-            &zero,
-            &(v.clone(), v),
-            &(img.clone(), img),
-            &k,
-            (w, h),
-            0.5,
-            &HypothesisParams::default(),
-        );
+        let hp = HypothesisParams::default();
+        let v = (v.clone(), v);
+        let b = Boundaries::new(&v, (img.clone(), img), &hp);
+        let (da, db) = select(&zero, &zero, &v, &b, (w, h), 0.5, &hp);
         // Cells left of the step, whose window lies where both views agree exactly.
         for gy in 0..24 {
             for gx in 0..14 {

@@ -108,10 +108,8 @@ pub struct PairViews {
     b2t: sample::Packed,
     /// `(t2b, b2t)` velocities.
     v: (Flow, Flow),
-    /// `(t2b, b2t)` luma on the velocity grid (for [`hypotheses`]).
-    luma: (Plane, Plane),
-    /// `(t2b, b2t)` velocity [`hypotheses::kink`] on the velocity grid.
-    kink: (Plane, Plane),
+    /// What the [`hypotheses`] test needs of the pair (when it is on).
+    boundaries: Option<hypotheses::Boundaries>,
 }
 
 impl std::fmt::Debug for PairViews {
@@ -196,14 +194,17 @@ impl GeometricCorrector {
                 || self.velocities_of(&a, &b),
                 || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)),
             );
-            let kink = self.kink(&v);
+            let boundaries = self
+                .params
+                .hypotheses
+                .as_ref()
+                .map(|hp| hypotheses::Boundaries::new(&v, luma, hp));
             PairViews {
                 size: (a[0].w, a[0].h),
                 t2b: pa,
                 b2t: pb,
                 v,
-                luma,
-                kink,
+                boundaries,
             }
         })
     }
@@ -211,32 +212,24 @@ impl GeometricCorrector {
     /// [`PairViews`] of a pair whose velocities are already known.
     pub fn views_with(&self, t2b: &Tensor, b2t: &Tensor, v: &Velocities) -> PairViews {
         let (a, b) = (rgb(t2b), rgb(b2t));
-        let ((pa, pb), luma) = par::install(|| {
+        let v = (flow_of(&v.t2b), flow_of(&v.b2t));
+        let ((pa, pb), boundaries) = par::install(|| {
             rayon::join(
                 || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)),
-                || rayon::join(|| self.small_luma(&a), || self.small_luma(&b)),
+                || {
+                    self.params.hypotheses.as_ref().map(|hp| {
+                        let luma = rayon::join(|| self.small_luma(&a), || self.small_luma(&b));
+                        hypotheses::Boundaries::new(&v, luma, hp)
+                    })
+                },
             )
         });
-        let v = (flow_of(&v.t2b), flow_of(&v.b2t));
-        let kink = par::install(|| self.kink(&v));
         PairViews {
             size: (a[0].w, a[0].h),
             t2b: pa,
             b2t: pb,
             v,
-            luma,
-            kink,
-        }
-    }
-
-    /// Both velocity fields' [`hypotheses::kink`] (empty planes without hypotheses).
-    fn kink(&self, v: &(Flow, Flow)) -> (Plane, Plane) {
-        match &self.params.hypotheses {
-            Some(hp) => rayon::join(
-                || hypotheses::kink(&v.0, &hp.radii),
-                || hypotheses::kink(&v.1, &hp.radii),
-            ),
-            None => (Plane::filled(0, 0, 0.0), Plane::filled(0, 0, 0.0)),
+            boundaries,
         }
     }
 
@@ -308,9 +301,9 @@ impl GeometricCorrector {
             || sample::offsets(&p.v.0, (w, h), grid, t, false, steps),
             || sample::offsets(&p.v.1, (w, h), grid, t, true, steps),
         );
-        match &self.params.hypotheses {
-            Some(hp) => hypotheses::select(&da, &db, &p.v, &p.luma, &p.kink, (w, h), t, hp),
-            None => (da, db),
+        match (&self.params.hypotheses, &p.boundaries) {
+            (Some(hp), Some(b)) => hypotheses::select(&da, &db, &p.v, b, (w, h), t, hp),
+            _ => (da, db),
         }
     }
 
