@@ -100,19 +100,45 @@ pub fn kink(v: &Flow, radii: &[f32]) -> Plane {
                 .map(move |&(dx, dy)| ((r * dx).round() as isize, (r * dy).round() as isize))
         })
         .collect();
-    let (w, h) = (v.u.w as isize, v.u.h as isize);
-    let at = |p: &Plane, x: isize, y: isize| {
-        p.at(x.clamp(0, w - 1) as usize, y.clamp(0, h - 1) as usize)
-    };
-    Plane::from_fn(v.u.w, v.u.h, |x, y| {
-        let (x, y) = (x as isize, y as isize);
-        offs.iter().fold(0.0f32, |m, &(dx, dy)| {
-            let d = |p: &Plane| {
-                (at(p, x + dx, y + dy) + at(p, x - dx, y - dy) - 2.0 * at(p, x, y)).abs()
-            };
-            m.max(d(&v.u)).max(d(&v.v))
-        })
-    })
+    let (w, h) = (v.u.w, v.u.h);
+    let mut out = vec![0.0f32; w * h];
+    // Row-wise: the rows `y ± dy` clamped to the image, then the columns `x ± dx` clamped only
+    // in the `|dx|` border columns; the interior is three aligned slices (vectorised).
+    out.par_chunks_mut(w.max(1))
+        .enumerate()
+        .for_each(|(y, row)| {
+            for &(dx, dy) in &offs {
+                let yp = (y as isize + dy).clamp(0, h as isize - 1) as usize;
+                let ym = (y as isize - dy).clamp(0, h as isize - 1) as usize;
+                let a = dx.unsigned_abs().min(w);
+                for p in [&v.u, &v.v] {
+                    let (rp, rm, r0) = (p.row(yp), p.row(ym), p.row(y));
+                    let at = |r: &[f32], x: isize| r[x.clamp(0, w as isize - 1) as usize];
+                    let second = |x: usize| {
+                        let x = x as isize;
+                        (at(rp, x + dx) + at(rm, x - dx) - 2.0 * r0[x as usize]).abs()
+                    };
+                    let (lo, hi) = (a, w.saturating_sub(a).max(a));
+                    for x in (0..lo).chain(hi..w) {
+                        row[x] = row[x].max(second(x));
+                    }
+                    if lo >= hi {
+                        continue;
+                    }
+                    let (sp, sm) = if dx >= 0 {
+                        (&rp[lo + a..hi + a], &rm[lo - a..hi - a])
+                    } else {
+                        (&rp[lo - a..hi - a], &rm[lo + a..hi + a])
+                    };
+                    for (((o, &p), &m), &c) in
+                        row[lo..hi].iter_mut().zip(sp).zip(sm).zip(&r0[lo..hi])
+                    {
+                        *o = o.max((p + m - 2.0 * c).abs());
+                    }
+                }
+            }
+        });
+    Plane { w, h, data: out }
 }
 
 /// What the test needs of a pair, computed once for all its frames (velocity grid).
@@ -395,6 +421,42 @@ mod tests {
         assert!((k.at(20, 20) - 8.0).abs() < 1e-4, "{}", k.at(20, 20));
         assert!((k.at(30, 20) - 8.0).abs() < 1e-4, "{}", k.at(30, 20));
         assert_eq!(k.at(5, 20), 0.0, "beyond the largest radius");
+    }
+
+    /// The row-sliced [`kink`] equals the plain definition with every read clamped, borders
+    /// included, on a field with no structure and a size that is not a multiple of anything.
+    #[test]
+    fn kink_equals_its_clamped_definition() {
+        let (w, h) = (37, 23);
+        let hash = |x: usize, y: usize, s: u32| {
+            let k = (x as u32).wrapping_mul(73_856_093) ^ (y as u32).wrapping_mul(19_349_663) ^ s;
+            (k.wrapping_mul(2_654_435_761) >> 8) as f32 / (1u32 << 24) as f32 * 10.0 - 5.0
+        };
+        let v = flow(w, h, |x, y| (hash(x, y, 1), hash(x, y, 2)));
+        let radii = [6.0, 14.0, 40.0];
+        let k = kink(&v, &radii);
+        let at = |p: &Plane, x: isize, y: isize| {
+            p.at(
+                x.clamp(0, w as isize - 1) as usize,
+                y.clamp(0, h as isize - 1) as usize,
+            )
+        };
+        for y in 0..h as isize {
+            for x in 0..w as isize {
+                let mut m = 0.0f32;
+                for &r in &radii {
+                    for &(dx, dy) in &DIRS[..4] {
+                        let (dx, dy) = ((r * dx).round() as isize, (r * dy).round() as isize);
+                        for p in [&v.u, &v.v] {
+                            let d =
+                                at(p, x + dx, y + dy) + at(p, x - dx, y - dy) - 2.0 * at(p, x, y);
+                            m = m.max(d.abs());
+                        }
+                    }
+                }
+                assert_eq!(k.at(x as usize, y as usize), m, "{x},{y}");
+            }
+        }
     }
 
     /// Where the fixed point already makes both views agree (here: a static scene seen alike),
