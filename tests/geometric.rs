@@ -57,13 +57,11 @@ fn geometric_corrector_beats_naive_baselines_on_camera_motion() {
     }
 }
 
-/// Motion hypotheses at object boundaries: on synthetic pairs with independently moving,
-/// occluding objects (the `--hard` motion), choosing the neighbouring velocity under which the
-/// two views agree corrects frames better than the fixed point alone, and never breaks a pair.
-#[test]
-fn motion_hypotheses_improve_occluding_objects() {
+/// `drsc synth --hard` pairs (128 px, one per sequence) rendered from analytic photos:
+/// `(t2b, b2t, 9 GT frames)`, RGB, with a share `objects` of the sequences showing moving,
+/// occluding objects. The `--hard` distribution also gives b2t up to 6 % per-channel gain.
+fn hard_pairs(sequences: usize, objects: f64) -> Vec<(tch::Tensor, tch::Tensor, tch::Tensor)> {
     use drsc::data::synth::{synth_from_images, SynthConfig};
-    use drsc::geometric::{GeometricCorrector, GeometricParams};
     let dir = tempfile::tempdir().unwrap();
     let photos = dir.path().join("photos");
     std::fs::create_dir_all(&photos).unwrap();
@@ -80,18 +78,56 @@ fn motion_hypotheses_improve_occluding_objects() {
     }
     let out = dir.path().join("synth");
     let cfg = SynthConfig {
-        sequences: 10,
+        sequences,
         pairs_per_seq: 1,
         height: 128,
         width: 128,
         max_motion: 20.0,
         seed: 5,
         flows: false,
-        objects: 1.0,
+        objects,
         hard: true,
     };
     synth_from_images(&photos, &out, &cfg, |_, _| {}).unwrap();
     let data = drsc::data::readers::open(&out.join("train")).unwrap();
+    data.samples
+        .iter()
+        .map(|s| {
+            let l = drsc::data::readers::load(s, true).unwrap();
+            let x = drsc::pair::bgr_to_rgb(&l.x, 1);
+            let gt = drsc::pair::bgr_to_rgb(&l.gs.unwrap(), 1);
+            (x.narrow(0, 0, 1), x.narrow(0, 1, 1), gt)
+        })
+        .collect()
+}
+
+/// Mean and worst PSNR gain (dB, 9 frames) of corrector `a` over `b` on `pairs`.
+fn gain_over(
+    pairs: &[(tch::Tensor, tch::Tensor, tch::Tensor)],
+    a: &drsc::geometric::GeometricCorrector,
+    b: &drsc::geometric::GeometricCorrector,
+) -> (f64, f64) {
+    let times: Vec<f64> = (0..9).map(|i| i as f64 / 8.0).collect();
+    let (mut gain, mut worst) = (0.0, f64::MAX);
+    for (i, (t2b, b2t, gt)) in pairs.iter().enumerate() {
+        let score =
+            |c: &drsc::geometric::GeometricCorrector| psnr(&c.frames(t2b, b2t, &times), gt, 8);
+        let (sa, sb) = (score(a), score(b));
+        eprintln!("pair {i}: {sa:.2} dB against {sb:.2} dB");
+        gain += (sa - sb) / pairs.len() as f64;
+        worst = worst.min(sa - sb);
+    }
+    eprintln!("mean gain {gain:.3} dB, worst pair {worst:.3} dB");
+    (gain, worst)
+}
+
+/// Motion hypotheses at object boundaries: on synthetic pairs with independently moving,
+/// occluding objects (the `--hard` motion), choosing the neighbouring velocity under which the
+/// two views agree corrects frames better than the fixed point alone, and never breaks a pair.
+#[test]
+fn motion_hypotheses_improve_occluding_objects() {
+    use drsc::geometric::{GeometricCorrector, GeometricParams};
+    let pairs = hard_pairs(10, 1.0);
     let with = GeometricCorrector::default();
     let without = GeometricCorrector {
         params: GeometricParams {
@@ -99,22 +135,28 @@ fn motion_hypotheses_improve_occluding_objects() {
             ..GeometricParams::default()
         },
     };
-    let times: Vec<f64> = (0..9).map(|i| i as f64 / 8.0).collect();
-    let (mut gain, mut worst) = (0.0, f64::MAX);
-    for s in &data.samples {
-        let l = drsc::data::readers::load(s, true).unwrap();
-        let x = drsc::pair::bgr_to_rgb(&l.x, 1);
-        let gt = drsc::pair::bgr_to_rgb(&l.gs.unwrap(), 1);
-        let (t2b, b2t) = (x.narrow(0, 0, 1), x.narrow(0, 1, 1));
-        let score = |c: &GeometricCorrector| psnr(&c.frames(&t2b, &b2t, &times), &gt, 8);
-        let (a, b) = (score(&with), score(&without));
-        eprintln!("{}: with hypotheses {a:.2} dB, without {b:.2} dB", s.seq);
-        gain += (a - b) / data.samples.len() as f64;
-        worst = worst.min(a - b);
-    }
-    eprintln!("mean gain {gain:.3} dB, worst pair {worst:.3} dB");
+    let (gain, worst) = gain_over(&pairs, &with, &without);
     // Measured: +0.15 dB mean, worst pair −0.11 (these smooth sinusoid textures are a hard case
     // for any photometric test; on the photo-based test splits objects gain +0.8 dB).
     assert!(gain > 0.08, "mean gain {gain:.3} dB");
     assert!(worst > -0.3, "a pair lost {worst:.3} dB");
+}
+
+/// Matching the b2t view's gain to t2b's (the `--hard` pairs' b2t has up to 6 % per channel;
+/// the GT keeps t2b's photometry) removes the brightness ramp of the blend: clearly better on
+/// camera motion, and no pair worse.
+#[test]
+fn gain_matching_removes_the_views_photometric_difference() {
+    use drsc::geometric::{GeometricCorrector, GeometricParams};
+    let pairs = hard_pairs(6, 0.0);
+    let with = GeometricCorrector::default();
+    let without = GeometricCorrector {
+        params: GeometricParams {
+            match_gain: false,
+            ..GeometricParams::default()
+        },
+    };
+    let (gain, worst) = gain_over(&pairs, &with, &without);
+    assert!(gain > 1.0, "mean gain {gain:.3} dB");
+    assert!(worst > -0.05, "a pair lost {worst:.3} dB");
 }

@@ -19,6 +19,7 @@
 
 pub mod fill;
 pub mod hypotheses;
+pub mod photometric;
 pub mod sample;
 pub mod velocity;
 
@@ -54,6 +55,8 @@ pub struct GeometricParams {
     pub offset_side: i64,
     /// Motion hypotheses at motion boundaries ([`hypotheses`]); `None`: the fixed point alone.
     pub hypotheses: Option<hypotheses::HypothesisParams>,
+    /// Match the b2t view's per-channel gain to t2b's before rendering ([`photometric`]).
+    pub match_gain: bool,
 }
 
 impl Default for GeometricParams {
@@ -67,6 +70,7 @@ impl Default for GeometricParams {
             max_side: 320,
             offset_side: 160,
             hypotheses: Some(hypotheses::HypothesisParams::default()),
+            match_gain: true,
         }
     }
 }
@@ -190,22 +194,11 @@ impl GeometricCorrector {
     pub fn prepare_views(&self, t2b: &Tensor, b2t: &Tensor) -> PairViews {
         let (a, b) = (rgb(t2b), rgb(b2t));
         par::install(|| {
-            let ((v, luma, _), (pa, pb)) = rayon::join(
+            let ((v, luma, _), packed) = rayon::join(
                 || self.velocities_of(&a, &b),
                 || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)),
             );
-            let boundaries = self
-                .params
-                .hypotheses
-                .as_ref()
-                .map(|hp| hypotheses::Boundaries::new(&v, luma, hp));
-            PairViews {
-                size: (a[0].w, a[0].h),
-                t2b: pa,
-                b2t: pb,
-                v,
-                boundaries,
-            }
+            self.assemble(&a, &b, v, || luma, packed)
         })
     }
 
@@ -213,21 +206,43 @@ impl GeometricCorrector {
     pub fn views_with(&self, t2b: &Tensor, b2t: &Tensor, v: &Velocities) -> PairViews {
         let (a, b) = (rgb(t2b), rgb(b2t));
         let v = (flow_of(&v.t2b), flow_of(&v.b2t));
-        let ((pa, pb), boundaries) = par::install(|| {
-            rayon::join(
-                || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)),
-                || {
-                    self.params.hypotheses.as_ref().map(|hp| {
-                        let luma = rayon::join(|| self.small_luma(&a), || self.small_luma(&b));
-                        hypotheses::Boundaries::new(&v, luma, hp)
-                    })
-                },
-            )
-        });
+        par::install(|| {
+            let packed = rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b));
+            let luma = || rayon::join(|| self.small_luma(&a), || self.small_luma(&b));
+            self.assemble(&a, &b, v, luma, packed)
+        })
+    }
+
+    /// The rest of the per-pair step, from both views' planes `a`, `b`, velocities `v`, reduced
+    /// lumas (made only when the hypothesis test needs them) and packed views: the b2t view's
+    /// gain over t2b is divided out ([`GeometricParams::match_gain`]).
+    fn assemble(
+        &self,
+        a: &[Plane; 3],
+        b: &[Plane; 3],
+        v: (Flow, Flow),
+        luma: impl FnOnce() -> (Plane, Plane),
+        (pa, pb): (sample::Packed, sample::Packed),
+    ) -> PairViews {
+        let gain = self
+            .params
+            .match_gain
+            .then(|| photometric::view_gain(a, b, &v.0));
+        tracing::trace!(?gain, "b2t gain over t2b");
+        // The hypotheses keep their own gain (the lumas' mean ratio): with the estimated one
+        // they scored 0.03 dB lower on the hard split.
+        let boundaries = self
+            .params
+            .hypotheses
+            .as_ref()
+            .map(|hp| hypotheses::Boundaries::new(&v, luma(), hp));
         PairViews {
             size: (a[0].w, a[0].h),
             t2b: pa,
-            b2t: pb,
+            b2t: match gain {
+                Some(g) => pb.scaled(g.map(|g| 1.0 / g)),
+                None => pb,
+            },
             v,
             boundaries,
         }

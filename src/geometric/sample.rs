@@ -170,6 +170,18 @@ impl Packed {
         Self { w, h, px }
     }
 
+    /// Every pixel's channels multiplied by `k` (`[R, G, B]`); `k = [1; 3]` returns `self`.
+    pub fn scaled(mut self, k: [f32; 3]) -> Self {
+        if k != [1.0; 3] {
+            self.px.par_iter_mut().for_each(|p| {
+                for c in 0..3 {
+                    p[c] *= k[c];
+                }
+            });
+        }
+        self
+    }
+
     /// Bilinear RGB at the position `(qx, qy)`, already clamped to the image.
     #[inline(always)]
     fn at(&self, qx: f32, qy: f32) -> [f32; 4] {
