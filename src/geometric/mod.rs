@@ -198,7 +198,7 @@ impl GeometricCorrector {
                 || self.velocities_of(&a, &b),
                 || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)),
             );
-            self.assemble(&a, &b, v, || luma, packed)
+            self.assemble(&a, &b, v, Some(luma), packed)
         })
     }
 
@@ -207,35 +207,47 @@ impl GeometricCorrector {
         let (a, b) = (rgb(t2b), rgb(b2t));
         let v = (flow_of(&v.t2b), flow_of(&v.b2t));
         par::install(|| {
-            let packed = rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b));
-            let luma = || rayon::join(|| self.small_luma(&a), || self.small_luma(&b));
+            let (packed, luma) = rayon::join(
+                || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)),
+                || {
+                    self.params
+                        .hypotheses
+                        .is_some()
+                        .then(|| rayon::join(|| self.small_luma(&a), || self.small_luma(&b)))
+                },
+            );
             self.assemble(&a, &b, v, luma, packed)
         })
     }
 
     /// The rest of the per-pair step, from both views' planes `a`, `b`, velocities `v`, reduced
-    /// lumas (made only when the hypothesis test needs them) and packed views: the b2t view's
-    /// gain over t2b is divided out ([`GeometricParams::match_gain`]).
+    /// lumas (needed only by the hypothesis test) and packed views: the b2t view's gain over
+    /// t2b is divided out ([`GeometricParams::match_gain`]), beside the hypotheses' boundaries.
     fn assemble(
         &self,
         a: &[Plane; 3],
         b: &[Plane; 3],
         v: (Flow, Flow),
-        luma: impl FnOnce() -> (Plane, Plane),
+        luma: Option<(Plane, Plane)>,
         (pa, pb): (sample::Packed, sample::Packed),
     ) -> PairViews {
-        let gain = self
-            .params
-            .match_gain
-            .then(|| photometric::view_gain(a, b, &v.0));
-        tracing::trace!(?gain, "b2t gain over t2b");
         // The hypotheses keep their own gain (the lumas' mean ratio): with the estimated one
         // they scored 0.03 dB lower on the hard split.
-        let boundaries = self
-            .params
-            .hypotheses
-            .as_ref()
-            .map(|hp| hypotheses::Boundaries::new(&v, luma(), hp));
+        let (gain, boundaries) = rayon::join(
+            || {
+                self.params
+                    .match_gain
+                    .then(|| photometric::view_gain(a, b, &v.0))
+            },
+            || {
+                self.params
+                    .hypotheses
+                    .as_ref()
+                    .zip(luma)
+                    .map(|(hp, luma)| hypotheses::Boundaries::new(&v, luma, hp))
+            },
+        );
+        tracing::trace!(?gain, "b2t gain over t2b");
         PairViews {
             size: (a[0].w, a[0].h),
             t2b: pa,

@@ -113,14 +113,13 @@ fn channel_gain(pairs: impl Iterator<Item = (f32, f32)> + Clone) -> f32 {
 mod tests {
     use super::*;
 
-    fn tex(w: usize, h: usize, shift: f32, gain: [f32; 3]) -> [Plane; 3] {
+    /// A smooth colour texture in [0.05, 0.85].
+    fn tex(w: usize, h: usize) -> [Plane; 3] {
         [0usize, 1, 2].map(|c| {
             Plane::from_fn(w, h, |x, y| {
-                let x = x as f32 - shift;
-                let v = 0.45
-                    + 0.3 * (x * 0.13 + c as f32).sin() * (y as f32 * 0.09 - c as f32).cos()
-                    + 0.1 * (x * 0.41 + y as f32 * 0.23).sin();
-                (gain[c] * v).min(1.0)
+                let (x, y) = (x as f32, y as f32);
+                0.45 + 0.3 * (x * 0.13 + c as f32).sin() * (y * 0.09 - c as f32).cos()
+                    + 0.1 * (x * 0.41 + y * 0.23).sin()
             })
         })
     }
@@ -138,7 +137,7 @@ mod tests {
             u: Plane::filled(48, 32, 6.0),
             v: Plane::filled(48, 32, 0.0),
         };
-        let a = tex(w, h, 0.0, [1.0; 3]);
+        let a = tex(w, h);
         for gain in [[1.0, 1.0, 1.0], [1.06, 0.97, 1.02]] {
             let b: [Plane; 3] = [0usize, 1, 2].map(|c| {
                 Plane::from_fn(w, h, |x, y| {
