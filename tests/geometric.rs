@@ -160,3 +160,43 @@ fn gain_matching_removes_the_views_photometric_difference() {
     assert!(gain > 1.0, "mean gain {gain:.3} dB");
     assert!(worst > -0.05, "a pair lost {worst:.3} dB");
 }
+
+/// Agreement averaging: on camera-only `--hard` pairs whose two views carry independent noise
+/// (as two sensors do), averaging the views where they agree removes part of the noise that
+/// the exposure-time blend passes on, and never breaks a pair.
+#[test]
+fn averaging_agreeing_views_reduces_independent_noise() {
+    use drsc::geometric::{GeometricCorrector, GeometricParams};
+    // Uniform noise of ±2.5 levels from a fixed hash, a different stream per view.
+    let noisy = |t: &tch::Tensor, seed: u32| {
+        let v: Vec<f32> = Vec::<f32>::try_from(t.flatten(0, -1)).unwrap();
+        let n: Vec<f32> = v
+            .iter()
+            .enumerate()
+            .map(|(i, &x)| {
+                let mut k = (i as u32).wrapping_mul(2_654_435_761) ^ seed.wrapping_mul(40_503);
+                k ^= k >> 15;
+                k = k.wrapping_mul(0x2c1b_3c6d);
+                k ^= k >> 12;
+                let u = (k % 10_000) as f32 / 10_000.0 - 0.5;
+                (x + u * 5.0 / 255.0).clamp(0.0, 1.0)
+            })
+            .collect();
+        tch::Tensor::from_slice(&n).view(t.size().as_slice())
+    };
+    let pairs: Vec<_> = hard_pairs(6, 0.0)
+        .into_iter()
+        .enumerate()
+        .map(|(i, (a, b, gt))| (noisy(&a, 2 * i as u32), noisy(&b, 2 * i as u32 + 1), gt))
+        .collect();
+    let with = GeometricCorrector::default();
+    let without = GeometricCorrector {
+        params: GeometricParams {
+            agree: 0.0,
+            ..GeometricParams::default()
+        },
+    };
+    let (gain, worst) = gain_over(&pairs, &with, &without);
+    assert!(gain > 0.2, "mean gain {gain:.3} dB");
+    assert!(worst > -0.05, "a pair lost {worst:.3} dB");
+}

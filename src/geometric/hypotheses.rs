@@ -162,6 +162,31 @@ impl Boundaries {
         let gain = (mean(&luma.0) / mean(&luma.1).max(1e-6)) as f32;
         Self { luma, kink, gain }
     }
+
+    /// The cells of a `gw × gh` grid over a `w × h` frame within one cell of a motion boundary:
+    /// either field's [`kink`] at the cell above `min_shift` (velocity-grid pixels per
+    /// readout).
+    pub fn edges(
+        &self,
+        (w, h): (usize, usize),
+        (gw, gh): (usize, usize),
+        min_shift: f32,
+    ) -> Vec<bool> {
+        let (vw, vh) = (self.kink.0.w, self.kink.0.h);
+        let (sx, sy) = (w as f32 / gw as f32, h as f32 / gh as f32);
+        let (kx, ky) = (vw as f32 / w as f32, vh as f32 / h as f32);
+        // The kinks are in full-resolution pixels.
+        let min_shift = min_shift / kx.min(ky);
+        let near: Vec<bool> = (0..gw * gh)
+            .into_par_iter()
+            .map(|k| {
+                let (px, py) = (((k % gw) as f32 + 0.5) * sx, ((k / gw) as f32 + 0.5) * sy);
+                let (x, y) = (px * kx - 0.5, py * ky - 0.5);
+                self.kink.0.sample(x, y).max(self.kink.1.sample(x, y)) > min_shift
+            })
+            .collect();
+        dilate(&near, gw, gh, 1)
+    }
 }
 
 /// Replaces the fixed-point offsets `da`, `db` (offset grid, full-resolution pixels) of the

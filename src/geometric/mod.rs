@@ -47,6 +47,20 @@ pub struct GeometricParams {
     pub steps: usize,
     /// Exposure-time tolerance of the blend (normalised time).
     pub blend_tau: f64,
+    /// Where the two views' samples agree within this (mean absolute RGB difference, in
+    /// [0, 1]), they are averaged instead of blended by exposure time (0: off;
+    /// [`sample::render_into`]). Two cameras see the same point with independent noise and
+    /// interpolation errors, so the average halves their variance where the motion is right.
+    /// Measured with `drsc eval`, 0.04 against off (with [`Self::agree_edge`]): hard test
+    /// split, camera 43.75 → 43.91 dB, objects ±0; the same with independent input noise
+    /// (σ ≈ 2.3 levels) camera 40.33 → 40.75, objects 29.87 → 29.89; standard split ±0.01.
+    pub agree: f64,
+    /// … except near motion boundaries (known when the hypotheses are on; without them the
+    /// views are averaged everywhere): where a velocity field's [`hypotheses::kink`] exceeds
+    /// this many velocity-grid pixels per readout, one view may show an occluder in the colour
+    /// of what it hides. Against averaging everywhere: standard split objects −0.09 → −0.01
+    /// dB, hard split camera +0.17 → +0.16, with input noise camera +0.72 → +0.42.
+    pub agree_edge: f32,
     /// Flows and velocities are estimated on a copy scaled to at most this many pixels on the
     /// long side (the velocity field is smooth; this bounds the cost on large frames).
     pub max_side: i64,
@@ -67,6 +81,8 @@ impl Default for GeometricParams {
             smooth: 0.0014,
             steps: 3,
             blend_tau: 0.05,
+            agree: 0.04,
+            agree_edge: 4.0,
             max_side: 320,
             offset_side: 160,
             hypotheses: Some(hypotheses::HypothesisParams::default()),
@@ -114,6 +130,9 @@ pub struct PairViews {
     v: (Flow, Flow),
     /// What the [`hypotheses`] test needs of the pair (when it is on).
     boundaries: Option<hypotheses::Boundaries>,
+    /// Offset-grid cells at motion boundaries, where the views are not averaged
+    /// ([`GeometricParams::agree`]; known when the hypothesis test is on).
+    edges: Option<Vec<bool>>,
 }
 
 impl std::fmt::Debug for PairViews {
@@ -248,8 +267,16 @@ impl GeometricCorrector {
             },
         );
         tracing::trace!(?gain, "b2t gain over t2b");
+        let size = (a[0].w, a[0].h);
+        let edges = match &boundaries {
+            Some(b) if self.params.agree > 0.0 => {
+                let grid = self.params.offset_grid(size.0, size.1);
+                Some(b.edges(size, grid, self.params.agree_edge))
+            }
+            _ => None,
+        };
         PairViews {
-            size: (a[0].w, a[0].h),
+            size,
             t2b: pa,
             b2t: match gain {
                 Some(g) => pb.scaled(g.map(|g| 1.0 / g)),
@@ -257,6 +284,7 @@ impl GeometricCorrector {
             },
             v,
             boundaries,
+            edges,
         }
     }
 
@@ -441,7 +469,13 @@ impl GeometricCorrector {
             residual: [r, g, bl],
         });
         let tau = self.params.blend_tau as f32;
-        par::install(|| sample::render_into(&p.t2b, &p.b2t, &da, &db, t as f32, tau, corr, out));
+        let agree = sample::Agreement {
+            tol: self.params.agree as f32,
+            except: p.edges.as_deref(),
+        };
+        par::install(|| {
+            sample::render_into(&p.t2b, &p.b2t, &da, &db, t as f32, tau, agree, corr, out)
+        });
     }
 
     /// GS frames of the pair `t2b`, `b2t` (`[1, 3, H, W]` RGB) at `times` → `[N, 3, H, W]`.

@@ -99,6 +99,25 @@ pub struct BlendPlanes<'a> {
     pub residual: [&'a Plane; 3],
 }
 
+/// Agreement averaging of the two views ([`render_into`]).
+#[derive(Debug, Clone, Copy)]
+pub struct Agreement<'a> {
+    /// Views whose samples differ by less than about this (mean absolute RGB difference, in
+    /// [0, 1]) are averaged; 0: off.
+    pub tol: f32,
+    /// Cells of the offset grid where the views are never averaged (motion boundaries, where
+    /// one view may show an occluder in the colour of what it hides).
+    pub except: Option<&'a [bool]>,
+}
+
+impl Agreement<'_> {
+    /// The exposure-time blend alone.
+    pub const OFF: Agreement<'static> = Agreement {
+        tol: 0.0,
+        except: None,
+    };
+}
+
 /// A view's weight below this fraction of the other's changes the frame by less than this
 /// (relative), far below 8-bit quantisation: the view is not sampled.
 const NEGLIGIBLE: f32 = 1e-6;
@@ -223,7 +242,18 @@ pub fn render_corrected(
     let (w, h) = (a[0].w, a[0].h);
     let mut out = vec![0.0f32; 3 * w * h];
     let (a, b) = rayon::join(|| Packed::new(a), || Packed::new(b));
-    render_into(&a, &b, da, db, t, tau, corr, FrameOut::Planar(&mut out));
+    let off = Agreement::OFF;
+    render_into(
+        &a,
+        &b,
+        da,
+        db,
+        t,
+        tau,
+        off,
+        corr,
+        FrameOut::Planar(&mut out),
+    );
     out
 }
 
@@ -236,11 +266,22 @@ pub enum FrameOut<'a> {
     Rgb8(&'a mut [u8]),
 }
 
-/// [`render_corrected`] of [`Packed`] views into `out`.
+/// [`render_corrected`] of [`Packed`] views into `out`, with agreement averaging: where the
+/// two views' samples agree within `agree.tol` (mean absolute RGB difference, in [0, 1]; 0:
+/// off), they are averaged instead of blended by exposure time, except in the cells
+/// `agree.except` of the offset grid.
 ///
-/// Per pixel, each view's exposure-time weight is computed first; a view whose weight is below
-/// [`NEGLIGIBLE`] of the other's is not sampled (away from the middle rows one view carries the
-/// frame), which halves the memory reads of most pixels.
+/// Per pixel, each view's exposure-time weight is computed first. Without agreement averaging,
+/// a view whose weight is below [`NEGLIGIBLE`] of the other's is not sampled (away from the
+/// middle rows one view carries the frame), which halves the memory reads of most pixels.
+///
+/// Agreement averaging reads both views everywhere and mixes their exposure-time weights
+/// `(p, 1 − p)` with the plain average by the gate `c = 1 / (1 + d² + d⁴/2)` (≈ `e^{−d²}`) of
+/// their difference `d` in units of `agree.tol`: `p' = (1 − c)·p + c/2`. Two cameras observe
+/// the same scene point with independent noise and independent interpolation errors, so where
+/// the motion is right the average halves their variance; where the views disagree (an
+/// occlusion, a wrong velocity) the gate closes and the view exposed nearer `t` carries the
+/// pixel as before.
 ///
 /// # Panics
 /// When the views differ in size or `out` does not hold one frame of theirs.
@@ -252,6 +293,7 @@ pub fn render_into(
     db: &Flow,
     t: f32,
     tau: f32,
+    agree: Agreement<'_>,
     corr: Option<BlendPlanes<'_>>,
     out: FrameOut<'_>,
 ) {
@@ -261,7 +303,7 @@ pub fn render_into(
         FrameOut::Rgb8(o) => o.len(),
     };
     assert_eq!(len, 3 * w * h, "render_into: output of the wrong size");
-    let f = Frame::new(a, b, da, db, t, tau, corr);
+    let f = Frame::new(a, b, da, db, t, tau, corr, agree);
     match out {
         FrameOut::Planar(out) => {
             let (r, gb) = out.split_at_mut(w * h);
@@ -313,6 +355,10 @@ struct Frame<'a> {
     da: &'a Flow,
     db: &'a Flow,
     corr: Option<BlendPlanes<'a>>,
+    /// `1 / agree.tol` (0: no agreement averaging).
+    inv_agree: f32,
+    /// Offset-grid cells without it.
+    except: Option<&'a [bool]>,
     wt_a: RowWeights,
     wt_b: RowWeights,
     tx: Vec<(usize, usize, f32)>,
@@ -320,6 +366,7 @@ struct Frame<'a> {
 }
 
 impl<'a> Frame<'a> {
+    #[allow(clippy::too_many_arguments)]
     fn new(
         a: &'a Packed,
         b: &'a Packed,
@@ -328,6 +375,7 @@ impl<'a> Frame<'a> {
         t: f32,
         tau: f32,
         corr: Option<BlendPlanes<'a>>,
+        agree: Agreement<'a>,
     ) -> Self {
         let (w, h) = (a.w, a.h);
         assert_eq!((b.w, b.h), (w, h), "render: views of different sizes");
@@ -337,6 +385,12 @@ impl<'a> Frame<'a> {
             da,
             db,
             corr,
+            inv_agree: if agree.tol > 0.0 {
+                1.0 / agree.tol
+            } else {
+                0.0
+            },
+            except: agree.except,
             wt_a: RowWeights::new(h, t, tau, false),
             wt_b: RowWeights::new(h, t, tau, true),
             tx: table(w, da.u.w),
@@ -382,19 +436,41 @@ impl<'a> Frame<'a> {
             let wb = self.wt_b.at(qb.1) / k;
             let mut acc = [0.0f32; 4];
             let mut wsum = 0.0f32;
-            if wa >= NEGLIGIBLE * wb {
-                let s = a.at(qa.0, qa.1);
-                for (o, v) in acc.iter_mut().zip(s) {
-                    *o += wa * v;
+            // The nearest offset-grid cell, for the exceptions.
+            let averaged = self.inv_agree > 0.0
+                && self.except.is_none_or(|e| {
+                    let gy = if fy < 0.5 { y0 } else { y1 };
+                    let gx = if fx < 0.5 { x0 } else { x1 };
+                    !e[gy * da.u.w + gx]
+                });
+            if averaged {
+                let (sa, sb) = (a.at(qa.0, qa.1), b.at(qb.0, qb.1));
+                let diff = (sa[0] - sb[0]).abs() + (sa[1] - sb[1]).abs() + (sa[2] - sb[2]).abs();
+                let d2 = {
+                    let d = diff * (self.inv_agree / 3.0);
+                    d * d
+                };
+                let c = 1.0 / (1.0 + d2 + 0.5 * d2 * d2);
+                let p = (1.0 - c) * (wa / (wa + wb)) + 0.5 * c;
+                for ((o, &x), &y) in acc.iter_mut().zip(&sa).zip(&sb) {
+                    *o = y + p * (x - y);
                 }
-                wsum += wa;
-            }
-            if wb >= NEGLIGIBLE * wa {
-                let s = b.at(qb.0, qb.1);
-                for (o, v) in acc.iter_mut().zip(s) {
-                    *o += wb * v;
+                wsum = 1.0;
+            } else {
+                if wa >= NEGLIGIBLE * wb {
+                    let s = a.at(qa.0, qa.1);
+                    for (o, v) in acc.iter_mut().zip(s) {
+                        *o += wa * v;
+                    }
+                    wsum += wa;
                 }
-                wsum += wb;
+                if wb >= NEGLIGIBLE * wa {
+                    let s = b.at(qb.0, qb.1);
+                    for (o, v) in acc.iter_mut().zip(s) {
+                        *o += wb * v;
+                    }
+                    wsum += wb;
+                }
             }
             let inv = 1.0 / wsum;
             let res = crow.as_ref().map_or([0.0; 3], |c| {
@@ -540,35 +616,150 @@ mod tests {
             v: Plane::from_fn(6, 5, |x, y| s * y as f32 + 0.1 * x as f32),
         };
         let (da, db) = (field(0.9), field(-0.6));
-        let mut planar = vec![0.0f32; 3 * w * h];
-        render_into(
-            &a,
-            &b,
-            &da,
-            &db,
-            0.3,
-            0.05,
-            None,
-            FrameOut::Planar(&mut planar),
-        );
-        let mut bytes = vec![0u8; 3 * w * h];
-        render_into(
-            &a,
-            &b,
-            &da,
-            &db,
-            0.3,
-            0.05,
-            None,
-            FrameOut::Rgb8(&mut bytes),
-        );
-        for i in 0..w * h {
+        // Both blends: the exposure-time one and agreement averaging.
+        for agree in [0.0, 0.04] {
+            let mut planar = vec![0.0f32; 3 * w * h];
+            let out = FrameOut::Planar(&mut planar);
+            let agree = Agreement {
+                tol: agree,
+                except: None,
+            };
+            render_into(&a, &b, &da, &db, 0.3, 0.05, agree, None, out);
+            let mut bytes = vec![0u8; 3 * w * h];
+            render_into(
+                &a,
+                &b,
+                &da,
+                &db,
+                0.3,
+                0.05,
+                agree,
+                None,
+                FrameOut::Rgb8(&mut bytes),
+            );
+            for i in 0..w * h {
+                for c in 0..3 {
+                    assert_eq!(
+                        bytes[3 * i + c],
+                        to_byte(planar[c * w * h + i]),
+                        "agree {}, pixel {i}, channel {c}",
+                        agree.tol
+                    );
+                }
+            }
+        }
+    }
+
+    /// Agreement averaging: the renderer equals its per-pixel formula; views that show the same
+    /// scene with independent noise are averaged (about half the noise variance of one view),
+    /// and views that disagree keep the exposure-time blend.
+    #[test]
+    fn agreement_averaging_halves_independent_noise_and_keeps_disagreement() {
+        let (w, h) = (48usize, 40usize);
+        // A deterministic hash noise of amplitude `amp` (uniform, zero mean): SplitMix64 of
+        // the sample's index.
+        let noise = |x: usize, y: usize, c: usize, seed: u32, amp: f32| {
+            let mut z = ((((u64::from(seed) * 3 + c as u64) * h as u64 + y as u64) * w as u64
+                + x as u64)
+                .wrapping_add(1))
+            .wrapping_mul(0x9e37_79b9_7f4a_7c15);
+            z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+            z ^= z >> 31;
+            amp * ((z >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 2.0
+        };
+        let scene = |x: usize, y: usize, c: usize| {
+            0.5 + 0.3 * ((x as f32 * 0.3 + c as f32) * 0.5).sin() * (y as f32 * 0.2).cos()
+        };
+        let view = |seed: u32, shift: f32| {
+            [0, 1, 2].map(|c| {
+                Plane::from_fn(w, h, |x, y| {
+                    scene(x, y, c) + shift + noise(x, y, c, seed, 0.02)
+                })
+            })
+        };
+        let zero = Flow::zeros(8, 8);
+        let clean: Vec<f32> = (0..3)
+            .flat_map(|c| (0..h).flat_map(move |y| (0..w).map(move |x| scene(x, y, c))))
+            .collect();
+        // Every other row of the 8×8 offset grid excepted, when `except`.
+        let rows: Vec<bool> = (0..64).map(|k| (k / 8) % 2 == 1).collect();
+        let render = |a: &[Plane; 3], b: &[Plane; 3], tol: f32, except: bool| {
+            let mut out = vec![0.0f32; 3 * w * h];
+            let (pa, pb) = (Packed::new(a), Packed::new(b));
+            let agree = Agreement {
+                tol,
+                except: except.then_some(&rows[..]),
+            };
+            let frame = FrameOut::Planar(&mut out);
+            render_into(&pa, &pb, &zero, &zero, 0.0, 0.05, agree, None, frame);
+            out
+        };
+        // Over the rows where the exposure-time blend takes one view alone (elsewhere both
+        // weights are at their floor and it averages already).
+        let one_sided = |y: usize| {
+            let ya = y as f32 / (h - 1) as f32;
+            let wa = (-(ya / 0.05).powi(2)).exp() + 1e-4;
+            let wb = (-((1.0 - ya) / 0.05).powi(2)).exp() + 1e-4;
+            wa.max(wb) > 100.0 * wa.min(wb)
+        };
+        let mse = |o: &[f32]| {
+            let (mut s, mut n) = (0.0f32, 0usize);
             for c in 0..3 {
-                assert_eq!(
-                    bytes[3 * i + c],
-                    to_byte(planar[c * w * h + i]),
-                    "pixel {i}, channel {c}"
-                );
+                for y in (0..h).filter(|&y| one_sided(y)) {
+                    for x in 0..w {
+                        let k = c * w * h + y * w + x;
+                        s += (o[k] - clean[k]) * (o[k] - clean[k]);
+                        n += 1;
+                    }
+                }
+            }
+            s / n.max(1) as f32
+        };
+        let (a, b) = (view(1, 0.0), view(2, 0.0));
+        // The formula, pixel by pixel (zero offsets: both views read at the pixel itself).
+        let agree = 0.04f32;
+        let avg = render(&a, &b, agree, false);
+        for y in 0..h {
+            let ya = y as f32 / (h - 1) as f32;
+            let wa = (-(ya / 0.05).powi(2)).exp() + 1e-4;
+            let wb = (-((1.0 - ya) / 0.05).powi(2)).exp() + 1e-4;
+            for x in 0..w {
+                let sa: Vec<f32> = (0..3).map(|c| a[c].at(x, y)).collect();
+                let sb: Vec<f32> = (0..3).map(|c| b[c].at(x, y)).collect();
+                let d = (0..3).map(|c| (sa[c] - sb[c]).abs()).sum::<f32>() / (3.0 * agree);
+                let gate = 1.0 / (1.0 + d * d + 0.5 * d.powi(4));
+                let p = (1.0 - gate) * wa / (wa + wb) + 0.5 * gate;
+                for c in 0..3 {
+                    let want = (p * sa[c] + (1.0 - p) * sb[c]).clamp(0.0, 1.0);
+                    let got = avg[c * w * h + y * w + x];
+                    assert!((got - want).abs() < 1e-4, "({x}, {y}) {c}: {got} vs {want}");
+                }
+            }
+        }
+        // At t = 0 the exposure-time blend takes t2b alone on most rows: its noise stays.
+        let one = mse(&render(&a, &b, 0.0, false));
+        let two = mse(&avg);
+        assert!(two < 0.65 * one, "noise variance {two:e} against {one:e}");
+        // Views 0.3 apart (an occlusion, a wrong motion): the gate closes.
+        let far = view(2, 0.3);
+        let (blend, gated) = (render(&a, &far, 0.0, false), render(&a, &far, agree, false));
+        let gap = blend
+            .iter()
+            .zip(&gated)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(gap < 2e-3, "disagreeing views averaged: {gap}");
+        // Excepted cells keep the exposure-time blend exactly; the others are averaged.
+        let (plain, partly) = (render(&a, &b, 0.0, false), render(&a, &b, agree, true));
+        for y in 0..h {
+            // The pixel's nearest cell row on the 8-row grid (5 pixels per cell).
+            let excepted = ((y as f32 + 0.5) / 5.0 - 0.5).round().clamp(0.0, 7.0) as usize % 2 == 1;
+            let row = |o: &[f32]| o[y * w..(y + 1) * w].to_vec();
+            if excepted {
+                assert_eq!(row(&partly), row(&plain), "row {y}");
+            } else {
+                assert_eq!(row(&partly), row(&avg), "row {y}");
             }
         }
     }

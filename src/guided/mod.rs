@@ -101,11 +101,12 @@ impl GuidedModel {
             head,
             cfg,
             // The motion network corrects the velocities itself, and its training renders
-            // through the fixed point alone (tensor path), from the views as they are: serving
-            // renders the same way.
+            // through the fixed point alone (tensor path), from the views as they are, with the
+            // exposure-time blend: serving renders the same way.
             geo: GeometricParams {
                 hypotheses: None,
                 match_gain: false,
+                agree: 0.0,
                 ..GeometricParams::default()
             },
         }
