@@ -101,18 +101,20 @@ fn hard_pairs(sequences: usize, objects: f64) -> Vec<(tch::Tensor, tch::Tensor, 
         .collect()
 }
 
-/// Mean and worst PSNR gain (dB, 9 frames) of corrector `a` over `b` on `pairs`.
+/// Mean and worst PSNR gain (dB, 9 frames) on `pairs` of the default geometric corrector over
+/// one with the parameters `without` (the default with one feature off).
 fn gain_over(
     pairs: &[(tch::Tensor, tch::Tensor, tch::Tensor)],
-    a: &drsc::geometric::GeometricCorrector,
-    b: &drsc::geometric::GeometricCorrector,
+    without: drsc::geometric::GeometricParams,
 ) -> (f64, f64) {
+    let a = drsc::geometric::GeometricCorrector::default();
+    let b = drsc::geometric::GeometricCorrector { params: without };
     let times: Vec<f64> = (0..9).map(|i| i as f64 / 8.0).collect();
     let (mut gain, mut worst) = (0.0, f64::MAX);
     for (i, (t2b, b2t, gt)) in pairs.iter().enumerate() {
         let score =
             |c: &drsc::geometric::GeometricCorrector| psnr(&c.frames(t2b, b2t, &times), gt, 8);
-        let (sa, sb) = (score(a), score(b));
+        let (sa, sb) = (score(&a), score(&b));
         eprintln!("pair {i}: {sa:.2} dB against {sb:.2} dB");
         gain += (sa - sb) / pairs.len() as f64;
         worst = worst.min(sa - sb);
@@ -126,16 +128,13 @@ fn gain_over(
 /// two views agree corrects frames better than the fixed point alone, and never breaks a pair.
 #[test]
 fn motion_hypotheses_improve_occluding_objects() {
-    use drsc::geometric::{GeometricCorrector, GeometricParams};
+    use drsc::geometric::GeometricParams;
     let pairs = hard_pairs(10, 1.0);
-    let with = GeometricCorrector::default();
-    let without = GeometricCorrector {
-        params: GeometricParams {
-            hypotheses: None,
-            ..GeometricParams::default()
-        },
+    let without = GeometricParams {
+        hypotheses: None,
+        ..GeometricParams::default()
     };
-    let (gain, worst) = gain_over(&pairs, &with, &without);
+    let (gain, worst) = gain_over(&pairs, without);
     // Measured: +0.15 dB mean, worst pair −0.11 (these smooth sinusoid textures are a hard case
     // for any photometric test; on the photo-based test splits objects gain +0.8 dB).
     assert!(gain > 0.08, "mean gain {gain:.3} dB");
@@ -147,16 +146,13 @@ fn motion_hypotheses_improve_occluding_objects() {
 /// camera motion, and no pair worse.
 #[test]
 fn gain_matching_removes_the_views_photometric_difference() {
-    use drsc::geometric::{GeometricCorrector, GeometricParams};
+    use drsc::geometric::GeometricParams;
     let pairs = hard_pairs(6, 0.0);
-    let with = GeometricCorrector::default();
-    let without = GeometricCorrector {
-        params: GeometricParams {
-            match_gain: false,
-            ..GeometricParams::default()
-        },
+    let without = GeometricParams {
+        match_gain: false,
+        ..GeometricParams::default()
     };
-    let (gain, worst) = gain_over(&pairs, &with, &without);
+    let (gain, worst) = gain_over(&pairs, without);
     assert!(gain > 1.0, "mean gain {gain:.3} dB");
     assert!(worst > -0.05, "a pair lost {worst:.3} dB");
 }
@@ -166,7 +162,7 @@ fn gain_matching_removes_the_views_photometric_difference() {
 /// the exposure-time blend passes on, and never breaks a pair.
 #[test]
 fn averaging_agreeing_views_reduces_independent_noise() {
-    use drsc::geometric::{GeometricCorrector, GeometricParams};
+    use drsc::geometric::GeometricParams;
     // Uniform noise of ±2.5 levels from a fixed hash, a different stream per view.
     let noisy = |t: &tch::Tensor, seed: u32| {
         let v: Vec<f32> = Vec::<f32>::try_from(t.flatten(0, -1)).unwrap();
@@ -189,14 +185,11 @@ fn averaging_agreeing_views_reduces_independent_noise() {
         .enumerate()
         .map(|(i, (a, b, gt))| (noisy(&a, 2 * i as u32), noisy(&b, 2 * i as u32 + 1), gt))
         .collect();
-    let with = GeometricCorrector::default();
-    let without = GeometricCorrector {
-        params: GeometricParams {
-            agree: 0.0,
-            ..GeometricParams::default()
-        },
+    let without = GeometricParams {
+        agree: 0.0,
+        ..GeometricParams::default()
     };
-    let (gain, worst) = gain_over(&pairs, &with, &without);
+    let (gain, worst) = gain_over(&pairs, without);
     assert!(gain > 0.2, "mean gain {gain:.3} dB");
     assert!(worst > -0.05, "a pair lost {worst:.3} dB");
 }

@@ -145,15 +145,12 @@ mod tests {
                     (gain[c] * a[c].sample(x as f32 - shift, y as f32)).min(1.0)
                 })
             });
-            let g = view_gain(&a, &b, &v);
-            for c in 0..3 {
-                assert!(
-                    (g[c] - gain[c]).abs() < 0.002,
-                    "{c}: {} vs {}",
-                    g[c],
-                    gain[c]
-                );
-            }
+            let near = |g: [f32; 3], tol: f32| {
+                for c in 0..3 {
+                    assert!((g[c] - gain[c]).abs() < tol, "{c}: {} vs {}", g[c], gain[c]);
+                }
+            };
+            near(view_gain(&a, &b, &v), 0.002);
             // An object only b2t shows (bright, a tenth of the frame) does not pull the gain:
             // the plain ratio of means would be off by several percent.
             let occluded: [Plane; 3] = [0usize, 1, 2].map(|c| {
@@ -165,15 +162,9 @@ mod tests {
                     }
                 })
             });
-            let g = view_gain(&a, &occluded, &v);
+            near(view_gain(&a, &occluded, &v), 0.003);
             let mean = |p: &Plane| p.data.iter().sum::<f32>() / p.data.len() as f32;
             for c in 0..3 {
-                assert!(
-                    (g[c] - gain[c]).abs() < 0.003,
-                    "{c}: {} vs {}",
-                    g[c],
-                    gain[c]
-                );
                 let naive = mean(&occluded[c]) / mean(&a[c]);
                 assert!((naive - gain[c]).abs() > 0.02, "{c}: naive {naive}");
             }
