@@ -135,10 +135,11 @@ fn motion_hypotheses_improve_occluding_objects() {
         ..GeometricParams::default()
     };
     let (gain, worst) = gain_over(&pairs, without);
-    // Measured: +0.15 dB mean, worst pair −0.11 (these smooth sinusoid textures are a hard case
-    // for any photometric test; on the photo-based test splits objects gain +0.8 dB).
-    assert!(gain > 0.08, "mean gain {gain:.3} dB");
-    assert!(worst > -0.3, "a pair lost {worst:.3} dB");
+    // Measured: +0.37 dB mean, worst pair +0.09 (with a luma test instead of colour: +0.18,
+    // worst −0.07; these smooth sinusoid textures are a hard case for any photometric test; on
+    // the photo-based test splits objects gain +0.9 dB).
+    assert!(gain > 0.25, "mean gain {gain:.3} dB");
+    assert!(worst > -0.1, "a pair lost {worst:.3} dB");
 }
 
 /// Matching the b2t view's gain to t2b's (the `--hard` pairs' b2t has up to 6 % per channel;

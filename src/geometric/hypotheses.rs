@@ -8,17 +8,21 @@
 //! two views, read at their own exposure times, show the same scene point. So, per GS pixel of
 //! the offset grid, the velocities a few pixels away in eight directions (from both views'
 //! fields) are tried as constant-velocity hypotheses, and the one under which the two views
-//! agree best (luma difference after matching the views' mean exposure, summed over a 7×7
-//! window of offset-grid cells) replaces the fixed-point offsets where it agrees clearly better
-//! than they do. Only cells near a motion boundary are tested ([`kink`]: affine camera motion
-//! has none).
+//! agree best (mean absolute RGB difference after matching the views' mean exposure per
+//! channel, summed over a 7×7 window of offset-grid cells) replaces the fixed-point offsets
+//! where it agrees clearly better than they do. Only cells near a motion boundary are tested
+//! ([`kink`]: affine camera motion has none).
 //!
 //! Measured with `drsc eval` (geometric corrector, before → after): hard test split, objects
 //! 28.49 → 29.30 dB, camera 36.95 → 36.96, mean 31.31 → 31.85; standard split, objects 37.95 →
 //! 38.72, camera 49.66 → 49.64, mean 42.63 → 43.09; SSIM up on both. It costs 6–8 ms per
 //! frame at 640×480 on 2 cores (the README's "Motion hypotheses cost"), little on frames
-//! without motion boundaries.
+//! without motion boundaries. Colour instead of luma (an occluder and what it hides often
+//! differ more in hue than in brightness), measured the same way: objects 30.00 → 30.14 dB on
+//! the hard test split (valid split 31.17 → 31.23), 38.27 → 38.47 on the standard one, camera
+//! within ±0.01 (hard valid +0.13).
 
+use super::sample::Packed;
 use crate::flow::dis::Flow;
 use crate::flow::plane::Plane;
 use rayon::prelude::*;
@@ -33,8 +37,9 @@ pub struct HypothesisParams {
     /// A hypothesis replaces the fixed point only where its disagreement is below this
     /// fraction of the fixed point's.
     pub ratio: f32,
-    /// … and below the fixed point's by at least this much (luma per pixel, summed costs are
-    /// averaged): flat regions, where every hypothesis agrees, keep the fixed point.
+    /// … and below the fixed point's by at least this much (mean absolute RGB difference per
+    /// pixel, summed costs are averaged): flat regions, where every hypothesis agrees, keep the
+    /// fixed point.
     pub margin: f32,
     /// Cells where no hypothesis can move either view's sample by more than this (pixels of
     /// the velocity grid, so the threshold follows the frame's scale) keep the fixed point
@@ -143,24 +148,40 @@ pub fn kink(v: &Flow, radii: &[f32]) -> Plane {
 
 /// What the test needs of a pair, computed once for all its frames (velocity grid).
 pub struct Boundaries {
-    /// `(t2b, b2t)` luma.
-    luma: (Plane, Plane),
+    /// `(t2b, b2t)` RGB on the velocity grid, b2t scaled per channel to t2b's mean: the views'
+    /// exposure may differ (an imperfect rig), and unmatched, every hypothesis that reads
+    /// darker pixels would look more consistent.
+    views: (Packed, Packed),
     /// Both velocity fields' [`kink`].
     kink: (Plane, Plane),
-    /// t2b's mean luma over b2t's: the views' exposure may differ (an imperfect rig), and
-    /// unmatched, every hypothesis that reads darker pixels would look more consistent.
-    gain: f32,
 }
 
 impl Boundaries {
-    /// From the `(t2b, b2t)` velocities and lumas on the velocity grid.
-    pub fn new(v: &(Flow, Flow), luma: (Plane, Plane), p: &HypothesisParams) -> Self {
-        let kink = rayon::join(|| kink(&v.0, &p.radii), || kink(&v.1, &p.radii));
-        let mean = |p: &Plane| {
-            p.data.iter().map(|&x| f64::from(x)).sum::<f64>() / p.data.len().max(1) as f64
-        };
-        let gain = (mean(&luma.0) / mean(&luma.1).max(1e-6)) as f32;
-        Self { luma, kink, gain }
+    /// From the `(t2b, b2t)` velocities and views (any size: they are averaged down to the
+    /// velocity grid).
+    pub fn new(v: &(Flow, Flow), views: (&Packed, &Packed), p: &HypothesisParams) -> Self {
+        let (vw, vh) = (v.0.u.w, v.0.u.h);
+        let (kink, (a, b)) = rayon::join(
+            || rayon::join(|| kink(&v.0, &p.radii), || kink(&v.1, &p.radii)),
+            || {
+                // Averaged down and smoothed like the flow's anti-aliased lumas (measured on
+                // 640×480 pairs: without the smoothing, objects 0.07 dB lower).
+                let small = |p: &Packed| {
+                    if p.size() == (vw, vh) {
+                        p.reduced(vw, vh)
+                    } else {
+                        p.reduced(vw, vh).smoothed()
+                    }
+                };
+                rayon::join(|| small(views.0), || small(views.1))
+            },
+        );
+        let (ma, mb) = (a.means(), b.means());
+        let gain: [f32; 3] = std::array::from_fn(|c| (ma[c] / mb[c].max(1e-6)) as f32);
+        Self {
+            views: (a, b.scaled(gain)),
+            kink,
+        }
     }
 
     /// The cells of a `gw × gh` grid over a `w × h` frame within one cell of a motion boundary:
@@ -202,7 +223,7 @@ pub fn select(
     t: f32,
     p: &HypothesisParams,
 ) -> (Flow, Flow) {
-    let (luma, kink, gain) = (&b.luma, &b.kink, b.gain);
+    let (views, kink) = (&b.views, &b.kink);
     let (gw, gh) = (da.u.w, da.u.h);
     let (vw, vh) = (v.0.u.w, v.0.u.h);
     let hm = (h as f32 - 1.0).max(1.0);
@@ -222,7 +243,8 @@ pub fn select(
         }
         let (xa, ya) = to_v(qa.0, qa.1);
         let (xb, yb) = to_v(qb.0, qb.1);
-        (luma.0.sample(xa, ya) - gain * luma.1.sample(xb, yb)).abs()
+        let (sa, sb) = (views.0.sample(xa, ya), views.1.sample(xb, yb));
+        ((sa[0] - sb[0]).abs() + (sa[1] - sb[1]).abs() + (sa[2] - sb[2]).abs()) * (1.0 / 3.0)
     };
     let radii: Vec<f32> = p.radii.iter().copied().filter(|&r| r > 0.0).collect();
     let n_hyp = 1 + 2 * DIRS.len() * radii.len();
@@ -500,7 +522,8 @@ mod tests {
         };
         let hp = HypothesisParams::default();
         let v = (v.clone(), v);
-        let b = Boundaries::new(&v, (img.clone(), img), &hp);
+        let view = Packed::new(&[img.clone(), img.clone(), img]);
+        let b = Boundaries::new(&v, (&view, &view), &hp);
         let (da, db) = select(&zero, &zero, &v, &b, (w, h), 0.5, &hp);
         // Cells left of the step, whose window lies where both views agree exactly.
         for gy in 0..24 {
@@ -513,5 +536,59 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// The test compares colour, not only brightness: a scene of iso-luminant hue stripes
+    /// moving 10 px per readout, whose velocity field is wrong (zero) left of x = 40. Where a
+    /// hypothesis reaches the right velocity, it makes the views agree in colour and replaces
+    /// the fixed point, although every sample has the same luma (a luma test sees no
+    /// disagreement anywhere and keeps the wrong fixed point).
+    #[test]
+    fn iso_luminant_colour_edges_are_found() {
+        let (w, h) = (64usize, 48usize);
+        let hm = (h - 1) as f32;
+        // g(x): R and G swing in opposite directions with equal luma weight, B constant.
+        let g = |x: f32| {
+            let s = 0.3 * (x * 0.9).sin();
+            [0.5 + s, 0.5 - s * 0.299 / 0.587, 0.5]
+        };
+        // t2b row y exposed at a = y/(H−1), b2t at 1 − a; the scene moves 10 px per readout.
+        let view = |b2t: bool| {
+            let img: [Plane; 3] = std::array::from_fn(|c| {
+                Plane::from_fn(w, h, |x, y| {
+                    let a = y as f32 / hm;
+                    let a = if b2t { 1.0 - a } else { a };
+                    g(x as f32 - 10.0 * (a - 0.5))[c]
+                })
+            });
+            let l = crate::flow::plane::luma(&img[0], &img[1], &img[2]);
+            assert!(l.data.iter().all(|&v| (v - 0.5).abs() < 1e-5));
+            Packed::new(&img)
+        };
+        let (a, b) = (view(false), view(true));
+        let v = flow(w, h, |x, _| if x < 40 { (0.0, 0.0) } else { (10.0, 0.0) });
+        let v = (v.clone(), v);
+        let (grid, t) = ((32usize, 24usize), 0.5f32);
+        let da = super::super::sample::offsets(&v.0, (w, h), grid, t, false, 3);
+        let db = super::super::sample::offsets(&v.1, (w, h), grid, t, true, 3);
+        let hp = HypothesisParams::default();
+        let bd = Boundaries::new(&v, (&a, &b), &hp);
+        let (sa, _) = select(&da, &db, &v, &bd, (w, h), t, &hp);
+        // Left of the step, within the 6-px radius, on rows far from the middle (where the
+        // velocity moves the samples): the t2b offset of 10 px per readout, 10·(a − t).
+        let mut found = 0;
+        for gy in (0..24).filter(|gy| !(6..18).contains(gy)) {
+            for gx in 17..20 {
+                let py = (gy as f32 + 0.5) * 2.0 - 0.5;
+                let want = 10.0 * (py / hm - t);
+                let got = sa.u.data[gy * 32 + gx];
+                assert!(
+                    got == 0.0 || (got - want).abs() < 0.5,
+                    "({gx},{gy}): {got} vs {want}"
+                );
+                found += usize::from((got - want).abs() < 0.5);
+            }
+        }
+        assert!(found >= 30, "{found} of 36 cells found the right velocity");
     }
 }

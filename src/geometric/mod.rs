@@ -203,7 +203,7 @@ impl GeometricCorrector {
         let t0 = Instant::now();
         let (a, b) = (rgb(t2b), rgb(b2t));
         let read_ms = t0.elapsed().as_secs_f64() * 1e3;
-        let (v, _, mut times) = par::install(|| self.velocities_of(&a, &b));
+        let (v, mut times) = par::install(|| self.velocities_of(&a, &b));
         times.read_ms = read_ms;
         (velocity_tensors(&v), times)
     }
@@ -213,11 +213,11 @@ impl GeometricCorrector {
     pub fn prepare_views(&self, t2b: &Tensor, b2t: &Tensor) -> PairViews {
         let (a, b) = (rgb(t2b), rgb(b2t));
         par::install(|| {
-            let ((v, luma, _), packed) = rayon::join(
+            let ((v, _), packed) = rayon::join(
                 || self.velocities_of(&a, &b),
                 || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)),
             );
-            self.assemble(&a, &b, v, Some(luma), packed)
+            self.assemble(&a, &b, v, packed)
         })
     }
 
@@ -226,31 +226,22 @@ impl GeometricCorrector {
         let (a, b) = (rgb(t2b), rgb(b2t));
         let v = (flow_of(&v.t2b), flow_of(&v.b2t));
         par::install(|| {
-            let (packed, luma) = rayon::join(
-                || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)),
-                || {
-                    self.params
-                        .hypotheses
-                        .is_some()
-                        .then(|| rayon::join(|| self.small_luma(&a), || self.small_luma(&b)))
-                },
-            );
-            self.assemble(&a, &b, v, luma, packed)
+            let packed = rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b));
+            self.assemble(&a, &b, v, packed)
         })
     }
 
-    /// The rest of the per-pair step, from both views' planes `a`, `b`, velocities `v`, reduced
-    /// lumas (needed only by the hypothesis test) and packed views: the b2t view's gain over
-    /// t2b is divided out ([`GeometricParams::match_gain`]), beside the hypotheses' boundaries.
+    /// The rest of the per-pair step, from both views' planes `a`, `b`, velocities `v` and
+    /// packed views: the b2t view's gain over t2b is divided out
+    /// ([`GeometricParams::match_gain`]), beside the hypotheses' boundaries.
     fn assemble(
         &self,
         a: &[Plane; 3],
         b: &[Plane; 3],
         v: (Flow, Flow),
-        luma: Option<(Plane, Plane)>,
         (pa, pb): (sample::Packed, sample::Packed),
     ) -> PairViews {
-        // The hypotheses keep their own gain (the lumas' mean ratio): with the estimated one
+        // The hypotheses keep their own gain (the views' mean ratios): with the estimated one
         // they scored 0.03 dB lower on the hard split.
         let (gain, boundaries) = rayon::join(
             || {
@@ -262,8 +253,7 @@ impl GeometricCorrector {
                 self.params
                     .hypotheses
                     .as_ref()
-                    .zip(luma)
-                    .map(|(hp, luma)| hypotheses::Boundaries::new(&v, luma, hp))
+                    .map(|hp| hypotheses::Boundaries::new(&v, (&pa, &pb), hp))
             },
         );
         tracing::trace!(?gain, "b2t gain over t2b");
@@ -315,11 +305,7 @@ impl GeometricCorrector {
         }
     }
 
-    fn velocities_of(
-        &self,
-        a: &[Plane; 3],
-        b: &[Plane; 3],
-    ) -> ((Flow, Flow), (Plane, Plane), PrepareTimes) {
+    fn velocities_of(&self, a: &[Plane; 3], b: &[Plane; 3]) -> ((Flow, Flow), PrepareTimes) {
         let t0 = Instant::now();
         let (w, h) = (a[0].w, a[0].h);
         let ((sw, sh), _) = self.reduced((w, h));
@@ -344,7 +330,7 @@ impl GeometricCorrector {
             flow_ms: (t1 - t0).as_secs_f64() * 1e3,
             velocity_ms: t1.elapsed().as_secs_f64() * 1e3,
         };
-        (v, (ga, gb), times)
+        (v, times)
     }
 
     /// Both views' sample offsets for time `t` on the offset grid.

@@ -189,6 +189,11 @@ impl Packed {
         Self { w, h, px }
     }
 
+    /// `(W, H)`.
+    pub fn size(&self) -> (usize, usize) {
+        (self.w, self.h)
+    }
+
     /// Every pixel's channels multiplied by `k` (`[R, G, B]`); `k = [1; 3]` returns `self`.
     pub fn scaled(mut self, k: [f32; 3]) -> Self {
         if k != [1.0; 3] {
@@ -199,6 +204,92 @@ impl Packed {
             });
         }
         self
+    }
+
+    /// Bilinear RGB at `(qx, qy)`, clamped to the image (as [`Plane::sample`]).
+    #[inline]
+    pub fn sample(&self, qx: f32, qy: f32) -> [f32; 4] {
+        let (wm, hm) = ((self.w - 1) as f32, (self.h - 1) as f32);
+        self.at(qx.max(0.0).min(wm), qy.max(0.0).min(hm))
+    }
+
+    /// The image averaged down to `w × h` (each output pixel the mean of the input pixels its
+    /// footprint touches, as adaptive average pooling); its own size returns a copy.
+    pub fn reduced(&self, w: usize, h: usize) -> Self {
+        let (sw, sh) = (self.w, self.h);
+        let (w, h) = (w.clamp(1, sw.max(1)), h.clamp(1, sh.max(1)));
+        if (w, h) == (sw, sh) {
+            return Self {
+                w,
+                h,
+                px: self.px.clone(),
+            };
+        }
+        // Footprint [⌊i·n/m⌋, ⌈(i + 1)·n/m⌉) of output index i.
+        let span = |i: usize, m: usize, n: usize| (i * n / m, ((i + 1) * n).div_ceil(m).max(1));
+        let cols: Vec<(usize, usize)> = (0..w).map(|x| span(x, w, sw)).collect();
+        let mut px = vec![[0.0f32; 4]; w * h];
+        px.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            let (y0, y1) = span(y, h, sh);
+            for (o, &(x0, x1)) in row.iter_mut().zip(&cols) {
+                let mut acc = [0.0f32; 4];
+                for yy in y0..y1 {
+                    for p in &self.px[yy * sw + x0..yy * sw + x1] {
+                        for c in 0..4 {
+                            acc[c] += p[c];
+                        }
+                    }
+                }
+                let k = 1.0 / ((y1 - y0) * (x1 - x0)) as f32;
+                *o = acc.map(|a| a * k);
+            }
+        });
+        Self { w, h, px }
+    }
+
+    /// The image smoothed by the separable `[1, 2, 1]/4` kernel (replicated borders).
+    pub fn smoothed(&self) -> Self {
+        let (w, h) = (self.w, self.h);
+        let mix = |a: [f32; 4], b: [f32; 4], c: [f32; 4]| {
+            std::array::from_fn(|k| 0.25 * (a[k] + c[k]) + 0.5 * b[k])
+        };
+        let mut tmp = vec![[0.0f32; 4]; w * h];
+        tmp.par_chunks_mut(w.max(1))
+            .enumerate()
+            .for_each(|(y, row)| {
+                let src = &self.px[y * w..(y + 1) * w];
+                for (x, o) in row.iter_mut().enumerate() {
+                    *o = mix(src[x.saturating_sub(1)], src[x], src[(x + 1).min(w - 1)]);
+                }
+            });
+        let mut px = vec![[0.0f32; 4]; w * h];
+        px.par_chunks_mut(w.max(1))
+            .enumerate()
+            .for_each(|(y, row)| {
+                let (up, down) = (y.saturating_sub(1), (y + 1).min(h - 1));
+                for (x, o) in row.iter_mut().enumerate() {
+                    *o = mix(tmp[up * w + x], tmp[y * w + x], tmp[down * w + x]);
+                }
+            });
+        Self { w, h, px }
+    }
+
+    /// Each channel's mean `[R, G, B]`.
+    pub fn means(&self) -> [f64; 3] {
+        let sum = self
+            .px
+            .par_chunks(self.w.max(1))
+            .map(|row| {
+                row.iter().fold([0.0f64; 3], |mut s, p| {
+                    for c in 0..3 {
+                        s[c] += f64::from(p[c]);
+                    }
+                    s
+                })
+            })
+            .reduce(|| [0.0; 3], |a, b| [a[0] + b[0], a[1] + b[1], a[2] + b[2]]);
+        let n = self.px.len().max(1) as f64;
+        sum.map(|s| s / n)
     }
 
     /// Bilinear RGB at the position `(qx, qy)`, already clamped to the image.
@@ -761,6 +852,66 @@ mod tests {
             } else {
                 assert_eq!(row(&partly), row(&avg), "row {y}");
             }
+        }
+    }
+
+    /// The hypotheses' velocity-grid views: [`Packed::reduced`] is adaptive average pooling
+    /// (libtorch's, on odd and even ratios), [`Packed::smoothed`] the `[1, 2, 1]/4` kernel with
+    /// replicated borders, and [`Packed::means`] the channel means.
+    #[test]
+    fn reduced_views_are_average_pooling_and_smoothing_is_the_binomial_kernel() {
+        let (w, h) = (23usize, 17usize);
+        let img = [0.0f32, 1.0, 2.0].map(|c| {
+            Plane::from_fn(w, h, |x, y| {
+                0.5 + 0.4 * ((x as f32 * 0.61 + c) * (y as f32 * 0.33 - c)).sin()
+            })
+        });
+        let p = Packed::new(&img);
+        let t =
+            crate::flow::plane::planes_to_tensor(&[&img[0], &img[1], &img[2]], tch::Device::Cpu);
+        for (rw, rh) in [(11usize, 8usize), (7, 17), (23, 5), (23, 17)] {
+            let r = p.reduced(rw, rh);
+            assert_eq!(r.size(), (rw, rh));
+            let want = t.adaptive_avg_pool2d([rh as i64, rw as i64]);
+            for y in 0..rh {
+                for x in 0..rw {
+                    for c in 0..3 {
+                        let e = want.double_value(&[0, c as i64, y as i64, x as i64]) as f32;
+                        let got = r.px[y * rw + x][c];
+                        assert!(
+                            (got - e).abs() < 1e-5,
+                            "{rw}x{rh} ({x},{y}) c{c}: {got} vs {e}"
+                        );
+                    }
+                }
+            }
+        }
+        let s = p.smoothed();
+        let at = |x: isize, y: isize, c: usize| {
+            img[c].at(
+                x.clamp(0, w as isize - 1) as usize,
+                y.clamp(0, h as isize - 1) as usize,
+            )
+        };
+        let k = [0.25f32, 0.5, 0.25];
+        for y in 0..h as isize {
+            for x in 0..w as isize {
+                for c in 0..3 {
+                    let mut e = 0.0;
+                    for (j, &ky) in k.iter().enumerate() {
+                        for (i, &kx) in k.iter().enumerate() {
+                            e += ky * kx * at(x + i as isize - 1, y + j as isize - 1, c);
+                        }
+                    }
+                    let got = s.px[y as usize * w + x as usize][c];
+                    assert!((got - e).abs() < 1e-5, "({x},{y}) c{c}: {got} vs {e}");
+                }
+            }
+        }
+        let m = p.means();
+        for c in 0..3 {
+            let e = img[c].data.iter().map(|&v| f64::from(v)).sum::<f64>() / (w * h) as f64;
+            assert!((m[c] - e).abs() < 1e-9);
         }
     }
 }
