@@ -19,11 +19,19 @@ pub struct ModelInfo {
     /// File path, `embedded:<name>`, or `deterministic` (untrained test weights).
     pub source: String,
     pub device: String,
+    /// The geometric corrector's mode: `full`, `fast` or `custom` (absent for the others).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mode: Option<String>,
 }
 
 impl ModelInfo {
-    /// The description of the training-free geometric corrector on `device`.
+    /// The description of the training-free geometric corrector (default mode) on `device`.
     pub fn geometric(device: Device) -> Self {
+        Self::geometric_mode(device, "full")
+    }
+
+    /// … in `mode` ([`crate::geometric::GeometricParams::mode_name`]).
+    pub fn geometric_mode(device: Device, mode: &str) -> Self {
         Self {
             method: "geometric".into(),
             preset: "none".into(),
@@ -31,6 +39,7 @@ impl ModelInfo {
             parameters: 0,
             source: "training-free".into(),
             device: device_name(device),
+            mode: Some(mode.into()),
         }
     }
 }

@@ -168,6 +168,38 @@ fn correct_writes_frames_and_json() {
     ]);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     assert!(out4.join("frame_002.png").exists());
+    let mode = |out: &Path| {
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("frames.json")).unwrap())
+                .unwrap();
+        (
+            json["model"]["method"].clone(),
+            json["model"]["mode"].clone(),
+        )
+    };
+    assert_eq!(mode(&out4), ("geometric".into(), "full".into()));
+    // … and its fast mode says so in what it writes.
+    let out5 = d.join("out5");
+    let r = drsc(&[
+        "correct",
+        "--t2b",
+        s(&a),
+        "--b2t",
+        s(&b),
+        "--out",
+        s(&out5),
+        "--method",
+        "geometric",
+        "--geometric",
+        "fast",
+        "--frames",
+        "3",
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(out5.join("frame_002.png").exists());
+    assert_eq!(mode(&out5), ("geometric".into(), "fast".into()));
+    // A learned model reports no geometric mode.
+    assert!(mode(&out).1.is_null());
 }
 
 #[test]
@@ -331,9 +363,17 @@ fn bench_times_the_geometric_path_on_a_given_pair() {
         (Some(72), Some(48))
     );
     assert_eq!(rows[0]["pair"].as_str(), Some(s(&a)));
+    assert_eq!(rows[0]["mode"].as_str(), Some("full"));
     for key in ["ms_per_pair_9", "engine_ms_9", "engine_ms_1"] {
         assert!(rows[0][key].as_f64().is_some_and(|t| t > 0.0), "{key}: {v}");
     }
+    let r = bench(
+        &a,
+        &["--runs", "1", "--geometric", "fast", "--json", s(&json)],
+    );
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&json).unwrap()).unwrap();
+    assert_eq!(v["geometric"][0]["mode"].as_str(), Some("fast"), "{v}");
     let missing = d.join("nope.png");
     let r = bench(&missing, &[]);
     assert_fails(&r, "nope.png");

@@ -38,6 +38,9 @@ pub struct BenchArgs {
         default_value = "network,geometric"
     )]
     pub paths: Vec<BenchPath>,
+    /// The geometric corrector's mode (`--paths geometric`).
+    #[arg(long, value_enum, default_value = "full")]
+    pub geometric: super::values::GeometricArg,
     /// Sizes as WxH.
     #[arg(long, value_delimiter = ',', default_value = "256x256,640x480")]
     pub sizes: Vec<String>,
@@ -94,6 +97,8 @@ struct GeometricRow {
     height: i64,
     /// `synthetic`, or the t2b file the pair was read from.
     pair: String,
+    /// `full` or `fast` (`--geometric`).
+    mode: String,
     threads: i32,
     /// Per-pair step: images out of their tensors, both flows, both velocity fields.
     read_ms: f64,
@@ -172,11 +177,11 @@ fn guided_row(w: i64, h: i64, runs: usize) -> Result<GuidedRow> {
     });
     let engine = |f: &Factory, s: &Schedule| engine_ms(f.clone(), &pair, &s.times, runs);
     let (eg9, eq9) = (
-        engine(&geometric_factory(), &s9)?,
+        engine(&geometric_factory(GeometricCorrector::default()), &s9)?,
         engine(&guided_factory, &s9)?,
     );
     let (eg1, eq1) = (
-        engine(&geometric_factory(), &s1)?,
+        engine(&geometric_factory(GeometricCorrector::default()), &s1)?,
         engine(&guided_factory, &s1)?,
     );
     Ok(GuidedRow {
@@ -257,16 +262,25 @@ fn engine_ms(factory: Factory, pair: &RsPair, times: &[f64], runs: usize) -> Res
     Ok(median(ms))
 }
 
-/// A factory of the default geometric corrector.
-fn geometric_factory() -> Factory {
-    Arc::new(|_| Ok(Box::new(crate::infer::Geometric::default()) as Box<dyn Correct>))
+/// A factory of the geometric corrector `g`.
+fn geometric_factory(g: GeometricCorrector) -> Factory {
+    Arc::new(move |_| {
+        Ok(Box::new(crate::infer::Geometric::with_corrector(
+            g.clone(),
+            Device::Cpu,
+        )) as Box<dyn Correct>)
+    })
 }
 
-fn geometric_row(pair: &RsPair, source: &str, runs: usize) -> Result<GeometricRow> {
+fn geometric_row(
+    pair: &RsPair,
+    source: &str,
+    runs: usize,
+    g: &GeometricCorrector,
+) -> Result<GeometricRow> {
     let (h, w) = pair.size();
     let (h, w) = (h as i64, w as i64);
     let (a, b) = (pair.t2b.unsqueeze(0), pair.b2t.unsqueeze(0));
-    let g = GeometricCorrector::default();
     let n9: Vec<f64> = (0..9).map(|k| k as f64 / 8.0).collect();
     let _ = g.frames(&a, &b, &n9); // warm-up
     let (mut read, mut flow, mut vel, mut samp, mut p9, mut p1) =
@@ -287,12 +301,13 @@ fn geometric_row(pair: &RsPair, source: &str, runs: usize) -> Result<GeometricRo
         p1.push(t0.elapsed().as_secs_f64() * 1e3);
     }
     let (p9, p1) = (median(p9), median(p1));
-    let engine_ms_9 = engine_ms(geometric_factory(), pair, &n9, runs)?;
-    let engine_ms_1 = engine_ms(geometric_factory(), pair, &[0.5], runs)?;
+    let engine_ms_9 = engine_ms(geometric_factory(g.clone()), pair, &n9, runs)?;
+    let engine_ms_1 = engine_ms(geometric_factory(g.clone()), pair, &[0.5], runs)?;
     Ok(GeometricRow {
         width: w,
         height: h,
         pair: source.to_owned(),
+        mode: g.params.mode_name().to_owned(),
         threads: tch::get_num_threads(),
         read_ms: median(read),
         flow_ms: median(flow),
@@ -424,7 +439,8 @@ pub fn run(a: BenchArgs) -> Result<()> {
     let mut geometric = Vec::new();
     if a.paths.contains(&BenchPath::Geometric) {
         println!(
-            "\n| geometric | threads | read | flow | velocity | sampling/frame | pair, 9 frames | pair, 1 frame | pairs/s (9 / 1) | engine, 9 / 1 frames |"
+            "\n| geometric ({}) | threads | read | flow | velocity | sampling/frame | pair, 9 frames | pair, 1 frame | pairs/s (9 / 1) | engine, 9 / 1 frames |",
+            crate::geometric::GeometricParams::from(a.geometric).mode_name()
         );
         println!("|---|---|---|---|---|---|---|---|---|---|");
         let pairs: Vec<(RsPair, String)> = match (&a.t2b, &a.b2t) {
@@ -439,7 +455,10 @@ pub fn run(a: BenchArgs) -> Result<()> {
                 .collect(),
         };
         for (pair, source) in &pairs {
-            let r = geometric_row(pair, source, a.runs)?;
+            let g = GeometricCorrector {
+                params: a.geometric.into(),
+            };
+            let r = geometric_row(pair, source, a.runs, &g)?;
             println!(
                 "| {}x{} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} / {:.1} | {:.1} / {:.1} |",
                 r.width,

@@ -88,7 +88,13 @@ pub fn run(a: EvalArgs) -> Result<()> {
         ));
     }
     if a.methods.contains(&EvalMethod::Geometric) {
-        subjects.push(Subject::new("geometric", Box::new(Geometric::new(device))));
+        let corrector = crate::geometric::GeometricCorrector {
+            params: a.model.geometric.into(),
+        };
+        subjects.push(Subject::new(
+            "geometric",
+            Box::new(Geometric::with_corrector(corrector, device)),
+        ));
     }
     let bar = ProgressBar::new(data.len() as u64);
     let rep = evaluate(&subjects, &data, device, a.border, |i, _| {

@@ -1,6 +1,6 @@
 //! Flags shared by every command that loads a model or builds a corrector.
 
-use super::values::{DeviceArg, MethodArg, PrecisionArg, PresetArg};
+use super::values::{DeviceArg, GeometricArg, MethodArg, PrecisionArg, PresetArg};
 use crate::infer::{CorrectorSpec, Method, Model, WeightsSource};
 use crate::Result;
 use std::path::PathBuf;
@@ -23,6 +23,10 @@ pub struct ModelArgs {
     /// Network precision (bf16 is faster on CPUs with AVX-512 BF16/AMX, slightly less exact).
     #[arg(long, value_enum, default_value = "f32", env = "DRSC_PRECISION")]
     pub precision: PrecisionArg,
+    /// The geometric corrector's mode (when it serves, or runs beside a learned model):
+    /// `fast` skips the motion hypotheses and the agreement averaging.
+    #[arg(long, value_enum, default_value = "full", env = "DRSC_GEOMETRIC")]
+    pub geometric: GeometricArg,
 }
 
 impl ModelArgs {
@@ -50,6 +54,7 @@ impl ModelArgs {
             device: self.device.into(),
             precision: self.precision.into(),
             max_batch: 4,
+            geometric: self.geometric.into(),
         }
     }
 }

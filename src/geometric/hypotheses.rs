@@ -28,7 +28,7 @@ use crate::flow::plane::Plane;
 use rayon::prelude::*;
 
 /// Tunables of the hypothesis selection.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HypothesisParams {
     /// Distances (pixels of the velocity grid) at which neighbouring velocities are taken.
     pub radii: [f32; 2],

@@ -30,7 +30,7 @@ use std::time::Instant;
 use tch::{Device, Tensor};
 
 /// Tunables of the geometric corrector.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GeometricParams {
     /// The flow between the two views.
     pub flow: DisParams,
@@ -92,6 +92,30 @@ impl Default for GeometricParams {
 }
 
 impl GeometricParams {
+    /// The fast mode (`--geometric fast`): the fixed point alone (no motion hypotheses) and
+    /// the exposure-time blend alone (no agreement averaging); gain matching stays. About
+    /// 1.6× faster for 9 frames at 640×480 (README, "Geometric corrector speed"); on camera
+    /// motion nearly as good (hard test split −0.17 dB, standard ±0.01), on moving objects
+    /// about 1.1 dB lower.
+    pub fn fast() -> Self {
+        Self {
+            hypotheses: None,
+            agree: 0.0,
+            ..Self::default()
+        }
+    }
+
+    /// `full` (the default), `fast` ([`Self::fast`]) or `custom`: what `/v1/models` reports.
+    pub fn mode_name(&self) -> &'static str {
+        if *self == Self::default() {
+            "full"
+        } else if *self == Self::fast() {
+            "fast"
+        } else {
+            "custom"
+        }
+    }
+
     /// The grid `(gw, gh)` on which the sample positions of a `w × h` frame are solved: the
     /// frame's aspect with at most `offset_side` pixels on the long side.
     pub fn offset_grid(&self, w: usize, h: usize) -> (usize, usize) {

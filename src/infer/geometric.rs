@@ -42,7 +42,7 @@ impl Default for Geometric {
 
 impl Correct for Geometric {
     fn info(&self) -> ModelInfo {
-        ModelInfo::geometric(self.device)
+        ModelInfo::geometric_mode(self.device, self.corrector.params.mode_name())
     }
 
     fn device(&self) -> Device {

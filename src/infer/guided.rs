@@ -79,6 +79,7 @@ impl Correct for GuidedCorrector {
             parameters: self.model.parameters(),
             source: self.source.clone(),
             device: device_name(Device::Cpu),
+            mode: None,
         }
     }
 

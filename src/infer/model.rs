@@ -27,6 +27,7 @@ impl Model {
             parameters: net::parameter_count(&vs),
             source,
             device: device_name(device),
+            mode: None,
         };
         Self { vs, net, info }
     }

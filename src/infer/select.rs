@@ -117,6 +117,8 @@ pub struct CorrectorSpec {
     pub precision: Precision,
     /// Network calls per forward batch.
     pub max_batch: usize,
+    /// The geometric corrector's tunables (`--geometric`).
+    pub geometric: crate::geometric::GeometricParams,
 }
 
 impl Default for CorrectorSpec {
@@ -128,6 +130,7 @@ impl Default for CorrectorSpec {
             device: DeviceChoice::Cpu,
             precision: Precision::F32,
             max_batch: 4,
+            geometric: crate::geometric::GeometricParams::default(),
         }
     }
 }
@@ -276,7 +279,12 @@ impl CorrectorSpec {
                         crate::device::device_name(device)
                     );
                 }
-                Box::new(Geometric::new(tch::Device::Cpu))
+                Box::new(Geometric::with_corrector(
+                    crate::geometric::GeometricCorrector {
+                        params: self.geometric,
+                    },
+                    tch::Device::Cpu,
+                ))
             }
             Method::Guided => {
                 if device.is_cuda() {
@@ -325,7 +333,17 @@ mod tests {
             method: Method::Geometric,
             ..Default::default()
         };
-        assert_eq!(spec.build(0).unwrap().info().method, "geometric");
+        let info = spec.build(0).unwrap().info();
+        assert_eq!(
+            (info.method.as_str(), info.mode.as_deref()),
+            ("geometric", Some("full"))
+        );
+        let spec = CorrectorSpec {
+            method: Method::Geometric,
+            geometric: crate::geometric::GeometricParams::fast(),
+            ..Default::default()
+        };
+        assert_eq!(spec.build(0).unwrap().info().mode.as_deref(), Some("fast"));
         let spec = CorrectorSpec {
             method: Method::Auto,
             weights: WeightsSource::Demo(Preset::Lite),
