@@ -1,7 +1,9 @@
 //! Image decoding and encoding at the edges of drsc.
 //!
-//! Inputs: PNG (8- or 16-bit, gray, gray+alpha, RGB, RGBA) and JPEG. Everything becomes a planar
-//! RGB `f32` image in [0, 1] (alpha is dropped, gray is replicated). Outputs are 8-bit RGB.
+//! Inputs: PNG (8- or 16-bit, gray, gray+alpha, RGB, RGBA), JPEG, TIFF (8-, 16-bit or float
+//! samples: what machine-vision camera software writes), BMP and WebP. Everything becomes a
+//! planar RGB `f32` image in [0, 1] (alpha is dropped, gray is replicated; 16-bit and float
+//! sources keep 16 bits). Outputs are 8-bit RGB.
 //! The network works in BGR internally; that convention lives in [`crate::pair`], not here.
 
 use crate::{Error, Result};
@@ -175,16 +177,15 @@ impl Pixels {
     }
 }
 
-/// Decodes PNG/JPEG bytes into the compact [`Pixels`] form. `what` names the input in errors.
+/// Decodes image bytes ([`INPUT_EXTENSIONS`]) into the compact [`Pixels`] form. `what` names
+/// the input in errors.
 pub fn decode_pixels(bytes: &[u8], what: &str) -> Result<Pixels> {
     let img = decode_dynamic(bytes, what)?;
     let (width, height) = (img.width() as usize, img.height() as usize);
-    let samples = match img {
-        DynamicImage::ImageLuma16(_)
-        | DynamicImage::ImageLumaA16(_)
-        | DynamicImage::ImageRgb16(_)
-        | DynamicImage::ImageRgba16(_) => Samples::U16(img.to_rgb16().into_raw()),
-        _ => Samples::U8(img.to_rgb8().into_raw()),
+    let samples = if is_deep(&img) {
+        Samples::U16(img.to_rgb16().into_raw())
+    } else {
+        Samples::U8(img.to_rgb8().into_raw())
     };
     Ok(Pixels {
         width,
@@ -193,20 +194,45 @@ pub fn decode_pixels(bytes: &[u8], what: &str) -> Result<Pixels> {
     })
 }
 
-/// Input formats drsc accepts.
+/// The input formats, as named in errors.
+const READS: &str = "PNG, JPEG, TIFF, BMP and WebP";
+
+/// File extensions of the input formats (lower case), for folders of pairs.
+pub const INPUT_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg", "tif", "tiff", "bmp", "webp"];
+
+/// Input formats drsc accepts, from the bytes' signature (not the file name).
 pub fn sniff_format(bytes: &[u8]) -> Result<ImageFormat> {
     match image::guess_format(bytes) {
-        Ok(f @ (ImageFormat::Png | ImageFormat::Jpeg)) => Ok(f),
+        Ok(
+            f @ (ImageFormat::Png
+            | ImageFormat::Jpeg
+            | ImageFormat::Tiff
+            | ImageFormat::Bmp
+            | ImageFormat::WebP),
+        ) => Ok(f),
         Ok(f) => Err(Error::UnsupportedFormat(format!(
-            "{f:?} (drsc reads PNG and JPEG)"
+            "{f:?} (drsc reads {READS})"
         ))),
-        Err(_) => Err(Error::UnsupportedFormat(
-            "not a PNG or JPEG file (unrecognised signature)".into(),
-        )),
+        Err(_) => Err(Error::UnsupportedFormat(format!(
+            "unrecognised signature (drsc reads {READS})"
+        ))),
     }
 }
 
-/// Decodes PNG/JPEG bytes. `what` names the input in error messages.
+/// More than 8 bits per sample (16-bit integer or float): kept at 16 bits.
+fn is_deep(img: &DynamicImage) -> bool {
+    matches!(
+        img,
+        DynamicImage::ImageLuma16(_)
+            | DynamicImage::ImageLumaA16(_)
+            | DynamicImage::ImageRgb16(_)
+            | DynamicImage::ImageRgba16(_)
+            | DynamicImage::ImageRgb32F(_)
+            | DynamicImage::ImageRgba32F(_)
+    )
+}
+
+/// Decodes image bytes ([`INPUT_EXTENSIONS`]). `what` names the input in error messages.
 pub fn decode(bytes: &[u8], what: &str) -> Result<RgbImage> {
     Ok(from_dynamic(decode_dynamic(bytes, what)?))
 }
@@ -223,13 +249,7 @@ fn decode_dynamic(bytes: &[u8], what: &str) -> Result<DynamicImage> {
 }
 
 fn from_dynamic(img: DynamicImage) -> RgbImage {
-    let bits = match img {
-        DynamicImage::ImageLuma16(_)
-        | DynamicImage::ImageLumaA16(_)
-        | DynamicImage::ImageRgb16(_)
-        | DynamicImage::ImageRgba16(_) => 16,
-        _ => 8,
-    };
+    let bits = if is_deep(&img) { 16 } else { 8 };
     let (w, h) = (img.width() as usize, img.height() as usize);
     let n = w * h;
     let mut data = vec![0f32; 3 * n];
@@ -325,12 +345,67 @@ mod tests {
         assert_eq!(img.data[8], 0.2);
     }
 
+    fn encoded(img: &DynamicImage, format: ImageFormat) -> Vec<u8> {
+        let mut c = Cursor::new(Vec::new());
+        img.write_to(&mut c, format).unwrap();
+        c.into_inner()
+    }
+
+    /// TIFF (8-, 16-bit and float), BMP and WebP decode to exactly what the same pixels give
+    /// as PNG, with their depth; the format comes from the signature.
+    #[test]
+    fn decodes_tiff_bmp_and_webp_like_png() {
+        let rgb16 = image::ImageBuffer::<image::Rgb<u16>, _>::from_fn(7, 5, |x, y| {
+            image::Rgb([
+                (x * 9000) as u16,
+                (y * 13000 + 1) as u16,
+                65535 - (x * y) as u16,
+            ])
+        });
+        let deep = DynamicImage::ImageRgb16(rgb16);
+        let rgb8 = DynamicImage::ImageRgb8(deep.to_rgb8());
+        let gray8 = DynamicImage::ImageLuma8(deep.to_luma8());
+        let cases = [
+            (&deep, ImageFormat::Tiff, 16),
+            (&rgb8, ImageFormat::Tiff, 8),
+            (&gray8, ImageFormat::Tiff, 8),
+            (&rgb8, ImageFormat::Bmp, 8),
+            (&rgb8, ImageFormat::WebP, 8),
+        ];
+        for (img, format, bits) in cases {
+            let bytes = encoded(img, format);
+            assert_eq!(sniff_format(&bytes).unwrap(), format);
+            let got = decode(&bytes, "x").unwrap();
+            let want = decode(&png_bytes(img.clone()), "png").unwrap();
+            assert_eq!(got, want, "{format:?}");
+            assert_eq!(got.source_bits, bits, "{format:?}");
+            assert_eq!(
+                decode_pixels(&bytes, "x").unwrap().to_rgb(),
+                want,
+                "{format:?}"
+            );
+        }
+        // Float samples (scientific TIFFs) keep 16 bits.
+        let f = DynamicImage::ImageRgb32F(deep.to_rgb32f());
+        let got = decode_pixels(&encoded(&f, ImageFormat::Tiff), "f32").unwrap();
+        assert_eq!(got.source_bits(), 16);
+        let want = decode(&png_bytes(deep.clone()), "png").unwrap();
+        let err = got
+            .to_rgb()
+            .data
+            .iter()
+            .zip(&want.data)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        assert!(err <= 1.0 / 65535.0, "float TIFF off by {err}");
+    }
+
     #[test]
     fn rejects_other_formats_and_garbage() {
-        assert!(matches!(
-            decode(b"GIF89a....", "x"),
-            Err(Error::UnsupportedFormat(_))
-        ));
+        match decode(b"GIF89a....", "x") {
+            Err(Error::UnsupportedFormat(m)) => assert!(m.contains("TIFF"), "{m}"),
+            other => panic!("{other:?}"),
+        }
         assert!(matches!(
             decode(b"hello", "x"),
             Err(Error::UnsupportedFormat(_))

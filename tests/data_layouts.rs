@@ -29,6 +29,29 @@ fn real_rig_and_gopro_layouts_any_size() {
     assert_eq!(l.x.size(), vec![2, 3, 37, 53]);
     assert!(l.gs.is_none());
 
+    // What rig software writes: 16-bit TIFF, BMP (the two views of a pair alike).
+    let cam = tmp.path().join("cam");
+    std::fs::create_dir_all(&cam).unwrap();
+    let flat16 = |v: u16| {
+        image::DynamicImage::ImageRgb16(image::ImageBuffer::from_pixel(29, 17, image::Rgb([v; 3])))
+    };
+    for (name, v) in [("0_t2b.tif", 13107u16), ("0_b2t.tif", 39321)] {
+        flat16(v).save(cam.join(name)).unwrap();
+    }
+    for (name, v) in [("1_t2b.bmp", 51u16 * 257), ("1_b2t.bmp", 153 * 257)] {
+        image::DynamicImage::ImageRgb8(flat16(v).to_rgb8())
+            .save(cam.join(name))
+            .unwrap();
+    }
+    let d = open(&cam).unwrap();
+    assert_eq!(d.len(), 2);
+    for s in &d.samples {
+        let l = load(s, true).unwrap();
+        assert_eq!(l.x.size(), vec![2, 3, 17, 29]);
+        let m = f64::try_from(l.x.mean(Kind::Double)).unwrap();
+        assert!((m - 0.4).abs() < 1e-6, "{}: mean {m}", s.t2b.display());
+    }
+
     let root = tmp.path().join("gopro");
     for (split, seq) in [("train", "a"), ("train", "b"), ("valid", "c")] {
         for i in 0..2 {

@@ -839,3 +839,54 @@ async fn geometric_backend_serves_without_weights() {
         .unwrap();
     assert_eq!(models["model"]["method"], "geometric", "{models}");
 }
+
+/// `bytes` (an image) re-encoded as `format`; `deep` widens 8-bit samples to 16 (`v · 257`,
+/// the same value in [0, 1]).
+fn reencoded(bytes: &[u8], format: image::ImageFormat, deep: bool) -> Vec<u8> {
+    let img = image::load_from_memory(bytes).unwrap();
+    let img = if deep {
+        image::DynamicImage::ImageRgb16(img.to_rgb16())
+    } else {
+        img
+    };
+    let mut c = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut c, format).unwrap();
+    c.into_inner()
+}
+
+/// What camera software writes (16-bit TIFF, BMP, 8-bit TIFF, WebP; the two views in
+/// different formats) is corrected exactly like the same pixels as PNG.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn tiff_bmp_and_webp_pairs_are_corrected_like_png() {
+    use image::ImageFormat::{Bmp, Tiff, WebP};
+    let s = TestServer::ready(Opts::default()).await;
+    let (w, h) = (48u32, 40u32);
+    let (t2b, b2t) = (png(w, h, 1), png(w, h, 2));
+    let want = expected_frames(&t2b, &b2t, &Schedule::uniform(3).unwrap());
+    for (fa, deep_a, fb, deep_b) in [(Tiff, true, Bmp, false), (Tiff, false, WebP, false)] {
+        let (a, b) = (reencoded(&t2b, fa, deep_a), reencoded(&b2t, fb, deep_b));
+        let resp = client()
+            .post(s.url("/v1/correct?frames=3&format=json"))
+            .multipart(form(a, b))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(resp.status(), 200, "{fa:?} + {fb:?}");
+        let v: serde_json::Value = resp.json().await.unwrap();
+        let frames = v["frames"].as_array().expect("frames");
+        assert_eq!(frames.len(), 3);
+        for (k, f) in frames.iter().enumerate() {
+            use base64::Engine;
+            let png = base64::engine::general_purpose::STANDARD
+                .decode(f["png_base64"].as_str().unwrap())
+                .unwrap();
+            let (fw, fh, rgb) = decode_rgb8(&png);
+            assert_eq!((fw, fh), (w, h));
+            assert!(
+                max_u8_diff(&rgb, &want[k]) <= 1,
+                "{fa:?} + {fb:?}: frame {k}"
+            );
+        }
+    }
+    s.stop().await;
+}

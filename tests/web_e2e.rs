@@ -216,9 +216,13 @@ async fn web_page_uploads_a_pair_and_plays_the_frames() {
     opts.server.limits.max_pixels = 320 * 256;
     let s = TestServer::ready(opts).await;
     let dir = tempfile::tempdir().unwrap();
-    let (t2b, b2t) = (dir.path().join("a_t2b.png"), dir.path().join("a_b2t.png"));
+    // The t2b as a 16-bit TIFF, as camera software writes it: the page cannot preview it,
+    // the server reads it.
+    let (t2b, b2t) = (dir.path().join("a_t2b.tif"), dir.path().join("a_b2t.png"));
     let b2t_png = png(48, 40, 2);
-    std::fs::write(&t2b, png(48, 40, 1)).unwrap();
+    image::DynamicImage::ImageRgb16(image::load_from_memory(&png(48, 40, 1)).unwrap().to_rgb16())
+        .save(&t2b)
+        .unwrap();
     std::fs::write(&b2t, &b2t_png).unwrap();
     let raw_b2t = dir.path().join("a_b2t_mirrored.png");
     std::fs::write(&raw_b2t, mirrored(&b2t_png)).unwrap();
@@ -275,9 +279,9 @@ async fn web_page_uploads_a_pair_and_plays_the_frames() {
     cdp.set_file("#t2b", &t2b).await;
     cdp.set_file("#b2t", &b2t).await;
     cdp.wait_for(
-        "document.getElementById('preview-t2b').naturalWidth === 48 && \
+        "document.getElementById('name-t2b').textContent.endsWith('no preview in this browser') && \
          document.getElementById('preview-b2t').naturalWidth === 48",
-        "the input previews",
+        "the input previews (none for the TIFF)",
     )
     .await;
     cdp.eval(

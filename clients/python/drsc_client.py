@@ -234,7 +234,7 @@ def correct_pair(
     method: Optional[str] = None,
     rig: Optional[Union[str, os.PathLike]] = None,
 ) -> RestResult:
-    """``POST {url}/v1/correct`` with parts ``t2b``, ``b2t`` (PNG or JPEG paths or bytes) and
+    """``POST {url}/v1/correct`` with parts ``t2b``, ``b2t`` (PNG, JPEG, TIFF, BMP or WebP paths or bytes) and
     the timing as form fields; reads the zip answer (``frame_NNN.png`` + ``frames.json``).
     ``method``: the server corrector (``geometric``, ``network``, ``guided``; default the
     server's); ``rig``: a rig.json path or text, or ``"none"`` (default the server's ``--rig``).
@@ -535,11 +535,11 @@ def _session(ws, url, config, pairs, policy, pace_s, on_pair, keep_frames) -> St
     return report
 
 
-_PAIR_NAME = re.compile(r"^(\d+)_(t2b|b2t)\.(png|jpe?g)$", re.IGNORECASE)
+_PAIR_NAME = re.compile(r"^(\d+)_(t2b|b2t)\.(png|jpe?g|tiff?|bmp|webp)$", re.IGNORECASE)
 
 
 def folder_pairs(folder: Union[str, os.PathLike]) -> list:
-    """``(n, t2b_path, b2t_path)`` of the files ``N_t2b.png`` / ``N_b2t.png`` (or .jpg) of a
+    """``(n, t2b_path, b2t_path)`` of the files ``N_t2b.png`` / ``N_b2t.png`` (or .jpg, .tif, .bmp, .webp) of a
     folder, sorted by N (``drsc stream --pairs``' layout)."""
     folder = Path(folder)
     found: dict = {"t2b": {}, "b2t": {}}
@@ -895,14 +895,14 @@ def _parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("rest", help="correct one pair with POST /v1/correct")
     r.add_argument("--url", default=DEFAULT_HTTP_URL, help="server base URL")
-    r.add_argument("--t2b", required=True, help="top-to-bottom RS image (PNG or JPEG)")
+    r.add_argument("--t2b", required=True, help="top-to-bottom RS image (PNG, JPEG, TIFF, BMP or WebP)")
     r.add_argument("--b2t", required=True, help="bottom-to-top RS image, same size")
     r.add_argument("--out", required=True, help="folder for frame_NNN.png and frames.json")
     _timing_args(r)
     s = sub.add_parser("stream", help="stream a folder of pairs or two videos over /v1/stream")
     s.add_argument("--url", default=DEFAULT_WS_URL, help="stream URL")
     src = s.add_mutually_exclusive_group(required=True)
-    src.add_argument("--pairs", help="folder of N_t2b.png / N_b2t.png (or .jpg)")
+    src.add_argument("--pairs", help="folder of N_t2b.png / N_b2t.png (or .jpg, .tif, .bmp, .webp)")
     src.add_argument("--t2b-video", help="recorded t2b video (needs --b2t-video)")
     s.add_argument("--b2t-video", help="recorded b2t video, same size and frame rate")
     s.add_argument("--out", required=True,

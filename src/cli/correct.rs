@@ -12,7 +12,7 @@ use std::path::PathBuf;
 
 #[derive(Debug, clap::Args)]
 pub struct CorrectArgs {
-    /// The top-to-bottom RS image (PNG or JPEG).
+    /// The top-to-bottom RS image (PNG, JPEG, TIFF, BMP or WebP).
     #[arg(long)]
     pub t2b: PathBuf,
     /// The bottom-to-top RS image, same size.

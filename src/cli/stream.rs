@@ -27,7 +27,7 @@ pub struct StreamArgs {
     /// Server stream URL.
     #[arg(long, default_value = "ws://127.0.0.1:8080/v1/stream")]
     pub url: String,
-    /// Folder of pairs `N_t2b.png` / `N_b2t.png` (or .jpg).
+    /// Folder of pairs `N_t2b.png` / `N_b2t.png` (or .jpg, .tif, .bmp, .webp).
     #[arg(
         long,
         required_unless_present = "t2b_video",

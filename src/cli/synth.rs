@@ -10,7 +10,7 @@ use std::path::PathBuf;
 
 #[derive(Debug, clap::Args)]
 pub struct SynthArgs {
-    /// Folder of photos (PNG/JPEG, searched recursively) to render scenes from.
+    /// Folder of photos (PNG, JPEG, TIFF, BMP, WebP; searched recursively) to render scenes from.
     #[arg(long, required_unless_present_any = ["video", "video_out"], conflicts_with_all = ["video", "video_out"])]
     pub images: Option<PathBuf>,
     /// Instead: a high-fps GS video, as a folder of frames or a folder of such folders (one per

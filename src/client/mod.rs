@@ -42,7 +42,7 @@ pub fn require_loopback(url: &str) -> Result<()> {
     Ok(())
 }
 
-/// Pair files of a folder: `N_t2b.png` / `N_b2t.png` (or `.jpg`), sorted by `N`.
+/// Pair files of a folder: `N_t2b.png` / `N_b2t.png` (or another input format), sorted by `N`.
 ///
 /// # Errors
 /// Unreadable folder, a t2b without its b2t, or no pairs at all.

@@ -121,13 +121,14 @@ fn gopro_sequence(dir: &Path) -> Result<Vec<Sample>> {
     Ok(out)
 }
 
-/// One folder of real pairs `{i}_t2b.png` / `{i}_b2t.png` (also `.jpg`).
+/// One folder of real pairs `{i}_t2b.png` / `{i}_b2t.png` (or any other input format's
+/// extension, [`imageio::INPUT_EXTENSIONS`], the same for both).
 fn real_sequence(dir: &Path) -> Result<Vec<Sample>> {
     let seq = name_of(dir);
     let mut found: Vec<(usize, PathBuf, PathBuf)> = Vec::new();
     for p in list_dir(dir)? {
         let n = name_of(&p);
-        for ext in ["png", "jpg", "jpeg"] {
+        for ext in imageio::INPUT_EXTENSIONS {
             if let Some(i) = n.strip_suffix(&format!("_t2b.{ext}")) {
                 if let Ok(i) = i.parse::<usize>() {
                     let b = dir.join(format!("{i}_b2t.{ext}"));
@@ -160,7 +161,9 @@ fn is_real_folder(dir: &Path) -> bool {
     list_dir(dir).is_ok_and(|v| {
         v.iter().any(|p| {
             let n = name_of(p);
-            n.ends_with("_t2b.png") || n.ends_with("_t2b.jpg") || n.ends_with("_t2b.jpeg")
+            imageio::INPUT_EXTENSIONS
+                .iter()
+                .any(|ext| n.ends_with(&format!("_t2b.{ext}")))
         })
     })
 }

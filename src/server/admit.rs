@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 /// One pair as a client sent it.
 #[derive(Debug, Clone)]
 pub struct Submission {
-    /// The encoded t2b and b2t images (PNG or JPEG).
+    /// The encoded t2b and b2t images (PNG, JPEG, TIFF, BMP or WebP).
     pub t2b: Bytes,
     pub b2t: Bytes,
     pub timing: TimingSpec,

@@ -131,12 +131,12 @@ fn ms(d: Duration) -> String {
 
 /// Corrects one dual RS pair.
 ///
-/// Multipart parts `t2b` and `b2t` (PNG or JPEG, same size); frame times as query parameters
+/// Multipart parts `t2b` and `b2t` (PNG, JPEG, TIFF, BMP or WebP, same size); frame times as query parameters
 /// or form fields. Timing headers: `X-Drsc-Engine-Ms`, `X-Drsc-Queue-Ms`, `X-Drsc-Decode-Ms`,
 /// `X-Drsc-Encode-Ms`.
 #[utoipa::path(post, path = "/v1/correct", tag = "correction", params(CorrectParams),
     request_body(content_type = "multipart/form-data",
-        description = "parts t2b and b2t (PNG or JPEG), optional form fields as the parameters"),
+        description = "parts t2b and b2t (PNG, JPEG, TIFF, BMP or WebP), optional form fields as the parameters"),
     responses(
         (status = 200, description = "GS frames: application/zip (frame_000.png… + frames.json), \
             multipart/mixed, image/apng, image/gif or application/json"),

@@ -42,10 +42,7 @@ pub fn list_images(dir: &Path) -> Result<Vec<PathBuf>> {
             if p.is_dir() {
                 stack.push(p);
             } else if p.extension().and_then(|x| x.to_str()).is_some_and(|x| {
-                matches!(
-                    x.to_ascii_lowercase().as_str(),
-                    "png" | "jpg" | "jpeg" | "webp"
-                )
+                imageio::INPUT_EXTENSIONS.contains(&x.to_ascii_lowercase().as_str())
             }) {
                 out.push(p);
             }

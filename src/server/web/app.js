@@ -18,8 +18,15 @@ function setStatus(text, isError) {
 function pick(which, file) {
   if (!file) return;
   files[which] = file;
-  $("preview-" + which).src = URL.createObjectURL(file);
-  $("name-" + which).textContent = file.name + " (" + Math.round(file.size / 1024) + " KiB)";
+  const name = $("name-" + which);
+  name.textContent = file.name + " (" + Math.round(file.size / 1024) + " KiB)";
+  // Browsers show PNG, JPEG, BMP and WebP but rarely TIFF; the server reads all of them.
+  const img = $("preview-" + which);
+  img.onerror = () => {
+    img.removeAttribute("src");
+    name.textContent += ", no preview in this browser";
+  };
+  img.src = URL.createObjectURL(file);
 }
 
 for (const which of ["t2b", "b2t"]) {
