@@ -80,7 +80,7 @@ pub enum GeometricArg {
     #[default]
     Full,
     /// The fixed point and the exposure-time blend alone: about 1.6× faster for 9 frames at
-    /// 640×480, as good on camera motion, about 1 dB lower on moving objects.
+    /// 640×480, as good on camera motion, 1.2–1.6 dB lower on moving objects.
     Fast,
 }
 

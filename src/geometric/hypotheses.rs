@@ -20,7 +20,9 @@
 //! without motion boundaries. Colour instead of luma (an occluder and what it hides often
 //! differ more in hue than in brightness), measured the same way: objects 30.00 → 30.14 dB on
 //! the hard test split (valid split 31.17 → 31.23), 38.27 → 38.47 on the standard one, camera
-//! within ±0.01 (hard valid +0.13).
+//! within ±0.01 (hard valid +0.13). Neighbours at 6 and 22 velocity-grid pixels instead of 6
+//! and 14 ([`HypothesisParams::radii`]): objects 38.47 → 38.92 dB on the standard split, 30.14
+//! → 30.27 on the hard one.
 
 use super::sample::Packed;
 use crate::flow::dis::Flow;
@@ -31,6 +33,11 @@ use rayon::prelude::*;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HypothesisParams {
     /// Distances (pixels of the velocity grid) at which neighbouring velocities are taken.
+    /// The far one reaches across the wide mixed zone at the edge of a large, fast object:
+    /// 22 against 14 (`drsc eval`), objects +0.45 dB on the standard test split, +0.13 on the
+    /// hard one (valid +0.10, `--max-motion 40` +0.10), camera within −0.03; a third radius
+    /// (6, 14, 24) gained 0.1–0.2 dB more for 21 % more time per 9 frames at 640×480. On small
+    /// frames the far one shrinks ([`Self::radii_on`]).
     pub radii: [f32; 2],
     /// Half-width (offset-grid cells) of the window over which disagreement is summed.
     pub window: usize,
@@ -50,12 +57,28 @@ pub struct HypothesisParams {
 impl Default for HypothesisParams {
     fn default() -> Self {
         Self {
-            radii: [6.0, 14.0],
+            radii: [6.0, 22.0],
             window: 3,
             ratio: 0.9,
             margin: 0.001,
             min_shift: 1.0,
         }
+    }
+}
+
+impl HypothesisParams {
+    /// The radii on a `vw × vh` velocity grid: the far one shrinks on grids under 256 px on
+    /// the long side (not below the near one), where it would reach across whole objects —
+    /// on 128-px hard pairs, 22 px cost 0.3 dB on camera motion against 14, 11 px gained 0.1.
+    pub fn radii_on(&self, vw: usize, vh: usize) -> Vec<f32> {
+        let scale = (vw.max(vh) as f32 / 256.0).min(1.0);
+        let near = self.radii[0];
+        self.radii
+            .iter()
+            .enumerate()
+            .map(|(i, &r)| if i == 0 { r } else { (r * scale).max(near) })
+            .filter(|&r| r > 0.0)
+            .collect()
     }
 }
 
@@ -162,7 +185,10 @@ impl Boundaries {
     pub fn new(v: &(Flow, Flow), views: (&Packed, &Packed), p: &HypothesisParams) -> Self {
         let (vw, vh) = (v.0.u.w, v.0.u.h);
         let (kink, (a, b)) = rayon::join(
-            || rayon::join(|| kink(&v.0, &p.radii), || kink(&v.1, &p.radii)),
+            || {
+                let radii = p.radii_on(vw, vh);
+                rayon::join(|| kink(&v.0, &radii), || kink(&v.1, &radii))
+            },
             || {
                 // Averaged down and smoothed like the flow's anti-aliased lumas (measured on
                 // 640×480 pairs: without the smoothing, objects 0.07 dB lower).
@@ -246,7 +272,7 @@ pub fn select(
         let (sa, sb) = (views.0.sample(xa, ya), views.1.sample(xb, yb));
         ((sa[0] - sb[0]).abs() + (sa[1] - sb[1]).abs() + (sa[2] - sb[2]).abs()) * (1.0 / 3.0)
     };
-    let radii: Vec<f32> = p.radii.iter().copied().filter(|&r| r > 0.0).collect();
+    let radii: Vec<f32> = p.radii_on(vw, vh);
     let n_hyp = 1 + 2 * DIRS.len() * radii.len();
     // Hypothesis slot `i ≥ 1` → (radius, direction, field).
     let slot = |i: usize| {
@@ -447,6 +473,15 @@ mod tests {
 
     /// Affine motion (translation, rotation, zoom) has no kink; a velocity step has one of its
     /// size within reach of the edge and none beyond.
+    #[test]
+    fn the_far_radius_shrinks_on_small_grids_only() {
+        let p = HypothesisParams::default();
+        assert_eq!(p.radii_on(320, 240), vec![6.0, 22.0]);
+        assert_eq!(p.radii_on(256, 256), vec![6.0, 22.0]);
+        assert_eq!(p.radii_on(96, 128), vec![6.0, 11.0]);
+        assert_eq!(p.radii_on(40, 30), vec![6.0, 6.0]);
+    }
+
     #[test]
     fn kink_marks_velocity_steps_not_affine_motion() {
         let (w, h) = (48, 40);

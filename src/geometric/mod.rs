@@ -95,8 +95,8 @@ impl GeometricParams {
     /// The fast mode (`--geometric fast`): the fixed point alone (no motion hypotheses) and
     /// the exposure-time blend alone (no agreement averaging); gain matching stays. About
     /// 1.6× faster for 9 frames at 640×480 (README, "Geometric corrector speed"); on camera
-    /// motion nearly as good (hard test split −0.17 dB, standard ±0.01), on moving objects
-    /// about 1.1 dB lower.
+    /// motion nearly as good (hard test split −0.16 dB, standard +0.03), on moving objects
+    /// 1.2–1.6 dB lower.
     pub fn fast() -> Self {
         Self {
             hypotheses: None,
