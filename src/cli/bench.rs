@@ -438,9 +438,12 @@ pub fn run(a: BenchArgs) -> Result<()> {
     }
     let mut geometric = Vec::new();
     if a.paths.contains(&BenchPath::Geometric) {
+        let g = GeometricCorrector {
+            params: a.geometric.into(),
+        };
         println!(
             "\n| geometric ({}) | threads | read | flow | velocity | sampling/frame | pair, 9 frames | pair, 1 frame | pairs/s (9 / 1) | engine, 9 / 1 frames |",
-            crate::geometric::GeometricParams::from(a.geometric).mode_name()
+            g.params.mode_name()
         );
         println!("|---|---|---|---|---|---|---|---|---|---|");
         let pairs: Vec<(RsPair, String)> = match (&a.t2b, &a.b2t) {
@@ -455,9 +458,6 @@ pub fn run(a: BenchArgs) -> Result<()> {
                 .collect(),
         };
         for (pair, source) in &pairs {
-            let g = GeometricCorrector {
-                params: a.geometric.into(),
-            };
             let r = geometric_row(pair, source, a.runs, &g)?;
             println!(
                 "| {}x{} | {} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} / {:.1} | {:.1} / {:.1} |",

@@ -177,6 +177,8 @@ pub struct Boundaries {
     views: (Packed, Packed),
     /// Both velocity fields' [`kink`].
     kink: (Plane, Plane),
+    /// [`HypothesisParams::radii_on`] this grid: the kinks' reach and the hypotheses'.
+    radii: Vec<f32>,
 }
 
 impl Boundaries {
@@ -184,11 +186,9 @@ impl Boundaries {
     /// velocity grid).
     pub fn new(v: &(Flow, Flow), views: (&Packed, &Packed), p: &HypothesisParams) -> Self {
         let (vw, vh) = (v.0.u.w, v.0.u.h);
+        let radii = p.radii_on(vw, vh);
         let (kink, (a, b)) = rayon::join(
-            || {
-                let radii = p.radii_on(vw, vh);
-                rayon::join(|| kink(&v.0, &radii), || kink(&v.1, &radii))
-            },
+            || rayon::join(|| kink(&v.0, &radii), || kink(&v.1, &radii)),
             || {
                 // Averaged down and smoothed like the flow's anti-aliased lumas (measured on
                 // 640×480 pairs: without the smoothing, objects 0.07 dB lower).
@@ -207,6 +207,7 @@ impl Boundaries {
         Self {
             views: (a, b.scaled(gain)),
             kink,
+            radii,
         }
     }
 
@@ -272,7 +273,7 @@ pub fn select(
         let (sa, sb) = (views.0.sample(xa, ya), views.1.sample(xb, yb));
         ((sa[0] - sb[0]).abs() + (sa[1] - sb[1]).abs() + (sa[2] - sb[2]).abs()) * (1.0 / 3.0)
     };
-    let radii: Vec<f32> = p.radii_on(vw, vh);
+    let radii = &b.radii;
     let n_hyp = 1 + 2 * DIRS.len() * radii.len();
     // Hypothesis slot `i ≥ 1` → (radius, direction, field).
     let slot = |i: usize| {
@@ -334,7 +335,7 @@ pub fn select(
                     (u.0 - w.0).abs().max((u.1 - w.1).abs()) * lever < min_shift
                 };
                 let mut i = 1;
-                for &r in &radii {
+                for &r in radii {
                     for &(dx, dy) in &DIRS {
                         for (field, c) in [(&v.0, ca), (&v.1, cb)] {
                             let u = field.u.sample2(&field.v, c.0 + r * dx, c.1 + r * dy);
@@ -471,8 +472,6 @@ mod tests {
         }
     }
 
-    /// Affine motion (translation, rotation, zoom) has no kink; a velocity step has one of its
-    /// size within reach of the edge and none beyond.
     #[test]
     fn the_far_radius_shrinks_on_small_grids_only() {
         let p = HypothesisParams::default();
@@ -482,6 +481,8 @@ mod tests {
         assert_eq!(p.radii_on(40, 30), vec![6.0, 6.0]);
     }
 
+    /// Affine motion (translation, rotation, zoom) has no kink; a velocity step has one of its
+    /// size within reach of the edge and none beyond.
     #[test]
     fn kink_marks_velocity_steps_not_affine_motion() {
         let (w, h) = (48, 40);
