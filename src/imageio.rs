@@ -413,6 +413,23 @@ mod tests {
         let mut png = png_bytes(DynamicImage::ImageRgb8(image::RgbImage::new(8, 8)));
         png.truncate(40);
         assert!(matches!(decode(&png, "x"), Err(Error::Decode { .. })));
+        // Truncated TIFF, BMP and WebP files: a decode error naming the input, never a panic.
+        let img = DynamicImage::ImageRgb8(image::RgbImage::from_fn(16, 12, |x, y| {
+            image::Rgb([(x * 15) as u8, (y * 20) as u8, 7])
+        }));
+        for format in [ImageFormat::Tiff, ImageFormat::Bmp, ImageFormat::WebP] {
+            let mut bytes = encoded(&img, format);
+            bytes.truncate(bytes.len() / 2);
+            for r in [
+                decode(&bytes, "cam0").map(|_| ()),
+                decode_pixels(&bytes, "cam0").map(|_| ()),
+            ] {
+                match r {
+                    Err(Error::Decode { what, .. }) => assert_eq!(what, "cam0", "{format:?}"),
+                    other => panic!("{format:?}: {other:?}"),
+                }
+            }
+        }
     }
 
     #[test]

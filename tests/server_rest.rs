@@ -220,6 +220,15 @@ async fn every_error_status_is_json() {
             422,
             "decode",
         ),
+        (
+            "?frames=3",
+            form(a.clone(), {
+                let tiff = reencoded(&b, image::ImageFormat::Tiff, true);
+                tiff[..tiff.len() / 2].to_vec()
+            }),
+            422,
+            "decode",
+        ),
     ];
     for (q, f, status, code) in cases {
         let (st, cd, msg) = json_error(post(q, f).await.unwrap()).await;
