@@ -85,6 +85,16 @@ impl Plane {
         (s(&self.data), s(&other.data))
     }
 
+    /// The values of this plane and `other` (same size) at the pixel nearest `(x, y)`, clamped
+    /// to the plane.
+    #[inline]
+    pub fn nearest2(&self, other: &Plane, x: f32, y: f32) -> (f32, f32) {
+        let x = (x + 0.5).clamp(0.0, (self.w - 1) as f32) as usize;
+        let y = (y + 0.5).clamp(0.0, (self.h - 1) as f32) as usize;
+        let k = y * self.w + x;
+        (self.data[k], other.data[k])
+    }
+
     /// Element-wise map of two planes of the same size.
     pub fn zip(&self, o: &Plane, f: impl Fn(f32, f32) -> f32 + Sync) -> Plane {
         debug_assert_eq!((self.w, self.h), (o.w, o.h));
@@ -339,6 +349,24 @@ pub fn luma(r: &Plane, g: &Plane, b: &Plane) -> Plane {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The nearest pixel rounds half up and clamps to the plane, for both planes.
+    #[test]
+    fn nearest2_reads_the_nearest_pixel_clamped() {
+        let (u, v) = (ramp(7, 5), ramp(7, 5).map(|x| -x));
+        for &(x, y, (ix, iy)) in &[
+            (2.49f32, 3.5f32, (2usize, 4usize)),
+            (0.5, 0.49, (1, 0)),
+            (-3.0, 9.0, (0, 4)),
+            (40.0, -1.0, (6, 0)),
+        ] {
+            assert_eq!(
+                u.nearest2(&v, x, y),
+                (u.at(ix, iy), v.at(ix, iy)),
+                "({x}, {y})"
+            );
+        }
+    }
 
     fn ramp(w: usize, h: usize) -> Plane {
         Plane::from_fn(w, h, |x, y| (x as f32 * 0.37 + y as f32 * 1.3).sin())

@@ -22,7 +22,10 @@
 //! the hard test split (valid split 31.17 → 31.23), 38.27 → 38.47 on the standard one, camera
 //! within ±0.01 (hard valid +0.13). Neighbours at 6 and 22 velocity-grid pixels instead of 6
 //! and 14 ([`HypothesisParams::radii`]): objects 38.47 → 38.92 dB on the standard split, 30.14
-//! → 30.27 on the hard one.
+//! → 30.27 on the hard one. The neighbours' velocities are read at the nearest velocity-grid
+//! pixel, not interpolated (the field is smooth on either side of an edge; across it, an
+//! interpolated value is a mixture again): 1.1 ms less per frame at 640×480, hard test split
+//! objects 30.27 → 30.26 dB, camera and mean unchanged.
 
 use super::sample::Packed;
 use crate::flow::dis::Flow;
@@ -307,7 +310,14 @@ pub fn select(
     let needed = dilate(&active, gw, gh, r);
     // Per grid cell: the hypotheses' velocities (slot 0 unused: the fixed point) and costs.
     let cells = gw * gh;
-    let mut costs = vec![0.0f32; cells * n_hyp];
+    // Both per-slot buffers come from this thread's previous frame: every value the sums and
+    // the decision read is written below first (the cells in `needed`, the sums at
+    // `rows_of_active`), so they are not zeroed (5 MB per frame at 640×480).
+    let (mut costs, mut hsum) = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
+    for b in [&mut costs, &mut hsum] {
+        b.truncate(cells * n_hyp);
+        b.resize(cells * n_hyp, 0.0);
+    }
     costs
         .par_chunks_mut(gw * n_hyp)
         .enumerate()
@@ -338,7 +348,7 @@ pub fn select(
                 for &r in radii {
                     for &(dx, dy) in &DIRS {
                         for (field, c) in [(&v.0, ca), (&v.1, cb)] {
-                            let u = field.u.sample2(&field.v, c.0 + r * dx, c.1 + r * dy);
+                            let u = field.u.nearest2(&field.v, c.0 + r * dx, c.1 + r * dy);
                             crow[base + i] = if near(u, u0a) && near(u, u0b) {
                                 c0
                             } else {
@@ -354,7 +364,6 @@ pub fn select(
     // Window sums of each hypothesis' cost (same slot = same relative neighbour), separably:
     // along the rows first (where any cell is needed), then down the columns at active cells.
     let rows_of_active = dilate_rows(&active, gw, gh, r);
-    let mut hsum = vec![0.0f32; cells * n_hyp];
     hsum.par_chunks_mut(gw * n_hyp)
         .enumerate()
         .for_each(|(gy, hrow)| {
@@ -367,6 +376,7 @@ pub fn select(
                     continue;
                 }
                 let out = &mut hrow[gx * n_hyp..(gx + 1) * n_hyp];
+                out.fill(0.0);
                 for xx in gx.saturating_sub(r)..(gx + r + 1).min(gw) {
                     let c = &crow[xx * n_hyp..(xx + 1) * n_hyp];
                     out.iter_mut().zip(c).for_each(|(s, &c)| *s += c);
@@ -413,7 +423,7 @@ pub fn select(
                         (&v.1, (px + db.u.data[k], py + db.v.data[k]))
                     };
                     let c = to_v(qx, qy);
-                    let u = field.u.sample2(&field.v, c.0 + r * dx, c.1 + r * dy);
+                    let u = field.u.nearest2(&field.v, c.0 + r * dx, c.1 + r * dy);
                     let (ha, hb) = positions(px, py, u, t, hm);
                     dur[gx] = ha.0 - px;
                     dvr[gx] = ha.1 - py;
@@ -422,6 +432,7 @@ pub fn select(
                 }
             }
         });
+    SCRATCH.with(|s| *s.borrow_mut() = (costs, hsum));
     let plane = |data| Plane { w: gw, h: gh, data };
     (
         Flow {
@@ -433,6 +444,11 @@ pub fn select(
             v: plane(ev),
         },
     )
+}
+
+thread_local! {
+    /// [`select`]'s per-slot costs and row sums, kept for the next frame on this thread.
+    static SCRATCH: std::cell::RefCell<(Vec<f32>, Vec<f32>)> = Default::default();
 }
 
 /// `mask` (`gw × gh`) dilated vertically by `r` cells.
@@ -574,14 +590,9 @@ mod tests {
         }
     }
 
-    /// The test compares colour, not only brightness: a scene of iso-luminant hue stripes
-    /// moving 10 px per readout, whose velocity field is wrong (zero) left of x = 40. Where a
-    /// hypothesis reaches the right velocity, it makes the views agree in colour and replaces
-    /// the fixed point, although every sample has the same luma (a luma test sees no
-    /// disagreement anywhere and keeps the wrong fixed point).
-    #[test]
-    fn iso_luminant_colour_edges_are_found() {
-        let (w, h) = (64usize, 48usize);
+    /// Moving iso-luminant stripes (`w × h`) whose velocity field is wrong (zero) left of
+    /// x = 40: the views, both fields and the fixed-point offsets at `t`.
+    fn stripes(w: usize, h: usize, t: f32) -> ((Packed, Packed), (Flow, Flow), (Flow, Flow)) {
         let hm = (h - 1) as f32;
         // g(x): R and G swing in opposite directions with equal luma weight, B constant.
         let g = |x: f32| {
@@ -601,12 +612,62 @@ mod tests {
             assert!(l.data.iter().all(|&v| (v - 0.5).abs() < 1e-5));
             Packed::new(&img)
         };
-        let (a, b) = (view(false), view(true));
         let v = flow(w, h, |x, _| if x < 40 { (0.0, 0.0) } else { (10.0, 0.0) });
         let v = (v.clone(), v);
-        let (grid, t) = ((32usize, 24usize), 0.5f32);
+        let grid = (w / 2, h / 2);
         let da = super::super::sample::offsets(&v.0, (w, h), grid, t, false, 3);
         let db = super::super::sample::offsets(&v.1, (w, h), grid, t, true, 3);
+        ((view(false), view(true)), v, (da, db))
+    }
+
+    /// [`select`] reuses its per-slot buffers from the thread's previous frame without zeroing
+    /// them, so it must never read a value it has not written this frame: with the buffers
+    /// poisoned (NaN, larger than needed) the result equals a fresh thread's exactly, and
+    /// frames of other sizes in between change nothing.
+    #[test]
+    fn reused_buffers_do_not_leak_between_frames() {
+        let run = |w: usize, h: usize, t: f32| {
+            let hp = HypothesisParams::default();
+            let ((a, b), v, (da, db)) = stripes(w, h, t);
+            let bd = Boundaries::new(&v, (&a, &b), &hp);
+            let (sa, sb) = select(&da, &db, &v, &bd, (w, h), t, &hp);
+            [sa.u.data, sa.v.data, sb.u.data, sb.v.data]
+        };
+        let on_thread = |poison: bool| {
+            std::thread::spawn(move || {
+                if poison {
+                    SCRATCH.with(|s| {
+                        *s.borrow_mut() = (vec![f32::NAN; 1 << 20], vec![f32::NAN; 1 << 20])
+                    });
+                }
+                let first = run(64, 48, 0.2);
+                let bigger = run(96, 80, 0.8);
+                (first, bigger, run(64, 48, 0.2))
+            })
+            .join()
+            .expect("select on its own thread")
+        };
+        let (fresh, fresh_bigger, fresh_again) = on_thread(false);
+        let (poisoned, poisoned_bigger, poisoned_again) = on_thread(true);
+        assert_eq!(poisoned, fresh, "stale values were read");
+        assert_eq!(poisoned_bigger, fresh_bigger);
+        assert_eq!(fresh_again, fresh, "after a larger frame");
+        assert_eq!(poisoned_again, fresh);
+        // The test ran: some cells took a hypothesis.
+        let ((_, _), _, (da, _)) = stripes(64, 48, 0.2);
+        assert!(fresh[0].iter().zip(&da.u.data).any(|(a, b)| a != b));
+    }
+
+    /// The test compares colour, not only brightness: a scene of iso-luminant hue stripes
+    /// moving 10 px per readout, whose velocity field is wrong (zero) left of x = 40. Where a
+    /// hypothesis reaches the right velocity, it makes the views agree in colour and replaces
+    /// the fixed point, although every sample has the same luma (a luma test sees no
+    /// disagreement anywhere and keeps the wrong fixed point).
+    #[test]
+    fn iso_luminant_colour_edges_are_found() {
+        let (w, h, t) = (64usize, 48usize, 0.5f32);
+        let hm = (h - 1) as f32;
+        let ((a, b), v, (da, db)) = stripes(w, h, t);
         let hp = HypothesisParams::default();
         let bd = Boundaries::new(&v, (&a, &b), &hp);
         let (sa, _) = select(&da, &db, &v, &bd, (w, h), t, &hp);
