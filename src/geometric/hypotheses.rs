@@ -9,7 +9,7 @@
 //! the offset grid, the velocities a few pixels away in eight directions (from both views'
 //! fields) are tried as constant-velocity hypotheses, and the one under which the two views
 //! agree best (mean absolute RGB difference after matching the views' mean exposure per
-//! channel, summed over a 7×7 window of offset-grid cells) replaces the fixed-point offsets
+//! channel, averaged over the tested cells of a 7×7 window of offset-grid cells) replaces the fixed-point offsets
 //! where it agrees clearly better than they do. Only cells near a motion boundary are tested
 //! ([`kink`]: affine camera motion has none).
 //!
@@ -25,7 +25,9 @@
 //! → 30.27 on the hard one. The neighbours' velocities are read at the nearest velocity-grid
 //! pixel, not interpolated (the field is smooth on either side of an edge; across it, an
 //! interpolated value is a mixture again): 1.1 ms less per frame at 640×480, hard test split
-//! objects 30.27 → 30.26 dB, camera and mean unchanged.
+//! objects 30.27 → 30.26 dB, camera and mean unchanged. The window averages only the tested
+//! cells' costs (the untested ones, where no hypothesis moves a sample, used to be evaluated
+//! for the sums alone): 0.5–1 ms less per frame, objects −0.01 dB on both test splits.
 
 use super::sample::Packed;
 use crate::flow::dis::Flow;
@@ -42,7 +44,8 @@ pub struct HypothesisParams {
     /// (6, 14, 24) gained 0.1–0.2 dB more for 21 % more time per 9 frames at 640×480. On small
     /// frames the far one shrinks ([`Self::radii_on`]).
     pub radii: [f32; 2],
-    /// Half-width (offset-grid cells) of the window over which disagreement is summed.
+    /// Half-width (offset-grid cells) of the window over whose tested cells disagreement is
+    /// averaged.
     pub window: usize,
     /// A hypothesis replaces the fixed point only where its disagreement is below this
     /// fraction of the fixed point's.
@@ -329,6 +332,10 @@ pub fn select(
                 if !needed[k] {
                     continue;
                 }
+                if !active[k] {
+                    crow[gx * n_hyp..(gx + 1) * n_hyp].fill(0.0);
+                    continue;
+                }
                 let qa = (px + da.u.data[k], py + da.v.data[k]);
                 let qb = (px + db.u.data[k], py + db.v.data[k]);
                 let base = gx * n_hyp;
@@ -404,8 +411,17 @@ pub fn select(
                     let c = &hsum[(yy * gw + gx) * n_hyp..][..n_hyp];
                     sum.iter_mut().zip(c).for_each(|(s, &c)| *s += c);
                 }
-                let cols = (gx + r + 1).min(gw) - gx.saturating_sub(r);
-                let n = (rows.len() * cols) as f32;
+                let n = {
+                    let mut n = 0usize;
+                    for yy in rows.clone() {
+                        let row = &active[yy * gw..(yy + 1) * gw];
+                        n += row[gx.saturating_sub(r)..(gx + r + 1).min(gw)]
+                            .iter()
+                            .filter(|&&a| a)
+                            .count();
+                    }
+                    n as f32
+                };
                 let (best, &bc) = sum[1..]
                     .iter()
                     .enumerate()
