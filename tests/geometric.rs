@@ -137,8 +137,8 @@ fn motion_hypotheses_improve_occluding_objects() {
     let (gain, worst) = gain_over(&pairs, without);
     // Measured: +0.36 dB mean, worst pair +0.04 (far hypotheses at 14 px: +0.37 / +0.09; a
     // fixed 22 px, not shrunk on these 128-px pairs: +0.30 / −0.12; with a luma test instead
-    // of colour: +0.18, worst −0.07; these smooth sinusoid textures are a hard case for any photometric test; on
-    // the photo-based test splits objects gain +0.9 dB).
+    // of colour: +0.18, worst −0.07; these smooth sinusoid textures are a hard case for any
+    // photometric test; on the photo-based test splits objects gain +0.9 dB).
     assert!(gain > 0.25, "mean gain {gain:.3} dB");
     assert!(worst > -0.1, "a pair lost {worst:.3} dB");
 }

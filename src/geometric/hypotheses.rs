@@ -9,8 +9,8 @@
 //! the offset grid, the velocities a few pixels away in eight directions (from both views'
 //! fields) are tried as constant-velocity hypotheses, and the one under which the two views
 //! agree best (mean absolute RGB difference after matching the views' mean exposure per
-//! channel, averaged over the tested cells of a 7×7 window of offset-grid cells) replaces the fixed-point offsets
-//! where it agrees clearly better than they do. Only cells near a motion boundary are tested
+//! channel, averaged over the tested cells of a 7×7 window of offset-grid cells) replaces the
+//! fixed-point offsets where it agrees clearly better than they do. Only cells near a motion boundary are tested
 //! ([`kink`]: affine camera motion has none).
 //!
 //! Measured with `drsc eval` (geometric corrector, before → after): hard test split, objects
@@ -309,12 +309,10 @@ pub fn select(
             dv * lever > min_shift
         })
         .collect();
-    // … and their windows, whose costs are summed.
-    let needed = dilate(&active, gw, gh, r);
-    // Per grid cell: the hypotheses' velocities (slot 0 unused: the fixed point) and costs.
+    // Per tested cell: the hypotheses' costs (slot 0: the fixed point).
     let cells = gw * gh;
     // Both per-slot buffers come from this thread's previous frame: every value the sums and
-    // the decision read is written below first (the cells in `needed`, the sums at
+    // the decision read is written below first (the costs at `active` cells, the sums at
     // `rows_of_active`), so they are not zeroed (5 MB per frame at 640×480).
     let (mut costs, mut hsum) = SCRATCH.with(|s| std::mem::take(&mut *s.borrow_mut()));
     for b in [&mut costs, &mut hsum] {
@@ -329,11 +327,7 @@ pub fn select(
             for gx in 0..gw {
                 let px = (gx as f32 + 0.5) * sx - 0.5;
                 let k = gy * gw + gx;
-                if !needed[k] {
-                    continue;
-                }
                 if !active[k] {
-                    crow[gx * n_hyp..(gx + 1) * n_hyp].fill(0.0);
                     continue;
                 }
                 let qa = (px + da.u.data[k], py + da.v.data[k]);
@@ -368,16 +362,17 @@ pub fn select(
                 }
             }
         });
-    // Window sums of each hypothesis' cost (same slot = same relative neighbour), separably:
-    // along the rows first (where any cell is needed), then down the columns at active cells.
+    // Window sums of each hypothesis' cost over the tested cells (same slot = same relative
+    // neighbour), and how many cells were tested, separably: along the rows first, then down
+    // the columns at active cells.
     let rows_of_active = dilate_rows(&active, gw, gh, r);
+    let mut hcount = vec![0u32; cells];
     hsum.par_chunks_mut(gw * n_hyp)
+        .zip(hcount.par_chunks_mut(gw))
         .enumerate()
-        .for_each(|(gy, hrow)| {
-            if !needed[gy * gw..(gy + 1) * gw].iter().any(|&m| m) {
-                return;
-            }
+        .for_each(|(gy, (hrow, nrow))| {
             let crow = &costs[gy * gw * n_hyp..(gy + 1) * gw * n_hyp];
+            let arow = &active[gy * gw..(gy + 1) * gw];
             for gx in 0..gw {
                 if !rows_of_active[gy * gw + gx] {
                     continue;
@@ -385,8 +380,12 @@ pub fn select(
                 let out = &mut hrow[gx * n_hyp..(gx + 1) * n_hyp];
                 out.fill(0.0);
                 for xx in gx.saturating_sub(r)..(gx + r + 1).min(gw) {
+                    if !arow[xx] {
+                        continue;
+                    }
                     let c = &crow[xx * n_hyp..(xx + 1) * n_hyp];
                     out.iter_mut().zip(c).for_each(|(s, &c)| *s += c);
+                    nrow[gx] += 1;
                 }
             }
         });
@@ -411,17 +410,7 @@ pub fn select(
                     let c = &hsum[(yy * gw + gx) * n_hyp..][..n_hyp];
                     sum.iter_mut().zip(c).for_each(|(s, &c)| *s += c);
                 }
-                let n = {
-                    let mut n = 0usize;
-                    for yy in rows.clone() {
-                        let row = &active[yy * gw..(yy + 1) * gw];
-                        n += row[gx.saturating_sub(r)..(gx + r + 1).min(gw)]
-                            .iter()
-                            .filter(|&&a| a)
-                            .count();
-                    }
-                    n as f32
-                };
+                let n = rows.clone().map(|yy| hcount[yy * gw + gx]).sum::<u32>() as f32;
                 let (best, &bc) = sum[1..]
                     .iter()
                     .enumerate()
