@@ -6,11 +6,16 @@
 //! bilinearly, and one full-resolution pass samples both views and blends them by how close
 //! each one's exposure time at `q` is to `t` (a view whose weight is negligible beside the
 //! other's is not read; the weights come from a per-row table, the pixels from RGB-packed
-//! copies of the views: [`Packed`]).
+//! copies of the views: [`Packed`]). Where the CPU has AVX2 that pass runs eight pixels at a
+//! time (`avx2`, chosen at run time, bit-identical to the scalar loop; `DRSC_SIMD=off` keeps the
+//! scalar one).
 
 use crate::flow::dis::Flow;
 use crate::flow::plane::Plane;
 use rayon::prelude::*;
+
+#[cfg(target_arch = "x86_64")]
+pub(super) mod avx2;
 
 /// Sample offsets `q − p` (full-resolution pixels) on a `gw × gh` grid for time `t`.
 /// `v`: velocity in full-resolution pixels per readout, on a `v.u.w × v.u.h` grid; both grids
@@ -394,32 +399,47 @@ pub fn render_into(
         FrameOut::Rgb8(o) => o.len(),
     };
     assert_eq!(len, 3 * w * h, "render_into: output of the wrong size");
-    let f = Frame::new(a, b, da, db, t, tau, corr, agree);
-    match out {
-        FrameOut::Planar(out) => {
-            let (r, gb) = out.split_at_mut(w * h);
-            let (g, bl) = gb.split_at_mut(w * h);
-            r.par_chunks_mut(w)
-                .zip(g.par_chunks_mut(w).zip(bl.par_chunks_mut(w)))
-                .enumerate()
-                .for_each(|(y, (rr, (gr, br)))| {
-                    f.row(y, |x, [cr, cg, cb]| {
-                        rr[x] = cr;
-                        gr[x] = cg;
-                        br[x] = cb;
-                    });
-                });
-        }
-        FrameOut::Rgb8(out) => {
-            out.par_chunks_mut(3 * w).enumerate().for_each(|(y, row)| {
-                f.row(y, |x, [cr, cg, cb]| {
-                    row[3 * x] = to_byte(cr);
-                    row[3 * x + 1] = to_byte(cg);
-                    row[3 * x + 2] = to_byte(cb);
-                });
-            });
+    Frame::new(a, b, da, db, t, tau, corr, agree).render(out);
+}
+
+impl Frame<'_> {
+    /// Renders every row into `out`, in parallel.
+    fn render(&self, out: FrameOut<'_>) {
+        let (w, h) = (self.a.w, self.a.h);
+        let f = self;
+        match out {
+            FrameOut::Planar(out) => {
+                let (r, gb) = out.split_at_mut(w * h);
+                let (g, bl) = gb.split_at_mut(w * h);
+                r.par_chunks_mut(w)
+                    .zip(g.par_chunks_mut(w).zip(bl.par_chunks_mut(w)))
+                    .enumerate()
+                    .for_each(|(y, (rr, (gr, br)))| f.row(y, RowOut::Planar([rr, gr, br])));
+            }
+            FrameOut::Rgb8(out) => {
+                out.par_chunks_mut(3 * w)
+                    .enumerate()
+                    .for_each(|(y, row)| f.row(y, RowOut::Rgb8(row)));
+            }
         }
     }
+}
+
+/// One row of a [`FrameOut`].
+enum RowOut<'a> {
+    /// The R, G and B rows.
+    Planar([&'a mut [f32]; 3]),
+    /// `3·W` interleaved bytes.
+    Rgb8(&'a mut [u8]),
+}
+
+/// A row's offsets `[a.u, a.v, b.u, b.v]` and correction `[logit, r, g, b]` on the offset
+/// grid's columns, interpolated vertically, and the start of its nearest grid row (for the
+/// agreement exceptions).
+struct RowOffsets {
+    uv: [Vec<f32>; 4],
+    corr: Option<[Vec<f32>; 4]>,
+    except_row: usize,
 }
 
 /// `round(255·v)` of `v` clamped to [0, 1], rounding half away from zero exactly as
@@ -454,6 +474,9 @@ struct Frame<'a> {
     wt_b: RowWeights,
     tx: Vec<(usize, usize, f32)>,
     ty: Vec<(usize, usize, f32)>,
+    /// The column tables of the AVX2 loop, where it runs.
+    #[cfg(target_arch = "x86_64")]
+    simd: Option<avx2::Columns>,
 }
 
 impl<'a> Frame<'a> {
@@ -470,6 +493,7 @@ impl<'a> Frame<'a> {
     ) -> Self {
         let (w, h) = (a.w, a.h);
         assert_eq!((b.w, b.h), (w, h), "render: views of different sizes");
+        let tx = table(w, da.u.w);
         Self {
             a,
             b,
@@ -484,57 +508,110 @@ impl<'a> Frame<'a> {
             except: agree.except,
             wt_a: RowWeights::new(h, t, tau, false),
             wt_b: RowWeights::new(h, t, tau, true),
-            tx: table(w, da.u.w),
+            #[cfg(target_arch = "x86_64")]
+            simd: avx2::Columns::new(&tx, a, corr.is_none()),
+            tx,
             ty: table(h, da.u.h),
         }
     }
 
-    /// Renders row `y`: `put(x, rgb)` for every pixel, `rgb` clamped to [0, 1].
-    #[inline]
-    fn row(&self, y: usize, mut put: impl FnMut(usize, [f32; 3])) {
-        let (a, b, da, db) = (self.a, self.b, self.da, self.db);
-        let (w, h) = (a.w, a.h);
-        let (wm, hmax) = ((w - 1) as f32, (h - 1) as f32);
+    /// The offsets (and correction) of row `y`, interpolated vertically once.
+    fn row_offsets(&self, y: usize) -> RowOffsets {
         let (y0, y1, fy) = self.ty[y];
-        // The offsets of this row, interpolated vertically once: [view][component][lw].
         let lerp_row = |p: &Plane| -> Vec<f32> {
             let (r0, r1) = (p.row(y0), p.row(y1));
             r0.iter().zip(r1).map(|(&a, &b)| a + fy * (b - a)).collect()
         };
-        let [au, av, bu, bv] = [&da.u, &da.v, &db.u, &db.v].map(lerp_row);
+        let (da, db) = (self.da, self.db);
+        RowOffsets {
+            uv: [&da.u, &da.v, &db.u, &db.v].map(lerp_row),
+            corr: self
+                .corr
+                .map(|c| [c.logit, c.residual[0], c.residual[1], c.residual[2]].map(lerp_row)),
+            except_row: if fy < 0.5 { y0 } else { y1 } * da.u.w,
+        }
+    }
+
+    /// Whether pixel `x` of a row is averaged by agreement (the nearest offset-grid cell is
+    /// not excepted).
+    #[inline]
+    fn averaged(&self, ro: &RowOffsets, x0: usize, x1: usize, fx: f32) -> bool {
+        self.inv_agree > 0.0
+            && self.except.is_none_or(|e| {
+                let gx = if fx < 0.5 { x0 } else { x1 };
+                !e[ro.except_row + gx]
+            })
+    }
+
+    /// Renders row `y` into `out`: the AVX2 loop where the CPU has it, then the scalar one.
+    fn row(&self, y: usize, mut out: RowOut<'_>) {
+        let ro = self.row_offsets(y);
+        let done = self.row_simd(y, &ro, &mut out);
+        match out {
+            RowOut::Planar([rr, gr, br]) => self.row_scalar(y, &ro, done, |x, [cr, cg, cb]| {
+                rr[x] = cr;
+                gr[x] = cg;
+                br[x] = cb;
+            }),
+            RowOut::Rgb8(row) => self.row_scalar(y, &ro, done, |x, [cr, cg, cb]| {
+                row[3 * x] = to_byte(cr);
+                row[3 * x + 1] = to_byte(cg);
+                row[3 * x + 2] = to_byte(cb);
+            }),
+        }
+    }
+
+    /// The first pixels of row `y`, eight at a time, where the CPU has AVX2 and the frame has
+    /// no learned correction; returns how many it rendered.
+    #[cfg(target_arch = "x86_64")]
+    fn row_simd(&self, y: usize, ro: &RowOffsets, out: &mut RowOut<'_>) -> usize {
+        match &self.simd {
+            // SAFETY: `simd` is only set where the CPU has AVX2 (`avx2::Columns::new`).
+            Some(cols) => unsafe { avx2::row(self, cols, y, ro, out) },
+            None => 0,
+        }
+    }
+
+    #[cfg(not(target_arch = "x86_64"))]
+    fn row_simd(&self, _: usize, _: &RowOffsets, _: &mut RowOut<'_>) -> usize {
+        0
+    }
+
+    /// Renders pixels `start..W` of row `y`: `put(x, rgb)`, `rgb` clamped to [0, 1].
+    #[inline]
+    fn row_scalar(
+        &self,
+        y: usize,
+        ro: &RowOffsets,
+        start: usize,
+        mut put: impl FnMut(usize, [f32; 3]),
+    ) {
+        let (a, b) = (self.a, self.b);
+        let (w, h) = (a.w, a.h);
+        let (wm, hmax) = ((w - 1) as f32, (h - 1) as f32);
+        let [au, av, bu, bv] = &ro.uv;
         // [logit, r, g, b] of this row, when corrected.
-        let crow: Option<[Vec<f32>; 4]> = self
-            .corr
-            .map(|c| [c.logit, c.residual[0], c.residual[1], c.residual[2]].map(lerp_row));
+        let crow = ro.corr.as_ref();
         let at_x = |r: &[f32], x0: usize, x1: usize, fx: f32| r[x0] + fx * (r[x1] - r[x0]);
         let yf = y as f32;
-        for x in 0..w {
+        for x in start..w {
             let (x0, x1, fx) = self.tx[x];
             // e^{L/2}: 1 exactly without a correction (or with L = 0).
-            let k = crow
-                .as_ref()
-                .map_or(1.0, |c| (0.5 * at_x(&c[0], x0, x1, fx)).exp());
+            let k = crow.map_or(1.0, |c| (0.5 * at_x(&c[0], x0, x1, fx)).exp());
             let xf = x as f32;
             let qa = (
-                (xf + at_x(&au, x0, x1, fx)).max(0.0).min(wm),
-                (yf + at_x(&av, x0, x1, fx)).max(0.0).min(hmax),
+                (xf + at_x(au, x0, x1, fx)).max(0.0).min(wm),
+                (yf + at_x(av, x0, x1, fx)).max(0.0).min(hmax),
             );
             let qb = (
-                (xf + at_x(&bu, x0, x1, fx)).max(0.0).min(wm),
-                (yf + at_x(&bv, x0, x1, fx)).max(0.0).min(hmax),
+                (xf + at_x(bu, x0, x1, fx)).max(0.0).min(wm),
+                (yf + at_x(bv, x0, x1, fx)).max(0.0).min(hmax),
             );
             let wa = self.wt_a.at(qa.1) * k;
             let wb = self.wt_b.at(qb.1) / k;
             let mut acc = [0.0f32; 4];
             let mut wsum = 0.0f32;
-            // The nearest offset-grid cell, for the exceptions.
-            let averaged = self.inv_agree > 0.0
-                && self.except.is_none_or(|e| {
-                    let gy = if fy < 0.5 { y0 } else { y1 };
-                    let gx = if fx < 0.5 { x0 } else { x1 };
-                    !e[gy * da.u.w + gx]
-                });
-            if averaged {
+            if self.averaged(ro, x0, x1, fx) {
                 let (sa, sb) = (a.at(qa.0, qa.1), b.at(qb.0, qb.1));
                 let diff = (sa[0] - sb[0]).abs() + (sa[1] - sb[1]).abs() + (sa[2] - sb[2]).abs();
                 let d2 = {
@@ -564,7 +641,7 @@ impl<'a> Frame<'a> {
                 }
             }
             let inv = 1.0 / wsum;
-            let res = crow.as_ref().map_or([0.0; 3], |c| {
+            let res = crow.map_or([0.0; 3], |c| {
                 [
                     at_x(&c[1], x0, x1, fx),
                     at_x(&c[2], x0, x1, fx),
@@ -739,6 +816,65 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The AVX2 row loop renders exactly the scalar loop's frames (floats and bytes): widths
+    /// that are and are not multiples of 8, offsets that leave the image on every side, times
+    /// at which one view is negligible, both blends and agreement exceptions.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn simd_rows_equal_the_scalar_loop() {
+        let mut compared = 0usize;
+        for (w, h) in [(45usize, 31usize), (8, 9), (5, 7), (64, 40)] {
+            // b2t is t2b with small differences on the left and large ones on the right, so
+            // that the agreement gate takes every value.
+            let tex = |k: f32| {
+                [0.0f32, 1.0, 2.0].map(|c| {
+                    Plane::from_fn(w, h, |x, y| {
+                        let v = 0.5 + 0.6 * ((x as f32 * 0.41 + c) * (y as f32 * 0.27 - c)).sin();
+                        let d = k * (x as f32 / w as f32).powi(2) * ((x * 7 + y * 3) as f32).cos();
+                        (v + d).clamp(0.0, 1.0)
+                    })
+                })
+            };
+            let (a, b) = (Packed::new(&tex(0.0)), Packed::new(&tex(0.3)));
+            let grid = (7usize, 6usize);
+            let field = |s: f32| Flow {
+                u: Plane::from_fn(grid.0, grid.1, |x, y| s * (x as f32 - 3.0) * 3.0 + y as f32),
+                v: Plane::from_fn(grid.0, grid.1, |x, y| s * (y as f32 - 2.5) * 4.0 - x as f32),
+            };
+            let (da, db) = (field(1.3), field(-0.9));
+            let except: Vec<bool> = (0..grid.0 * grid.1).map(|k| k % 3 == 1).collect();
+            for t in [0.0f32, 0.3, 0.5, 1.0] {
+                for (tol, ex) in [(0.0, None), (0.04, None), (0.04, Some(&except[..]))] {
+                    let agree = Agreement { tol, except: ex };
+                    let simd = Frame::new(&a, &b, &da, &db, t, 0.05, None, agree);
+                    let mut scalar = Frame::new(&a, &b, &da, &db, t, 0.05, None, agree);
+                    if simd.simd.is_none() {
+                        eprintln!("no AVX2 on this CPU: nothing to compare");
+                        return;
+                    }
+                    scalar.simd = None;
+                    let planar = |f: &Frame<'_>| {
+                        let mut o = vec![0.0f32; 3 * w * h];
+                        f.render(FrameOut::Planar(&mut o));
+                        o
+                    };
+                    let bytes = |f: &Frame<'_>| {
+                        let mut o = vec![0u8; 3 * w * h];
+                        f.render(FrameOut::Rgb8(&mut o));
+                        o
+                    };
+                    let (got, want) = (planar(&simd), planar(&scalar));
+                    for (i, (g, e)) in got.iter().zip(&want).enumerate() {
+                        assert!(g == e, "{w}x{h} t {t} tol {tol} float {i}: {g} vs {e}");
+                    }
+                    assert_eq!(bytes(&simd), bytes(&scalar), "{w}x{h} t {t} tol {tol}");
+                    compared += 1;
+                }
+            }
+        }
+        assert_eq!(compared, 48);
     }
 
     /// Agreement averaging: the renderer equals its per-pixel formula; views that show the same
