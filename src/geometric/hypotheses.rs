@@ -27,12 +27,21 @@
 //! interpolated value is a mixture again): 1.1 ms less per frame at 640×480, hard test split
 //! objects 30.27 → 30.26 dB, camera and mean unchanged. The window averages only the tested
 //! cells' costs (the untested ones, where no hypothesis moves a sample, used to be evaluated
-//! for the sums alone): 0.5–1 ms less per frame, objects −0.01 dB on both test splits.
+//! for the sums alone): 0.5–1 ms less per frame, objects −0.01 dB on both test splits. Where
+//! the CPU has AVX2, a cell's hypotheses are scored eight at a time (`avx2`, the same costs bit
+//! for bit as the scalar loop).
 
 use super::sample::Packed;
 use crate::flow::dis::Flow;
 use crate::flow::plane::Plane;
 use rayon::prelude::*;
+
+#[cfg(target_arch = "x86_64")]
+mod avx2;
+
+/// The most hypotheses per cell the AVX2 costs take (two radii: 32).
+#[cfg(target_arch = "x86_64")]
+const MAX_SLOTS: usize = 64;
 
 /// Tunables of the hypothesis selection.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -256,6 +265,23 @@ pub fn select(
     t: f32,
     p: &HypothesisParams,
 ) -> (Flow, Flow) {
+    select_with(da, db, v, b, (w, h), t, p, true)
+}
+
+/// [`select`], with the AVX2 costs where the CPU has them when `simd`.
+#[allow(clippy::too_many_arguments)]
+fn select_with(
+    da: &Flow,
+    db: &Flow,
+    v: &(Flow, Flow),
+    b: &Boundaries,
+    (w, h): (usize, usize),
+    t: f32,
+    p: &HypothesisParams,
+    simd: bool,
+) -> (Flow, Flow) {
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = simd;
     let (views, kink) = (&b.views, &b.kink);
     let (gw, gh) = (da.u.w, da.u.h);
     let (vw, vh) = (v.0.u.w, v.0.u.h);
@@ -281,6 +307,9 @@ pub fn select(
     };
     let radii = &b.radii;
     let n_hyp = 1 + 2 * DIRS.len() * radii.len();
+    // The AVX2 costs where the CPU has them (at most `MAX_SLOTS` hypotheses, 8 per step).
+    #[cfg(target_arch = "x86_64")]
+    let simd = simd && n_hyp - 1 <= MAX_SLOTS && super::sample::avx2::enabled();
     // Hypothesis slot `i ≥ 1` → (radius, direction, field).
     let slot = |i: usize| {
         let j = i - 1;
@@ -342,6 +371,39 @@ pub fn select(
                 let u0a = v.0.u.sample2(&v.0.v, ca.0, ca.1);
                 let u0b = v.1.u.sample2(&v.1.v, cb.0, cb.1);
                 let lever = (qa.1 / hm - t).abs().max((1.0 - qb.1 / hm - t).abs()) + 0.05;
+                #[cfg(target_arch = "x86_64")]
+                if simd {
+                    let (mut ux, mut uy) = ([0.0f32; MAX_SLOTS], [0.0f32; MAX_SLOTS]);
+                    let mut i = 0;
+                    for &r in radii {
+                        for &(dx, dy) in &DIRS {
+                            for (field, c) in [(&v.0, ca), (&v.1, cb)] {
+                                (ux[i], uy[i]) =
+                                    field.u.nearest2(&field.v, c.0 + r * dx, c.1 + r * dy);
+                                i += 1;
+                            }
+                        }
+                    }
+                    let cell = avx2::Cell {
+                        px,
+                        py,
+                        t,
+                        hm,
+                        wm,
+                        hmax,
+                        kx,
+                        ky,
+                        lever,
+                        min_shift,
+                        u0a,
+                        u0b,
+                        c0,
+                    };
+                    let out = &mut crow[base + 1..base + n_hyp];
+                    // SAFETY: `simd` holds only where the CPU has AVX2.
+                    unsafe { avx2::costs((&views.0, &views.1), &cell, &ux[..i], &uy[..i], out) };
+                    continue;
+                }
                 let near = |u: (f32, f32), w: (f32, f32)| {
                     (u.0 - w.0).abs().max((u.1 - w.1).abs()) * lever < min_shift
                 };
@@ -661,6 +723,69 @@ mod tests {
         // The test ran: some cells took a hypothesis.
         let ((_, _), _, (da, _)) = stripes(64, 48, 0.2);
         assert!(fresh[0].iter().zip(&da.u.data).any(|(a, b)| a != b));
+    }
+
+    /// The AVX2 costs equal the scalar loop's, every slot of every tested cell, and so do the
+    /// selected offsets: velocities with vertical components up to the frame's height (both
+    /// branches of `positions`), hypotheses that leave the frame, and ones that move nothing.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn simd_costs_equal_the_scalar_loop() {
+        if !super::super::sample::avx2::enabled() {
+            eprintln!("no AVX2 on this CPU: nothing to compare");
+            return;
+        }
+        let (w, h) = (64usize, 48usize);
+        let hp = HypothesisParams::default();
+        let ((a, b), _, _) = stripes(w, h, 0.5);
+        let va = flow(w, h, |x, y| match (x < 24, y < 20, x < 44) {
+            (true, _, _) => (3.0, -8.0),
+            (false, true, _) => (-12.0, 15.0),
+            (false, false, true) => (20.0, 46.0),
+            _ => (-30.0, -47.5),
+        });
+        let vb = flow(w, h, |x, y| {
+            if (x + y) % 29 < 14 {
+                (9.0, 5.0)
+            } else {
+                (-25.0, 30.0)
+            }
+        });
+        let v = (va, vb);
+        let bd = Boundaries::new(&v, (&a, &b), &hp);
+        let (mut outside, mut moved) = (0usize, 0usize);
+        for t in [0.0f32, 0.3, 0.5, 0.9] {
+            let grid = (w / 2, h / 2);
+            let da = super::super::sample::offsets(&v.0, (w, h), grid, t, false, 3);
+            let db = super::super::sample::offsets(&v.1, (w, h), grid, t, true, 3);
+            // On a fresh thread each: the costs stay in its scratch buffer.
+            let run = |simd: bool| {
+                std::thread::scope(|s| {
+                    s.spawn(|| {
+                        let (sa, sb) = select_with(&da, &db, &v, &bd, (w, h), t, &hp, simd);
+                        let costs = SCRATCH.with(|c| c.borrow().0.clone());
+                        ([sa.u.data, sa.v.data, sb.u.data, sb.v.data], costs)
+                    })
+                    .join()
+                    .expect("select on its own thread")
+                })
+            };
+            let ((fast, fast_costs), (slow, slow_costs)) = (run(true), run(false));
+            assert_eq!(fast_costs.len(), slow_costs.len());
+            for (i, (f, s)) in fast_costs.iter().zip(&slow_costs).enumerate() {
+                assert!(f == s, "t {t} slot {i}: {f} vs {s}");
+            }
+            assert_eq!(fast, slow, "t {t}: selected offsets");
+            let n_hyp = 1 + 16 * bd.radii.len();
+            for cell in slow_costs.chunks(n_hyp) {
+                outside += cell[1..].iter().filter(|&&c| c == 1.0).count();
+                moved += cell[1..]
+                    .iter()
+                    .filter(|&&c| c != cell[0] && c != 1.0)
+                    .count();
+            }
+        }
+        assert!(outside > 0 && moved > 0, "outside {outside}, moved {moved}");
     }
 
     /// The test compares colour, not only brightness: a scene of iso-luminant hue stripes
