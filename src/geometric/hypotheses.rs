@@ -39,10 +39,6 @@ use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
 mod avx2;
 
-/// The most hypotheses per cell the AVX2 costs take (two radii: 32).
-#[cfg(target_arch = "x86_64")]
-const MAX_SLOTS: usize = 64;
-
 /// Tunables of the hypothesis selection.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct HypothesisParams {
@@ -307,9 +303,9 @@ fn select_with(
     };
     let radii = &b.radii;
     let n_hyp = 1 + 2 * DIRS.len() * radii.len();
-    // The AVX2 costs where the CPU has them (at most `MAX_SLOTS` hypotheses, 8 per step).
+    // The AVX2 costs where the CPU has them (16 hypotheses per radius, 8 per step).
     #[cfg(target_arch = "x86_64")]
-    let simd = simd && n_hyp - 1 <= MAX_SLOTS && super::sample::avx2::enabled();
+    let simd = simd && super::sample::avx2::enabled();
     // Hypothesis slot `i ≥ 1` → (radius, direction, field).
     let slot = |i: usize| {
         let j = i - 1;
@@ -353,6 +349,7 @@ fn select_with(
         .enumerate()
         .for_each(|(gy, crow)| {
             let py = (gy as f32 + 0.5) * sy - 0.5;
+            let (mut ux, mut uy) = (Vec::with_capacity(n_hyp), Vec::with_capacity(n_hyp));
             for gx in 0..gw {
                 let px = (gx as f32 + 0.5) * sx - 0.5;
                 let k = gy * gw + gx;
@@ -371,19 +368,21 @@ fn select_with(
                 let u0a = v.0.u.sample2(&v.0.v, ca.0, ca.1);
                 let u0b = v.1.u.sample2(&v.1.v, cb.0, cb.1);
                 let lever = (qa.1 / hm - t).abs().max((1.0 - qb.1 / hm - t).abs()) + 0.05;
-                #[cfg(target_arch = "x86_64")]
-                if simd {
-                    let (mut ux, mut uy) = ([0.0f32; MAX_SLOTS], [0.0f32; MAX_SLOTS]);
-                    let mut i = 0;
-                    for &r in radii {
-                        for &(dx, dy) in &DIRS {
-                            for (field, c) in [(&v.0, ca), (&v.1, cb)] {
-                                (ux[i], uy[i]) =
-                                    field.u.nearest2(&field.v, c.0 + r * dx, c.1 + r * dy);
-                                i += 1;
-                            }
+                // The neighbours' velocities, in slot order (radius, direction, field).
+                ux.clear();
+                uy.clear();
+                for &r in radii {
+                    for &(dx, dy) in &DIRS {
+                        for (field, c) in [(&v.0, ca), (&v.1, cb)] {
+                            let u = field.u.nearest2(&field.v, c.0 + r * dx, c.1 + r * dy);
+                            ux.push(u.0);
+                            uy.push(u.1);
                         }
                     }
+                }
+                let out = &mut crow[base + 1..base + n_hyp];
+                #[cfg(target_arch = "x86_64")]
+                if simd {
                     let cell = avx2::Cell {
                         px,
                         py,
@@ -399,28 +398,21 @@ fn select_with(
                         u0b,
                         c0,
                     };
-                    let out = &mut crow[base + 1..base + n_hyp];
                     // SAFETY: `simd` holds only where the CPU has AVX2.
-                    unsafe { avx2::costs((&views.0, &views.1), &cell, &ux[..i], &uy[..i], out) };
+                    unsafe { avx2::costs((&views.0, &views.1), &cell, &ux, &uy, out) };
                     continue;
                 }
                 let near = |u: (f32, f32), w: (f32, f32)| {
                     (u.0 - w.0).abs().max((u.1 - w.1).abs()) * lever < min_shift
                 };
-                let mut i = 1;
-                for &r in radii {
-                    for &(dx, dy) in &DIRS {
-                        for (field, c) in [(&v.0, ca), (&v.1, cb)] {
-                            let u = field.u.nearest2(&field.v, c.0 + r * dx, c.1 + r * dy);
-                            crow[base + i] = if near(u, u0a) && near(u, u0b) {
-                                c0
-                            } else {
-                                let (ha, hb) = positions(px, py, u, t, hm);
-                                cost(ha, hb)
-                            };
-                            i += 1;
-                        }
-                    }
+                for ((o, &x), &y) in out.iter_mut().zip(&ux).zip(&uy) {
+                    let u = (x, y);
+                    *o = if near(u, u0a) && near(u, u0b) {
+                        c0
+                    } else {
+                        let (ha, hb) = positions(px, py, u, t, hm);
+                        cost(ha, hb)
+                    };
                 }
             }
         });
