@@ -362,6 +362,7 @@ fn psnr(a: &Tensor, b: &Tensor) -> f64 {
 }
 
 pub fn run(a: BenchArgs) -> Result<()> {
+    crate::alloc::keep_freed_memory();
     crate::threads::apply(a.threads)?;
     let device = a.device.resolve()?;
     let threads = tch::get_num_threads();

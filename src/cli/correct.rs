@@ -75,6 +75,7 @@ impl TimingArgs {
 }
 
 pub fn run(a: CorrectArgs) -> Result<()> {
+    crate::alloc::keep_freed_memory();
     let timing = a.timing.spec()?;
     let t2b = imageio::read(&a.t2b)?;
     let mut b2t = imageio::read(&a.b2t)?;

@@ -163,6 +163,7 @@ fn watch_signals(stop: Arc<AtomicBool>) {
 }
 
 pub fn run(a: CorrectVideoArgs) -> Result<()> {
+    crate::alloc::keep_freed_memory();
     let job = a.job()?;
     if let Some(note) = a.model.spec(a.method).auto_note() {
         tracing::info!("{note}");

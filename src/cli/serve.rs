@@ -197,6 +197,7 @@ impl ServeArgs {
 }
 
 pub fn run(a: ServeArgs) -> Result<()> {
+    crate::alloc::keep_freed_memory();
     let (engine_cfg, server_cfg) = a.configs()?;
     let keys = a
         .api_keys_file
