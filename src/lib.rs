@@ -21,8 +21,9 @@
 //!   RGB/BGR convention, which calls make which frames, what a corrector reports.
 //! * [`imageio`]: decoding (8/16-bit PNG, JPEG, gray or RGB) and encoding frames.
 //! * [`device`]: run-time CPU/CUDA selection.
+//! * [`simd`]: the run-time switch of the AVX2 loops (`DRSC_SIMD=off`).
 //! * [`threads`]: thread budgets (cores from cgroup quotas, split across workers).
-//! * [`alloc`]: allocator tunables for the tensor-heavy batch jobs.
+//! * [`alloc`]: allocator tunables for the tensor-heavy commands (serve, correct, train, eval, bench).
 //! * [`timing`]: frame-time requests (`frames | times | fps + readout_us`) and `frames.json`.
 //! * [`video`]: video in and out through ffmpeg (probe, streaming decoder and encoder).
 //! * [`rig`]: rig calibration (`rig.json`: orientation, homography, gain/offset), estimation
@@ -57,6 +58,7 @@ pub mod proto;
 pub mod rig;
 pub mod schedule;
 pub mod server;
+pub mod simd;
 pub mod threads;
 pub mod timing;
 pub mod train;

@@ -19,9 +19,15 @@
 //!    patch-grid artefacts without blurring across edges (edge-aware smoothness weights).
 //!
 //! Rows of patches and pixels run in parallel (rayon, in the caller's pool: [`super::par`]).
+//! Where the CPU has AVX2, the 8 × 8 patch search, the densification and the refinement's
+//! Jacobi sweeps run eight lanes at a time (`avx2`: the same flow bit for bit,
+//! [`crate::simd::avx2`]).
 
 use super::plane::Plane;
 use rayon::prelude::*;
+
+#[cfg(target_arch = "x86_64")]
+mod avx2;
 
 /// Parameters of [`dis_flow`]. Defaults chosen by EPE on the `valid` split of a `drsc synth`
 /// set (README, "Flow estimators").
@@ -84,6 +90,12 @@ impl Flow {
 
 /// Backward flow from `a` to `b` (`a(x) ≈ b(x + f(x))`), both gray planes of one size in [0, 1].
 pub fn dis_flow(a: &Plane, b: &Plane, p: &DisParams) -> Flow {
+    dis_flow_with(a, b, p, crate::simd::avx2())
+}
+
+/// [`dis_flow`] with the AVX2 loops on (`simd`, where the CPU has AVX2) or off: the same flow.
+pub fn dis_flow_with(a: &Plane, b: &Plane, p: &DisParams, simd: bool) -> Flow {
+    let simd = simd && crate::simd::avx2();
     assert_eq!(
         (a.w, a.h),
         (b.w, b.h),
@@ -106,9 +118,9 @@ pub fn dis_flow(a: &Plane, b: &Plane, p: &DisParams) -> Flow {
             None => Flow::zeros(la.w, la.h),
         };
         let ga = gradients(la);
-        let mut f = level(la, lb, &ga, init, p);
+        let mut f = level(la, lb, &ga, init, p, simd);
         for _ in 0..p.refine {
-            f = refine(la, &ga, lb, &f, p.refine_alpha);
+            f = refine(la, &ga, lb, &f, p.refine_alpha, simd);
         }
         flow = Some(f);
     }
@@ -238,6 +250,37 @@ impl Template {
         }
     }
 
+    /// [`Self::moments`] of the `n × n` patch of `b` at `(x0, y0)` shifted by `u` (`buf`: scratch
+    /// of `n²`), in one AVX2 pass where `simd` and the patch is 8 × 8 and inside `b`.
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    fn moments_at(
+        &self,
+        b: &Plane,
+        (x0, y0): (usize, usize),
+        n: usize,
+        u: [f32; 2],
+        buf: &mut [f32],
+        simd: bool,
+    ) -> [f32; 4] {
+        #[cfg(target_arch = "x86_64")]
+        if simd && n == avx2::N && self.t.len() == n * n {
+            let (bx, by) = (x0 as f32 + u[0], y0 as f32 + u[1]);
+            if bx >= 0.0 && by >= 0.0 && (bx as usize) + n < b.w && (by as usize) + n < b.h {
+                let (ix, iy) = (bx as usize, by as usize);
+                // SAFETY: `simd` implies AVX2 (`dis_flow_with`); the patch and its right and
+                // lower neighbour pixels are inside `b` (just tested), the template is 8 × 8.
+                return unsafe {
+                    avx2::moments8(b, (ix, iy), (bx - ix as f32, by - iy as f32), self)
+                };
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = simd;
+        warped_patch(b, x0, y0, n, u, buf);
+        self.moments(buf)
+    }
+
     /// `[Σd, Σd², Σgx·d, Σgy·d]` of `d = w − t` over the warped patch `w`, in eight independent
     /// lanes (vectorised, and no serial chain of additions bounds the speed). Since the
     /// gradients are mean-free, `Σgx·d` is also their product with the mean-normalised residual.
@@ -288,7 +331,14 @@ fn ssd(m: &[f32; 4], len: usize) -> (f32, f32) {
 }
 
 /// Patch search + densification at one level, starting from the dense `init`.
-fn level(a: &Plane, b: &Plane, (gx, gy): &(Plane, Plane), init: Flow, p: &DisParams) -> Flow {
+fn level(
+    a: &Plane,
+    b: &Plane,
+    (gx, gy): &(Plane, Plane),
+    init: Flow,
+    p: &DisParams,
+    simd: bool,
+) -> Flow {
     let n = p.patch.min(a.w).min(a.h).max(1);
     let xs = origins(a.w, n, p.stride.max(1));
     let ys = origins(a.h, n, p.stride.max(1));
@@ -326,7 +376,7 @@ fn level(a: &Plane, b: &Plane, (gx, gy): &(Plane, Plane), init: Flow, p: &DisPar
                     if r > 0 {
                         cands.push(fl[(r - 1) * nx + c]);
                     }
-                    let (u, dm) = search(tpl, b, x0, y0, n, &cands, it_fwd, &mut buf);
+                    let (u, dm) = search(tpl, b, (x0, y0), n, &cands, it_fwd, &mut buf, simd);
                     fl[r * nx + c] = u;
                     off[r * nx + c] = dm;
                 }
@@ -347,13 +397,13 @@ fn level(a: &Plane, b: &Plane, (gx, gy): &(Plane, Plane), init: Flow, p: &DisPar
                     if r + 1 < rows {
                         cands.push(fl[(r + 1) * nx + c]);
                     }
-                    let (u, dm) = search(tpl, b, x0, y0, n, &cands, it_bwd, &mut buf);
+                    let (u, dm) = search(tpl, b, (x0, y0), n, &cands, it_bwd, &mut buf, simd);
                     fl[r * nx + c] = u;
                     off[r * nx + c] = dm;
                 }
             }
         });
-    densify(a, b, &xs, &ys, n, &flows, &offsets)
+    densify(a, b, (&xs, &ys), n, (&flows, &offsets), simd)
 }
 
 /// Inverse-compositional Gauss–Newton for one patch from the best of `cands`; returns the flow
@@ -362,19 +412,18 @@ fn level(a: &Plane, b: &Plane, (gx, gy): &(Plane, Plane), init: Flow, p: &DisPar
 fn search(
     tpl: &Template,
     b: &Plane,
-    x0: usize,
-    y0: usize,
+    at: (usize, usize),
     n: usize,
     cands: &[[f32; 2]],
     iterations: usize,
     buf: &mut [f32],
+    simd: bool,
 ) -> ([f32; 2], f32) {
     let len = n * n;
     // (flow, SSD, offset, moments) of the best position so far.
     let mut best = (cands[0], f32::INFINITY, 0.0f32, [0.0f32; 4]);
     for &c in cands {
-        warped_patch(b, x0, y0, n, c, buf);
-        let m = tpl.moments(buf);
+        let m = tpl.moments_at(b, at, n, c, buf, simd);
         let (s, dm) = ssd(&m, len);
         if s < best.1 {
             best = (c, s, dm, m);
@@ -389,8 +438,7 @@ fn search(
     let mut m = best.3;
     for it in 0..=iterations {
         if it > 0 {
-            warped_patch(b, x0, y0, n, u, buf);
-            m = tpl.moments(buf);
+            m = tpl.moments_at(b, at, n, u, buf, simd);
             let (s, dm) = ssd(&m, len);
             if s < best.1 {
                 best = (u, s, dm, m);
@@ -403,8 +451,7 @@ fn search(
         let du = [inv[0] * bx + inv[1] * by, inv[1] * bx + inv[2] * by];
         u = [u[0] - du[0], u[1] - du[1]];
         if du[0] * du[0] + du[1] * du[1] < 1e-4 {
-            warped_patch(b, x0, y0, n, u, buf);
-            let (s, dm) = ssd(&tpl.moments(buf), len);
+            let (s, dm) = ssd(&tpl.moments_at(b, at, n, u, buf, simd), len);
             if s < best.1 {
                 best = (u, s, dm, m);
             }
@@ -437,12 +484,13 @@ fn cover(origins: &[usize], len: usize, n: usize) -> Vec<(usize, usize)> {
 fn densify(
     a: &Plane,
     b: &Plane,
-    xs: &[usize],
-    ys: &[usize],
+    (xs, ys): (&[usize], &[usize]),
     n: usize,
-    flows: &[[f32; 2]],
-    offsets: &[f32],
+    (flows, offsets): (&[[f32; 2]], &[f32]),
+    simd: bool,
 ) -> Flow {
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = simd;
     let (w, h) = (a.w, a.h);
     let cy = cover(ys, h, n);
     let nx = xs.len();
@@ -460,6 +508,29 @@ fn densify(
                 for (c, &x0) in xs.iter().enumerate() {
                     let k = r * nx + c;
                     let (f, off) = (flows[k], offsets[k]);
+                    let (bx, by) = (x0 as f32 + f[0], y as f32 + f[1]);
+                    let inside =
+                        bx >= 0.0 && by >= 0.0 && (bx as usize) + n < w && (by as usize) + 1 < h;
+                    #[cfg(target_arch = "x86_64")]
+                    if simd && inside && n == avx2::N {
+                        let (ix, iy) = (bx as usize, by as usize);
+                        let seg = x0..x0 + n;
+                        // SAFETY: `simd` implies AVX2 (`dis_flow_with`); the samples and their
+                        // right and lower neighbours are inside `b` (`inside`), the patch's
+                        // segment inside the row.
+                        unsafe {
+                            avx2::densify8(
+                                b,
+                                (ix, iy),
+                                (bx - ix as f32, by - iy as f32),
+                                &arow[seg.clone()],
+                                off,
+                                f,
+                                (&mut ur[seg.clone()], &mut vr[seg.clone()], &mut sw[seg]),
+                            )
+                        };
+                        continue;
+                    }
                     let mut add = |x: usize, val: f32| {
                         let d = val - arow[x] - off;
                         let wt = 1.0 / (255.0 * d.abs()).max(1.0);
@@ -467,8 +538,7 @@ fn densify(
                         vr[x] += wt * f[1];
                         sw[x] += wt;
                     };
-                    let (bx, by) = (x0 as f32 + f[0], y as f32 + f[1]);
-                    if bx >= 0.0 && by >= 0.0 && (bx as usize) + n < w && (by as usize) + 1 < h {
+                    if inside {
                         let (ix, iy) = (bx as usize, by as usize);
                         bilinear_row(b, (ix, iy), (bx - ix as f32, by - iy as f32), &mut seg);
                         for (i, &val) in seg.iter().enumerate() {
@@ -493,10 +563,104 @@ fn densify(
     }
 }
 
+/// The linear system of a refinement step, per pixel: the inverse matrix `i11, i12, i22`, the
+/// right-hand side `cu, cv` without the neighbours' increments, and the edge weights to the
+/// right (`er`) and lower (`ed`) neighbour (0 past the border).
+struct JacobiSystem<'a> {
+    i11: &'a [f32],
+    i12: &'a [f32],
+    i22: &'a [f32],
+    cu: &'a [f32],
+    cv: &'a [f32],
+    er: &'a [f32],
+    ed: &'a [f32],
+    w: usize,
+    h: usize,
+}
+
+impl JacobiSystem<'_> {
+    /// One Jacobi sweep of row `y`: the increments `d` → the row's new increments `out`.
+    fn sweep_row(
+        &self,
+        y: usize,
+        d: (&[f32], &[f32]),
+        (ou, ov): (&mut [f32], &mut [f32]),
+        simd: bool,
+    ) {
+        let (w, h) = (self.w, self.h);
+        let mut x = 0;
+        while x < w {
+            #[cfg(target_arch = "x86_64")]
+            if simd && x > 0 && y > 0 && y + 1 < h && x + 1 < w {
+                let refs = avx2::JacobiRefs {
+                    i11: self.i11,
+                    i12: self.i12,
+                    i22: self.i22,
+                    cu: self.cu,
+                    cv: self.cv,
+                    er: self.er,
+                    ed: self.ed,
+                    w,
+                };
+                // SAFETY: `simd` implies AVX2 (`dis_flow_with`); the pixels `x .. w − 1` of an
+                // inner row have their four neighbours inside the planes.
+                let done = unsafe {
+                    avx2::jacobi_interior(
+                        &refs,
+                        y * w + x,
+                        w - 1 - x,
+                        d,
+                        (&mut ou[x..], &mut ov[x..]),
+                    )
+                };
+                // The rest of the interior and the last pixel, one at a time.
+                for x in x + done..w {
+                    (ou[x], ov[x]) = self.update(x, y, d);
+                }
+                return;
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            let _ = simd;
+            (ou[x], ov[x]) = self.update(x, y, d);
+            x += 1;
+        }
+    }
+
+    /// The Jacobi update of pixel `(x, y)` from the increments `(du, dv)`.
+    #[inline]
+    fn update(&self, x: usize, y: usize, (du, dv): (&[f32], &[f32])) -> (f32, f32) {
+        let (w, h) = (self.w, self.h);
+        let k = y * w + x;
+        let (mut su, mut sv) = (self.cu[k], self.cv[k]);
+        if x > 0 {
+            let e = self.er[k - 1];
+            su += e * du[k - 1];
+            sv += e * dv[k - 1];
+        }
+        if x + 1 < w {
+            let e = self.er[k];
+            su += e * du[k + 1];
+            sv += e * dv[k + 1];
+        }
+        if y > 0 {
+            let e = self.ed[k - w];
+            su += e * du[k - w];
+            sv += e * dv[k - w];
+        }
+        if y + 1 < h {
+            let e = self.ed[k];
+            su += e * du[k + w];
+            sv += e * dv[k + w];
+        }
+        let (i11, i12, i22) = (self.i11[k], self.i12[k], self.i22[k]);
+        (i11 * su + i12 * sv, i12 * su + i22 * sv)
+    }
+}
+
 /// One refinement step: re-linearise brightness constancy at `f`, robust data and edge-aware
 /// smoothness weights, then Jacobi iterations of the resulting linear system. `ga`: the
 /// gradients of `a`.
-fn refine(a: &Plane, ga: &(Plane, Plane), b: &Plane, f: &Flow, alpha: f32) -> Flow {
+fn refine(a: &Plane, ga: &(Plane, Plane), b: &Plane, f: &Flow, alpha: f32, simd: bool) -> Flow {
     let (w, h) = (a.w, a.h);
     if w < 3 || h < 3 {
         return f.clone();
@@ -540,46 +704,64 @@ fn refine(a: &Plane, ga: &(Plane, Plane), b: &Plane, f: &Flow, alpha: f32) -> Fl
     // the current flow), averaged gradient `g`, temporal difference `gt` and the sum `sw` of
     // its edge weights, `[d·g gᵀ + sw·I] δ = Σ e·(f_n + δ_n − f) − d·g·gt`; we keep the
     // inverse matrix and the right-hand side without the neighbours' `δ_n`.
-    let mut consts = vec![[0.0f32; 5]; n];
-    consts.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
-        for (x, c) in row.iter_mut().enumerate() {
-            let k = y * w + x;
-            let gx = 0.5 * (ga.0.data[k] + bx.data[k]);
-            let gy = 0.5 * (ga.1.data[k] + by.data[k]);
-            let gt = bw.data[k] - a.data[k];
-            let d = 1.0 / (gt * gt + eps * eps).sqrt();
-            let (fu, fv) = (&f.u.data, &f.v.data);
-            let (mut su, mut sv, mut sw) = (0.0f32, 0.0f32, 0.0f32);
-            let mut add = |kn: usize, e: f32| {
-                su += e * (fu[kn] - fu[k]);
-                sv += e * (fv[kn] - fv[k]);
-                sw += e;
-            };
-            if x > 0 {
-                add(k - 1, er.data[k - 1]);
-            }
-            if x + 1 < w {
-                add(k + 1, er.data[k]);
-            }
-            if y > 0 {
-                add(k - w, ed.data[k - w]);
-            }
-            if y + 1 < h {
-                add(k + w, ed.data[k]);
-            }
-            let (a11, a12, a22) = (d * gx * gx + sw, d * gx * gy, d * gy * gy + sw);
-            let det = a11 * a22 - a12 * a12;
-            if det.abs() > 1e-12 {
-                *c = [
-                    a22 / det,
-                    -a12 / det,
-                    a11 / det,
-                    su - d * gx * gt,
-                    sv - d * gy * gt,
-                ];
-            }
-        }
-    });
+    // One plane per coefficient: `[i11, i12, i22, cu, cv]`.
+    let mut consts: [Vec<f32>; 5] = std::array::from_fn(|_| vec![0.0f32; n]);
+    {
+        let [c11, c12, c22, ccu, ccv] = &mut consts;
+        c11.par_chunks_mut(w)
+            .zip(c12.par_chunks_mut(w))
+            .zip(c22.par_chunks_mut(w))
+            .zip(ccu.par_chunks_mut(w).zip(ccv.par_chunks_mut(w)))
+            .enumerate()
+            .for_each(|(y, (((r11, r12), r22), (rcu, rcv)))| {
+                for x in 0..w {
+                    let k = y * w + x;
+                    let gx = 0.5 * (ga.0.data[k] + bx.data[k]);
+                    let gy = 0.5 * (ga.1.data[k] + by.data[k]);
+                    let gt = bw.data[k] - a.data[k];
+                    let d = 1.0 / (gt * gt + eps * eps).sqrt();
+                    let (fu, fv) = (&f.u.data, &f.v.data);
+                    let (mut su, mut sv, mut sw) = (0.0f32, 0.0f32, 0.0f32);
+                    let mut add = |kn: usize, e: f32| {
+                        su += e * (fu[kn] - fu[k]);
+                        sv += e * (fv[kn] - fv[k]);
+                        sw += e;
+                    };
+                    if x > 0 {
+                        add(k - 1, er.data[k - 1]);
+                    }
+                    if x + 1 < w {
+                        add(k + 1, er.data[k]);
+                    }
+                    if y > 0 {
+                        add(k - w, ed.data[k - w]);
+                    }
+                    if y + 1 < h {
+                        add(k + w, ed.data[k]);
+                    }
+                    let (a11, a12, a22) = (d * gx * gx + sw, d * gx * gy, d * gy * gy + sw);
+                    let det = a11 * a22 - a12 * a12;
+                    if det.abs() > 1e-12 {
+                        r11[x] = a22 / det;
+                        r12[x] = -a12 / det;
+                        r22[x] = a11 / det;
+                        rcu[x] = su - d * gx * gt;
+                        rcv[x] = sv - d * gy * gt;
+                    }
+                }
+            });
+    }
+    let sys = JacobiSystem {
+        i11: &consts[0],
+        i12: &consts[1],
+        i22: &consts[2],
+        cu: &consts[3],
+        cv: &consts[4],
+        er: &er.data,
+        ed: &ed.data,
+        w,
+        h,
+    };
     let mut du = vec![0.0f32; n];
     let mut dv = vec![0.0f32; n];
     let (mut nu, mut nv) = (du.clone(), dv.clone());
@@ -587,35 +769,7 @@ fn refine(a: &Plane, ga: &(Plane, Plane), b: &Plane, f: &Flow, alpha: f32) -> Fl
         nu.par_chunks_mut(w)
             .zip(nv.par_chunks_mut(w))
             .enumerate()
-            .for_each(|(y, (ou, ov))| {
-                for x in 0..w {
-                    let k = y * w + x;
-                    let [i11, i12, i22, cu, cv] = consts[k];
-                    let (mut su, mut sv) = (cu, cv);
-                    if x > 0 {
-                        let e = er.data[k - 1];
-                        su += e * du[k - 1];
-                        sv += e * dv[k - 1];
-                    }
-                    if x + 1 < w {
-                        let e = er.data[k];
-                        su += e * du[k + 1];
-                        sv += e * dv[k + 1];
-                    }
-                    if y > 0 {
-                        let e = ed.data[k - w];
-                        su += e * du[k - w];
-                        sv += e * dv[k - w];
-                    }
-                    if y + 1 < h {
-                        let e = ed.data[k];
-                        su += e * du[k + w];
-                        sv += e * dv[k + w];
-                    }
-                    ou[x] = i11 * su + i12 * sv;
-                    ov[x] = i12 * su + i22 * sv;
-                }
-            });
+            .for_each(|(y, out)| sys.sweep_row(y, (&du, &dv), out, simd));
         std::mem::swap(&mut du, &mut nu);
         std::mem::swap(&mut dv, &mut nv);
     }
@@ -720,6 +874,60 @@ mod tests {
                 (m[2] - bx).abs() < 1e-5 && (m[3] - by).abs() < 1e-5,
                 "n {n}: gradient terms"
             );
+        }
+    }
+
+    /// The AVX2 loops (patch search, densification, Jacobi sweeps) give the scalar flow bit
+    /// for bit: a motion boundary, motion that carries patches past the image border, a size
+    /// that is no multiple of eight, a brightness offset, and a patch size the kernels leave
+    /// to the scalar code.
+    #[test]
+    fn simd_flow_equals_the_scalar_flow() {
+        if !crate::simd::avx2() {
+            eprintln!("no AVX2 here (or DRSC_SIMD=off): only the scalar flow runs");
+            return;
+        }
+        let (w, h) = (101, 77);
+        let (a0, a1) = (texture(w, h, 0.0, 0.0), texture(w, h, -6.3, 2.7));
+        let a = a0.clone();
+        let b = Plane::from_fn(w, h, |x, y| {
+            if (x as f32) < 0.6 * w as f32 - 0.2 * y as f32 {
+                a0.at((x + 2).min(w - 1), y) + 0.03
+            } else {
+                a1.at(x, y)
+            }
+        });
+        for p in [
+            DisParams::default(),
+            DisParams {
+                refine: 2,
+                iterations: 7,
+                ..DisParams::default()
+            },
+            DisParams {
+                patch: 12,
+                stride: 5,
+                ..DisParams::default()
+            },
+        ] {
+            for (x, y) in [(&a, &b), (&b, &a)] {
+                let (s, v) = (
+                    dis_flow_with(x, y, &p, false),
+                    dis_flow_with(x, y, &p, true),
+                );
+                let bits = |f: &Flow| -> Vec<u32> {
+                    f.u.data
+                        .iter()
+                        .chain(&f.v.data)
+                        .map(|x| x.to_bits())
+                        .collect()
+                };
+                assert!(bits(&s) == bits(&v), "{p:?}: the AVX2 flow differs");
+                assert!(
+                    s.u.data.iter().any(|&u| u.abs() > 3.0),
+                    "{p:?}: no motion found"
+                );
+            }
         }
     }
 

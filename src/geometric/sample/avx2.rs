@@ -8,15 +8,10 @@
 
 use super::{Frame, Packed, RowOffsets, RowOut, RowWeights, NEGLIGIBLE};
 use std::arch::x86_64::*;
-use std::sync::OnceLock;
 
-/// Whether the AVX2 loop runs: the CPU has AVX2 and `DRSC_SIMD` is not `off` (read once).
+/// Whether the AVX2 loop runs ([`crate::simd::avx2`]).
 pub(in crate::geometric) fn enabled() -> bool {
-    static ON: OnceLock<bool> = OnceLock::new();
-    *ON.get_or_init(|| {
-        let off = std::env::var("DRSC_SIMD").is_ok_and(|v| v.eq_ignore_ascii_case("off"));
-        !off && std::arch::is_x86_feature_detected!("avx2")
-    })
+    crate::simd::avx2()
 }
 
 /// The per-column tables of a frame, as eight-lane loads: the offset grid's two columns and
