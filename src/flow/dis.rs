@@ -592,21 +592,11 @@ impl JacobiSystem<'_> {
         while x < w {
             #[cfg(target_arch = "x86_64")]
             if simd && x > 0 && y > 0 && y + 1 < h && x + 1 < w {
-                let refs = avx2::JacobiRefs {
-                    i11: self.i11,
-                    i12: self.i12,
-                    i22: self.i22,
-                    cu: self.cu,
-                    cv: self.cv,
-                    er: self.er,
-                    ed: self.ed,
-                    w,
-                };
                 // SAFETY: `simd` implies AVX2 (`dis_flow_with`); the pixels `x .. w − 1` of an
                 // inner row have their four neighbours inside the planes.
                 let done = unsafe {
                     avx2::jacobi_interior(
-                        &refs,
+                        self,
                         y * w + x,
                         w - 1 - x,
                         d,

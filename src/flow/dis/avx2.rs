@@ -8,7 +8,7 @@
 //! ([`crate::simd::avx2`]); the callers keep the scalar loops for other patch sizes and at the
 //! image borders.
 
-use super::{Plane, Template};
+use super::{JacobiSystem, Plane, Template};
 use std::arch::x86_64::*;
 
 /// The patch side the search kernel handles (one AVX2 register per patch row).
@@ -133,20 +133,6 @@ pub(super) unsafe fn densify8(
     _mm256_storeu_ps(ps, _mm256_add_ps(_mm256_loadu_ps(ps), wt));
 }
 
-/// The per-pixel system of a refinement step ([`super::refine`]), one plane per coefficient:
-/// the inverse matrix `i11, i12, i22` and the right-hand side `cu, cv` without the neighbours.
-pub(super) struct JacobiRefs<'a> {
-    pub i11: &'a [f32],
-    pub i12: &'a [f32],
-    pub i22: &'a [f32],
-    pub cu: &'a [f32],
-    pub cv: &'a [f32],
-    /// Edge weight to the right neighbour, to the lower one.
-    pub er: &'a [f32],
-    pub ed: &'a [f32],
-    pub w: usize,
-}
-
 /// The Jacobi update of the pixels `k0 .. k0 + 8·⌊len/8⌋` (indices into the whole plane), all of
 /// them interior (four neighbours), from the increments `du`, `dv` into `ou`, `ov` (the row's
 /// outputs, `ou[0]` is pixel `k0`). Returns how many pixels it did; the caller does the rest.
@@ -155,7 +141,7 @@ pub(super) struct JacobiRefs<'a> {
 /// The CPU has AVX2; every pixel in the range has its four neighbours inside the planes.
 #[target_feature(enable = "avx2")]
 pub(super) unsafe fn jacobi_interior(
-    s: &JacobiRefs,
+    s: &JacobiSystem,
     k0: usize,
     len: usize,
     (du, dv): (&[f32], &[f32]),
