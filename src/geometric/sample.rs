@@ -8,7 +8,7 @@
 //! other's is not read; the weights come from a per-row table, the pixels from RGB-packed
 //! copies of the views: [`Packed`]). Where the CPU has AVX2 that pass runs eight pixels at a
 //! time (`avx2`, chosen at run time, bit-identical to the scalar loop; `DRSC_SIMD=off` keeps the
-//! scalar one).
+//! scalar one), and so does the fixed point, eight grid points at a time (`fixed_avx2`).
 
 use crate::flow::dis::Flow;
 use crate::flow::plane::Plane;
@@ -16,6 +16,8 @@ use rayon::prelude::*;
 
 #[cfg(target_arch = "x86_64")]
 pub(super) mod avx2;
+#[cfg(target_arch = "x86_64")]
+mod fixed_avx2;
 
 /// Sample offsets `q − p` (full-resolution pixels) on a `gw × gh` grid for time `t`.
 /// `v`: velocity in full-resolution pixels per readout, on a `v.u.w × v.u.h` grid; both grids
@@ -45,16 +47,54 @@ pub fn offsets_at(
     b2t: bool,
     steps: usize,
 ) -> Flow {
+    offsets_at_with(v, (w, h), (xs, ys), t, b2t, steps, crate::simd::avx2())
+}
+
+/// [`offsets_at`] with the AVX2 loop (`simd`, where the CPU has AVX2) or the scalar one: the
+/// same offsets.
+fn offsets_at_with(
+    v: &Flow,
+    (w, h): (usize, usize),
+    (xs, ys): (&[f32], &[f32]),
+    t: f32,
+    b2t: bool,
+    steps: usize,
+    simd: bool,
+) -> Flow {
     let (lw, lh) = (xs.len(), ys.len());
     let (vx, vy) = (w as f32 / v.u.w as f32, h as f32 / v.u.h as f32);
     let hm = (h as f32 - 1.0).max(1.0);
     let mut du = vec![0.0f32; lw * lh];
     let mut dv = vec![0.0f32; lw * lh];
+    #[cfg(target_arch = "x86_64")]
+    let simd =
+        (simd && crate::simd::avx2() && fixed_avx2::fits(v)).then_some(fixed_avx2::FixedPoint {
+            v,
+            scale: (vx, vy),
+            hm,
+            t,
+            b2t,
+            steps,
+        });
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = simd;
     du.par_chunks_mut(lw.max(1))
         .zip(dv.par_chunks_mut(lw.max(1)))
         .zip(ys.par_iter())
         .for_each(|((ur, vr), &py)| {
-            for (xl, &px) in xs.iter().enumerate() {
+            #[allow(unused_mut)]
+            let mut first = 0;
+            #[cfg(target_arch = "x86_64")]
+            if let Some(fp) = &simd {
+                first = lw / 8 * 8;
+                for i in (0..first).step_by(8) {
+                    let (u8s, v8s) = (&mut ur[i..i + 8], &mut vr[i..i + 8]);
+                    // SAFETY: `simd` is set only where the CPU has AVX2 and the field fits
+                    // (`fixed_avx2::fits`); the slices hold eight values.
+                    unsafe { fixed_avx2::offsets8(fp, &xs[i..i + 8], py, u8s, v8s) };
+                }
+            }
+            for (xl, &px) in xs.iter().enumerate().skip(first) {
                 let (mut dx, mut dy) = (0.0f32, 0.0f32);
                 for _ in 0..steps {
                     let (qx, qy) = (px + dx, py + dy);
@@ -816,6 +856,54 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The AVX2 fixed point gives the scalar loop's offsets bit for bit: grids that are and are
+    /// not multiples of 8 wide, positions pushed off every side of the velocity field (clamped
+    /// reads), both views, several times, and a NaN in the field (kept, as the scalar loop does).
+    #[test]
+    fn simd_offsets_equal_the_scalar_loop() {
+        if !crate::simd::avx2() {
+            eprintln!("no AVX2 here (or DRSC_SIMD=off): only the scalar loop runs");
+            return;
+        }
+        let (fw, fh) = (23usize, 17usize);
+        let mut v = Flow {
+            u: Plane::from_fn(fw, fh, |x, y| {
+                40.0 * ((x as f32 * 0.37).sin() + 0.02 * y as f32)
+            }),
+            v: Plane::from_fn(fw, fh, |x, y| {
+                -30.0 * (y as f32 * 0.29 + x as f32 * 0.1).cos()
+            }),
+        };
+        v.u.data[5 * fw + 9] = f32::NAN;
+        let bits = |f: &Flow| -> Vec<u32> {
+            f.u.data
+                .iter()
+                .chain(&f.v.data)
+                .map(|x| if x.is_nan() { u32::MAX } else { x.to_bits() })
+                .collect()
+        };
+        let mut nan = false;
+        for (w, h) in [(160usize, 120usize), (101, 77)] {
+            for grid in [(16usize, 12usize), (21, 13), (5, 4)] {
+                let (sx, sy) = (w as f32 / grid.0 as f32, h as f32 / grid.1 as f32);
+                let xs: Vec<f32> = (0..grid.0).map(|x| (x as f32 + 0.5) * sx - 0.5).collect();
+                let ys: Vec<f32> = (0..grid.1).map(|y| (y as f32 + 0.5) * sy - 0.5).collect();
+                for b2t in [false, true] {
+                    for t in [0.0f32, 0.37, 1.0] {
+                        let run = |simd| offsets_at_with(&v, (w, h), (&xs, &ys), t, b2t, 3, simd);
+                        let (s, a) = (run(false), run(true));
+                        assert!(
+                            bits(&s) == bits(&a),
+                            "{w}x{h}, grid {grid:?}, b2t {b2t}, t {t}: the AVX2 offsets differ"
+                        );
+                        nan |= s.u.data.iter().any(|x| x.is_nan());
+                    }
+                }
+            }
+        }
+        assert!(nan, "the NaN in the field never reached an offset");
     }
 
     /// The AVX2 row loop renders exactly the scalar loop's frames (floats and bytes): widths
