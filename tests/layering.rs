@@ -11,6 +11,7 @@ const LAYERS: &[(&str, u32)] = &[
     ("alloc", 0),
     ("device", 0),
     ("threads", 0),
+    ("simd", 0),
     ("proto", 0),
     ("schedule", 0),
     ("geometry", 0),
