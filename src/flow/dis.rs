@@ -191,13 +191,25 @@ fn bilinear_row(b: &Plane, (ix, iy): (usize, usize), (fx, fy): (f32, f32), out: 
     }
 }
 
+/// `(⌊x⌋, ⌊y⌋)` where the bilinear taps of a run of `nx × ny` samples from `(x, y)` (the pixels
+/// up to `⌊x⌋ + nx`, `⌊y⌋ + ny`) are all inside `b`; `None` elsewhere, also for a NaN or a
+/// coordinate too large for `usize` arithmetic (a diverged patch: the clamped path takes it).
+#[inline]
+fn inside(b: &Plane, (x, y): (f32, f32), nx: usize, ny: usize) -> Option<(usize, usize)> {
+    if !(x >= 0.0 && y >= 0.0) {
+        return None;
+    }
+    let (ix, iy) = (x as usize, y as usize);
+    let fits = |i: usize, n: usize, side: usize| i.checked_add(n).is_some_and(|e| e < side);
+    (fits(ix, nx, b.w) && fits(iy, ny, b.h)).then_some((ix, iy))
+}
+
 /// `b` sampled at the patch at `(x0, y0)` shifted by `u`, into `out` (`patch²`, row-major).
 #[inline]
 fn warped_patch(b: &Plane, x0: usize, y0: usize, n: usize, u: [f32; 2], out: &mut [f32]) {
     let bx = x0 as f32 + u[0];
     let by = y0 as f32 + u[1];
-    if bx >= 0.0 && by >= 0.0 && (bx as usize) + n < b.w && (by as usize) + n < b.h {
-        let (ix, iy) = (bx as usize, by as usize);
+    if let Some((ix, iy)) = inside(b, (bx, by), n, n) {
         let (fx, fy) = (bx - ix as f32, by - iy as f32);
         for (j, o) in out[..n * n].chunks_exact_mut(n).enumerate() {
             bilinear_row(b, (ix, iy + j), (fx, fy), o);
@@ -266,8 +278,7 @@ impl Template {
         #[cfg(target_arch = "x86_64")]
         if simd && n == avx2::N && self.t.len() == n * n {
             let (bx, by) = (x0 as f32 + u[0], y0 as f32 + u[1]);
-            if bx >= 0.0 && by >= 0.0 && (bx as usize) + n < b.w && (by as usize) + n < b.h {
-                let (ix, iy) = (bx as usize, by as usize);
+            if let Some((ix, iy)) = inside(b, (bx, by), n, n) {
                 // SAFETY: `simd` implies AVX2 (`dis_flow_with`); the patch and its right and
                 // lower neighbour pixels are inside `b` (just tested), the template is 8 × 8.
                 return unsafe {
@@ -509,14 +520,12 @@ fn densify(
                     let k = r * nx + c;
                     let (f, off) = (flows[k], offsets[k]);
                     let (bx, by) = (x0 as f32 + f[0], y as f32 + f[1]);
-                    let inside =
-                        bx >= 0.0 && by >= 0.0 && (bx as usize) + n < w && (by as usize) + 1 < h;
+                    let taps = inside(b, (bx, by), n, 1);
                     #[cfg(target_arch = "x86_64")]
-                    if simd && inside && n == avx2::N {
-                        let (ix, iy) = (bx as usize, by as usize);
+                    if let (true, Some((ix, iy))) = (simd && n == avx2::N, taps) {
                         let seg = x0..x0 + n;
                         // SAFETY: `simd` implies AVX2 (`dis_flow_with`); the samples and their
-                        // right and lower neighbours are inside `b` (`inside`), the patch's
+                        // right and lower neighbours are inside `b` (`taps`), the patch's
                         // segment inside the row.
                         unsafe {
                             avx2::densify8(
@@ -538,8 +547,7 @@ fn densify(
                         vr[x] += wt * f[1];
                         sw[x] += wt;
                     };
-                    if inside {
-                        let (ix, iy) = (bx as usize, by as usize);
+                    if let Some((ix, iy)) = taps {
                         bilinear_row(b, (ix, iy), (bx - ix as f32, by - iy as f32), &mut seg);
                         for (i, &val) in seg.iter().enumerate() {
                             add(x0 + i, val);
@@ -917,6 +925,34 @@ mod tests {
                     s.u.data.iter().any(|&u| u.abs() > 3.0),
                     "{p:?}: no motion found"
                 );
+            }
+        }
+    }
+
+    /// A diverged patch (a shift too large for `usize` arithmetic, or NaN) takes the clamped
+    /// path, with and without AVX2: no overflow, no read outside the image, the clamped samples'
+    /// moments.
+    #[test]
+    fn huge_or_nan_shifts_take_the_clamped_path() {
+        let a = texture(40, 40, 0.0, 0.0);
+        let (gx, gy) = gradients(&a);
+        let tpl = Template::new(&a, &gx, &gy, 9, 11, 8);
+        let bits = |m: [f32; 4]| m.map(|x| if x.is_nan() { u32::MAX } else { x.to_bits() });
+        let mut buf = vec![0.0f32; 64];
+        for u in [
+            [1e30, 2.0],
+            [3.0, 1e25],
+            [f32::NAN, 0.0],
+            [-1e30, 0.5],
+            [f32::INFINITY, 1.0],
+        ] {
+            let direct: Vec<f32> = (0..64)
+                .map(|k| a.sample(9.0 + u[0] + (k % 8) as f32, 11.0 + u[1] + (k / 8) as f32))
+                .collect();
+            let want = bits(tpl.moments(&direct));
+            for simd in [false, true] {
+                let m = tpl.moments_at(&a, (9, 11), 8, u, &mut buf, simd);
+                assert_eq!(bits(m), want, "shift {u:?}, simd {simd}");
             }
         }
     }
