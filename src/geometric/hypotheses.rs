@@ -305,7 +305,7 @@ fn select_with(
     let n_hyp = 1 + 2 * DIRS.len() * radii.len();
     // The AVX2 costs where the CPU has them (16 hypotheses per radius, 8 per step).
     #[cfg(target_arch = "x86_64")]
-    let simd = simd && super::sample::avx2::enabled();
+    let simd = simd && crate::simd::avx2();
     // Hypothesis slot `i ≥ 1` → (radius, direction, field).
     let slot = |i: usize| {
         let j = i - 1;
@@ -723,7 +723,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn simd_costs_equal_the_scalar_loop() {
-        if !super::super::sample::avx2::enabled() {
+        if !crate::simd::avx2() {
             eprintln!("no AVX2 on this CPU: nothing to compare");
             return;
         }

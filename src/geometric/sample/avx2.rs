@@ -9,11 +9,6 @@
 use super::{Frame, Packed, RowOffsets, RowOut, RowWeights, NEGLIGIBLE};
 use std::arch::x86_64::*;
 
-/// Whether the AVX2 loop runs ([`crate::simd::avx2`]).
-pub(in crate::geometric) fn enabled() -> bool {
-    crate::simd::avx2()
-}
-
 /// The per-column tables of a frame, as eight-lane loads: the offset grid's two columns and
 /// weight of each output column, and its nearest grid column.
 pub(super) struct Columns {
@@ -32,7 +27,7 @@ impl Columns {
             .len()
             .checked_mul(4)
             .is_some_and(|n| n < i32::MAX as usize);
-        if !(plain && fits && enabled()) {
+        if !(plain && fits && crate::simd::avx2()) {
             return None;
         }
         Some(Self {
