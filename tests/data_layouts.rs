@@ -116,6 +116,17 @@ fn shipped_configs_parse_with_the_original_values() {
             );
         }
     }
+    // Every shipped config parses and validates (a typo in a key is an error).
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let path = e.unwrap().path();
+        if path.extension().is_some_and(|x| x == "toml") {
+            if let Err(e) = TrainConfig::read(&path) {
+                panic!("{}: {e}", path.display());
+            }
+        }
+    }
+    let f = TrainConfig::read(&dir.join("lite-flow-warmup.toml")).unwrap();
+    assert!(f.warmup.flows_only() && f.warmup.levels[0] == 0.0);
     let o = TrainConfig::read(&dir.join("official-stage1.toml")).unwrap();
     assert_eq!(
         (o.data.batch, o.steps, o.optim.period),

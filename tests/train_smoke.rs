@@ -262,7 +262,61 @@ fn warmup_stage_pulls_the_flows_to_the_geometric_offsets_and_needs_gt() {
         .find(|p| p.join("GS").is_dir())
         .unwrap();
     std::fs::remove_dir_all(seq.join("GS")).unwrap();
-    let e = Trainer::new(cfg, &tmp.path().join("nogt"), false).unwrap_err();
+    let e = Trainer::new(cfg.clone(), &tmp.path().join("nogt"), false).unwrap_err();
     let msg = e.to_string();
     assert!(msg.contains("GT") && msg.contains("warmup"), "{msg}");
+
+    // The flow-only warm-up reads no GT (the geometric targets come from the RS pair), so it
+    // runs on the same folder; it runs the flow net alone and logs what zero flows would score.
+    cfg.warmup.frames = 0.0;
+    cfg.warmup.census = 0.0;
+    cfg.warmup.flow = 1.0;
+    cfg.warmup.levels = [0.0, 0.25, 0.5, 1.0];
+    cfg.warmup.start = drsc::train::config::WarmupStart::Blend;
+    let out = tmp.path().join("flows");
+    let mut t = Trainer::new(cfg, &out, false).unwrap();
+    let (batch, targets) = t.sample_batch_with_targets().unwrap();
+    let Targets::Warmup(w) = &targets else {
+        panic!("warm-up targets expected")
+    };
+    assert!(w.frames.is_none());
+    // The blend start: zero flows, so the flow term is exactly the zero-flow one.
+    let v: std::collections::HashMap<_, _> = t
+        .losses_with(&batch, &targets)
+        .values()
+        .into_iter()
+        .collect();
+    assert_eq!(v["charbonnier"], 0.0);
+    assert!(
+        v["flow_zero"] > 0.0 && (v["flow"] - v["flow_zero"]).abs() < 1e-6 * v["flow_zero"],
+        "{v:?}"
+    );
+    // Its gradient reaches the flow blocks from the zero start: the term falls on that batch.
+    let params: std::collections::BTreeMap<String, tch::Tensor> =
+        t.model.vs.variables().into_iter().collect();
+    let mut opt = AdamW::new(t.cfg.optim.adamw);
+    let mut flows = vec![];
+    for _ in 0..30 {
+        zero_grad(&params);
+        let l = t.losses_with(&batch, &targets);
+        l.total.backward();
+        opt.step(&params, 1e-3);
+        flows.push(
+            l.values()
+                .into_iter()
+                .find(|(k, _)| *k == "flow")
+                .unwrap()
+                .1,
+        );
+    }
+    assert!(
+        flows[29] < 0.9 * flows[0],
+        "flow-only term did not fall: {flows:?}"
+    );
+    t.run(Some(3), |l| {
+        assert!(l.losses["flow"].is_finite() && l.losses["flow_zero"] > 0.0);
+        assert_eq!(l.losses["perceptual"], 0.0);
+    })
+    .unwrap();
+    assert!(out.join("last.safetensors").is_file());
 }

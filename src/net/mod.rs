@@ -153,6 +153,12 @@ impl Drsc {
         self.forward_trace(x, enc).out
     }
 
+    /// The flow net alone (what [`Drsc::forward`] computes first): the four flow estimates of
+    /// `x` `[B, 2, 3, H, W]` with `enc` `[B, 6, H, W]`.
+    pub fn flows(&self, x: &Tensor, enc: &Tensor) -> FlowNetOutput {
+        self.flow_net.forward(&x.select(1, 0), &x.select(1, 1), enc)
+    }
+
     /// [`Drsc::forward`] keeping the intermediates.
     pub fn forward_trace(&self, x: &Tensor, enc: &Tensor) -> DrscTrace {
         let x_t2b = x.select(1, 0);

@@ -147,7 +147,7 @@ impl Default for DistillConfig {
 ///
 /// Loss = `frames·C(E, G) + census·P(E, G) + flow·Σ_l w_l·|F_l − D|`: `E` the network's three
 /// frames, `G` the GT frames at the same grid indices (0, m, 8), `F_l` the four flow estimates
-/// (`w` = 1/8, 1/4, 1/2, 1 from coarse to final), `D` the geometric corrector's sample offsets of
+/// (`w` = `levels`, by default 1/8, 1/4, 1/2, 1 from coarse to final), `D` the geometric corrector's sample offsets of
 /// each view at the three slot times (the flow from the GS frame to that RS image, computed from
 /// the two RS inputs of the full frame), at the flows' half resolution.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -161,6 +161,10 @@ pub struct WarmupConfig {
     pub flow: f64,
     /// The geometric corrector estimates its flow at this longer side at most.
     pub max_side: i64,
+    /// Weights `w_l` of the four flow estimates `F1..F4` in the flow term (coarse to final).
+    pub levels: [f64; 4],
+    /// How a fresh network starts (ignored with `init` or `--resume`).
+    pub start: WarmupStart,
 }
 
 impl Default for WarmupConfig {
@@ -170,8 +174,30 @@ impl Default for WarmupConfig {
             census: 0.1,
             flow: 0.05,
             max_side: 256,
+            levels: [0.125, 0.25, 0.5, 1.0],
+            start: WarmupStart::Random,
         }
     }
+}
+
+impl WarmupConfig {
+    /// With no frame terms the step runs the flow net alone (no context or fusion net).
+    pub fn flows_only(&self) -> bool {
+        self.frames == 0.0 && self.census == 0.0
+    }
+}
+
+/// `warmup.start`: the weights a fresh warm-up starts from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum WarmupStart {
+    /// PyTorch's default initialisation everywhere (seeded).
+    Random,
+    /// The same, except that the flow blocks' output layers and the fusion net's last layer
+    /// are zero and the 1×1 flow convs are identities: the untrained network returns the mean
+    /// of the two RS images at every slot, with zero flows, and each flow block learns a
+    /// residual (see [`crate::train::warmup::start_as_blend`]).
+    Blend,
 }
 
 /// `[pseudo]`: pseudo-targets from the training-free geometric corrector. No ground truth is
@@ -426,6 +452,12 @@ impl TrainConfig {
             if w.max_side < 32 {
                 return bad(format!("warmup.max_side = {}: must be ≥ 32", w.max_side));
             }
+            if !w.levels.iter().all(|&x| ok(x)) || w.levels.iter().sum::<f64>() <= 0.0 {
+                return bad(format!(
+                    "warmup.levels = {:?}: each must be ≥ 0 and one of them > 0",
+                    w.levels
+                ));
+            }
         }
         if self.flow.estimator == FlowKind::Pwc && self.flow.pwc_weights.is_none() {
             return bad(
@@ -506,6 +538,22 @@ mod tests {
         assert!(e.is_err(), "all warm-up weights zero");
         let e = TrainConfig::from_toml(&format!("{w}[warmup]\nmax_side = 8\n"), Path::new(""));
         assert!(e.unwrap_err().to_string().contains("warmup.max_side"));
+        for bad in ["[0, 0, 0, 0]", "[-1, 0, 0, 1]"] {
+            let e =
+                TrainConfig::from_toml(&format!("{w}[warmup]\nlevels = {bad}\n"), Path::new(""));
+            assert!(
+                e.unwrap_err().to_string().contains("warmup.levels"),
+                "{bad}"
+            );
+        }
+        let c = TrainConfig::from_toml(
+            &format!("{w}[warmup]\nframes = 0\ncensus = 0\nstart = \"blend\"\n"),
+            Path::new(""),
+        )
+        .unwrap();
+        assert!(c.warmup.flows_only() && c.warmup.start == WarmupStart::Blend);
+        let e = TrainConfig::from_toml(&format!("{w}[warmup]\nstart = \"zero\"\n"), Path::new(""));
+        assert!(e.is_err());
         let e = TrainConfig::from_toml(&format!("{w}[pseudo]\nweight = 1\n"), Path::new(""));
         assert!(e.unwrap_err().to_string().contains("pseudo"));
         // Guided runs: their own checks, named by key.

@@ -82,6 +82,9 @@ pub struct LossTerms {
     pub distill: Option<Tensor>,
     /// Warm-up only: the weighted flow-supervision term (included in `total`).
     pub flow: Option<Tensor>,
+    /// Warm-up only: what the flow term would be with zero flows (not backpropagated), so
+    /// `flow / flow_zero` is the share of the target motion not yet learned.
+    pub flow_zero: Option<Tensor>,
     /// The backpropagated total.
     pub total: Tensor,
 }
@@ -101,6 +104,9 @@ impl LossTerms {
         }
         if let Some(f) = &self.flow {
             out.push(("flow", v(f)));
+        }
+        if let Some(f) = &self.flow_zero {
+            out.push(("flow_zero", v(f)));
         }
         out
     }
@@ -177,6 +183,7 @@ impl Objective {
                 variation: var,
                 distill,
                 flow: None,
+                flow_zero: None,
                 total,
             },
         }

@@ -10,7 +10,7 @@
 //! * `best.safetensors`: the model with the best validation PSNR (GT data only);
 //! * `config.toml`: the configuration the run uses.
 
-use super::config::{Stage, TrainConfig, TrainPrecision};
+use super::config::{Stage, TrainConfig, TrainPrecision, WarmupStart};
 use super::distill;
 use super::losses::StructureLoss;
 use super::objective::{Batch, LossTerms, Objective};
@@ -174,10 +174,14 @@ impl Trainer {
         // Seeded per-parameter streams, independent of libtorch's global generator (which any
         // other thread of the process may draw from).
         crate::init::fill_seeded(&model.vs, cfg.seed, crate::net::param_kind);
-        if cfg.stage == Stage::Warmup && !train.has_gt() {
+        if cfg.stage == Stage::Warmup && cfg.warmup.start == WarmupStart::Blend {
+            warmup::start_as_blend(&model.vs);
+        }
+        if cfg.stage == Stage::Warmup && !cfg.warmup.flows_only() && !train.has_gt() {
             return Err(Error::InvalidArgument(format!(
                 "stage \"warmup\" trains on GT frames, and {} has pairs without them (use data \
-                 from drsc synth, or start at stage 1)",
+                 from drsc synth, set warmup.frames and warmup.census to 0 for a flow-only \
+                 warm-up, or start at stage 1)",
                 cfg.data.path.display()
             )));
         }
@@ -288,6 +292,8 @@ impl Trainer {
             }
             if let Some(ft) = self.warmup.as_mut() {
                 fs.push(ft.targets(i, &x, &p));
+            }
+            if self.warmup.is_some() && !self.cfg.warmup.flows_only() {
                 let s = x.size();
                 let side = self.cfg.data.patch as i64;
                 let gt = readers::load_gt_frames(&self.train.samples[i], &p.slots(), (s[3], s[2]))?
@@ -302,10 +308,10 @@ impl Trainer {
         }
         let stack = |v: &[Tensor]| Tensor::stack(v, 0).to_device(self.device);
         let targets = match (ts.is_empty(), fs.is_empty()) {
-            (true, _) => Targets::None,
+            (true, true) => Targets::None,
             (false, true) => Targets::Pseudo(stack(&ts)),
-            (false, false) => Targets::Warmup(WarmupTargets {
-                frames: stack(&ts),
+            (_, false) => Targets::Warmup(WarmupTargets {
+                frames: (!ts.is_empty()).then(|| stack(&ts)),
                 flows: stack(&fs),
             }),
         };

@@ -16,16 +16,14 @@ use crate::geometry::ref_rows;
 use crate::net::Drsc;
 use crate::pair::bgr_to_rgb;
 use std::collections::HashMap;
-use tch::{Kind, Tensor};
-
-/// Weights of the four flow estimates `F1..F4` in the flow term (coarse to final).
-pub const LEVEL_WEIGHTS: [f64; 4] = [0.125, 0.25, 0.5, 1.0];
+use tch::{nn, Kind, Tensor};
 
 /// The warm-up's targets of one batch.
 #[derive(Debug)]
 pub struct WarmupTargets {
-    /// `[B, 9, P, P]`: GT frames at grid indices 0, m, 8 (BGR), like the network's `gs`.
-    pub frames: Tensor,
+    /// `[B, 9, P, P]`: GT frames at grid indices 0, m, 8 (BGR), like the network's `gs`; `None`
+    /// when the frame terms are off ([`WarmupConfig::flows_only`]).
+    pub frames: Option<Tensor>,
     /// `[B, 12, P/2, P/2]`: flow targets laid out like the network's flows (t2b slots 0, 1, 2,
     /// then b2t slots 0, 1, 2; `(x, y)` each), in half-resolution pixels.
     pub flows: Tensor,
@@ -94,8 +92,33 @@ impl FlowTargets {
     }
 }
 
+/// `warmup.start = "blend"`: zeroes the output layers of the four flow blocks
+/// (`flow_net.block*.conv1`) and of the fusion net (`ife_net.conv1`), and sets the 1×1 flow convs
+/// (`flow_net.conv*`) to identities. Every flow estimate is then zero and the fusion net's
+/// residual is zero with a mask of ½, so the network returns the mean of the two RS images at
+/// every slot; each block's output is a residual on the estimate before it. A randomly
+/// initialised network instead starts with random flows mixed across channels by the 1×1 convs,
+/// which a flow regression first has to undo.
+pub fn start_as_blend(vs: &nn::VarStore) {
+    tch::no_grad(|| {
+        for (name, mut t) in vs.variables() {
+            let zero = (name.starts_with("flow_net.block") && name.contains(".conv1."))
+                || name.starts_with("ife_net.conv1.0.");
+            let fuse = name.starts_with("flow_net.conv") && name.contains(".0.");
+            if zero || (fuse && name.ends_with("bias")) {
+                let _ = t.zero_();
+            } else if fuse {
+                let s = t.size();
+                let eye = Tensor::eye(s[0], (t.kind(), t.device())).view([s[0], s[1], 1, 1]);
+                t.copy_(&eye);
+            }
+        }
+    });
+}
+
 /// The warm-up loss of `net` on `b` (see [`WarmupConfig`]). The flow term is reported as
-/// `flow` (and `variation` is zero: the smoothness term is stage 1's).
+/// `flow` (and `variation` is zero: the smoothness term is stage 1's). Without frame terms only
+/// the flow net runs.
 pub fn step(
     net: &Drsc,
     b: &Batch,
@@ -103,28 +126,37 @@ pub fn step(
     w: &WarmupConfig,
     structure: &StructureLoss,
 ) -> LossTerms {
-    let out = net.forward(&b.x, &b.enc);
-    let charb = charbonnier(&out.gs, &t.frames) * w.frames;
-    let perc = if w.census > 0.0 {
-        structure.loss(&out.gs, &t.frames) * w.census
-    } else {
-        Tensor::zeros([], (Kind::Float, out.gs.device()))
+    let zero = || Tensor::zeros([], (Kind::Float, b.x.device()));
+    let (flows, charb, perc) = match (&t.frames, w.flows_only()) {
+        (Some(frames), false) => {
+            let out = net.forward(&b.x, &b.enc);
+            let charb = charbonnier(&out.gs, frames) * w.frames;
+            let perc = if w.census > 0.0 {
+                structure.loss(&out.gs, frames) * w.census
+            } else {
+                zero()
+            };
+            (out.flows, charb, perc)
+        }
+        _ => (net.flows(&b.x, &b.enc).flows, zero(), zero()),
     };
-    let flow = out
-        .flows
+    let flow = flows
         .iter()
-        .zip(LEVEL_WEIGHTS)
+        .zip(w.levels)
+        .filter(|(_, k)| *k > 0.0)
         .map(|(f, k)| (f - &t.flows).abs().mean(Kind::Float) * k)
-        .reduce(|a, b| a + b)
-        .unwrap_or_else(Tensor::new)
+        .fold(zero(), |a, b| a + b)
         * w.flow;
+    let flow_zero =
+        t.flows.abs().mean(Kind::Float).detach() * (w.levels.iter().sum::<f64>() * w.flow);
     let total = &charb + &perc + &flow;
     LossTerms {
         charbonnier: charb,
         perceptual: perc,
-        variation: Tensor::zeros([], (Kind::Float, out.gs.device())),
+        variation: zero(),
         distill: None,
         flow: Some(flow),
+        flow_zero: Some(flow_zero),
         total,
     }
 }
@@ -152,6 +184,46 @@ mod tests {
         let t2b = scene(&rows);
         let b2t = scene(&(-&rows + 1.0));
         Tensor::stack(&[t2b, b2t], 0).contiguous()
+    }
+
+    #[test]
+    fn the_blend_start_returns_the_mean_of_the_views_with_zero_flows() {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let net = Drsc::new(&vs.root(), crate::net::Preset::Lite.config());
+        crate::init::fill_seeded(&vs, 3, crate::net::param_kind);
+        let x = moving_pair(64, 64, 5.0).unsqueeze(0);
+        let enc =
+            crate::geometry::encoding_tensor(64, 64, [0.0, 31.5, 63.0], Device::Cpu).unsqueeze(0);
+        let mean = (x.select(1, 0) + x.select(1, 1)) * 0.5;
+        let want = Tensor::cat(&[&mean, &mean, &mean], 1);
+        // A random start: random flows, frames far from the blend.
+        let random = net.forward(&x, &enc);
+        assert!(f64::try_from(random.flows[3].abs().max()).unwrap() > 1e-3);
+        start_as_blend(&vs);
+        let out = net.forward(&x, &enc);
+        for f in &out.flows {
+            assert_eq!(f64::try_from(f.abs().max()).unwrap(), 0.0);
+        }
+        let err = f64::try_from((&out.gs - &want).abs().max()).unwrap();
+        assert!(
+            err < 1e-6,
+            "blend start differs from the mean of the views by {err}"
+        );
+        // The zero output layers still learn: a loss on the final flow reaches each block's
+        // output layer through the identity 1×1 convs.
+        let target = Tensor::ones([1, 12, 32, 32], (Kind::Float, Device::Cpu));
+        (&net.flows(&x, &enc).flows[3] - target)
+            .abs()
+            .mean(Kind::Float)
+            .backward();
+        let vars = vs.variables();
+        for b in 0..4 {
+            let g = vars[&format!("flow_net.block{b}.conv1.weight")].grad();
+            assert!(
+                f64::try_from(g.abs().sum(Kind::Float)).unwrap() > 0.0,
+                "block{b}"
+            );
+        }
     }
 
     #[test]
