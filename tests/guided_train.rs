@@ -152,6 +152,10 @@ fn supervised_training_improves_on_the_geometric_start_and_resumes_exactly() {
         "{err}"
     );
     assert!(!err.contains("panicked"), "{err}");
+    assert!(
+        !err.contains("  "),
+        "a broken line continuation in the message: {err}"
+    );
 
     // 4 steps, then resume for 4 more: the same losses as 8 in one go.
     let mut short = cfg.clone();

@@ -446,7 +446,7 @@ impl Trainer {
             }
             if used == 0 {
                 return Err(Error::InvalidArgument(format!(
-                    "{}: every validation pair is smaller than the {size}-px patch, so there                      is nothing to validate on (use larger pairs or a smaller data.patch)",
+                    "{}: every validation pair is smaller than the {size}-px patch, so there is nothing to validate on (use larger pairs or a smaller data.patch)",
                     v.root.display()
                 )));
             }
