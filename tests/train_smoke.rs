@@ -208,6 +208,42 @@ fn smoke_config_trains_and_resumes_exactly() {
     assert!(rep.markdown().contains("**mean**"));
 }
 
+/// The warm-up's flow targets and GT frames come from the same patch: warping the patch's RS
+/// images by the targets (as the network's fusion does with its own flows) lands nearer the GT
+/// slot frames than the mean of the pair does.
+#[test]
+fn warmup_flow_targets_warp_the_patch_onto_its_gt_frames() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = dataset(tmp.path());
+    let mut cfg = smoke_config(&data);
+    cfg.stage = drsc::train::Stage::Warmup;
+    cfg.warmup.max_side = 128;
+    cfg.data.batch = 6;
+    let mut t = Trainer::new(cfg, &tmp.path().join("w"), false).unwrap();
+    let (b, targets) = t.sample_batch_with_targets().unwrap();
+    let Targets::Warmup(w) = targets else {
+        panic!("warm-up targets expected")
+    };
+    let gt = w.frames.unwrap();
+    let full = drsc::net::layers::resize(&w.flows, 2, 1) * 2.0;
+    let warped = tch::Tensor::cat(
+        &[
+            drsc::warp::multi_warp_clamped(&b.x.select(1, 0), &full.narrow(1, 0, 6)),
+            drsc::warp::multi_warp_clamped(&b.x.select(1, 1), &full.narrow(1, 6, 6)),
+        ],
+        1,
+    );
+    let mean = (b.x.select(1, 0) + b.x.select(1, 1)) * 0.5;
+    let mean = tch::Tensor::cat(&[&mean, &mean, &mean], 1);
+    // Both views warped, averaged per slot: [B, 9, P, P] like the GT.
+    let s = warped.size();
+    let blend = warped.view([s[0], 2, 9, s[2], s[3]]).mean_dim(1, false, tch::Kind::Float);
+    let mse = |a: &tch::Tensor| f64::try_from((a - &gt).square().mean(tch::Kind::Float)).unwrap();
+    let (m_warp, m_mean) = (mse(&blend), mse(&mean));
+    eprintln!("MSE to GT: warped by the targets {m_warp:.3e}, mean of the pair {m_mean:.3e}");
+    assert!(m_warp < 0.5 * m_mean, "warped {m_warp} vs mean {m_mean}");
+}
+
 #[test]
 fn warmup_stage_pulls_the_flows_to_the_geometric_offsets_and_needs_gt() {
     let tmp = tempfile::tempdir().unwrap();
