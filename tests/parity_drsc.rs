@@ -38,6 +38,17 @@ fn check_forward(file: &str, gain: f64) {
         );
     }
     assert_close_scaled(&tr.flow_net.velocity, f.t("out.velocity"), 1e-5, "velocity");
+    // The flow net cut after two blocks (the coarse flow warm-up) gives the same F1, F2.
+    let part = tch::no_grad(|| model.net.flows_upto(f.t("in.x"), f.t("in.encoding"), 2));
+    assert_eq!(part.flows.len(), 2);
+    for k in 0..2 {
+        assert_close_scaled(
+            &part.flows[k],
+            f.t(&format!("out.flows.{k}")),
+            1e-5,
+            "cut flows",
+        );
+    }
     assert_close_scaled(
         &tr.fusion_flow_t2b,
         f.t("mid.ife_net.in.flow_t2b"),

@@ -237,7 +237,9 @@ fn warmup_flow_targets_warp_the_patch_onto_its_gt_frames() {
     let mean = tch::Tensor::cat(&[&mean, &mean, &mean], 1);
     // Both views warped, averaged per slot: [B, 9, P, P] like the GT.
     let s = warped.size();
-    let blend = warped.view([s[0], 2, 9, s[2], s[3]]).mean_dim(1, false, tch::Kind::Float);
+    let blend = warped
+        .view([s[0], 2, 9, s[2], s[3]])
+        .mean_dim(1, false, tch::Kind::Float);
     let mse = |a: &tch::Tensor| f64::try_from((a - &gt).square().mean(tch::Kind::Float)).unwrap();
     let (m_warp, m_mean) = (mse(&blend), mse(&mean));
     eprintln!("MSE to GT: warped by the targets {m_warp:.3e}, mean of the pair {m_mean:.3e}");

@@ -96,6 +96,19 @@ impl FlowNet {
     /// * `x_t2b`, `x_b2t`: `[B, 3, H, W]`
     /// * `enc`: `[B, 6, H, W]` distortion encoding
     pub fn forward(&self, x_t2b: &Tensor, x_b2t: &Tensor, enc: &Tensor) -> FlowNetOutput {
+        self.forward_blocks(x_t2b, x_b2t, enc, 4)
+    }
+
+    /// [`FlowNet::forward`] through the first `n` blocks only (1..=4): `flows` and `blocks`
+    /// hold `n` entries (training the coarse blocks alone is cheaper: block3 is the one at full
+    /// resolution).
+    pub fn forward_blocks(
+        &self,
+        x_t2b: &Tensor,
+        x_b2t: &Tensor,
+        enc: &Tensor,
+        n: usize,
+    ) -> FlowNetOutput {
         let s = enc.size();
         let (b, hh, wh) = (s[0], s[2] / 2, s[3] / 2);
         let enc_ds = resize(enc, 1, 2);
@@ -112,7 +125,7 @@ impl FlowNet {
         let mut flows = vec![self.fuse[0].forward(&a)];
         let mut acc = a.shallow_clone();
         let mut blocks = vec![v0];
-        for eta in 1..4 {
+        for eta in 1..n.clamp(1, 4) {
             let prev = &flows[eta - 1];
             let up = resize(prev, 2, 1) * 2.0;
             let wt = multi_warp_clamped(x_t2b, &up.narrow(1, 0, 6));

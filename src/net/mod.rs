@@ -156,7 +156,13 @@ impl Drsc {
     /// The flow net alone (what [`Drsc::forward`] computes first): the four flow estimates of
     /// `x` `[B, 2, 3, H, W]` with `enc` `[B, 6, H, W]`.
     pub fn flows(&self, x: &Tensor, enc: &Tensor) -> FlowNetOutput {
-        self.flow_net.forward(&x.select(1, 0), &x.select(1, 1), enc)
+        self.flows_upto(x, enc, 4)
+    }
+
+    /// [`Drsc::flows`] through the flow net's first `n` blocks (1..=4): estimates `F1..Fn`.
+    pub fn flows_upto(&self, x: &Tensor, enc: &Tensor, n: usize) -> FlowNetOutput {
+        self.flow_net
+            .forward_blocks(&x.select(1, 0), &x.select(1, 1), enc, n)
     }
 
     /// [`Drsc::forward`] keeping the intermediates.

@@ -165,6 +165,9 @@ pub struct WarmupConfig {
     pub levels: [f64; 4],
     /// How a fresh network starts (ignored with `init` or `--resume`).
     pub start: WarmupStart,
+    /// Flow-only warm-up: run (and train) the flow net's first `blocks` blocks only (1..=4);
+    /// the levels past them must weigh 0.
+    pub blocks: usize,
 }
 
 impl Default for WarmupConfig {
@@ -176,6 +179,7 @@ impl Default for WarmupConfig {
             max_side: 256,
             levels: [0.125, 0.25, 0.5, 1.0],
             start: WarmupStart::Random,
+            blocks: 4,
         }
     }
 }
@@ -452,6 +456,19 @@ impl TrainConfig {
             if w.max_side < 32 {
                 return bad(format!("warmup.max_side = {}: must be ≥ 32", w.max_side));
             }
+            if !(1..=4).contains(&w.blocks) || (w.blocks < 4 && !w.flows_only()) {
+                return bad(format!(
+                    "warmup.blocks = {}: must be 1..=4, and below 4 only with frames = census = 0 \
+                     (the frames need the final flow)",
+                    w.blocks
+                ));
+            }
+            if w.levels[w.blocks..].iter().any(|&x| x != 0.0) {
+                return bad(format!(
+                    "warmup.levels = {:?} weighs a flow estimate past warmup.blocks = {}",
+                    w.levels, w.blocks
+                ));
+            }
             if !w.levels.iter().all(|&x| ok(x)) || w.levels.iter().sum::<f64>() <= 0.0 {
                 return bad(format!(
                     "warmup.levels = {:?}: each must be ≥ 0 and one of them > 0",
@@ -552,6 +569,27 @@ mod tests {
         )
         .unwrap();
         assert!(c.warmup.flows_only() && c.warmup.start == WarmupStart::Blend);
+        let cut = |extra: &str| {
+            TrainConfig::from_toml(
+                &format!("{w}[warmup]\nframes = 0\ncensus = 0\n{extra}"),
+                Path::new(""),
+            )
+        };
+        assert!(cut("blocks = 2\nlevels = [0, 1, 0, 0]\n").is_ok());
+        for bad in [
+            "blocks = 2\n",
+            "blocks = 0\nlevels = [0, 0, 0, 0]\n",
+            "blocks = 5\n",
+        ] {
+            let e = cut(bad).unwrap_err().to_string();
+            assert!(e.contains("warmup.blocks"), "{bad}: {e}");
+        }
+        // Frames need the final flow: a cut flow net is for the flow-only warm-up.
+        let e = TrainConfig::from_toml(
+            &format!("{w}[warmup]\nblocks = 2\nlevels = [0, 1, 0, 0]\n"),
+            Path::new(""),
+        );
+        assert!(e.unwrap_err().to_string().contains("warmup.blocks"));
         let e = TrainConfig::from_toml(&format!("{w}[warmup]\nstart = \"zero\"\n"), Path::new(""));
         assert!(e.is_err());
         let e = TrainConfig::from_toml(&format!("{w}[pseudo]\nweight = 1\n"), Path::new(""));

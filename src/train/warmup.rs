@@ -138,7 +138,7 @@ pub fn step(
             };
             (out.flows, charb, perc)
         }
-        _ => (net.flows(&b.x, &b.enc).flows, zero(), zero()),
+        _ => (net.flows_upto(&b.x, &b.enc, w.blocks).flows, zero(), zero()),
     };
     let flow = flows
         .iter()
