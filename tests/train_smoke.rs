@@ -318,7 +318,7 @@ fn warmup_stage_pulls_the_flows_to_the_geometric_offsets_and_needs_gt() {
         panic!("warm-up targets expected")
     };
     assert!(w.frames.is_none());
-    // The blend start: zero flows, so the flow term is exactly the zero-flow one.
+    // The blend start: near-zero flows, so the flow term is the zero-flow one.
     let v: std::collections::HashMap<_, _> = t
         .losses_with(&batch, &targets)
         .values()
@@ -326,10 +326,10 @@ fn warmup_stage_pulls_the_flows_to_the_geometric_offsets_and_needs_gt() {
         .collect();
     assert_eq!(v["charbonnier"], 0.0);
     assert!(
-        v["flow_zero"] > 0.0 && (v["flow"] - v["flow_zero"]).abs() < 1e-6 * v["flow_zero"],
+        v["flow_zero"] > 0.0 && (v["flow"] - v["flow_zero"]).abs() < 1e-3 * v["flow_zero"],
         "{v:?}"
     );
-    // Its gradient reaches the flow blocks from the zero start: the term falls on that batch.
+    // Its gradient reaches the flow blocks from the blend start: the term falls on that batch.
     let params: std::collections::BTreeMap<String, tch::Tensor> =
         t.model.vs.variables().into_iter().collect();
     let mut opt = AdamW::new(t.cfg.optim.adamw);

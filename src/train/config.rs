@@ -198,9 +198,9 @@ pub enum WarmupStart {
     /// PyTorch's default initialisation everywhere (seeded).
     Random,
     /// The same, except that the flow blocks' output layers and the fusion net's last layer
-    /// are zero and the 1×1 flow convs are identities: the untrained network returns the mean
-    /// of the two RS images at every slot, with zero flows, and each flow block learns a
-    /// residual (see [`crate::train::warmup::start_as_blend`]).
+    /// are scaled by 1e-3 and the 1×1 flow convs are identities: the untrained network returns
+    /// the mean of the two RS images at every slot, with near-zero flows, and each flow block
+    /// learns a residual (see [`crate::train::warmup::start_as_blend`]).
     Blend,
 }
 

@@ -92,21 +92,28 @@ impl FlowTargets {
     }
 }
 
-/// `warmup.start = "blend"`: zeroes the output layers of the four flow blocks
-/// (`flow_net.block*.conv1`) and of the fusion net (`ife_net.conv1`), and sets the 1×1 flow convs
-/// (`flow_net.conv*`) to identities. Every flow estimate is then zero and the fusion net's
-/// residual is zero with a mask of ½, so the network returns the mean of the two RS images at
-/// every slot; each block's output is a residual on the estimate before it. A randomly
-/// initialised network instead starts with random flows mixed across channels by the 1×1 convs,
-/// which a flow regression first has to undo.
+/// Scale of the output layers' seeded weights in the blend start (see [`start_as_blend`]).
+pub const BLEND_SCALE: f64 = 1e-3;
+
+/// `warmup.start = "blend"`: scales the (seeded) weights of the output layers of the four flow
+/// blocks (`flow_net.block*.conv1`) and of the fusion net (`ife_net.conv1`) by [`BLEND_SCALE`],
+/// zeroes their biases, and sets the 1×1 flow convs (`flow_net.conv*`) to identities. The flows
+/// are then near zero and the fusion net's residual near zero with a mask near ½, so the network
+/// returns the mean of the two RS images at every slot (to about 1e-4); each block's output is a
+/// residual on the estimate before it. The output weights are small rather than zero so that
+/// the hidden layers get a gradient from the first step (AdamW's steps do not scale with it).
+/// A randomly initialised network instead starts with random flows mixed across channels by
+/// the 1×1 convs, which a flow regression first has to undo.
 pub fn start_as_blend(vs: &nn::VarStore) {
     tch::no_grad(|| {
         for (name, mut t) in vs.variables() {
-            let zero = (name.starts_with("flow_net.block") && name.contains(".conv1."))
+            let out = (name.starts_with("flow_net.block") && name.contains(".conv1."))
                 || name.starts_with("ife_net.conv1.0.");
             let fuse = name.starts_with("flow_net.conv") && name.contains(".0.");
-            if zero || (fuse && name.ends_with("bias")) {
+            if (out || fuse) && name.ends_with("bias") {
                 let _ = t.zero_();
+            } else if out {
+                let _ = t.g_mul_scalar_(BLEND_SCALE);
             } else if fuse {
                 let s = t.size();
                 let eye = Tensor::eye(s[0], (t.kind(), t.device())).view([s[0], s[1], 1, 1]);
@@ -187,7 +194,7 @@ mod tests {
     }
 
     #[test]
-    fn the_blend_start_returns_the_mean_of_the_views_with_zero_flows() {
+    fn the_blend_start_returns_the_mean_of_the_views_and_learns_from_the_first_step() {
         let vs = nn::VarStore::new(Device::Cpu);
         let net = Drsc::new(&vs.root(), crate::net::Preset::Lite.config());
         crate::init::fill_seeded(&vs, 3, crate::net::param_kind);
@@ -202,15 +209,16 @@ mod tests {
         start_as_blend(&vs);
         let out = net.forward(&x, &enc);
         for f in &out.flows {
-            assert_eq!(f64::try_from(f.abs().max()).unwrap(), 0.0);
+            let m = f64::try_from(f.abs().max()).unwrap();
+            assert!(m < 1e-3, "blend start: flows up to {m} px");
         }
         let err = f64::try_from((&out.gs - &want).abs().max()).unwrap();
         assert!(
-            err < 1e-6,
+            err < 2e-4,
             "blend start differs from the mean of the views by {err}"
         );
-        // The zero output layers still learn: a loss on the final flow reaches each block's
-        // output layer through the identity 1×1 convs.
+        // The hidden layers learn from the first step: a loss on the final flow reaches each
+        // block's output layer and the layers below it.
         let target = Tensor::ones([1, 12, 32, 32], (Kind::Float, Device::Cpu));
         (&net.flows(&x, &enc).flows[3] - target)
             .abs()
@@ -218,11 +226,11 @@ mod tests {
             .backward();
         let vars = vs.variables();
         for b in 0..4 {
-            let g = vars[&format!("flow_net.block{b}.conv1.weight")].grad();
-            assert!(
-                f64::try_from(g.abs().sum(Kind::Float)).unwrap() > 0.0,
-                "block{b}"
-            );
+            for layer in ["conv1.weight", "convblock.5.0.weight", "conv0.0.0.weight"] {
+                let g = vars[&format!("flow_net.block{b}.{layer}")].grad();
+                let n = f64::try_from(g.abs().sum(Kind::Float)).unwrap();
+                assert!(n > 0.0, "block{b}.{layer}: no gradient");
+            }
         }
     }
 
