@@ -208,6 +208,27 @@ fn smoke_config_trains_and_resumes_exactly() {
     assert!(rep.markdown().contains("**mean**"));
 }
 
+/// `n` AdamW steps (lr 1e-3) of `t`'s loss on one fixed batch: each step's loss terms.
+fn fixed_batch_steps(
+    t: &Trainer,
+    batch: &drsc::train::Batch,
+    targets: &Targets,
+    n: usize,
+) -> Vec<std::collections::HashMap<&'static str, f64>> {
+    let params: std::collections::BTreeMap<String, tch::Tensor> =
+        t.model.vs.variables().into_iter().collect();
+    let mut opt = AdamW::new(t.cfg.optim.adamw);
+    (0..n)
+        .map(|_| {
+            zero_grad(&params);
+            let l = t.losses_with(batch, targets);
+            l.total.backward();
+            opt.step(&params, 1e-3);
+            l.values().into_iter().collect()
+        })
+        .collect()
+}
+
 /// The warm-up's flow targets and GT frames come from the same patch: warping the patch's RS
 /// images by the targets (as the network's fusion does with its own flows) lands nearer the GT
 /// slot frames than the mean of the pair does.
@@ -266,18 +287,10 @@ fn warmup_stage_pulls_the_flows_to_the_geometric_offsets_and_needs_gt() {
     // the geometric targets and its frames towards the GT (the gradient path of both terms).
     let (batch, targets) = t.sample_batch_with_targets().unwrap();
     assert!(matches!(targets, Targets::Warmup(_)));
-    let params: std::collections::BTreeMap<String, tch::Tensor> =
-        t.model.vs.variables().into_iter().collect();
-    let mut opt = AdamW::new(t.cfg.optim.adamw);
-    let mut terms = vec![];
-    for _ in 0..40 {
-        zero_grad(&params);
-        let l = t.losses_with(&batch, &targets);
-        l.total.backward();
-        opt.step(&params, 1e-3);
-        let v: std::collections::HashMap<_, _> = l.values().into_iter().collect();
-        terms.push((v["flow"], v["charbonnier"]));
-    }
+    let terms: Vec<(f64, f64)> = fixed_batch_steps(&t, &batch, &targets, 40)
+        .iter()
+        .map(|v| (v["flow"], v["charbonnier"]))
+        .collect();
     let (f0, c0) = terms[0];
     let (f1, c1) = terms[terms.len() - 1];
     eprintln!("fixed batch: flow {f0} -> {f1}, frames {c0} -> {c1}");
@@ -330,23 +343,10 @@ fn warmup_stage_pulls_the_flows_to_the_geometric_offsets_and_needs_gt() {
         "{v:?}"
     );
     // Its gradient reaches the flow blocks from the blend start: the term falls on that batch.
-    let params: std::collections::BTreeMap<String, tch::Tensor> =
-        t.model.vs.variables().into_iter().collect();
-    let mut opt = AdamW::new(t.cfg.optim.adamw);
-    let mut flows = vec![];
-    for _ in 0..30 {
-        zero_grad(&params);
-        let l = t.losses_with(&batch, &targets);
-        l.total.backward();
-        opt.step(&params, 1e-3);
-        flows.push(
-            l.values()
-                .into_iter()
-                .find(|(k, _)| *k == "flow")
-                .unwrap()
-                .1,
-        );
-    }
+    let flows: Vec<f64> = fixed_batch_steps(&t, &batch, &targets, 30)
+        .iter()
+        .map(|v| v["flow"])
+        .collect();
     assert!(
         flows[29] < 0.9 * flows[0],
         "flow-only term did not fall: {flows:?}"
