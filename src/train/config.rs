@@ -147,9 +147,10 @@ impl Default for DistillConfig {
 ///
 /// Loss = `frames·C(E, G) + census·P(E, G) + flow·Σ_l w_l·|F_l − D|`: `E` the network's three
 /// frames, `G` the GT frames at the same grid indices (0, m, 8), `F_l` the four flow estimates
-/// (`w` = `levels`, by default 1/8, 1/4, 1/2, 1 from coarse to final), `D` the geometric corrector's sample offsets of
-/// each view at the three slot times (the flow from the GS frame to that RS image, computed from
-/// the two RS inputs of the full frame), at the flows' half resolution.
+/// (`w` = `levels`, by default 1/8, 1/4, 1/2, 1 from coarse to final), `D` the geometric
+/// corrector's sample offsets of each view at the three slot times (the flow from the GS frame
+/// to that RS image, computed from the two RS inputs of the full frame), at the flows' half
+/// resolution.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct WarmupConfig {

@@ -293,6 +293,7 @@ impl Trainer {
             if let Some(ft) = self.warmup.as_mut() {
                 fs.push(ft.targets(i, &x, &p));
             }
+            // The flow-only warm-up reads no GT.
             if self.warmup.is_some() && !self.cfg.warmup.flows_only() {
                 let s = x.size();
                 let side = self.cfg.data.patch as i64;
@@ -446,7 +447,8 @@ impl Trainer {
             }
             if used == 0 {
                 return Err(Error::InvalidArgument(format!(
-                    "{}: every validation pair is smaller than the {size}-px patch, so there is nothing to validate on (use larger pairs or a smaller data.patch)",
+                    "{}: every validation pair is smaller than the {size}-px patch, so there is \
+                     nothing to validate on (use larger pairs or a smaller data.patch)",
                     v.root.display()
                 )));
             }

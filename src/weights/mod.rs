@@ -103,7 +103,8 @@ impl WeightsFile {
             return Err(Error::Weights {
                 path: self.label.clone(),
                 problems: format!(
-                    "this is a guided-corrector model, not SelfDRSC weights{}; run it with --method guided (or auto)",
+                    "this is a guided-corrector model, not SelfDRSC weights{}; run it with \
+                     --method guided (or auto)",
                     preset.map_or(String::new(), |p| format!(" (--preset {p} was given)"))
                 ),
             });
