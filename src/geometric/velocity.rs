@@ -1,6 +1,14 @@
 //! Per-view velocity from the two flows of a pair (reduced resolution): the dual reversed
 //! geometry turns flow into velocity where the readout-time gap is large enough, weighted by
 //! photometric and forward–backward consistency, then filled and smoothed.
+//!
+//! The forward–backward check counts only the part of the round-trip error that the image can
+//! show ([`structure`]): along an edge or a thin bar, a patch can slide without changing what
+//! it sees (the aperture problem), so the two flows often disagree along it while both are
+//! right across it. A full-vector check threw away every such pixel, and a thin, fast object
+//! then took its background's velocity and was rendered twice, once per view, at half
+//! contrast. Measured with `drsc eval` (README, "Geometric corrector: aperture-aware
+//! consistency").
 
 use super::fill::normalized_fill;
 use super::GeometricParams;
@@ -24,6 +32,7 @@ pub fn velocity(
     let (w, h) = (src.w, src.h);
     let hm = (h as f32 - 1.0).max(1.0);
     let min_factor = p.min_factor as f32;
+    let st = (p.aperture > 0.0).then(|| Aperture::new(src, p.aperture as f32));
     // c = factor²·reliability and c·v = factor·reliability·f (no division by ~0).
     let mut c = vec![0.0f32; w * h];
     let mut cu = vec![0.0f32; w * h];
@@ -46,10 +55,20 @@ pub fn velocity(
                 }
                 let (qx, qy) = (x as f32 + fx, y as f32 + fy);
                 let photo = (src.at(x, y) - dst.sample(qx, qy)).abs();
-                let (bx, by) = back.u.sample2(&back.v, qx, qy);
-                let fb = (fx + bx) * (fx + bx) + (fy + by) * (fy + by);
-                let e = (photo / 0.05) * (photo / 0.05) + fb;
+                let ph = (photo / 0.05) * (photo / 0.05);
                 // e^{−30} ≈ 1e-13: no evidence (and libm's slow underflow path avoided).
+                if ph > 30.0 {
+                    continue;
+                }
+                let (bx, by) = back.u.sample2(&back.v, qx, qy);
+                let (dx, dy) = (fx + bx, fy + by);
+                let full = dx * dx + dy * dy;
+                let fb = match &st {
+                    // Below this the two checks differ by < 0.01 in the exponent.
+                    Some(ap) if full > 0.01 => ap.error(x, y, dx, dy),
+                    _ => full,
+                };
+                let e = ph + fb;
                 if e > 30.0 {
                     continue;
                 }
@@ -83,5 +102,171 @@ pub fn velocity(
     Flow {
         u: blend(&u, &coarse[0]),
         v: blend(&v, &coarse[1]),
+    }
+}
+
+/// The round-trip error that a view can show: `dᵀ S d` with `S` its normalised structure
+/// tensor at the pixel (the gradients' outer products averaged over a Gaussian window,
+/// divided by the largest eigenvalue, with a small isotropic floor). That is `|d|²` on texture
+/// and in flat regions (where nothing says which way a patch may slide, the full check stays)
+/// and only `d`'s component across the edge on an edge. Computed per pixel, only where the
+/// round trip misses at all (most pixels pass the full check).
+pub struct Aperture {
+    gx: Plane,
+    gy: Plane,
+    /// Gaussian weights of the window, `(2r + 1)²`, row-major.
+    kernel: Vec<f32>,
+    r: usize,
+}
+
+impl Aperture {
+    /// Squared gradients of intensities in [0, 1]: 1e-5 is a step of about 1.6 levels of
+    /// 255 per pixel, below which a region counts as flat.
+    const FLOOR: f32 = 1e-5;
+
+    /// The gradients of `img` (central differences) and a window of σ `sigma` pixels.
+    pub fn new(img: &Plane, sigma: f32) -> Self {
+        let (w, h) = (img.w, img.h);
+        let grad = |x: usize, y: usize, vertical: bool| {
+            if vertical {
+                (img.at(x, (y + 1).min(h - 1)) - img.at(x, y.saturating_sub(1))) * 0.5
+            } else {
+                (img.at((x + 1).min(w - 1), y) - img.at(x.saturating_sub(1), y)) * 0.5
+            }
+        };
+        let (gx, gy) = rayon::join(
+            || Plane::from_fn(w, h, |x, y| grad(x, y, false)),
+            || Plane::from_fn(w, h, |x, y| grad(x, y, true)),
+        );
+        let r = (2.0 * sigma).ceil().max(1.0) as usize;
+        let g = |i: usize| (-((i as f32 - r as f32).powi(2)) / (2.0 * sigma * sigma)).exp();
+        let kernel = (0..(2 * r + 1).pow(2))
+            .map(|k| g(k % (2 * r + 1)) * g(k / (2 * r + 1)))
+            .collect();
+        Self { gx, gy, kernel, r }
+    }
+
+    /// `dᵀ S d` at pixel `(x, y)` for the round-trip error `d = (dx, dy)`.
+    pub fn error(&self, x: usize, y: usize, dx: f32, dy: f32) -> f32 {
+        let (w, h, r) = (self.gx.w, self.gx.h, self.r as isize);
+        let n = 2 * self.r + 1;
+        let (mut jxx, mut jxy, mut jyy, mut sw) = (0.0f32, 0.0f32, 0.0f32, 0.0f32);
+        for j in -r..=r {
+            let yy = y as isize + j;
+            if yy < 0 || yy >= h as isize {
+                continue;
+            }
+            let (rx, ry) = (self.gx.row(yy as usize), self.gy.row(yy as usize));
+            let krow = &self.kernel[(j + r) as usize * n..][..n];
+            for i in -r..=r {
+                let xx = x as isize + i;
+                if xx < 0 || xx >= w as isize {
+                    continue;
+                }
+                let (a, b, k) = (rx[xx as usize], ry[xx as usize], krow[(i + r) as usize]);
+                jxx += k * a * a;
+                jxy += k * a * b;
+                jyy += k * b * b;
+                sw += k;
+            }
+        }
+        let (jxx, jxy, jyy) = (jxx / sw, jxy / sw, jyy / sw);
+        let lmax = 0.5 * (jxx + jyy) + (0.25 * (jxx - jyy) * (jxx - jyy) + jxy * jxy).sqrt();
+        let f = Self::FLOOR;
+        (jxx * dx * dx + 2.0 * jxy * dx * dy + jyy * dy * dy + f * (dx * dx + dy * dy)) / (lmax + f)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A 64² view with a dark vertical bar at columns 30..36 on a flat background.
+    fn bar() -> Plane {
+        Plane::from_fn(64, 64, |x, _| if (30..36).contains(&x) { 0.1 } else { 0.8 })
+    }
+
+    #[test]
+    fn aperture_error_is_full_on_flat_and_across_an_edge_only_on_it() {
+        let ap = Aperture::new(&bar(), 1.5);
+        // Flat, far from the bar: the full check, whichever way.
+        for (dx, dy) in [(3.0, 0.0), (0.0, 3.0), (2.0, -2.0)] {
+            let e = ap.error(5, 32, dx, dy);
+            assert!((e - (dx * dx + dy * dy)).abs() < 1e-3, "flat: {e}");
+        }
+        // On the bar's edge: across (x) counts fully, along (y) almost not.
+        assert!(ap.error(30, 32, 3.0, 0.0) > 0.99 * 9.0);
+        assert!(ap.error(30, 32, 0.0, 3.0) < 0.01 * 9.0);
+        // Near the image border the window is cut, not read outside.
+        assert!(ap.error(0, 63, 1.0, 1.0).is_finite());
+    }
+
+    /// Flows that agree across the bar but slide along it (what DIS gives on a thin bar) are
+    /// evidence with the aperture-aware check and none with the full one; on a textured view
+    /// the same along-the-bar disagreement is still rejected.
+    #[test]
+    fn round_trip_error_along_an_edge_is_not_counted() {
+        let (w, h) = (64usize, 64usize);
+        let src = bar();
+        // The other view shows the bar 6 px to the right; background: no motion.
+        let dst = Plane::from_fn(w, h, |x, y| src.at(x.saturating_sub(6), y));
+        let on_bar = |x: usize| (29..37).contains(&x);
+        // Forward flow: +6 across the bar and 9 px down along it; backward: −6 and 9 px
+        // down again, so the round trip misses by 18 px along the bar.
+        let flow = Flow {
+            u: Plane::from_fn(w, h, |x, _| if on_bar(x) { 6.0 } else { 0.0 }),
+            v: Plane::from_fn(w, h, |x, _| if on_bar(x) { 9.0 } else { 0.0 }),
+        };
+        let back = Flow {
+            u: Plane::from_fn(w, h, |x, _| {
+                if on_bar(x.saturating_sub(6)) {
+                    -6.0
+                } else {
+                    0.0
+                }
+            }),
+            v: Plane::from_fn(w, h, |x, _| {
+                if on_bar(x.saturating_sub(6)) {
+                    9.0
+                } else {
+                    0.0
+                }
+            }),
+        };
+        let run = |aperture: f64, src: &Plane, dst: &Plane| {
+            let p = GeometricParams {
+                aperture,
+                ..GeometricParams::default()
+            };
+            velocity(src, dst, &flow, &back, false, &p)
+        };
+        // Row 60 (a ≈ 0.95): f = v·(1 − 2a − f_y/(H−1)) ≈ −1.05·v, so v ≈ −5.7 on the bar.
+        let (x, y) = (33, 60);
+        let with = run(1.5, &src, &dst);
+        let without = run(0.0, &src, &dst);
+        assert!(
+            with.u.at(x, y) < -4.0,
+            "aperture-aware: u {}",
+            with.u.at(x, y)
+        );
+        assert!(
+            without.u.at(x, y).abs() < 1.0,
+            "full check: u {}",
+            without.u.at(x, y)
+        );
+        // Texture on the bar: the sliding is visible, so the evidence is rejected again.
+        let tex = |p: &Plane, dx: usize| {
+            Plane::from_fn(w, h, |x, y| {
+                let xs = x.saturating_sub(dx);
+                p.at(x, y) + 0.1 * ((xs as f32 * 1.3).sin() * (y as f32 * 1.7).cos())
+            })
+        };
+        let (ts, td) = (tex(&src, 0), tex(&dst, 6));
+        let textured = run(1.5, &ts, &td);
+        assert!(
+            textured.u.at(x, y).abs() < 1.0,
+            "texture: u {}",
+            textured.u.at(x, y)
+        );
     }
 }
