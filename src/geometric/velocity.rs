@@ -3,12 +3,12 @@
 //! photometric and forward–backward consistency, then filled and smoothed.
 //!
 //! The forward–backward check counts only the part of the round-trip error that the image can
-//! show ([`structure`]): along an edge or a thin bar, a patch can slide without changing what
+//! show ([`Aperture`]): along an edge or a thin bar, a patch can slide without changing what
 //! it sees (the aperture problem), so the two flows often disagree along it while both are
 //! right across it. A full-vector check threw away every such pixel, and a thin, fast object
 //! then took its background's velocity and was rendered twice, once per view, at half
-//! contrast. Measured with `drsc eval` (README, "Geometric corrector: aperture-aware
-//! consistency").
+//! contrast. Measured with `drsc eval` (README, "What each corrector is good at", thin
+//! structures).
 
 use super::fill::normalized_fill;
 use super::GeometricParams;
@@ -120,7 +120,7 @@ pub struct Aperture {
 }
 
 impl Aperture {
-    /// Squared gradients of intensities in [0, 1]: 1e-5 is a step of about 1.6 levels of
+    /// Squared gradients of intensities in [0, 1]: 1e-5 is a slope of about 0.8 levels of
     /// 255 per pixel, below which a region counts as flat.
     const FLOOR: f32 = 1e-5;
 
@@ -208,11 +208,14 @@ mod tests {
     fn round_trip_error_along_an_edge_is_not_counted() {
         let (w, h) = (64usize, 64usize);
         let src = bar();
-        // The other view shows the bar 6 px to the right; background: no motion.
-        let dst = Plane::from_fn(w, h, |x, y| src.at(x.saturating_sub(6), y));
+        // The other view shows the scene 6 px to the right and 9 px down (for the bar alone
+        // the same as 6 px to the right); background: no motion.
+        let shifted =
+            |p: &Plane| Plane::from_fn(w, h, |x, y| p.at(x.saturating_sub(6), y.saturating_sub(9)));
+        let dst = shifted(&src);
         let on_bar = |x: usize| (29..37).contains(&x);
-        // Forward flow: +6 across the bar and 9 px down along it; backward: −6 and 9 px
-        // down again, so the round trip misses by 18 px along the bar.
+        // Forward flow: +6 across the bar and 9 px down along it (photometrically right);
+        // backward: −6 and 9 px down again, so the round trip misses by 18 px along the bar.
         let flow = Flow {
             u: Plane::from_fn(w, h, |x, _| if on_bar(x) { 6.0 } else { 0.0 }),
             v: Plane::from_fn(w, h, |x, _| if on_bar(x) { 9.0 } else { 0.0 }),
@@ -233,13 +236,14 @@ mod tests {
                 }
             }),
         };
-        let run = |aperture: f64, src: &Plane, dst: &Plane| {
+        let run_with = |aperture: f64, src: &Plane, dst: &Plane, back: &Flow| {
             let p = GeometricParams {
                 aperture,
                 ..GeometricParams::default()
             };
-            velocity(src, dst, &flow, &back, false, &p)
+            velocity(src, dst, &flow, back, false, &p)
         };
+        let run = |aperture: f64, src: &Plane, dst: &Plane| run_with(aperture, src, dst, &back);
         // Row 60 (a ≈ 0.95): f = v·(1 − 2a − f_y/(H−1)) ≈ −1.05·v, so v ≈ −5.7 on the bar.
         let (x, y) = (33, 60);
         let with = run(1.5, &src, &dst);
@@ -254,18 +258,28 @@ mod tests {
             "full check: u {}",
             without.u.at(x, y)
         );
-        // Texture on the bar: the sliding is visible, so the evidence is rejected again.
-        let tex = |p: &Plane, dx: usize| {
-            Plane::from_fn(w, h, |x, y| {
-                let xs = x.saturating_sub(dx);
-                p.at(x, y) + 0.1 * ((xs as f32 * 1.3).sin() * (y as f32 * 1.7).cos())
-            })
-        };
-        let (ts, td) = (tex(&src, 0), tex(&dst, 6));
+        // Texture on the bar: the round trip's miss is visible, so the evidence is rejected
+        // again (the forward flow still fits photometrically).
+        let ts = Plane::from_fn(w, h, |x, y| {
+            src.at(x, y) + 0.1 * ((x as f32 * 1.3).sin() * (y as f32 * 1.7).cos())
+        });
+        let td = shifted(&ts);
         let textured = run(1.5, &ts, &td);
         assert!(
             textured.u.at(x, y).abs() < 1.0,
             "texture: u {}",
+            textured.u.at(x, y)
+        );
+        // … and accepted where the backward flow returns (−6, −9): the rejection above is
+        // the round trip's, not the photometry's.
+        let consistent = Flow {
+            u: back.u.clone(),
+            v: back.v.map(|v| -v),
+        };
+        let textured = run_with(1.5, &ts, &td, &consistent);
+        assert!(
+            textured.u.at(x, y) < -4.0,
+            "texture, consistent flows: u {}",
             textured.u.at(x, y)
         );
     }
