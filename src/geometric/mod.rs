@@ -45,8 +45,8 @@ pub struct GeometricParams {
     /// σ (reduced-grid pixels) of the window of the structure tensor that makes the
     /// forward–backward consistency check count only the round-trip error across edges
     /// ([`velocity`]; 0: the full vector). Measured with `drsc eval` against 0, valid splits:
-    /// hard objects 31.31 → 32.09 dB, camera 42.23 → 41.96, mean 34.95 → 35.38; standard
-    /// objects 38.97 → 39.07, camera 50.91 → 50.95 (σ 0.7 and 3 within 0.03 dB of 1.5).
+    /// hard objects 31.31 → 32.08 dB, camera 42.23 → 41.96, mean 34.95 → 35.38; standard
+    /// objects 38.97 → 39.06, camera 50.91 → 50.95 (σ 0.7 and 3 within 0.03 dB of 1.5).
     pub aperture: f64,
     /// Fixed-point iterations for the sample position (the map contracts by `|v_y|/(H−1)` per
     /// step, a few hundredths for real motions: three steps leave ≪ 0.1 px).
