@@ -213,28 +213,24 @@ mod tests {
         let shifted =
             |p: &Plane| Plane::from_fn(w, h, |x, y| p.at(x.saturating_sub(6), y.saturating_sub(9)));
         let dst = shifted(&src);
+        // `v` on the bar's columns (in the other view: 6 px to the right), 0 elsewhere.
         let on_bar = |x: usize| (29..37).contains(&x);
+        let field = |dx: usize, v: f32| {
+            Plane::from_fn(
+                w,
+                h,
+                |x, _| if on_bar(x.saturating_sub(dx)) { v } else { 0.0 },
+            )
+        };
         // Forward flow: +6 across the bar and 9 px down along it (photometrically right);
         // backward: −6 and 9 px down again, so the round trip misses by 18 px along the bar.
         let flow = Flow {
-            u: Plane::from_fn(w, h, |x, _| if on_bar(x) { 6.0 } else { 0.0 }),
-            v: Plane::from_fn(w, h, |x, _| if on_bar(x) { 9.0 } else { 0.0 }),
+            u: field(0, 6.0),
+            v: field(0, 9.0),
         };
         let back = Flow {
-            u: Plane::from_fn(w, h, |x, _| {
-                if on_bar(x.saturating_sub(6)) {
-                    -6.0
-                } else {
-                    0.0
-                }
-            }),
-            v: Plane::from_fn(w, h, |x, _| {
-                if on_bar(x.saturating_sub(6)) {
-                    9.0
-                } else {
-                    0.0
-                }
-            }),
+            u: field(6, -6.0),
+            v: field(6, 9.0),
         };
         let run_with = |aperture: f64, src: &Plane, dst: &Plane, back: &Flow| {
             let p = GeometricParams {
