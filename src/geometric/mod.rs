@@ -19,6 +19,7 @@
 
 pub mod fill;
 pub mod hypotheses;
+pub mod noise;
 pub mod photometric;
 pub mod sample;
 pub mod velocity;
@@ -48,6 +49,12 @@ pub struct GeometricParams {
     /// hard objects 31.31 → 32.08 dB, camera 42.23 → 41.96, mean 34.95 → 35.38; standard
     /// objects 38.97 → 39.06, camera 50.91 → 50.95 (σ 0.7 and 3 within 0.03 dB of 1.5).
     pub aperture: f64,
+    /// Blur of the velocity step's luma by the views' estimated sensor noise ([`noise`];
+    /// `None`: never). Clean views are not blurred. Measured with `drsc eval` on the hard test
+    /// split with noise added to the RS images (ffmpeg `noise=alls=8:allf=u`): camera 39.21 →
+    /// 40.34 dB, objects 30.34 → 30.94; on the VGA-sized hard split with the same noise
+    /// (flowed at half size, where the noise is halved) +0.1 dB; clean splits unchanged.
+    pub denoise: Option<noise::Denoise>,
     /// Fixed-point iterations for the sample position (the map contracts by `|v_y|/(H−1)` per
     /// step, a few hundredths for real motions: three steps leave ≪ 0.1 px).
     pub steps: usize,
@@ -86,6 +93,7 @@ impl Default for GeometricParams {
             min_factor: 0.05,
             smooth: 0.0014,
             aperture: 1.5,
+            denoise: Some(noise::Denoise::default()),
             steps: 3,
             blend_tau: 0.05,
             agree: 0.04,
@@ -341,6 +349,24 @@ impl GeometricCorrector {
         let (w, h) = (a[0].w, a[0].h);
         let ((sw, sh), _) = self.reduced((w, h));
         let (ga, gb) = rayon::join(|| self.small_luma(a), || self.small_luma(b));
+        let (ga, gb) = match &self.params.denoise {
+            Some(d) => {
+                // One rig, one sensor type: the views' mean noise decides for both.
+                let (na, nb) = rayon::join(|| noise::noise_sigma(&ga), || noise::noise_sigma(&gb));
+                let sigma = d.blur_for(0.5 * (na + nb));
+                tracing::trace!(
+                    noise = 0.5 * (na + nb) * 255.0,
+                    sigma,
+                    "velocity-step pre-blur"
+                );
+                if sigma > 0.0 {
+                    rayon::join(|| ga.blur(sigma), || gb.blur(sigma))
+                } else {
+                    (ga, gb)
+                }
+            }
+            None => (ga, gb),
+        };
         // Both directions at once: t2b→b2t and b2t→t2b.
         let fp = &self.params.flow;
         let (f, g) = rayon::join(|| dis_flow(&ga, &gb, fp), || dis_flow(&gb, &ga, fp));
