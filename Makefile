@@ -18,6 +18,7 @@ serve: build
 test: setup
 	$(CARGO) fmt --all -- --check
 	$(CARGO) clippy --locked --all-targets -- -D warnings
+	RUSTDOCFLAGS="-D warnings" $(CARGO) doc --locked --no-deps --lib
 	$(CARGO) test --locked
 	@DRSC_DEPLOY_CHECK_REQUIRE_BINARY=1 bash deploy/check/run.sh
 

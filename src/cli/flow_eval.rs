@@ -21,11 +21,11 @@ pub struct FlowEvalArgs {
     /// Also evaluate PWC-Net with the untrained deterministic weights (a sanity floor).
     #[arg(long)]
     pub pwc_untrained: bool,
-    /// Classical variants to compare, as alpha:warps:iterations[:max_update] (the default
+    /// Classical variants to compare, as `alpha:warps:iterations[:max_update]` (the default
     /// config is always first).
     #[arg(long, value_delimiter = ',')]
     pub classical: Vec<String>,
-    /// DIS variants to compare, as patch:stride:iterations[:refine[:alpha[:finest]]] (the
+    /// DIS variants to compare, as `patch:stride:iterations[:refine[:alpha[:finest]]]` (the
     /// default is always evaluated).
     #[arg(long, value_delimiter = ',')]
     pub dis: Vec<String>,

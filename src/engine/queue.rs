@@ -282,7 +282,7 @@ impl Future for Ticket {
 
 impl Drop for Ticket {
     /// A queued job is removed; a running one sees its reply channel closed and stops at its
-    /// next unit boundary ([`Entry::stop_reason`]).
+    /// next unit boundary (`Entry::stop_reason`).
     fn drop(&mut self) {
         if let Some(c) = self.cancel.take() {
             c();

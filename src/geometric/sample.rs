@@ -408,7 +408,7 @@ pub enum FrameOut<'a> {
 /// `agree.except` of the offset grid.
 ///
 /// Per pixel, each view's exposure-time weight is computed first. Without agreement averaging,
-/// a view whose weight is below [`NEGLIGIBLE`] of the other's is not sampled (away from the
+/// a view whose weight is below `NEGLIGIBLE` of the other's is not sampled (away from the
 /// middle rows one view carries the frame), which halves the memory reads of most pixels.
 ///
 /// Agreement averaging reads both views everywhere and mixes their exposure-time weights

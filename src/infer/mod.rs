@@ -1,7 +1,7 @@
 //! Inference: turn a dual RS pair and a list of scan times into GS frames, through one path.
 //!
 //! # Layout
-//! * [`correct`]: the [`Correct`] trait (prepare a pair → run batches of units → assemble
+//! * [`correct`](mod@correct): the [`Correct`] trait (prepare a pair → run batches of units → assemble
 //!   frames) and the driver [`correct()`] every caller uses: CLI, eval, training's
 //!   pseudo-targets; the engine drives the same three steps across requests.
 //! * [`network`]: [`NetworkCorrector`], the learned DRSC network (units: network calls,

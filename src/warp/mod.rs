@@ -10,7 +10,7 @@
 //! | [`warp_border_masked`] | BDWarping losses (§5.4) | `align_corners=false` | border | ones > 0.999 |
 //! | [`warp_zeros_masked`] | PWC-Net (§5.2) | `align_corners=false` | zeros | ones > 0.999 |
 //!
-//! [`splat`] holds the Gaussian forward splatting and the complementary flow reversal (§5.3).
+//! [`splat`](mod@splat) holds the Gaussian forward splatting and the complementary flow reversal (§5.3).
 
 pub mod backward;
 pub mod splat;
