@@ -236,3 +236,47 @@ fn noisy_views_are_blurred_before_the_velocity_step_and_clean_ones_are_not() {
     assert!(gain > 0.2, "mean gain {gain:.3} dB");
     assert!(worst > -0.1, "a pair lost {worst:.3} dB");
 }
+
+/// Matching a falloff between the views: on `--hard` pairs whose b2t view also has a
+/// vignetting difference (`exp(−0.15 r²)`, 74 % at the corners; a lens or splitter that differs
+/// between the two cameras), the joint gain, offset and falloff fit corrects clearly better than
+/// the per-channel gain alone, and never breaks a pair.
+#[test]
+fn a_vignetting_difference_between_the_views_is_matched() {
+    use drsc::geometric::GeometricParams;
+    let vignetted = |t: &tch::Tensor| {
+        let s = t.size();
+        let (h, w) = (s[2], s[3]);
+        let y = tch::Tensor::linspace(-1.0, 1.0, h, (tch::Kind::Float, tch::Device::Cpu))
+            .view([1, 1, h, 1]);
+        let x = tch::Tensor::linspace(-1.0, 1.0, w, (tch::Kind::Float, tch::Device::Cpu))
+            .view([1, 1, 1, w]);
+        let r2 = &x * &x + &y * &y;
+        t * (r2 * -0.15).exp()
+    };
+    let clean = hard_pairs(6, 0.5);
+    let without = GeometricParams {
+        match_falloff: false,
+        ..GeometricParams::default()
+    };
+    // Without a falloff (these pairs have per-channel gains and offsets only) nothing changes.
+    let (a, b) = (
+        drsc::geometric::GeometricCorrector::default(),
+        drsc::geometric::GeometricCorrector { params: without },
+    );
+    for (t2b, b2t, _) in &clean {
+        let d = (a.frames(t2b, b2t, &[0.0, 1.0]) - b.frames(t2b, b2t, &[0.0, 1.0]))
+            .abs()
+            .max()
+            .double_value(&[]);
+        assert_eq!(d, 0.0, "a falloff was matched where there is none");
+    }
+    let pairs: Vec<_> = clean
+        .into_iter()
+        .map(|(a, b, gt)| (a, vignetted(&b), gt))
+        .collect();
+    // Measured: +3.63 dB mean over the 4 pairs, worst +0.61.
+    let (gain, worst) = gain_over(&pairs, without);
+    assert!(gain > 2.0, "mean gain {gain:.3} dB");
+    assert!(worst > 0.2, "a pair gained only {worst:.3} dB");
+}

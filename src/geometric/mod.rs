@@ -84,6 +84,14 @@ pub struct GeometricParams {
     pub hypotheses: Option<hypotheses::HypothesisParams>,
     /// Match the b2t view's per-channel gain to t2b's before rendering ([`photometric`]).
     pub match_gain: bool,
+    /// … and, where the views' brightness ratio varies smoothly across the frame by more than
+    /// about 8 % (vignetting that differs between the two lenses, a splitter whose split
+    /// depends on the angle), a per-channel gain and offset with a common falloff
+    /// ([`photometric::Falloff`]). Measured with `drsc eval` on the hard test split with the
+    /// b2t images through ffmpeg `vignette=angle=PI/12`: 33.83 → 35.45 dB (the split
+    /// without it: 35.29); `PI/6` (56 % at the corners): 28.64 → 34.04; splits without
+    /// falloff: unchanged (hard valid 35.38 → 35.37). About 2 ms per 640×480 pair.
+    pub match_falloff: bool,
 }
 
 impl Default for GeometricParams {
@@ -102,6 +110,7 @@ impl Default for GeometricParams {
             offset_side: 160,
             hypotheses: Some(hypotheses::HypothesisParams::default()),
             match_gain: true,
+            match_falloff: true,
         }
     }
 }
@@ -286,7 +295,7 @@ impl GeometricCorrector {
             || {
                 self.params
                     .match_gain
-                    .then(|| photometric::view_gain(a, b, &v.0))
+                    .then(|| photometric::view_photometry(a, b, &v.0, self.params.match_falloff))
             },
             || {
                 self.params
@@ -308,7 +317,12 @@ impl GeometricCorrector {
             size,
             t2b: pa,
             b2t: match gain {
-                Some(g) => pb.scaled(g.map(|g| 1.0 / g)),
+                Some(photometric::Photometry {
+                    gain,
+                    offset,
+                    falloff: Some(f),
+                }) => pb.matched(gain.map(|g| 1.0 / g), offset, |x, y| f.at(x, y)),
+                Some(ph) => pb.scaled(ph.gain.map(|g| 1.0 / g)),
                 None => pb,
             },
             v,

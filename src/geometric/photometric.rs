@@ -9,6 +9,12 @@
 //! rendering: the frames keep t2b's photometry, as with a rig calibration (`drsc calibrate`
 //! maps b2t onto t2b too).
 //!
+//! Where the ratio of the views also varies across the frame (two lenses that vignette
+//! differently, a splitter whose split depends on the angle), a smooth falloff common to the
+//! three channels is fitted jointly with per-channel gains and offsets ([`Falloff`]) and
+//! divided out too; it is used only where it is large (≥ 8 %) and explains the views clearly
+//! better than gains and offsets alone, so views without one are matched exactly as before.
+//!
 //! Measured with `drsc eval` (geometric corrector): the `--hard` test split, whose b2t view has
 //! up to 6 % per-channel gain, and the standard one, which has none (README, "Default model
 //! and results").
@@ -26,17 +32,17 @@ const MIN_SAMPLES: usize = 256;
 /// About this many sample points per pair.
 const SAMPLES: usize = 10_000;
 
-/// Per-channel gain `g` with `b2t ≈ g · t2b` at corresponding points, from the `[R, G, B]`
-/// planes of both views (`W × H`, values in [0, 1]) and the t2b velocity field `v` (any grid of
-/// the frame's aspect, full-resolution pixels per readout). Channels without enough unclipped
-/// correspondences, or with an implausible ratio, get 1.
-pub fn view_gain(a: &[Plane; 3], b: &[Plane; 3], v: &Flow) -> [f32; 3] {
+/// `(b2t x, b2t y, [(t2b, b2t); 3])` at corresponding sample points (NaN: clipped), from the
+/// `[R, G, B]` planes of both views (`W × H`, values in [0, 1]) and the t2b velocity field `v`
+/// (any grid of the frame's aspect, full-resolution pixels per readout).
+type Pairs = Vec<(f32, f32, [(f32, f32); 3])>;
+
+fn correspondences(a: &[Plane; 3], b: &[Plane; 3], v: &Flow) -> Pairs {
     let (w, h) = (a[0].w, a[0].h);
     let hm = (h as f32 - 1.0).max(1.0);
     let (kx, ky) = (v.u.w as f32 / w as f32, v.u.h as f32 / h as f32);
     let stride = ((w * h) as f64 / SAMPLES as f64).sqrt().floor().max(1.0) as usize;
-    // `(t2b, b2t)` values of every corresponding sample point, per channel (NaN: clipped).
-    let pairs: Vec<[(f32, f32); 3]> = (0..h)
+    (0..h)
         .into_par_iter()
         .step_by(stride)
         .flat_map_iter(|y| {
@@ -55,23 +61,273 @@ pub fn view_gain(a: &[Plane; 3], b: &[Plane; 3], v: &Flow) -> [f32; 3] {
                 if !(0.0..=w as f32 - 1.0).contains(&qx) || !(0.0..=hm).contains(&qy) {
                     return None;
                 }
-                Some([0, 1, 2].map(|c| {
-                    let (s, t) = (a[c].at(x, y), b[c].sample(qx, qy));
-                    let ok = |z: f32| (CLIP..=1.0 - CLIP).contains(&z);
-                    if ok(s) && ok(t) {
-                        (s, t)
-                    } else {
-                        (f32::NAN, f32::NAN)
-                    }
-                }))
+                Some((
+                    qx,
+                    qy,
+                    [0, 1, 2].map(|c| {
+                        let (s, t) = (a[c].at(x, y), b[c].sample(qx, qy));
+                        let ok = |z: f32| (CLIP..=1.0 - CLIP).contains(&z);
+                        if ok(s) && ok(t) {
+                            (s, t)
+                        } else {
+                            (f32::NAN, f32::NAN)
+                        }
+                    }),
+                ))
             })
         })
-        .collect();
+        .collect()
+}
+
+/// Per-channel gain `g` with `b2t ≈ g · t2b` at corresponding points, from the `[R, G, B]`
+/// planes of both views (`W × H`, values in [0, 1]) and the t2b velocity field `v` (any grid of
+/// the frame's aspect, full-resolution pixels per readout). Channels without enough unclipped
+/// correspondences, or with an implausible ratio, get 1.
+pub fn view_gain(a: &[Plane; 3], b: &[Plane; 3], v: &Flow) -> [f32; 3] {
+    gain_of(&correspondences(a, b, v))
+}
+
+fn gain_of(pairs: &Pairs) -> [f32; 3] {
     let mut g = [1.0f32; 3];
     g.par_iter_mut()
         .enumerate()
-        .for_each(|(c, g)| *g = channel_gain(pairs.iter().map(|p| p[c])));
+        .for_each(|(c, g)| *g = channel_gain(pairs.iter().map(|p| p.2[c])));
     g
+}
+
+/// The b2t view's photometry over t2b's, `b2t ≈ gain_c · F(x, y) · t2b + offset_c`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Photometry {
+    pub gain: [f32; 3],
+    pub offset: [f32; 3],
+    /// `None`: `F = 1`.
+    pub falloff: Option<Falloff>,
+}
+
+/// The b2t view's photometry over t2b's: the per-channel gain ([`view_gain`]) and, with
+/// `falloff`, where the views' brightness ratio also varies across the frame (a beam
+/// splitter's angle-dependent split, two lenses' different vignetting), a smooth [`Falloff`]
+/// fitted jointly with per-channel gains and offsets (then those replace the plain gains).
+pub fn view_photometry(a: &[Plane; 3], b: &[Plane; 3], v: &Flow, falloff: bool) -> Photometry {
+    let pairs = correspondences(a, b, v);
+    let gain = gain_of(&pairs);
+    match falloff
+        .then(|| Falloff::fit(&pairs, gain, (a[0].w, a[0].h)))
+        .flatten()
+    {
+        Some((gain, offset, f)) => Photometry {
+            gain,
+            offset,
+            falloff: Some(f),
+        },
+        None => Photometry {
+            gain,
+            offset: [0.0; 3],
+            falloff: None,
+        },
+    }
+}
+
+/// At most about this many corresponding points go into the joint fit.
+const FIT_POINTS: usize = 3000;
+/// Unknowns of the joint fit: 3 gains, 3 offsets, the falloff's coefficients.
+const K: usize = 5;
+const N: usize = 6 + K;
+
+/// A smooth brightness ratio across the frame, common to the three channels: `log F` a
+/// quadratic without constant in the frame's normalised coordinates (a radial vignetting
+/// difference and a linear tilt are both in it).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Falloff {
+    coef: [f64; K],
+    /// `2/(W−1)`, `2/(H−1)`.
+    scale: (f64, f64),
+}
+
+impl Falloff {
+    /// Smaller variations than this (largest |log F| over the frame) are not applied: the
+    /// views are matched by the per-channel gain alone, exactly as before.
+    const MIN_EFFECT: f64 = 0.08;
+    /// … and only where it cuts the median absolute residual of the gain-and-offset fit by at
+    /// least this factor.
+    const MIN_GAIN: f64 = 0.6;
+
+    fn basis(xn: f64, yn: f64) -> [f64; K] {
+        [xn, yn, xn * xn, yn * yn, xn * yn]
+    }
+
+    fn log_at(&self, xn: f64, yn: f64) -> f64 {
+        Self::basis(xn, yn)
+            .iter()
+            .zip(&self.coef)
+            .map(|(b, c)| b * c)
+            .sum()
+    }
+
+    /// `F` at pixel `(x, y)`.
+    pub fn at(&self, x: f32, y: f32) -> f32 {
+        self.log_at(
+            f64::from(x) * self.scale.0 - 1.0,
+            f64::from(y) * self.scale.1 - 1.0,
+        )
+        .exp() as f32
+    }
+
+    /// Gauss–Newton on `t_c = g_c · F · s_c + o_c` over the unclipped channel samples, from
+    /// the gains `g0`, no offset and `F = 1`; each step keeps the samples within 2.5 median
+    /// absolute residuals of the current fit (or a floor). `(gains, offsets, falloff)` where the falloff
+    /// is plausible and large enough to matter.
+    fn fit(
+        pairs: &Pairs,
+        g0: [f32; 3],
+        (w, h): (usize, usize),
+    ) -> Option<([f32; 3], [f32; 3], Self)> {
+        let scale = (
+            2.0 / (w as f64 - 1.0).max(1.0),
+            2.0 / (h as f64 - 1.0).max(1.0),
+        );
+        // `(channel, basis, s, t)`.
+        let pts: Vec<(usize, [f64; K], f64, f64)> = pairs
+            .iter()
+            .step_by((pairs.len() / FIT_POINTS).max(1))
+            .flat_map(|&(x, y, c)| {
+                let b = Self::basis(f64::from(x) * scale.0 - 1.0, f64::from(y) * scale.1 - 1.0);
+                c.into_iter()
+                    .enumerate()
+                    .filter(|(_, (s, _))| s.is_finite())
+                    .map(move |(k, (s, t))| (k, b, f64::from(s), f64::from(t)))
+            })
+            .collect();
+        if pts.len() < 3 * MIN_SAMPLES {
+            return None;
+        }
+        // With the falloff free, and without it (gains and offsets alone): the falloff is
+        // used only where it explains the views clearly better.
+        let (th, med) = gauss_newton(&pts, g0, true)?;
+        let f = Self {
+            coef: std::array::from_fn(|k| th[6 + k]),
+            scale,
+        };
+        // The largest |log F| over a grid of the frame; implausible fields are failed fits.
+        let mut worst = 0.0f64;
+        for j in 0..=8 {
+            for i in 0..=8 {
+                worst = worst.max(f.log_at(i as f64 / 4.0 - 1.0, j as f64 / 4.0 - 1.0).abs());
+            }
+        }
+        if worst < Self::MIN_EFFECT {
+            tracing::trace!(worst, ?th, "photometric falloff below the threshold");
+            return None;
+        }
+        let (_, med0) = gauss_newton(&pts, g0, false)?;
+        tracing::trace!(worst, med, med0, ?th, "photometric falloff fit");
+        let gains: [f32; 3] = std::array::from_fn(|c| th[c] as f32);
+        let offsets: [f32; 3] = std::array::from_fn(|c| th[3 + c] as f32);
+        let plausible = worst < f64::from(GAIN_RANGE.1).ln()
+            && gains
+                .iter()
+                .all(|g| (GAIN_RANGE.0..=GAIN_RANGE.1).contains(g))
+            && offsets.iter().all(|o| o.abs() < 0.2);
+        let better = med < Self::MIN_GAIN * med0;
+        (plausible && better).then_some((gains, offsets, f))
+    }
+}
+
+/// `(channel, basis, s, t)` samples of the joint fit.
+type Samples = [(usize, [f64; K], f64, f64)];
+
+/// The Gauss–Newton fit of [`Falloff::fit`] (with `falloff` false, `F` stays 1): the
+/// parameters and the median absolute residual of the samples at the end.
+fn gauss_newton(pts: &Samples, g0: [f32; 3], falloff: bool) -> Option<([f64; N], f64)> {
+    let mut th = [0.0f64; N];
+    for c in 0..3 {
+        th[c] = f64::from(g0[c]);
+    }
+    let model = |th: &[f64; N], &(c, b, s, _): &(usize, [f64; K], f64, f64)| {
+        let l: f64 = b.iter().zip(&th[6..]).map(|(b, k)| b * k).sum();
+        let f = l.exp();
+        (th[c] * f * s + th[3 + c], f)
+    };
+    let median_residual = |th: &[f64; N]| {
+        let mut res: Vec<f64> = pts.iter().map(|p| (p.3 - model(th, p).0).abs()).collect();
+        let mid = res.len() / 2;
+        *res.select_nth_unstable_by(mid, f64::total_cmp).1
+    };
+    // The tolerance's floor shrinks over the steps: the first ones must keep the corners of a
+    // strong falloff, which F = 1 fits badly, the last ones only the samples that fit.
+    for floor in [0.25, 0.1, 0.03, 0.01, 0.01] {
+        let tol = (2.5 * median_residual(&th)).max(floor);
+        let (mut jtj, mut jtr, mut n) = ([[0.0f64; N]; N], [0.0f64; N], 0usize);
+        for p in pts {
+            let (m, f) = model(&th, p);
+            let r = p.3 - m;
+            if r.abs() > tol {
+                continue;
+            }
+            let (c, b, s) = (p.0, &p.1, p.2);
+            // The sample's nonzero Jacobian entries: its channel's gain and offset, F's terms.
+            let mut idx = [0usize; 2 + K];
+            let mut j = [0.0f64; 2 + K];
+            (idx[0], j[0]) = (c, f * s);
+            (idx[1], j[1]) = (3 + c, 1.0);
+            for k in 0..K {
+                (idx[2 + k], j[2 + k]) = (6 + k, th[c] * f * s * b[k]);
+            }
+            let m = if falloff { 2 + K } else { 2 };
+            for a in 0..m {
+                jtr[idx[a]] += j[a] * r;
+                for l in 0..m {
+                    jtj[idx[a]][idx[l]] += j[a] * j[l];
+                }
+            }
+            n += 1;
+        }
+        if n < 3 * MIN_SAMPLES {
+            return None;
+        }
+        if !falloff {
+            // F's unknowns have no equation: pin them at 0.
+            for (k, row) in jtj.iter_mut().enumerate().skip(6) {
+                row[k] = 1.0;
+            }
+        }
+        let d = solve(jtj, jtr)?;
+        for i in 0..N {
+            th[i] += d[i];
+        }
+    }
+    Some((th, median_residual(&th)))
+}
+
+/// `x` with `A x = b` (Gaussian elimination with partial pivoting, a small ridge for
+/// stability); `None` when singular.
+fn solve(mut a: [[f64; N]; N], mut b: [f64; N]) -> Option<[f64; N]> {
+    let tr: f64 = (0..N).map(|i| a[i][i]).sum::<f64>() / N as f64;
+    for (i, row) in a.iter_mut().enumerate() {
+        row[i] += 1e-9 * tr;
+    }
+    for col in 0..N {
+        let piv = (col..N).max_by(|&i, &j| a[i][col].abs().total_cmp(&a[j][col].abs()))?;
+        if a[piv][col].abs() < 1e-12 * tr.max(1e-300) {
+            return None;
+        }
+        a.swap(col, piv);
+        b.swap(col, piv);
+        for r in col + 1..N {
+            let k = a[r][col] / a[col][col];
+            let pivot_row = a[col];
+            for (x, p) in a[r][col..].iter_mut().zip(&pivot_row[col..]) {
+                *x -= k * p;
+            }
+            b[r] -= k * b[col];
+        }
+    }
+    let mut x = [0.0f64; N];
+    for r in (0..N).rev() {
+        let s: f64 = (r + 1..N).map(|c| a[r][c] * x[c]).sum();
+        x[r] = (b[r] - s) / a[r][r];
+    }
+    Some(x)
 }
 
 /// The gain of one channel from its `(s, t)` pairs (NaN: clipped): the median ratio `t / s`
@@ -169,6 +425,66 @@ mod tests {
                 assert!((naive - gain[c]).abs() > 0.02, "{c}: naive {naive}");
             }
         }
+    }
+
+    /// A b2t view with a radial falloff (vignetting: 75 % at the corners), a per-channel gain
+    /// and an offset on top of t2b's scene moved by the velocity field: the joint fit recovers
+    /// the falloff to 1 % across the frame; without a falloff none is reported and the plain
+    /// gains stay.
+    #[test]
+    fn recovers_a_vignetting_difference_with_gain_and_offset() {
+        let (w, h) = (128, 96);
+        let hm = (h - 1) as f32;
+        let v = Flow {
+            u: Plane::filled(64, 48, 6.0),
+            v: Plane::filled(64, 48, 0.0),
+        };
+        let a = tex(w, h);
+        let vig = |x: f32, y: f32| {
+            let (xn, yn) = (
+                2.0 * x / (w - 1) as f32 - 1.0,
+                2.0 * y / (h - 1) as f32 - 1.0,
+            );
+            (-0.144 * (xn * xn + yn * yn)).exp()
+        };
+        let (gain, offset) = ([1.04f32, 0.97, 1.01], [0.01f32, -0.01, 0.0]);
+        let view = |falloff: bool| -> [Plane; 3] {
+            [0usize, 1, 2].map(|c| {
+                Plane::from_fn(w, h, |x, y| {
+                    let shift = 6.0 * (1.0 - 2.0 * y as f32 / hm);
+                    let f = if falloff {
+                        vig(x as f32, y as f32)
+                    } else {
+                        1.0
+                    };
+                    (gain[c] * f * a[c].sample(x as f32 - shift, y as f32) + offset[c]).min(1.0)
+                })
+            })
+        };
+        let ph = view_photometry(&a, &view(true), &v, true);
+        let f = ph.falloff.expect("a falloff");
+        // The fit's gains absorb F's level: compare the product, relative to the centre.
+        let c = f.at(63.5, 47.5) * ph.gain[1];
+        for (x, y) in [
+            (0.0, 0.0),
+            (127.0, 0.0),
+            (0.0, 95.0),
+            (64.0, 10.0),
+            (100.0, 60.0),
+        ] {
+            let want = vig(x, y) / vig(63.5, 47.5);
+            let got = f.at(x, y) * ph.gain[1] / c;
+            assert!((got - want).abs() < 0.01, "({x}, {y}): {got} vs {want}");
+        }
+        for (got, want) in ph.offset.iter().zip(offset) {
+            assert!((got - want).abs() < 0.01, "{:?}", ph.offset);
+        }
+        // No falloff: the plain per-channel gains, as without the fit.
+        let flat = view(false);
+        let ph = view_photometry(&a, &flat, &v, true);
+        assert_eq!(ph.falloff, None);
+        assert_eq!(ph.gain, view_gain(&a, &flat, &v));
+        assert_eq!(view_photometry(&a, &view(true), &v, false).falloff, None);
     }
 
     /// Black or saturated views give no estimate: gain 1.

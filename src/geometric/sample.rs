@@ -251,6 +251,21 @@ impl Packed {
         self
     }
 
+    /// Every pixel `(x, y)` mapped to `(p_c − o[c]) · k[c] / f(x, y)` (a per-channel offset and
+    /// gain and a smooth falloff).
+    pub fn matched(mut self, k: [f32; 3], o: [f32; 3], f: impl Fn(f32, f32) -> f32 + Sync) -> Self {
+        let w = self.w;
+        self.px.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
+            for (x, p) in row.iter_mut().enumerate() {
+                let d = f(x as f32, y as f32);
+                for c in 0..3 {
+                    p[c] = (p[c] - o[c]) * k[c] / d;
+                }
+            }
+        });
+        self
+    }
+
     /// Bilinear RGB at `(qx, qy)`, clamped to the image (as [`Plane::sample`]).
     #[inline]
     pub fn sample(&self, qx: f32, qy: f32) -> [f32; 4] {
