@@ -123,6 +123,26 @@ fn gain_over(
     (gain, worst)
 }
 
+/// The largest absolute difference, over `pairs` and `times`, between the frames of the
+/// default geometric corrector and one with the parameters `without`.
+fn max_difference_from(
+    pairs: &[(tch::Tensor, tch::Tensor, tch::Tensor)],
+    without: drsc::geometric::GeometricParams,
+    times: &[f64],
+) -> f64 {
+    let a = drsc::geometric::GeometricCorrector::default();
+    let b = drsc::geometric::GeometricCorrector { params: without };
+    pairs
+        .iter()
+        .map(|(t2b, b2t, _)| {
+            (a.frames(t2b, b2t, times) - b.frames(t2b, b2t, times))
+                .abs()
+                .max()
+                .double_value(&[])
+        })
+        .fold(0.0, f64::max)
+}
+
 /// Motion hypotheses at object boundaries: on synthetic pairs with independently moving,
 /// occluding objects (the `--hard` motion), choosing the neighbouring velocity under which the
 /// two views agree corrects frames better than the fixed point alone, and never breaks a pair.
@@ -205,24 +225,14 @@ fn averaging_agreeing_views_reduces_independent_noise() {
 /// luma, and on the same pairs without noise it changes nothing at all.
 #[test]
 fn noisy_views_are_blurred_before_the_velocity_step_and_clean_ones_are_not() {
-    use drsc::geometric::{GeometricCorrector, GeometricParams};
+    use drsc::geometric::GeometricParams;
     let clean = hard_pairs(6, 0.5);
     let without = GeometricParams {
         denoise: None,
         ..GeometricParams::default()
     };
-    let times = [0.0, 0.5, 1.0];
-    let (a, b) = (
-        GeometricCorrector::default(),
-        GeometricCorrector { params: without },
-    );
-    for (t2b, b2t, _) in &clean {
-        let diff = (a.frames(t2b, b2t, &times) - b.frames(t2b, b2t, &times))
-            .abs()
-            .max()
-            .double_value(&[]);
-        assert_eq!(diff, 0.0, "a clean pair was blurred");
-    }
+    let diff = max_difference_from(&clean, without, &[0.0, 0.5, 1.0]);
+    assert_eq!(diff, 0.0, "a clean pair was blurred");
     let noisy: Vec<_> = clean
         .into_iter()
         .enumerate()
@@ -260,17 +270,8 @@ fn a_vignetting_difference_between_the_views_is_matched() {
         ..GeometricParams::default()
     };
     // Without a falloff (these pairs have per-channel gains and offsets only) nothing changes.
-    let (a, b) = (
-        drsc::geometric::GeometricCorrector::default(),
-        drsc::geometric::GeometricCorrector { params: without },
-    );
-    for (t2b, b2t, _) in &clean {
-        let d = (a.frames(t2b, b2t, &[0.0, 1.0]) - b.frames(t2b, b2t, &[0.0, 1.0]))
-            .abs()
-            .max()
-            .double_value(&[]);
-        assert_eq!(d, 0.0, "a falloff was matched where there is none");
-    }
+    let diff = max_difference_from(&clean, without, &[0.0, 1.0]);
+    assert_eq!(diff, 0.0, "a falloff was matched where there is none");
     let pairs: Vec<_> = clean
         .into_iter()
         .map(|(a, b, gt)| (a, vignetted(&b), gt))

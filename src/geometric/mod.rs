@@ -52,8 +52,9 @@ pub struct GeometricParams {
     /// Blur of the velocity step's luma by the views' estimated sensor noise ([`noise`];
     /// `None`: never). Clean views are not blurred. Measured with `drsc eval` on the hard test
     /// split with noise added to the RS images (ffmpeg `noise=alls=8:allf=u`): camera 39.21 →
-    /// 40.34 dB, objects 30.34 → 30.94; on the VGA-sized hard split with the same noise
-    /// (flowed at half size, where the noise is halved) +0.1 dB; clean splits unchanged.
+    /// 40.39 dB, objects 30.34 → 30.99; on the VGA-sized hard split with the same noise
+    /// (flowed at half size, where the noise is halved, so it seldom reaches the threshold)
+    /// +0.02 dB; clean splits unchanged.
     pub denoise: Option<noise::Denoise>,
     /// Fixed-point iterations for the sample position (the map contracts by `|v_y|/(H−1)` per
     /// step, a few hundredths for real motions: three steps leave ≪ 0.1 px).

@@ -175,8 +175,9 @@ impl Falloff {
 
     /// Gauss–Newton on `t_c = g_c · F · s_c + o_c` over the unclipped channel samples, from
     /// the gains `g0`, no offset and `F = 1`; each step keeps the samples within 2.5 median
-    /// absolute residuals of the current fit (or a floor). `(gains, offsets, falloff)` where the falloff
-    /// is plausible and large enough to matter.
+    /// absolute residuals of the current fit (or a floor). `(gains, offsets, falloff)` where
+    /// the falloff is plausible, large enough to matter, and explains the views clearly better
+    /// than gains and offsets alone.
     fn fit(
         pairs: &Pairs,
         g0: [f32; 3],
@@ -201,8 +202,6 @@ impl Falloff {
         if pts.len() < 3 * MIN_SAMPLES {
             return None;
         }
-        // With the falloff free, and without it (gains and offsets alone): the falloff is
-        // used only where it explains the views clearly better.
         let (th, med) = gauss_newton(&pts, g0, true)?;
         let f = Self {
             coef: std::array::from_fn(|k| th[6 + k]),
@@ -219,6 +218,7 @@ impl Falloff {
             tracing::trace!(worst, ?th, "photometric falloff below the threshold");
             return None;
         }
+        // The same fit without the falloff (gains and offsets alone), to compare with.
         let (_, med0) = gauss_newton(&pts, g0, false)?;
         tracing::trace!(worst, med, med0, ?th, "photometric falloff fit");
         let gains: [f32; 3] = std::array::from_fn(|c| th[c] as f32);
