@@ -380,27 +380,39 @@ mod tests {
         })
     }
 
+    /// The b2t view of t2b's scene `a` under horizontal motion of 6 px per readout, with
+    /// per-channel `gain` and `offset` and a falloff `f(x, y)`: b2t row `y` sees the scene
+    /// `6·(1 − 2y/hm)` further right than t2b row `y` (a texture varying slowly in y keeps the
+    /// tests simple: rows match, so the shift is applied per row).
+    fn moved_view(
+        a: &[Plane; 3],
+        gain: [f32; 3],
+        offset: [f32; 3],
+        f: impl Fn(f32, f32) -> f32 + Sync,
+    ) -> [Plane; 3] {
+        let (w, h) = (a[0].w, a[0].h);
+        let hm = (h - 1) as f32;
+        [0usize, 1, 2].map(|c| {
+            Plane::from_fn(w, h, |x, y| {
+                let shift = 6.0 * (1.0 - 2.0 * y as f32 / hm);
+                let (xf, yf) = (x as f32, y as f32);
+                (gain[c] * f(xf, yf) * a[c].sample(xf - shift, yf) + offset[c]).min(1.0)
+            })
+        })
+    }
+
     /// A b2t view that is t2b's scene moved by the velocity field, times a per-channel gain:
     /// the gain is recovered to 0.2 %, and 1 without one.
     #[test]
     fn recovers_a_per_channel_gain_through_motion() {
         let (w, h) = (96, 64);
-        // Horizontal motion of 6 px per readout: b2t row `y` sees the scene `6·(1 − 2y/hm)`
-        // further right than t2b row `y`; a texture varying slowly in y keeps the test simple
-        // (rows match), so the shift is applied per row.
-        let hm = (h - 1) as f32;
         let v = Flow {
             u: Plane::filled(48, 32, 6.0),
             v: Plane::filled(48, 32, 0.0),
         };
         let a = tex(w, h);
         for gain in [[1.0, 1.0, 1.0], [1.06, 0.97, 1.02]] {
-            let b: [Plane; 3] = [0usize, 1, 2].map(|c| {
-                Plane::from_fn(w, h, |x, y| {
-                    let shift = 6.0 * (1.0 - 2.0 * y as f32 / hm);
-                    (gain[c] * a[c].sample(x as f32 - shift, y as f32)).min(1.0)
-                })
-            });
+            let b = moved_view(&a, gain, [0.0; 3], |_, _| 1.0);
             let near = |g: [f32; 3], tol: f32| {
                 for c in 0..3 {
                     assert!((g[c] - gain[c]).abs() < tol, "{c}: {} vs {}", g[c], gain[c]);
@@ -434,7 +446,6 @@ mod tests {
     #[test]
     fn recovers_a_vignetting_difference_with_gain_and_offset() {
         let (w, h) = (128, 96);
-        let hm = (h - 1) as f32;
         let v = Flow {
             u: Plane::filled(64, 48, 6.0),
             v: Plane::filled(64, 48, 0.0),
@@ -448,18 +459,13 @@ mod tests {
             (-0.144 * (xn * xn + yn * yn)).exp()
         };
         let (gain, offset) = ([1.04f32, 0.97, 1.01], [0.01f32, -0.01, 0.0]);
-        let view = |falloff: bool| -> [Plane; 3] {
-            [0usize, 1, 2].map(|c| {
-                Plane::from_fn(w, h, |x, y| {
-                    let shift = 6.0 * (1.0 - 2.0 * y as f32 / hm);
-                    let f = if falloff {
-                        vig(x as f32, y as f32)
-                    } else {
-                        1.0
-                    };
-                    (gain[c] * f * a[c].sample(x as f32 - shift, y as f32) + offset[c]).min(1.0)
-                })
-            })
+        let view = |falloff: bool| {
+            moved_view(
+                &a,
+                gain,
+                offset,
+                |x, y| if falloff { vig(x, y) } else { 1.0 },
+            )
         };
         let ph = view_photometry(&a, &view(true), &v, true);
         let f = ph.falloff.expect("a falloff");
