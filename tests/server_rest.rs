@@ -234,6 +234,14 @@ async fn every_error_status_is_json() {
         let (st, cd, msg) = json_error(post(q, f).await.unwrap()).await;
         assert_eq!((st, cd.as_str()), (status, code), "{q}: {msg}");
     }
+    // An extra image part is named as unknown, not as "not text".
+    let extra =
+        form(a.clone(), b.clone()).part("t2b_left", reqwest::multipart::Part::bytes(a.clone()));
+    let (st, _, msg) = json_error(post("", extra).await.unwrap()).await;
+    assert!(
+        st == 400 && msg.contains("unknown parameter \"t2b_left\""),
+        "{st} {msg}"
+    );
     let (st, code, msg) =
         json_error(post("?fps=100", form(a.clone(), b.clone())).await.unwrap()).await;
     assert!(
@@ -251,6 +259,7 @@ async fn every_error_status_is_json() {
     let (st, code, msg) = json_error(r).await;
     assert_eq!((st, code.as_str()), (405, "method_not_allowed"), "{msg}");
     assert_eq!(allow.as_deref(), Some("POST"));
+    assert!(msg.ends_with("allowed: POST"), "{msg}");
     let long = format!("/v1/correct?times={}", "0.5,".repeat(4000));
     let r = c
         .post(s.url(&long))
@@ -266,7 +275,27 @@ async fn every_error_status_is_json() {
         .send()
         .await
         .unwrap();
-    assert_eq!(json_error(r).await.0, 400);
+    let (st, code, msg) = json_error(r).await;
+    assert_eq!(
+        (st, code.as_str()),
+        (415, "unsupported_media_type"),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("multipart/form-data") && msg.contains("text/plain"),
+        "{msg}"
+    );
+    // A multipart Content-Type without a boundary is a malformed request, not the wrong type.
+    let r = c
+        .post(s.url("/v1/correct"))
+        .header("content-type", "multipart/form-data")
+        .body("hello")
+        .send()
+        .await
+        .unwrap();
+    let (st, code, msg) = json_error(r).await;
+    assert_eq!((st, code.as_str()), (400, "bad_request"), "{msg}");
+    assert!(msg.contains("boundary"), "{msg}");
     s.stop().await;
 }
 

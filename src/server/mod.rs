@@ -279,19 +279,31 @@ pub fn app(state: AppState) -> Router {
             state.clone(),
             body::drain_unread,
         ));
-    Router::new()
+    let routes = Router::new()
         .merge(v1)
         .merge(health::routes())
         .merge(metrics::routes())
         .merge(openapi::routes())
         .merge(web::routes())
-        .fallback(|| async { ApiError::new(axum::http::StatusCode::NOT_FOUND, "not_found", "no such route") })
+        .fallback(|| async {
+            ApiError::new(
+                axum::http::StatusCode::NOT_FOUND,
+                "not_found",
+                "no such route",
+            )
+        })
         .layer(DefaultBodyLimit::max(body_limit))
-        .layer(axum::middleware::from_fn(error::json_errors))
         .layer(axum::middleware::from_fn_with_state(
             state.clone(),
             metrics::track_http,
         ))
+        .with_state(state.clone());
+    // The routes as one service under the JSON errors: a layer on the routes themselves runs
+    // inside each method router, before it adds the `Allow` header of its 405. (The HTTP
+    // metrics stay inside, where the matched route is known.)
+    Router::new()
+        .fallback_service(routes)
+        .layer(axum::middleware::from_fn(error::json_errors))
         .layer(
             ServiceBuilder::new()
                 .layer(SetRequestIdLayer::new(request_id.clone(), Counter::default()))

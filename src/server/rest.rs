@@ -103,18 +103,29 @@ impl RawParams {
             "rig" if self.rig.is_none() => self.rig = Some(RigChoice::parse(value)?),
             // The API token (read by the auth layer), accepted here as a query parameter only.
             "token" if from_query => {}
-            "frames" | "times" | "fps" | "readout_us" | "format" | "method" | "rig" => {
-                return Err(dup())
-            }
-            other => {
-                return Err(ApiError::bad_request(format!(
-                    "unknown parameter {other:?} (expected t2b, b2t, frames, times, fps, \
-                     readout_us, format, method, rig)"
-                )))
-            }
+            n if PARAMS.contains(&n) => return Err(dup()),
+            other => return Err(unknown_param(other)),
         }
         Ok(())
     }
+}
+
+/// The parameters of `POST /v1/correct` besides the image parts.
+const PARAMS: [&str; 7] = [
+    "frames",
+    "times",
+    "fps",
+    "readout_us",
+    "format",
+    "method",
+    "rig",
+];
+
+fn unknown_param(name: &str) -> ApiError {
+    ApiError::bad_request(format!(
+        "unknown parameter {name:?} (expected t2b, b2t, {})",
+        PARAMS.join(", ")
+    ))
 }
 
 fn multipart_error(e: MultipartError) -> ApiError {
@@ -122,6 +133,36 @@ fn multipart_error(e: MultipartError) -> ApiError {
         ApiError::too_large(format!("request body too large: {}", e.body_text()))
     } else {
         ApiError::bad_request(format!("malformed multipart body: {}", e.body_text()))
+    }
+}
+
+/// A body that is not `multipart/form-data` (415, naming what came), or one whose
+/// `Content-Type` is but has no usable boundary (400).
+fn not_multipart(headers: &HeaderMap, e: MultipartRejection) -> ApiError {
+    let ct = headers
+        .get(header::CONTENT_TYPE)
+        .map(|v| String::from_utf8_lossy(v.as_bytes()).into_owned());
+    match ct {
+        Some(ct)
+            if ct
+                .trim()
+                .to_ascii_lowercase()
+                .starts_with("multipart/form-data") =>
+        {
+            ApiError::bad_request(format!("malformed multipart body: {}", e.body_text()))
+        }
+        other => ApiError::new(
+            StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            "unsupported_media_type",
+            format!(
+                "POST /v1/correct takes a multipart/form-data body with the parts t2b and b2t; \
+                 got {}",
+                match other {
+                    Some(ct) => format!("Content-Type {ct:?}"),
+                    None => "no Content-Type".to_string(),
+                }
+            ),
+        ),
     }
 }
 
@@ -142,7 +183,7 @@ fn ms(d: Duration) -> String {
             multipart/mixed, image/apng, image/gif or application/json"),
         (status = 400, description = "bad parameters or image size mismatch", body = super::error::ErrorBody),
         (status = 413, description = "body, pixels or frames over the limits", body = super::error::ErrorBody),
-        (status = 415, description = "unsupported image format", body = super::error::ErrorBody),
+        (status = 415, description = "unsupported image format, or a body that is not multipart/form-data", body = super::error::ErrorBody),
         (status = 422, description = "undecodable image", body = super::error::ErrorBody),
         (status = 429, description = "overloaded (Retry-After)", body = super::error::ErrorBody),
         (status = 503, description = "not ready or shutting down", body = super::error::ErrorBody),
@@ -197,7 +238,7 @@ async fn handle(
     for (k, v) in &pairs {
         params.set(k, v, true)?;
     }
-    let mut mp = multipart.map_err(|e| ApiError::bad_request(e.body_text()))?;
+    let mut mp = multipart.map_err(|e| not_multipart(headers, e))?;
     let (mut t2b, mut b2t) = (None, None);
     while let Some(field) = mp.next_field().await.map_err(multipart_error)? {
         let name = field.name().unwrap_or("").to_string();
@@ -207,6 +248,10 @@ async fn handle(
             "b2t" if b2t.is_none() => b2t = Some(bytes),
             "t2b" | "b2t" => return Err(ApiError::bad_request(format!("part {name} given twice"))),
             _ => {
+                // An unknown part is named as such, whatever it holds.
+                if !PARAMS.contains(&name.as_str()) {
+                    return Err(unknown_param(&name));
+                }
                 let v = std::str::from_utf8(&bytes)
                     .map_err(|_| ApiError::bad_request(format!("field {name} is not text")))?;
                 params.set(&name, v, false)?;
