@@ -9,8 +9,8 @@
 //! the offset grid, the velocities a few pixels away in eight directions (from both views'
 //! fields) are tried as constant-velocity hypotheses, and the one under which the two views
 //! agree best (mean absolute RGB difference after matching the views' mean exposure per
-//! channel, averaged over the tested cells of a 7×7 window of offset-grid cells) replaces the
-//! fixed-point offsets where it agrees clearly better than they do. Only cells near a motion
+//! channel, averaged over the tested cells of a window of about 13×13 velocity-grid pixels)
+//! replaces the fixed-point offsets where it agrees clearly better than they do. Only cells near a motion
 //! boundary are tested ([`kink`]: affine camera motion has none).
 //!
 //! Measured with `drsc eval` (geometric corrector, before → after): hard test split, objects
@@ -49,9 +49,15 @@ pub struct HypothesisParams {
     /// (6, 14, 24) gained 0.1–0.2 dB more for 21 % more time per 9 frames at 640×480. On small
     /// frames the far one shrinks ([`Self::radii_on`]).
     pub radii: [f32; 2],
-    /// Half-width (offset-grid cells) of the window over whose tested cells disagreement is
-    /// averaged.
-    pub window: usize,
+    /// Half-width (pixels of the velocity grid) of the window over whose tested cells
+    /// disagreement is averaged, rounded to whole offset-grid cells and at most
+    /// [`Self::MAX_WINDOW`] of them ([`Self::window_on`]). 6.4 px is 4 cells on frames up to
+    /// about 290 px on the long side (where the offset grid is finer than 1.8 velocity-grid
+    /// pixels) and 3 on larger ones. Measured with `drsc eval` against 3 cells everywhere:
+    /// 256-px hard split objects +0.14 dB (test) and +0.19 (valid), standard test split +0.07,
+    /// 128-px hard split +0.15 / +0.05; camera within ±0.02. On the VGA hard split 4 cells lost
+    /// 0.06 dB and 2 cells 0.06: it keeps 3.
+    pub window: f32,
     /// A hypothesis replaces the fixed point only where its disagreement is below this
     /// fraction of the fixed point's.
     pub ratio: f32,
@@ -69,7 +75,7 @@ impl Default for HypothesisParams {
     fn default() -> Self {
         Self {
             radii: [6.0, 22.0],
-            window: 3,
+            window: 6.4,
             ratio: 0.9,
             margin: 0.001,
             min_shift: 1.0,
@@ -78,6 +84,19 @@ impl Default for HypothesisParams {
 }
 
 impl HypothesisParams {
+    /// The most offset-grid cells the window reaches on either side: on 128-px frames (one
+    /// velocity-grid pixel per cell) 6 cells scored 0.15 dB below 4 on the hard valid split.
+    pub const MAX_WINDOW: usize = 4;
+
+    /// The window's half-width in offset-grid cells when a cell spans `cell` velocity-grid
+    /// pixels.
+    pub fn window_on(&self, cell: f32) -> usize {
+        if cell.is_nan() || cell <= 0.0 {
+            return 1;
+        }
+        ((self.window / cell).round() as usize).clamp(1, Self::MAX_WINDOW)
+    }
+
     /// The radii on a `vw × vh` velocity grid: the far one shrinks on grids under 256 px on
     /// the long side (not below the near one), where it would reach across whole objects —
     /// on 128-px hard pairs, 22 px cost 0.3 dB on camera motion against 14, 11 px gained 0.1.
@@ -315,7 +334,7 @@ fn select_with(
             j % 2,
         )
     };
-    let r = p.window;
+    let r = p.window_on(vw as f32 / gw as f32);
     // Cells where a hypothesis can matter: the velocity changes nearby, and the view is read
     // far enough from its exposure time for that change to move its sample.
     let active: Vec<bool> = (0..gw * gh)
@@ -554,6 +573,25 @@ mod tests {
         assert_eq!(p.radii_on(256, 256), vec![6.0, 22.0]);
         assert_eq!(p.radii_on(96, 128), vec![6.0, 11.0]);
         assert_eq!(p.radii_on(40, 30), vec![6.0, 6.0]);
+    }
+
+    /// The window spans about 6.4 velocity-grid pixels in whole cells: 4 cells where the offset
+    /// grid is fine (frames up to ~290 px: 128 px → 1 velocity px per cell, capped; 256 px →
+    /// 1.6), 3 on larger frames (2 velocity px per cell: 640×480 and up).
+    #[test]
+    fn the_window_is_four_cells_on_small_frames_and_three_on_large_ones() {
+        let p = HypothesisParams::default();
+        let g = super::super::GeometricParams::default();
+        let cell = |w: usize, h: usize| {
+            let v = (g.max_side as f32 / w.max(h) as f32).min(1.0) * w as f32;
+            v.round() / g.offset_grid(w, h).0 as f32
+        };
+        assert_eq!(p.window_on(cell(128, 128)), 4);
+        assert_eq!(p.window_on(cell(256, 256)), 4);
+        assert_eq!(p.window_on(cell(640, 480)), 3);
+        assert_eq!(p.window_on(cell(1920, 1080)), 3);
+        assert_eq!(p.window_on(f32::NAN), 1);
+        assert_eq!(p.window_on(0.0), 1);
     }
 
     /// Affine motion (translation, rotation, zoom) has no kink; a velocity step has one of its
