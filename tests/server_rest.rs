@@ -268,14 +268,15 @@ async fn every_error_status_is_json() {
         .await
         .unwrap();
     assert_eq!(json_error(r).await.1, "uri_too_long");
-    let r = c
-        .post(s.url("/v1/correct"))
-        .header("content-type", "text/plain")
-        .body("hello")
-        .send()
-        .await
-        .unwrap();
-    let (st, code, msg) = json_error(r).await;
+    // A body of another type is 415 naming it; a multipart Content-Type without a boundary
+    // is a malformed request (400), not the wrong type.
+    let typed = |content_type: &'static str| {
+        c.post(s.url("/v1/correct"))
+            .header("content-type", content_type)
+            .body("hello")
+            .send()
+    };
+    let (st, code, msg) = json_error(typed("text/plain").await.unwrap()).await;
     assert_eq!(
         (st, code.as_str()),
         (415, "unsupported_media_type"),
@@ -285,15 +286,7 @@ async fn every_error_status_is_json() {
         msg.contains("multipart/form-data") && msg.contains("text/plain"),
         "{msg}"
     );
-    // A multipart Content-Type without a boundary is a malformed request, not the wrong type.
-    let r = c
-        .post(s.url("/v1/correct"))
-        .header("content-type", "multipart/form-data")
-        .body("hello")
-        .send()
-        .await
-        .unwrap();
-    let (st, code, msg) = json_error(r).await;
+    let (st, code, msg) = json_error(typed("multipart/form-data").await.unwrap()).await;
     assert_eq!((st, code.as_str()), (400, "bad_request"), "{msg}");
     assert!(msg.contains("boundary"), "{msg}");
     s.stop().await;
