@@ -91,7 +91,9 @@ pub struct GeometricParams {
     /// ([`photometric::Falloff`]). Measured with `drsc eval` on the hard test split with the
     /// b2t images through ffmpeg `vignette=angle=PI/12`: 33.83 → 35.45 dB (the split
     /// without it: 35.29); `PI/6` (56 % at the corners): 28.64 → 34.04; splits without
-    /// falloff: unchanged (hard valid 35.38 → 35.37). About 2 ms per 640×480 pair.
+    /// falloff: unchanged (hard valid 35.38 → 35.37). About 2 ms of CPU per 640×480 pair where
+    /// the views' ratio differs between regions of the frame; elsewhere a pre-test skips the
+    /// fit ([`photometric`]).
     pub match_falloff: bool,
 }
 

@@ -14,6 +14,8 @@
 //! three channels is fitted jointly with per-channel gains and offsets ([`Falloff`]) and
 //! divided out too; it is used only where it is large (≥ 8 %) and explains the views clearly
 //! better than gains and offsets alone, so views without one are matched exactly as before.
+//! The fit is not even tried where the median ratio of the frame's 4 × 4 regions is the same
+//! everywhere (within 2 %).
 //!
 //! Measured with `drsc eval` (geometric corrector): the `--hard` test split, whose b2t view has
 //! up to 6 % per-channel gain, and the standard one, which has none (README, "Default model
@@ -151,6 +153,49 @@ impl Falloff {
     /// … and only where it cuts the median absolute residual of the gain-and-offset fit by at
     /// least this factor.
     const MIN_GAIN: f64 = 0.6;
+    /// The fit is not tried where the median log ratio `ln(b2t / (gain·t2b))` of the 4 × 4
+    /// regions of the frame spreads less than this: a falloff of [`Self::MIN_EFFECT`] at the
+    /// corners spreads them by about 0.04, matched views by a few thousandths. Saves the fit's
+    /// ~2 ms per 640×480 pair on views without a falloff; the frames are the same (on every
+    /// split of the README's tables, with and without vignetting, bit for bit).
+    const MIN_SPREAD: f64 = 0.02;
+    /// Regions per side of [`Self::regional_spread`], and the fewest samples a region needs to
+    /// count.
+    const REGIONS: usize = 4;
+    const REGION_SAMPLES: usize = 32;
+
+    /// The spread (largest minus smallest) of the regions' median log ratio of the views after
+    /// the per-channel gains `g0`, over the regions with enough samples (0 with fewer than two).
+    fn regional_spread(pairs: &Pairs, g0: [f32; 3], (w, h): (usize, usize)) -> f64 {
+        let n = Self::REGIONS;
+        let mut bins: Vec<Vec<f32>> = vec![Vec::new(); n * n];
+        for &(x, y, c) in pairs {
+            let bx = ((x / w.max(1) as f32 * n as f32) as usize).min(n - 1);
+            let by = ((y / h.max(1) as f32 * n as f32) as usize).min(n - 1);
+            for (k, &(s, t)) in c.iter().enumerate() {
+                if s.is_finite() && t.is_finite() && s > 0.0 && t > 0.0 && g0[k] > 0.0 {
+                    bins[by * n + bx].push((t / (g0[k] * s)).ln());
+                }
+            }
+        }
+        let medians: Vec<f32> = bins
+            .into_iter()
+            .filter(|b| b.len() >= Self::REGION_SAMPLES)
+            .map(|mut b| {
+                let mid = b.len() / 2;
+                *b.select_nth_unstable_by(mid, f32::total_cmp).1
+            })
+            .collect();
+        if medians.len() < 2 {
+            return 0.0;
+        }
+        let (lo, hi) = medians
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &m| {
+                (l.min(m), h.max(m))
+            });
+        f64::from(hi - lo)
+    }
 
     fn basis(xn: f64, yn: f64) -> [f64; K] {
         [xn, yn, xn * xn, yn * yn, xn * yn]
@@ -200,6 +245,11 @@ impl Falloff {
             })
             .collect();
         if pts.len() < 3 * MIN_SAMPLES {
+            return None;
+        }
+        let spread = Self::regional_spread(pairs, g0, (w, h));
+        if spread < Self::MIN_SPREAD {
+            tracing::trace!(spread, "no regional brightness ratio: falloff fit skipped");
             return None;
         }
         let (th, med) = gauss_newton(&pts, g0, true)?;
@@ -491,6 +541,41 @@ mod tests {
         assert_eq!(ph.falloff, None);
         assert_eq!(ph.gain, view_gain(&a, &flat, &v));
         assert_eq!(view_photometry(&a, &view(true), &v, false).falloff, None);
+    }
+
+    /// The regional pre-test skips the fit on views that differ by gains and offsets alone
+    /// and keeps it for a falloff just above [`Falloff::MIN_EFFECT`] at the corners, which is
+    /// then fitted.
+    #[test]
+    fn the_fit_is_skipped_only_without_a_regional_ratio() {
+        let (w, h) = (128, 96);
+        let v = Flow {
+            u: Plane::filled(64, 48, 6.0),
+            v: Plane::filled(64, 48, 0.0),
+        };
+        let a = tex(w, h);
+        let (gain, offset) = ([1.04f32, 0.97, 1.01], [0.01f32, -0.01, 0.0]);
+        let spread_of = |b: &[Plane; 3]| {
+            let pairs = correspondences(&a, b, &v);
+            Falloff::regional_spread(&pairs, gain_of(&pairs), (w, h))
+        };
+        let flat = spread_of(&moved_view(&a, gain, offset, |_, _| 1.0));
+        assert!(
+            flat < 0.5 * Falloff::MIN_SPREAD,
+            "matched views spread {flat}"
+        );
+        // log F = −0.045·r²: 0.09 at the corners (r² = 2).
+        let weak = |x: f32, y: f32| {
+            let (xn, yn) = (
+                2.0 * x / (w - 1) as f32 - 1.0,
+                2.0 * y / (h - 1) as f32 - 1.0,
+            );
+            (-0.045 * (xn * xn + yn * yn)).exp()
+        };
+        let b = moved_view(&a, gain, offset, weak);
+        let spread = spread_of(&b);
+        assert!(spread > Falloff::MIN_SPREAD, "falloff spread {spread}");
+        assert!(view_photometry(&a, &b, &v, true).falloff.is_some());
     }
 
     /// Black or saturated views give no estimate: gain 1.
