@@ -10,8 +10,8 @@
 //! fields) are tried as constant-velocity hypotheses, and the one under which the two views
 //! agree best (mean absolute RGB difference after matching the views' mean exposure per
 //! channel, averaged over the tested cells of a window of about 13×13 velocity-grid pixels)
-//! replaces the fixed-point offsets where it agrees clearly better than they do. Only cells near a motion
-//! boundary are tested ([`kink`]: affine camera motion has none).
+//! replaces the fixed-point offsets where it agrees clearly better than they do. Only cells
+//! near a motion boundary are tested ([`kink`]: affine camera motion has none).
 //!
 //! Measured with `drsc eval` (geometric corrector, before → after): hard test split, objects
 //! 28.49 → 29.30 dB, camera 36.95 → 36.96, mean 31.31 → 31.85; standard split, objects 37.95 →

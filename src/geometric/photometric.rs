@@ -168,33 +168,30 @@ impl Falloff {
     /// the per-channel gains `g0`, over the regions with enough samples (0 with fewer than two).
     fn regional_spread(pairs: &Pairs, g0: [f32; 3], (w, h): (usize, usize)) -> f64 {
         let n = Self::REGIONS;
-        let mut bins: Vec<Vec<f32>> = vec![Vec::new(); n * n];
+        let mut bins: Vec<Vec<f64>> = vec![Vec::new(); n * n];
         for &(x, y, c) in pairs {
             let bx = ((x / w.max(1) as f32 * n as f32) as usize).min(n - 1);
             let by = ((y / h.max(1) as f32 * n as f32) as usize).min(n - 1);
             for (k, &(s, t)) in c.iter().enumerate() {
                 if s.is_finite() && t.is_finite() && s > 0.0 && t > 0.0 && g0[k] > 0.0 {
-                    bins[by * n + bx].push((t / (g0[k] * s)).ln());
+                    bins[by * n + bx].push(f64::from((t / (g0[k] * s)).ln()));
                 }
             }
         }
-        let medians: Vec<f32> = bins
+        let medians: Vec<f64> = bins
             .into_iter()
             .filter(|b| b.len() >= Self::REGION_SAMPLES)
-            .map(|mut b| {
-                let mid = b.len() / 2;
-                *b.select_nth_unstable_by(mid, f32::total_cmp).1
-            })
+            .map(|mut b| upper_median(&mut b))
             .collect();
         if medians.len() < 2 {
             return 0.0;
         }
         let (lo, hi) = medians
             .iter()
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |(l, h), &m| {
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &m| {
                 (l.min(m), h.max(m))
             });
-        f64::from(hi - lo)
+        hi - lo
     }
 
     fn basis(xn: f64, yn: f64) -> [f64; K] {
@@ -300,8 +297,7 @@ fn gauss_newton(pts: &Samples, g0: [f32; 3], falloff: bool) -> Option<([f64; N],
     };
     let median_residual = |th: &[f64; N]| {
         let mut res: Vec<f64> = pts.iter().map(|p| (p.3 - model(th, p).0).abs()).collect();
-        let mid = res.len() / 2;
-        *res.select_nth_unstable_by(mid, f64::total_cmp).1
+        upper_median(&mut res)
     };
     // The tolerance's floor shrinks over the steps: the first ones must keep the corners of a
     // strong falloff, which F = 1 fits badly, the last ones only the samples that fit.
@@ -347,6 +343,12 @@ fn gauss_newton(pts: &Samples, g0: [f32; 3], falloff: bool) -> Option<([f64; N],
         }
     }
     Some((th, median_residual(&th)))
+}
+
+/// The upper median of `v` (the element at `len/2` in order; `v` is reordered, not empty).
+fn upper_median(v: &mut [f64]) -> f64 {
+    let mid = v.len() / 2;
+    *v.select_nth_unstable_by(mid, f64::total_cmp).1
 }
 
 /// `x` with `A x = b` (Gaussian elimination with partial pivoting, a small ridge for
@@ -451,15 +453,32 @@ mod tests {
         })
     }
 
+    /// A `w × h` frame's velocity field on the half-size grid: `speed` px per readout to the
+    /// right everywhere ([`moved_view`] renders 6).
+    fn rightward(w: usize, h: usize, speed: f32) -> Flow {
+        Flow {
+            u: Plane::filled(w / 2, h / 2, speed),
+            v: Plane::filled(w / 2, h / 2, 0.0),
+        }
+    }
+
+    /// A radial falloff `F = exp(−k·r²)` over a `w × h` frame (`r²` = 2 at the corners).
+    fn radial(w: usize, h: usize, k: f32) -> impl Fn(f32, f32) -> f32 + Sync + Copy {
+        move |x, y| {
+            let (xn, yn) = (
+                2.0 * x / (w - 1) as f32 - 1.0,
+                2.0 * y / (h - 1) as f32 - 1.0,
+            );
+            (-k * (xn * xn + yn * yn)).exp()
+        }
+    }
+
     /// A b2t view that is t2b's scene moved by the velocity field, times a per-channel gain:
     /// the gain is recovered to 0.2 %, and 1 without one.
     #[test]
     fn recovers_a_per_channel_gain_through_motion() {
         let (w, h) = (96, 64);
-        let v = Flow {
-            u: Plane::filled(48, 32, 6.0),
-            v: Plane::filled(48, 32, 0.0),
-        };
+        let v = rightward(w, h, 6.0);
         let a = tex(w, h);
         for gain in [[1.0, 1.0, 1.0], [1.06, 0.97, 1.02]] {
             let b = moved_view(&a, gain, [0.0; 3], |_, _| 1.0);
@@ -496,18 +515,9 @@ mod tests {
     #[test]
     fn recovers_a_vignetting_difference_with_gain_and_offset() {
         let (w, h) = (128, 96);
-        let v = Flow {
-            u: Plane::filled(64, 48, 6.0),
-            v: Plane::filled(64, 48, 0.0),
-        };
+        let v = rightward(w, h, 6.0);
         let a = tex(w, h);
-        let vig = |x: f32, y: f32| {
-            let (xn, yn) = (
-                2.0 * x / (w - 1) as f32 - 1.0,
-                2.0 * y / (h - 1) as f32 - 1.0,
-            );
-            (-0.144 * (xn * xn + yn * yn)).exp()
-        };
+        let vig = radial(w, h, 0.144);
         let (gain, offset) = ([1.04f32, 0.97, 1.01], [0.01f32, -0.01, 0.0]);
         let view = |falloff: bool| {
             moved_view(
@@ -549,10 +559,7 @@ mod tests {
     #[test]
     fn the_fit_is_skipped_only_without_a_regional_ratio() {
         let (w, h) = (128, 96);
-        let v = Flow {
-            u: Plane::filled(64, 48, 6.0),
-            v: Plane::filled(64, 48, 0.0),
-        };
+        let v = rightward(w, h, 6.0);
         let a = tex(w, h);
         let (gain, offset) = ([1.04f32, 0.97, 1.01], [0.01f32, -0.01, 0.0]);
         let spread_of = |b: &[Plane; 3]| {
@@ -565,14 +572,7 @@ mod tests {
             "matched views spread {flat}"
         );
         // log F = −0.045·r²: 0.09 at the corners (r² = 2).
-        let weak = |x: f32, y: f32| {
-            let (xn, yn) = (
-                2.0 * x / (w - 1) as f32 - 1.0,
-                2.0 * y / (h - 1) as f32 - 1.0,
-            );
-            (-0.045 * (xn * xn + yn * yn)).exp()
-        };
-        let b = moved_view(&a, gain, offset, weak);
+        let b = moved_view(&a, gain, offset, radial(w, h, 0.045));
         let spread = spread_of(&b);
         assert!(spread > Falloff::MIN_SPREAD, "falloff spread {spread}");
         assert!(view_photometry(&a, &b, &v, true).falloff.is_some());
@@ -582,10 +582,7 @@ mod tests {
     #[test]
     fn clipped_views_keep_gain_one() {
         let (w, h) = (40, 30);
-        let v = Flow {
-            u: Plane::filled(20, 15, 0.0),
-            v: Plane::filled(20, 15, 0.0),
-        };
+        let v = rightward(w, h, 0.0);
         let black = [0, 1, 2].map(|_| Plane::filled(w, h, 0.0));
         let white = [0, 1, 2].map(|_| Plane::filled(w, h, 1.0));
         assert_eq!(view_gain(&black, &white, &v), [1.0; 3]);
