@@ -155,11 +155,31 @@ fn motion_hypotheses_improve_occluding_objects() {
         ..GeometricParams::default()
     };
     let (gain, worst) = gain_over(&pairs, without);
-    // Measured: +0.36 dB mean, worst pair +0.04 (far hypotheses at 14 px: +0.37 / +0.09; a
-    // fixed 22 px, not shrunk on these 128-px pairs: +0.30 / −0.12; with a luma test instead
-    // of colour: +0.18, worst −0.07; these smooth sinusoid textures are a hard case for any
-    // photometric test; on the photo-based test splits objects gain +0.9 dB).
-    assert!(gain > 0.25, "mean gain {gain:.3} dB");
+    // Measured: +0.23 dB mean, worst pair −0.11 (before the views pooled their velocity
+    // evidence, `cross_view`, which already gives some boundaries their object's velocity:
+    // +0.36 / +0.04; far hypotheses at 14 px: +0.37 / +0.09; a fixed 22 px, not shrunk on
+    // these 128-px pairs: +0.30 / −0.12; with a luma test instead of colour: +0.18, worst
+    // −0.07; these smooth sinusoid textures are a hard case for any photometric test; on the
+    // photo-based test splits objects gain +0.9 dB).
+    assert!(gain > 0.18, "mean gain {gain:.3} dB");
+    assert!(worst > -0.15, "a pair lost {worst:.3} dB");
+}
+
+/// Pooling the two views' velocity evidence (each view's measurement moved into the other's
+/// pixels along its flow): on `--hard` pairs with independently moving, occluding objects,
+/// where one view's flow often fails on an object the other tracks, better on the mean.
+#[test]
+fn pooling_the_views_velocity_evidence_helps_occluding_objects() {
+    use drsc::geometric::GeometricParams;
+    let pairs = hard_pairs(10, 1.0);
+    let without = GeometricParams {
+        cross_view: false,
+        ..GeometricParams::default()
+    };
+    let (gain, worst) = gain_over(&pairs, without);
+    // Measured: +0.06 dB mean, worst pair −0.05 on these 128-px sinusoid scenes (on the
+    // photo-based splits objects gain +0.3 to +0.46 dB; README, "One velocity per scene point").
+    assert!(gain > 0.03, "mean gain {gain:.3} dB");
     assert!(worst > -0.1, "a pair lost {worst:.3} dB");
 }
 
@@ -241,10 +261,11 @@ fn noisy_views_are_blurred_before_the_velocity_step_and_clean_ones_are_not() {
             (with_noise(&a, sa, 8.0), with_noise(&b, sb, 8.0), gt)
         })
         .collect();
-    // Measured: +0.41 dB mean over the 4 pairs, worst −0.03.
+    // Measured: +0.40 dB mean over the 4 pairs, worst −0.10 (−0.03 before the views pooled
+    // their velocity evidence, `cross_view`).
     let (gain, worst) = gain_over(&noisy, without);
     assert!(gain > 0.2, "mean gain {gain:.3} dB");
-    assert!(worst > -0.1, "a pair lost {worst:.3} dB");
+    assert!(worst > -0.15, "a pair lost {worst:.3} dB");
 }
 
 /// Matching a falloff between the views: on `--hard` pairs whose b2t view also has a

@@ -95,6 +95,15 @@ pub struct GeometricParams {
     /// the views' ratio differs between regions of the frame; elsewhere a pre-test skips the
     /// fit ([`photometric`]).
     pub match_falloff: bool,
+    /// Each view's velocity evidence includes the other view's, moved into its pixels along
+    /// the flow between them ([`velocity::Evidence::transferred`]): a scene point has one
+    /// velocity whichever view sees it, and where one view's flow fails (a thin, fast object
+    /// that DIS tracks from one side only) the other's measurement still holds. Measured with
+    /// `drsc eval` against off (camera / objects / mean dB): hard test 43.87 / 31.14 / 35.38 →
+    /// 43.85 / 31.45 / 35.58, hard valid 41.96 / 32.27 / 35.50 → 41.84 / 32.72 / 35.76, standard
+    /// test 49.05 / 39.10 / 43.08 → 49.16 / 39.56 / 43.40, VGA hard 36.75 / 26.68 / 30.46 →
+    /// 36.84 / 26.85 / 30.60; about 0.7 ms more per 640×480 pair.
+    pub cross_view: bool,
 }
 
 impl Default for GeometricParams {
@@ -114,6 +123,7 @@ impl Default for GeometricParams {
             hypotheses: Some(hypotheses::HypothesisParams::default()),
             match_gain: true,
             match_falloff: true,
+            cross_view: true,
         }
     }
 }
@@ -388,10 +398,18 @@ impl GeometricCorrector {
         let fp = &self.params.flow;
         let (f, g) = rayon::join(|| dis_flow(&ga, &gb, fp), || dis_flow(&gb, &ga, fp));
         let t1 = Instant::now();
-        let (va, vb) = rayon::join(
-            || velocity::velocity(&ga, &gb, &f, &g, false, &self.params),
-            || velocity::velocity(&gb, &ga, &g, &f, true, &self.params),
+        let (ea, eb) = rayon::join(
+            || velocity::evidence(&ga, &gb, &f, &g, false, &self.params),
+            || velocity::evidence(&gb, &ga, &g, &f, true, &self.params),
         );
+        let p = &self.params;
+        let (va, vb) = if p.cross_view {
+            // What each view measured, moved into the other's pixels along its flow.
+            let (from_b, from_a) = rayon::join(|| eb.transferred(&g), || ea.transferred(&f));
+            rayon::join(|| ea.plus(&from_b).field(p), || eb.plus(&from_a).field(p))
+        } else {
+            rayon::join(|| ea.field(p), || eb.field(p))
+        };
         // Reduced-grid pixels → full-resolution pixels.
         let (kx, ky) = (w as f32 / sw as f32, h as f32 / sh as f32);
         let full = |v: Flow| Flow {

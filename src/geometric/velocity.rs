@@ -9,6 +9,12 @@
 //! then took its background's velocity and was rendered twice, once per view, at half
 //! contrast. Measured with `drsc eval` (README, "What each corrector is good at", thin
 //! structures).
+//!
+//! Each view's [`Evidence`] is also moved into the other view's pixels along its flow
+//! ([`Evidence::transferred`]) and added to the other's own before smoothing: the two flows
+//! are estimated separately and often fail on different pixels (DIS may track a thin, fast
+//! object from one side only), while a scene point has one velocity in both views
+//! ([`super::GeometricParams::cross_view`]).
 
 use super::fill::normalized_fill;
 use super::GeometricParams;
@@ -16,8 +22,9 @@ use crate::flow::dis::Flow;
 use crate::flow::plane::Plane;
 use rayon::prelude::*;
 
-/// The velocity field of one view (pixels of this grid per readout) from its flow `flow` to the
-/// other view and the other view's flow `back`. `src`, `dst`: this and the other view's luma.
+/// The velocity field of one view (pixels of this grid per readout) from its own flow `flow` to
+/// the other view and the other view's flow `back` alone (the corrector also adds the other
+/// view's [`Evidence::transferred`]). `src`, `dst`: this and the other view's luma.
 ///
 /// t2b row `y` is exposed at `a = y/(H−1)`, so `f = v·(1 − 2a − f_y/(H−1))`; for b2t (time
 /// `b = 1 − y/(H−1)`) the factor is `1 − 2b + g_y/(H−1)`.
@@ -29,6 +36,28 @@ pub fn velocity(
     b2t: bool,
     p: &GeometricParams,
 ) -> Flow {
+    evidence(src, dst, flow, back, b2t, p).field(p)
+}
+
+/// What a view's flow says about its velocity, per pixel: `c = factor²·reliability` and
+/// `c·v = factor·reliability·f` (no division by ~0), before smoothing and filling.
+#[derive(Debug, Clone)]
+pub struct Evidence {
+    pub c: Plane,
+    pub cu: Plane,
+    pub cv: Plane,
+}
+
+/// [`Evidence`] for the view `src` from its flow `flow` to `dst` and `dst`'s flow `back` (see
+/// [`velocity`]).
+pub fn evidence(
+    src: &Plane,
+    dst: &Plane,
+    flow: &Flow,
+    back: &Flow,
+    b2t: bool,
+    p: &GeometricParams,
+) -> Evidence {
     let (w, h) = (src.w, src.h);
     let hm = (h as f32 - 1.0).max(1.0);
     let min_factor = p.min_factor as f32;
@@ -78,30 +107,101 @@ pub fn velocity(
                 vr[x] = factor * reliab * fy;
             }
         });
-    let c = Plane { w, h, data: c };
-    let cu = Plane { w, h, data: cu };
-    let cv = Plane { w, h, data: cv };
-    let diag = ((w * w + h * h) as f32).sqrt();
-    // Below ~0.3 px the blur is the identity; the floor keeps the kernel well formed.
-    let sigma = (p.smooth as f32 * diag).max(0.3);
-    let (num_u, (num_v, den)) = rayon::join(
-        || cu.blur(sigma),
-        || rayon::join(|| cv.blur(sigma), || c.blur(sigma)),
-    );
-    let u = num_u.zip(&den, |n, d| n / (d + 1e-6));
-    let v = num_v.zip(&den, |n, d| n / (d + 1e-6));
-    // Where even the smoothed evidence is weak, fall back to a coarse fill of v.
-    let coarse = normalized_fill(&[u.clone(), v.clone()], &den, 8.0 * sigma, 0.05);
-    let blend = |fine: &Plane, coarse: &Plane| {
-        Plane::from_fn(w, h, |x, y| {
-            let k = y * w + x;
-            let conf = (den.data[k] / 0.05).clamp(0.0, 1.0);
-            conf * fine.data[k] + (1.0 - conf) * coarse.data[k]
-        })
-    };
-    Flow {
-        u: blend(&u, &coarse[0]),
-        v: blend(&v, &coarse[1]),
+    Evidence {
+        c: Plane { w, h, data: c },
+        cu: Plane { w, h, data: cu },
+        cv: Plane { w, h, data: cv },
+    }
+}
+
+impl Evidence {
+    /// This evidence moved into the other view's pixels along `flow` (this view's flow to the
+    /// other one): a scene point has one velocity, whichever view sees it, so
+    /// what this view measured at `x` holds for the other view at `x + flow(x)` (with the
+    /// same `|factor|`: the two views' readout-time gaps at a matched pair of rows are
+    /// opposite). Bilinear splatting; what lands outside the frame is dropped.
+    pub fn transferred(&self, flow: &Flow) -> Evidence {
+        let (w, h) = (self.c.w, self.c.h);
+        let mut c = vec![0.0f32; w * h];
+        let mut cu = vec![0.0f32; w * h];
+        let mut cv = vec![0.0f32; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                let e = self.c.data[i];
+                if e <= 0.0 {
+                    continue;
+                }
+                let qx = x as f32 + flow.u.data[i];
+                let qy = y as f32 + flow.v.data[i];
+                if !(qx > -1.0 && qy > -1.0 && qx < w as f32 && qy < h as f32) {
+                    continue;
+                }
+                let (x0, y0) = (qx.floor(), qy.floor());
+                let (fx, fy) = (qx - x0, qy - y0);
+                let (eu, ev) = (self.cu.data[i], self.cv.data[i]);
+                for (dx, dy, wt) in [
+                    (0, 0, (1.0 - fx) * (1.0 - fy)),
+                    (1, 0, fx * (1.0 - fy)),
+                    (0, 1, (1.0 - fx) * fy),
+                    (1, 1, fx * fy),
+                ] {
+                    let (xx, yy) = (x0 as isize + dx, y0 as isize + dy);
+                    if xx < 0 || yy < 0 || xx >= w as isize || yy >= h as isize {
+                        continue;
+                    }
+                    let j = yy as usize * w + xx as usize;
+                    c[j] += wt * e;
+                    cu[j] += wt * eu;
+                    cv[j] += wt * ev;
+                }
+            }
+        }
+        Evidence {
+            c: Plane { w, h, data: c },
+            cu: Plane { w, h, data: cu },
+            cv: Plane { w, h, data: cv },
+        }
+    }
+
+    /// The sum of two pieces of evidence on the same pixels (independent measurements).
+    pub fn plus(mut self, o: &Evidence) -> Evidence {
+        for (a, b) in [
+            (&mut self.c, &o.c),
+            (&mut self.cu, &o.cu),
+            (&mut self.cv, &o.cv),
+        ] {
+            a.data.iter_mut().zip(&b.data).for_each(|(a, b)| *a += b);
+        }
+        self
+    }
+
+    /// The velocity field: the evidence smoothed, and filled coarsely where it is weak.
+    pub fn field(&self, p: &GeometricParams) -> Flow {
+        let Evidence { c, cu, cv } = self;
+        let (w, h) = (c.w, c.h);
+        let diag = ((w * w + h * h) as f32).sqrt();
+        // Below ~0.3 px the blur is the identity; the floor keeps the kernel well formed.
+        let sigma = (p.smooth as f32 * diag).max(0.3);
+        let (num_u, (num_v, den)) = rayon::join(
+            || cu.blur(sigma),
+            || rayon::join(|| cv.blur(sigma), || c.blur(sigma)),
+        );
+        let u = num_u.zip(&den, |n, d| n / (d + 1e-6));
+        let v = num_v.zip(&den, |n, d| n / (d + 1e-6));
+        // Where even the smoothed evidence is weak, fall back to a coarse fill of v.
+        let coarse = normalized_fill(&[u.clone(), v.clone()], &den, 8.0 * sigma, 0.05);
+        let blend = |fine: &Plane, coarse: &Plane| {
+            Plane::from_fn(w, h, |x, y| {
+                let k = y * w + x;
+                let conf = (den.data[k] / 0.05).clamp(0.0, 1.0);
+                conf * fine.data[k] + (1.0 - conf) * coarse.data[k]
+            })
+        };
+        Flow {
+            u: blend(&u, &coarse[0]),
+            v: blend(&v, &coarse[1]),
+        }
     }
 }
 
@@ -180,6 +280,60 @@ impl Aperture {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// One view's evidence of `v` (x component; `c = 1`) on the pixels where `vel` is `Some`.
+    fn evidence_of(w: usize, h: usize, vel: impl Fn(usize) -> Option<f32> + Sync) -> Evidence {
+        let c = Plane::from_fn(w, h, |x, _| if vel(x).is_some() { 1.0 } else { 0.0 });
+        Evidence {
+            cu: Plane::from_fn(w, h, |x, _| vel(x).unwrap_or(0.0)),
+            cv: Plane::filled(w, h, 0.0),
+            c,
+        }
+    }
+
+    /// A bar at columns 10..14 of view A moves at −5 px per readout over a still background and
+    /// appears 3 px further right in view B, whose own flow failed on it (no evidence there):
+    /// alone, B's field gives the bar the background's velocity; with A's evidence moved along
+    /// A's flow it gives the bar's.
+    #[test]
+    fn the_other_views_evidence_fills_where_this_views_flow_failed() {
+        let (w, h) = (32usize, 32usize);
+        let bar_a = |x: usize| (10..14).contains(&x);
+        let bar_b = |x: usize| (13..17).contains(&x);
+        // A's background at columns 14..17 is hidden by the bar in B: no evidence either.
+        let a = evidence_of(w, h, |x| match x {
+            _ if bar_a(x) => Some(-5.0),
+            14..=16 => None,
+            _ => Some(0.0),
+        });
+        let b = evidence_of(w, h, |x| (!bar_b(x)).then_some(0.0));
+        let flow = Flow {
+            u: Plane::from_fn(w, h, |x, _| if bar_a(x) { 3.0 } else { 0.0 }),
+            v: Plane::filled(w, h, 0.0),
+        };
+        let moved = a.transferred(&flow);
+        // Nothing lands outside the frame here: the splat keeps the evidence's total.
+        let total = |p: &Plane| p.data.iter().sum::<f32>();
+        assert!((total(&moved.c) - total(&a.c)).abs() < 1e-3);
+        assert!((total(&moved.cu) - total(&a.cu)).abs() < 1e-3);
+        let p = GeometricParams::default();
+        let alone = b.field(&p);
+        let both = b.plus(&moved).field(&p);
+        for x in 13..17 {
+            assert!(
+                alone.u.at(x, 16).abs() < 0.5,
+                "B alone at {x}: {}",
+                alone.u.at(x, 16)
+            );
+            assert!(
+                (both.u.at(x, 16) + 5.0).abs() < 0.5,
+                "B with A's evidence at {x}: {}",
+                both.u.at(x, 16)
+            );
+        }
+        // The background keeps its velocity.
+        assert!(both.u.at(4, 16).abs() < 1e-3 && both.u.at(24, 16).abs() < 1e-3);
+    }
 
     /// A 64² view with a dark vertical bar at columns 30..36 on a flat background.
     fn bar() -> Plane {
