@@ -155,12 +155,12 @@ fn motion_hypotheses_improve_occluding_objects() {
         ..GeometricParams::default()
     };
     let (gain, worst) = gain_over(&pairs, without);
-    // Measured: +0.23 dB mean, worst pair −0.11 (before the views pooled their velocity
-    // evidence, `cross_view`, which already gives some boundaries their object's velocity:
-    // +0.36 / +0.04; far hypotheses at 14 px: +0.37 / +0.09; a fixed 22 px, not shrunk on
-    // these 128-px pairs: +0.30 / −0.12; with a luma test instead of colour: +0.18, worst
-    // −0.07; these smooth sinusoid textures are a hard case for any photometric test; on the
-    // photo-based test splits objects gain +0.9 dB).
+    // Measured: +0.23 dB mean, worst pair −0.10 (before the views pooled their velocity
+    // evidence, `cross_view`, which already gives some boundaries their object's velocity,
+    // and weighed the forward–backward check less: +0.36 / +0.04; far hypotheses at 14 px:
+    // +0.37 / +0.09; a fixed 22 px, not shrunk on these 128-px pairs: +0.30 / −0.12; with a
+    // luma test instead of colour: +0.18, worst −0.07; these smooth sinusoid textures are a
+    // hard case for any photometric test; on the photo-based test splits objects gain +0.9 dB).
     assert!(gain > 0.18, "mean gain {gain:.3} dB");
     assert!(worst > -0.15, "a pair lost {worst:.3} dB");
 }
@@ -177,9 +177,10 @@ fn pooling_the_views_velocity_evidence_helps_occluding_objects() {
         ..GeometricParams::default()
     };
     let (gain, worst) = gain_over(&pairs, without);
-    // Measured: +0.06 dB mean, worst pair −0.05 on these 128-px sinusoid scenes (on the
-    // photo-based splits objects gain +0.3 to +0.46 dB; README, "One velocity per scene point").
-    assert!(gain > 0.03, "mean gain {gain:.3} dB");
+    // Measured: +0.05 dB mean, worst pair −0.06 on these 128-px sinusoid scenes (+0.06 / −0.05
+    // with the forward–backward check at full weight; on the photo-based splits objects gain
+    // +0.3 to +0.46 dB; README, "One velocity per scene point").
+    assert!(gain > 0.025, "mean gain {gain:.3} dB");
     assert!(worst > -0.1, "a pair lost {worst:.3} dB");
 }
 
@@ -261,8 +262,8 @@ fn noisy_views_are_blurred_before_the_velocity_step_and_clean_ones_are_not() {
             (with_noise(&a, sa, 8.0), with_noise(&b, sb, 8.0), gt)
         })
         .collect();
-    // Measured: +0.40 dB mean over the 4 pairs, worst −0.10 (−0.03 before the views pooled
-    // their velocity evidence, `cross_view`).
+    // Measured: +0.43 dB mean over the 4 pairs, worst −0.10 (+0.41 / −0.03 before the views
+    // pooled their velocity evidence and weighed the forward–backward check by half).
     let (gain, worst) = gain_over(&noisy, without);
     assert!(gain > 0.2, "mean gain {gain:.3} dB");
     assert!(worst > -0.15, "a pair lost {worst:.3} dB");

@@ -49,6 +49,19 @@ pub struct GeometricParams {
     /// hard objects 31.31 → 32.08 dB, camera 42.23 → 41.96, mean 34.95 → 35.38; standard
     /// objects 38.97 → 39.06, camera 50.91 → 50.95 (σ 0.7 and 3 within 0.03 dB of 1.5).
     pub aperture: f64,
+    /// Weight of the forward–backward check in a flow vector's reliability
+    /// `exp(−(photometric + round_trip · |d|²))` (`d`: the round-trip error in reduced-grid
+    /// pixels, across edges only; [`velocity`]). With the views' evidence pooled
+    /// ([`Self::cross_view`]) a pixel whose backward flow failed still has the other view's
+    /// measurement, and the full-weight check mostly discarded good forward flow on fast
+    /// objects. Measured with `drsc eval` against 1 (camera / objects / mean dB): hard test
+    /// 43.85 / 31.45 / 35.58 → 43.85 / 31.64 / 35.71, hard valid 41.84 / 32.72 / 35.76 → 41.79 /
+    /// 32.83 / 35.82, standard test 43.40 → 43.42 and valid 44.16 → 44.15 (mean), VGA hard test
+    /// 30.60 → 30.61 and valid 35.23 → 35.28. 0.25 gained 0.08 more on the hard test split but
+    /// lost 0.4 dB on camera motion where the b2t view is strongly vignetted (56 % at the
+    /// corners; 0.5: −0.2, the mean unchanged), where DIS and the photometric check see views
+    /// that are not yet matched.
+    pub round_trip: f64,
     /// Blur of the velocity step's luma by the views' estimated sensor noise ([`noise`];
     /// `None`: never). Clean views are not blurred. Measured with `drsc eval` on the hard test
     /// split with noise added to the RS images (ffmpeg `noise=alls=8:allf=u`): camera 39.21 →
@@ -113,6 +126,7 @@ impl Default for GeometricParams {
             min_factor: 0.05,
             smooth: 0.0014,
             aperture: 1.5,
+            round_trip: 0.5,
             denoise: Some(noise::Denoise::default()),
             steps: 3,
             blend_tau: 0.05,

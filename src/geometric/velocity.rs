@@ -61,6 +61,7 @@ pub fn evidence(
     let (w, h) = (src.w, src.h);
     let hm = (h as f32 - 1.0).max(1.0);
     let min_factor = p.min_factor as f32;
+    let round_trip = p.round_trip as f32;
     let st = (p.aperture > 0.0).then(|| Aperture::new(src, p.aperture as f32));
     // c = factor²·reliability and c·v = factor·reliability·f (no division by ~0).
     let mut c = vec![0.0f32; w * h];
@@ -97,7 +98,7 @@ pub fn evidence(
                     Some(ap) if full > 0.01 => ap.error(x, y, dx, dy),
                     _ => full,
                 };
-                let e = ph + fb;
+                let e = ph + round_trip * fb;
                 if e > 30.0 {
                     continue;
                 }
@@ -386,9 +387,12 @@ mod tests {
             u: field(6, -6.0),
             v: field(6, 9.0),
         };
+        // The check at full weight (the default, 0.5, passes part of the textured bar's
+        // evidence below).
         let run_with = |aperture: f64, src: &Plane, dst: &Plane, back: &Flow| {
             let p = GeometricParams {
                 aperture,
+                round_trip: 1.0,
                 ..GeometricParams::default()
             };
             velocity(src, dst, &flow, back, false, &p)
