@@ -7,6 +7,8 @@
 //!    both directions at once, on a copy reduced to `max_side`),
 //! 2. recover `v` where the factor is well away from zero (it vanishes near the middle row),
 //!    weighted by that factor, photometric and forward–backward consistency ([`velocity`]),
+//!    and pool each view's evidence with the other's, moved along the flow (a scene point has
+//!    one velocity in both views),
 //! 3. fill and smooth `v` by normalized convolution ([`fill`]),
 //! 4. for a time `t`, sample t2b at the point `q` solving `q = p + v(q)·(a(q) − t)` (a few
 //!    fixed-point steps on the reduced grid), likewise b2t with `1 − a`, and blend both by how
