@@ -22,23 +22,6 @@ use crate::flow::dis::Flow;
 use crate::flow::plane::Plane;
 use rayon::prelude::*;
 
-/// The velocity field of one view (pixels of this grid per readout) from its own flow `flow` to
-/// the other view and the other view's flow `back` alone (the corrector also adds the other
-/// view's [`Evidence::transferred`]). `src`, `dst`: this and the other view's luma.
-///
-/// t2b row `y` is exposed at `a = y/(H−1)`, so `f = v·(1 − 2a − f_y/(H−1))`; for b2t (time
-/// `b = 1 − y/(H−1)`) the factor is `1 − 2b + g_y/(H−1)`.
-pub fn velocity(
-    src: &Plane,
-    dst: &Plane,
-    flow: &Flow,
-    back: &Flow,
-    b2t: bool,
-    p: &GeometricParams,
-) -> Flow {
-    evidence(src, dst, flow, back, b2t, p).field(p)
-}
-
 /// What a view's flow says about its velocity, per pixel: `c = factor²·reliability` and
 /// `c·v = factor·reliability·f` (no division by ~0), before smoothing and filling.
 #[derive(Debug, Clone)]
@@ -48,8 +31,13 @@ pub struct Evidence {
     pub cv: Plane,
 }
 
-/// [`Evidence`] for the view `src` from its flow `flow` to `dst` and `dst`'s flow `back` (see
-/// [`velocity`]).
+/// [`Evidence`] for the view `src` (pixels of this grid per readout) from its own flow `flow`
+/// to the other view `dst` and the other view's flow `back`; `src`, `dst` are luma.
+/// [`Evidence::field`] turns it into the view's velocity field, alone or after adding the other
+/// view's [`Evidence::transferred`].
+///
+/// t2b row `y` is exposed at `a = y/(H−1)`, so `f = v·(1 − 2a − f_y/(H−1))`; for b2t (time
+/// `b = 1 − y/(H−1)`) the factor is `1 − 2b + g_y/(H−1)`.
 pub fn evidence(
     src: &Plane,
     dst: &Plane,
@@ -108,14 +96,19 @@ pub fn evidence(
                 vr[x] = factor * reliab * fy;
             }
         });
-    Evidence {
-        c: Plane { w, h, data: c },
-        cu: Plane { w, h, data: cu },
-        cv: Plane { w, h, data: cv },
-    }
+    Evidence::from_data((w, h), c, cu, cv)
 }
 
 impl Evidence {
+    /// Evidence from its three planes' row-major data on a `w × h` grid.
+    fn from_data((w, h): (usize, usize), c: Vec<f32>, cu: Vec<f32>, cv: Vec<f32>) -> Self {
+        Evidence {
+            c: Plane { w, h, data: c },
+            cu: Plane { w, h, data: cu },
+            cv: Plane { w, h, data: cv },
+        }
+    }
+
     /// This evidence moved into the other view's pixels along `flow` (this view's flow to the
     /// other one): a scene point has one velocity, whichever view sees it, so
     /// what this view measured at `x` holds for the other view at `x + flow(x)` (with the
@@ -158,14 +151,11 @@ impl Evidence {
                 }
             }
         }
-        Evidence {
-            c: Plane { w, h, data: c },
-            cu: Plane { w, h, data: cu },
-            cv: Plane { w, h, data: cv },
-        }
+        Evidence::from_data((w, h), c, cu, cv)
     }
 
-    /// The sum of two pieces of evidence on the same pixels (independent measurements).
+    /// The sum of two pieces of evidence on the same pixels (the two views' measurements
+    /// count as two).
     pub fn plus(mut self, o: &Evidence) -> Evidence {
         for (a, b) in [
             (&mut self.c, &o.c),
@@ -395,7 +385,7 @@ mod tests {
                 round_trip: 1.0,
                 ..GeometricParams::default()
             };
-            velocity(src, dst, &flow, back, false, &p)
+            evidence(src, dst, &flow, back, false, &p).field(&p)
         };
         let run = |aperture: f64, src: &Plane, dst: &Plane| run_with(aperture, src, dst, &back);
         // Row 60 (a ≈ 0.95): f = v·(1 − 2a − f_y/(H−1)) ≈ −1.05·v, so v ≈ −5.7 on the bar.
