@@ -3,6 +3,7 @@
 
 use drsc::data::synth::read_scene_info;
 use std::process::Command;
+use tch::{Kind, Tensor};
 
 fn drsc(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_drsc"))
@@ -192,4 +193,85 @@ fn synth_groups_and_eval_reports_them() {
     ]);
     assert_eq!(r.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&r.stderr).contains("drsc: error:"));
+}
+
+/// `drsc synth` writes each RS view's exact velocity in the geometric corrector's convention
+/// (per view, in its own pixels, output pixels per readout): on camera motion the corrector's
+/// estimate lies close to it, and far from its negation or from zero. `--displacements` adds
+/// the 9 per-time displacements per view, and refuses `--no-flows`.
+#[test]
+fn synth_writes_the_exact_motion_the_geometric_corrector_estimates() {
+    use drsc::data::synth::read_flo;
+    use drsc::geometric::GeometricCorrector;
+    let dir = tempfile::tempdir().unwrap();
+    let (ph, data) = (dir.path().join("photos"), dir.path().join("synth"));
+    crate::common::write_photos(&ph, 4, (220, 220), 14, 0.0, 5);
+    let args = |extra: &'static str| {
+        let mut a = vec![
+            "synth",
+            "--images",
+            ph.to_str().unwrap(),
+            "--out",
+            data.to_str().unwrap(),
+            "--sequences",
+            "3",
+            "--pairs-per-seq",
+            "1",
+            "--size",
+            "128x128",
+            "--max-motion",
+            "10",
+            "--objects",
+            "0",
+        ];
+        a.push(extra);
+        a
+    };
+    let r = drsc(&args("--no-flows"));
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let r = drsc(&[args("--no-flows"), vec!["--displacements"]].concat());
+    assert!(
+        !r.status.success(),
+        "--displacements with --no-flows must be refused"
+    );
+    let r = drsc(&args("--displacements"));
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let seq = data.join("test/seq_000");
+    let fl = seq.join("FL");
+    for view in ["t2b", "b2t"] {
+        for k in 0..9 {
+            let d = read_flo(&fl.join(format!("00000000_disp_{view}_{k}.flo"))).unwrap();
+            assert_eq!(d.size(), [2, 128, 128]);
+        }
+    }
+    let img = |v: &str| {
+        let t = drsc::imageio::read(&seq.join(format!("RS/00000000_rs_{v}.png"))).unwrap();
+        t.to_tensor().unsqueeze(0)
+    };
+    let est = GeometricCorrector::default().velocities(&img("t2b"), &img("b2t"));
+    for (view, e) in [("t2b", &est.t2b), ("b2t", &est.b2t)] {
+        let exact = read_flo(&fl.join(format!("00000000_vel_{view}.flo")))
+            .unwrap()
+            .unsqueeze(0);
+        assert_eq!(
+            exact.size(),
+            e.size(),
+            "{view}: the flow grid is the frame here"
+        );
+        // Interior only: the velocity fill extrapolates at the frame's edge.
+        let inner = |t: &Tensor| t.narrow(2, 12, 104).narrow(3, 12, 104);
+        let dist = |a: &Tensor| {
+            let d = (inner(a) - inner(&exact))
+                .square()
+                .sum_dim_intlist(1, false, Kind::Float);
+            f64::try_from(d.sqrt().median()).unwrap()
+        };
+        let (err, flipped, zero) = (dist(e), dist(&-e), dist(&e.zeros_like()));
+        assert!(
+            zero > 2.0,
+            "{view}: the scene must move ({zero} px per readout)"
+        );
+        assert!(err < 0.2 * zero, "{view}: median error {err}, |v| {zero}");
+        assert!(err * 5.0 < flipped, "{view}: {err} vs negated {flipped}");
+    }
 }

@@ -87,6 +87,7 @@ fn hard_pairs(sequences: usize, objects: f64) -> Vec<(tch::Tensor, tch::Tensor, 
         flows: false,
         objects,
         hard: true,
+        displacements: false,
     };
     synth_from_images(&photos, &out, &cfg, |_, _| {}).unwrap();
     let data = drsc::data::readers::open(&out.join("train")).unwrap();

@@ -35,6 +35,7 @@ fn dataset(dir: &Path, seqs: usize) -> PathBuf {
         flows: false,
         objects: 1.0,
         hard: false,
+        displacements: false,
     };
     synth_from_images(&photos, &out, &cfg, |_, _| {}).unwrap();
     out

@@ -25,6 +25,7 @@ fn dataset(dir: &Path) -> PathBuf {
         flows: false,
         objects: 1.0,
         hard: false,
+        displacements: false,
     };
     synth_from_images(&photos, &out, &cfg, |_, _| {}).unwrap();
     out

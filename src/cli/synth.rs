@@ -54,9 +54,14 @@ pub struct SynthArgs {
     pub max_motion: f64,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Do not write the exact GS→GS flows (FL/).
+    /// Do not write the exact GS→GS flows and RS-view velocities (FL/).
     #[arg(long)]
     pub no_flows: bool,
+    /// Also write each RS pixel's exact displacement to each of the 9 GT times
+    /// (`FL/%08d_disp_{t2b,b2t}_{k}.flo`, 18 flows per pair: large), for motion ceilings
+    /// (`examples/motion_ceiling.rs`).
+    #[arg(long, conflicts_with = "no_flows")]
+    pub displacements: bool,
     /// Share of sequences (in every split) with independently moving, occluding objects; the
     /// others move the camera only. `drsc eval` reports the two groups separately.
     #[arg(long, default_value_t = 1.0)]
@@ -171,6 +176,7 @@ pub fn run(a: SynthArgs) -> Result<()> {
         flows: !a.no_flows,
         objects: a.objects,
         hard: a.hard,
+        displacements: a.displacements,
     };
     let bar = ProgressBar::new(0);
     let s = synth_from_images(images, &a.out, &cfg, |i, n| {

@@ -13,7 +13,12 @@
 //!
 //! Both write the RS-GOPRO layout: `<split>/<seq>/RS/%08d_rs_{t2b,b2t}.png`,
 //! `GS/%08d_gs_%03d.png`, and (photos only) `FL/%08d_flow_{a}_{b}.flo` for the GS frame pairs in
-//! [`FLOW_PAIRS`] (Middlebury `.flo`, backward convention `I_a(x) ≈ I_b(x + F(x))`).
+//! [`FLOW_PAIRS`] (Middlebury `.flo`, backward convention `I_a(x) ≈ I_b(x + F(x))`) and
+//! `FL/%08d_vel_{t2b,b2t}.flo`, each RS view's exact velocity in its own coordinates (output
+//! pixels per readout: the displacement over the pair's readout of the surface each RS pixel
+//! shows; the geometric corrector's velocity field, [`crate::geometric`], without its errors),
+//! and on request ([`SynthConfig::displacements`]) `FL/%08d_disp_{t2b,b2t}_{k}.flo`, each RS
+//! pixel's exact displacement to GT time k/8 (the true motion, where the velocity is its secant).
 
 use crate::{Error, Result};
 use rand::seq::SliceRandom;
@@ -49,7 +54,7 @@ pub struct SynthConfig {
     /// Largest displacement of any pixel during one readout, in pixels.
     pub max_motion: f64,
     pub seed: u64,
-    /// Write the exact GS→GS flows.
+    /// Write the exact GS→GS flows and RS-view velocities (`FL/`).
     pub flows: bool,
     /// Share of the sequences of every split that have independently moving, occluding objects
     /// (the others move the camera only). Striped exactly: of any `n` consecutive sequences of a
@@ -57,6 +62,10 @@ pub struct SynthConfig {
     pub objects: f64,
     /// Harder motion, more and thinner occluders, view gain differences (`--hard`).
     pub hard: bool,
+    /// Also write, with the flows, each RS pixel's exact displacement to each GT time
+    /// (`FL/%08d_disp_{t2b,b2t}_{k}.flo`: 18 flows per pair, for motion ceilings such as
+    /// `examples/motion_ceiling.rs`).
+    pub displacements: bool,
 }
 
 impl SynthConfig {
@@ -82,6 +91,7 @@ impl Default for SynthConfig {
             flows: true,
             objects: 1.0,
             hard: false,
+            displacements: false,
         }
     }
 }
@@ -219,11 +229,12 @@ pub fn synth_from_images(
             for i in 0..cfg.pairs_per_seq {
                 let t0 = i as f64 * PAIR_PERIOD;
                 let (h, w) = (cfg.height, cfg.width);
+                let (t2b_times, b2t_times) = (rs_times(h, w, t0, false), rs_times(h, w, t0, true));
                 write_bgr(
-                    &scene.render(&rs_times(h, w, t0, false)),
+                    &scene.render(&t2b_times),
                     &dir.join(format!("RS/{i:08}_rs_t2b.png")),
                 )?;
-                let b2t = scene.render(&rs_times(h, w, t0, true));
+                let b2t = scene.render(&b2t_times);
                 let b2t = match &view_gain {
                     Some(g) => (b2t * g.get(0) + g.get(1)).clamp(0.0, 1.0),
                     None => b2t,
@@ -241,6 +252,19 @@ pub fn synth_from_images(
                     )?;
                 }
                 if cfg.flows {
+                    for (name, times) in [("t2b", &t2b_times), ("b2t", &b2t_times)] {
+                        let v = scene.rs_velocity(times, t0);
+                        write_flo(&v, &dir.join(format!("FL/{i:08}_vel_{name}.flo")))?;
+                    }
+                    if cfg.displacements {
+                        for (name, times) in [("t2b", &t2b_times), ("b2t", &b2t_times)] {
+                            for k in 0..9 {
+                                let d = scene.rs_displacement(times, t0 + k as f64 / 8.0);
+                                let p = dir.join(format!("FL/{i:08}_disp_{name}_{k}.flo"));
+                                write_flo(&d, &p)?;
+                            }
+                        }
+                    }
                     for (a, b) in FLOW_PAIRS {
                         let f = scene.flow(t0 + a as f64 / 8.0, t0 + b as f64 / 8.0);
                         write_flo(&f, &dir.join(format!("FL/{i:08}_flow_{a}_{b}.flo")))?;
@@ -334,6 +358,53 @@ mod tests {
         let err = (w - &g0).abs().mean_dim(0, false, Kind::Float);
         let median = f64::try_from(err.flatten(0, -1).median()).unwrap();
         assert!(median < 0.02, "median warp error {median}");
+    }
+
+    /// The RS views' exact motion: sampling the GS frame at time t where each RS pixel's
+    /// surface is at t (its displacement) gives back the RS image; the velocity is the
+    /// displacement's difference over the readout, and on a pure pan it is the pan.
+    #[test]
+    fn rs_displacements_and_velocities_are_exact() {
+        let s = test_scene(6.0);
+        let (h, w) = (48, 64);
+        for reverse in [false, true] {
+            let times = rs_times(h, w, 0.0, reverse);
+            let rs = s.render(&times).unsqueeze(0);
+            for t in [0.0, 0.5, 1.0] {
+                let gs = s.render(&Tensor::full([48, 64], t, (Kind::Double, Device::Cpu)));
+                let d = s.rs_displacement(&times, t).unsqueeze(0);
+                let err = |disp: &Tensor| {
+                    let warped = crate::warp::warp_clamped(&gs.unsqueeze(0), disp);
+                    let e = (warped - &rs).abs().mean_dim(1, false, Kind::Float);
+                    f64::try_from(e.flatten(0, -1).median()).unwrap()
+                };
+                let (exact, none) = (err(&d), err(&d.zeros_like()));
+                assert!(exact < 0.01, "t {t}: median error {exact}");
+                if t != 0.5 {
+                    assert!(exact * 4.0 < none, "t {t}: {exact} vs zero motion {none}");
+                }
+            }
+            let v = s.rs_velocity(&times, 0.0);
+            let secant = s.rs_displacement(&times, 1.0) - s.rs_displacement(&times, 0.0);
+            assert!(v.allclose(&secant, 1e-5, 1e-4, false));
+        }
+        // A pure pan: every pixel of both views moves by −vel/scale output pixels per readout.
+        let mut pan = test_scene(6.0);
+        pan.sprites.clear();
+        pan.cam.omega = 0.0;
+        pan.cam.omega_wobble = (0.0, 1.0, 0.0);
+        pan.cam.zoom = 0.0;
+        pan.cam.zoom_wobble = (0.0, 1.0, 0.0);
+        pan.cam.wobble = (0.0, 1.0, 0.0, 0.0);
+        pan.cam.base_angle = 0.0;
+        pan.cam.vel = (3.0, -1.5);
+        let v = pan.rs_velocity(&rs_times(h, w, 2.0, true), 2.0);
+        let (vx, vy) = (-3.0 / pan.cam.scale, 1.5 / pan.cam.scale);
+        for (c, want) in [(0, vx), (1, vy)] {
+            let got = v.get(c);
+            let dev = f64::try_from((&got - want).abs().max()).unwrap();
+            assert!(dev < 1e-4, "channel {c}: {dev} from {want}");
+        }
     }
 
     /// Row averaging (§1.3) on frames whose value encodes their index: t2b row r averages

@@ -236,28 +236,50 @@ impl Scene {
     /// the surface each pixel of frame `ta` shows (topmost sprite with coverage ≥ ½, else the
     /// background).
     pub(crate) fn flow(&self, ta: f64, tb: f64) -> Tensor {
+        let full = |t: f64| {
+            Tensor::full(
+                [self.h as i64, self.w as i64],
+                t,
+                (Kind::Double, Device::Cpu),
+            )
+        };
+        self.flow_between(&full(ta), &full(tb)).to_kind(Kind::Float)
+    }
+
+    /// Exact displacement `[2, H, W]` (f64) of the surface that each pixel shows at its own time
+    /// `ta` `[H, W]` to where that surface is at time `tb` `[H, W]` (per pixel, so `ta` may be an
+    /// RS image's row times).
+    fn flow_between(&self, ta: &Tensor, tb: &Tensor) -> Tensor {
         let (x, y) = self.grid();
-        let tat = Tensor::full(
-            [self.h as i64, self.w as i64],
-            ta,
-            (Kind::Double, Device::Cpu),
-        );
-        let tbt = Tensor::full(
-            [self.h as i64, self.w as i64],
-            tb,
-            (Kind::Double, Device::Cpu),
-        );
         let c = self.centre();
-        let (qx, qy) = self.cam.to_photo(&x, &y, &tat, c);
-        let (mut bx, mut by) = self.cam.to_output(&qx, &qy, &tbt, c);
+        let (qx, qy) = self.cam.to_photo(&x, &y, ta, c);
+        let (mut bx, mut by) = self.cam.to_output(&qx, &qy, tb, c);
         for sp in &self.sprites {
-            let (lx, ly) = sp.to_local(&x, &y, &tat);
+            let (lx, ly) = sp.to_local(&x, &y, ta);
             let on = sp.coverage(&lx, &ly).ge(0.5);
-            let (sx, sy) = sp.to_output(&lx, &ly, &tbt);
+            let (sx, sy) = sp.to_output(&lx, &ly, tb);
             bx = sx.where_self(&on, &bx);
             by = sy.where_self(&on, &by);
         }
-        Tensor::stack(&[bx - &x, by - &y], 0).to_kind(Kind::Float)
+        Tensor::stack(&[bx - &x, by - &y], 0)
+    }
+
+    /// Exact velocity `[2, H, W]` of an RS image (row times `times`, from [`rs_times`] of the
+    /// pair starting at `t0`): for each pixel, the displacement over the pair's readout of the
+    /// surface it shows, from where that surface is at `t0` to where it is at `t0 + 1` (output
+    /// pixels per readout). This is the geometric corrector's velocity (per view, in the view's
+    /// coordinates; constant over the readout), measured on the secant of the true motion.
+    /// Exact displacement `[2, H, W]` of the surface each pixel of an RS image (row times
+    /// `times`) shows, from its row time to time `t` (output pixels).
+    pub(crate) fn rs_displacement(&self, times: &Tensor, t: f64) -> Tensor {
+        self.flow_between(times, &times.full_like(t))
+            .to_kind(Kind::Float)
+    }
+
+    pub(crate) fn rs_velocity(&self, times: &Tensor, t0: f64) -> Tensor {
+        let at = |t: f64| times.full_like(t);
+        (self.flow_between(times, &at(t0 + 1.0)) - self.flow_between(times, &at(t0)))
+            .to_kind(Kind::Float)
     }
 }
 
