@@ -299,8 +299,42 @@ fn a_vignetting_difference_between_the_views_is_matched() {
         .into_iter()
         .map(|(a, b, gt)| (a, vignetted(&b), gt))
         .collect();
-    // Measured: +3.63 dB mean over the 4 pairs, worst +0.61.
+    // Measured: +5.35 dB mean over the 4 pairs, worst +0.68 (+3.63 / +0.61 before the second
+    // velocity pass on matched views, `rematch`, which this falloff takes).
     let (gain, worst) = gain_over(&pairs, without);
     assert!(gain > 2.0, "mean gain {gain:.3} dB");
     assert!(worst > 0.2, "a pair gained only {worst:.3} dB");
+}
+
+/// A second velocity pass on matched views: where the b2t view is strongly vignetted
+/// (`exp(−0.25 r²)`, 61 % at the corners), the first pass's flow and photometric check compare
+/// views that differ by the falloff; running the velocity step again on b2t matched by the fitted
+/// falloff corrects better, and clean pairs never take it.
+#[test]
+fn a_strong_falloff_gets_a_second_velocity_pass() {
+    use drsc::geometric::GeometricParams;
+    let clean = hard_pairs(6, 0.5);
+    let without = GeometricParams {
+        rematch: None,
+        ..GeometricParams::default()
+    };
+    let diff = max_difference_from(&clean, without, &[0.0, 1.0]);
+    assert_eq!(diff, 0.0, "a second pass ran on views without a falloff");
+    let pairs: Vec<_> = clean
+        .into_iter()
+        .map(|(a, b, gt)| {
+            let s = b.size();
+            let o = (tch::Kind::Float, tch::Device::Cpu);
+            let y = tch::Tensor::linspace(-1.0, 1.0, s[2], o).view([1, 1, s[2], 1]);
+            let x = tch::Tensor::linspace(-1.0, 1.0, s[3], o).view([1, 1, 1, s[3]]);
+            let r2 = &x * &x + &y * &y;
+            (a, b * (r2 * -0.25).exp(), gt)
+        })
+        .collect();
+    let (gain, worst) = gain_over(&pairs, without);
+    // Measured: +2.75 dB mean over the 4 pairs, worst −0.20. (On the vignetted copies of the
+    // hard splits, most sequences gain, up to +4.9 dB; a few lose, up to 1.3 dB: a second
+    // flow is a different flow, and on a fast thin bar it can be worse.)
+    assert!(gain > 1.5, "mean gain {gain:.3} dB");
+    assert!(worst > -0.35, "a pair lost {worst:.3} dB");
 }

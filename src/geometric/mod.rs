@@ -9,7 +9,8 @@
 //!    weighted by that factor, photometric and forward–backward consistency ([`velocity`]),
 //!    and pool each view's evidence with the other's, moved along the flow (a scene point has
 //!    one velocity in both views),
-//! 3. fill and smooth `v` by normalized convolution ([`fill`]),
+//! 3. fill and smooth `v` by normalized convolution ([`fill`]); where the views differ by a
+//!    strong brightness falloff ([`photometric`]), steps 1–3 run again on b2t matched to t2b,
 //! 4. for a time `t`, sample t2b at the point `q` solving `q = p + v(q)·(a(q) − t)` (a few
 //!    fixed-point steps on the reduced grid), likewise b2t with `1 − a`, and blend both by how
 //!    close each one's exposure time at `q` is to `t` ([`sample`]).
@@ -110,6 +111,19 @@ pub struct GeometricParams {
     /// the views' ratio differs between regions of the frame; elsewhere a pre-test skips the
     /// fit ([`photometric`]).
     pub match_falloff: bool,
+    /// Where the fitted falloff reaches more than this (largest `|log F|` over the frame), the
+    /// velocity step runs a second time, on b2t matched to t2b by it, and the photometry is
+    /// measured again along the new velocities (`None`: never). The first pass's flow and its
+    /// photometric check compare views that differ by the falloff, which they read as a
+    /// mismatch near the corners. Measured with `drsc eval` (camera / objects / mean dB): hard
+    /// test split with the b2t images through ffmpeg `vignette=angle=PI/6` (56 % at the
+    /// corners, strength ≈ 0.55) 42.51 / 30.28 / 34.36 → 44.38 / 31.11 / 35.53, `PI/12` (≈ 0.14)
+    /// 44.11 / 31.72 / 35.85 → 44.67 / 31.78 / 36.07; held out, the hard valid split through
+    /// `PI/6` 31.88 → 33.51 and `PI/9` 34.85 → 35.47 (mean). 0.12 lies above the false falloffs
+    /// that clean pairs sometimes fit (one pair of the hard valid split, 0.094, which a second
+    /// pass costs 0.8 dB); clean splits are unchanged, bit for bit. A third pass moved the
+    /// vignetted splits by −0.05 to +0.04. One more flow and velocity step on such pairs.
+    pub rematch: Option<f64>,
     /// Each view's velocity evidence includes the other view's, moved into its pixels along
     /// the flow between them ([`velocity::Evidence::transferred`]): a scene point has one
     /// velocity whichever view sees it, and where one view's flow fails (a thin, fast object
@@ -139,6 +153,7 @@ impl Default for GeometricParams {
             hypotheses: Some(hypotheses::HypothesisParams::default()),
             match_gain: true,
             match_falloff: true,
+            rematch: Some(0.12),
             cross_view: true,
         }
     }
@@ -280,7 +295,24 @@ impl GeometricCorrector {
         let t0 = Instant::now();
         let (a, b) = (rgb(t2b), rgb(b2t));
         let read_ms = t0.elapsed().as_secs_f64() * 1e3;
-        let (v, mut times) = par::install(|| self.velocities_of(&a, &b));
+        let p = &self.params;
+        let (v, mut times) = par::install(|| {
+            let (v, times) = self.velocities_of(&a, &b);
+            let ph = p
+                .match_gain
+                .then(|| photometric::view_photometry(&a, &b, &v.0, p.match_falloff));
+            match self.second_pass(&a, &b, ph.as_ref()) {
+                Some((v, _, again)) => (
+                    v,
+                    PrepareTimes {
+                        read_ms: 0.0,
+                        flow_ms: times.flow_ms + again.flow_ms,
+                        velocity_ms: times.velocity_ms + again.velocity_ms,
+                    },
+                ),
+                None => (v, times),
+            }
+        });
         times.read_ms = read_ms;
         (velocity_tensors(&v), times)
     }
@@ -294,7 +326,7 @@ impl GeometricCorrector {
                 || self.velocities_of(&a, &b),
                 || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)),
             );
-            self.assemble(&a, &b, v, packed)
+            self.assemble(&a, &b, v, packed, true)
         })
     }
 
@@ -304,35 +336,48 @@ impl GeometricCorrector {
         let v = (flow_of(&v.t2b), flow_of(&v.b2t));
         par::install(|| {
             let packed = rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b));
-            self.assemble(&a, &b, v, packed)
+            self.assemble(&a, &b, v, packed, false)
         })
     }
 
     /// The rest of the per-pair step, from both views' planes `a`, `b`, velocities `v` and
     /// packed views: the b2t view's gain over t2b is divided out
-    /// ([`GeometricParams::match_gain`]), beside the hypotheses' boundaries.
+    /// ([`GeometricParams::match_gain`]), beside the hypotheses' boundaries; with
+    /// `second_pass`, a strong falloff between the views first re-runs the velocity step on
+    /// matched views ([`GeometricParams::rematch`]).
     fn assemble(
         &self,
         a: &[Plane; 3],
         b: &[Plane; 3],
         v: (Flow, Flow),
         (pa, pb): (sample::Packed, sample::Packed),
+        second_pass: bool,
     ) -> PairViews {
         // The hypotheses keep their own gain (the views' mean ratios): with the estimated one
         // they scored 0.03 dB lower on the hard split.
+        let p = &self.params;
+        let boundaries_of = |v: &(Flow, Flow)| {
+            p.hypotheses
+                .as_ref()
+                .map(|hp| hypotheses::Boundaries::new(v, (&pa, &pb), hp))
+        };
         let (gain, boundaries) = rayon::join(
             || {
-                self.params
-                    .match_gain
-                    .then(|| photometric::view_photometry(a, b, &v.0, self.params.match_falloff))
+                p.match_gain
+                    .then(|| photometric::view_photometry(a, b, &v.0, p.match_falloff))
             },
-            || {
-                self.params
-                    .hypotheses
-                    .as_ref()
-                    .map(|hp| hypotheses::Boundaries::new(&v, (&pa, &pb), hp))
-            },
+            || boundaries_of(&v),
         );
+        let again = second_pass
+            .then(|| self.second_pass(a, b, gain.as_ref()))
+            .flatten();
+        let (v, gain, boundaries) = match again {
+            Some((v, ph, _)) => {
+                let boundaries = boundaries_of(&v);
+                (v, Some(ph), boundaries)
+            }
+            None => (v, gain, boundaries),
+        };
         tracing::trace!(?gain, "b2t gain over t2b");
         let size = (a[0].w, a[0].h);
         let edges = match &boundaries {
@@ -385,6 +430,26 @@ impl GeometricCorrector {
         } else {
             g
         }
+    }
+
+    /// Where the b2t view's photometry `ph` over t2b has a falloff stronger than
+    /// [`GeometricParams::rematch`]: both velocity fields again, estimated on b2t matched to
+    /// t2b by it (the first pass's flow and photometric check were misled by the unmatched
+    /// views), the photometry measured again along them, and the time that took.
+    fn second_pass(
+        &self,
+        a: &[Plane; 3],
+        b: &[Plane; 3],
+        ph: Option<&photometric::Photometry>,
+    ) -> Option<((Flow, Flow), photometric::Photometry, PrepareTimes)> {
+        let (ph, limit) = (ph?, self.params.rematch?);
+        if ph.falloff.as_ref()?.strength() <= limit {
+            return None;
+        }
+        let matched = photometric::matched_planes(b, ph);
+        let (v, times) = self.velocities_of(a, &matched);
+        let ph = photometric::view_photometry(a, b, &v.0, self.params.match_falloff);
+        Some((v, ph, times))
     }
 
     fn velocities_of(&self, a: &[Plane; 3], b: &[Plane; 3]) -> ((Flow, Flow), PrepareTimes) {

@@ -106,6 +106,22 @@ pub struct Photometry {
     pub falloff: Option<Falloff>,
 }
 
+/// The b2t view's RGB planes `b` with its photometry `ph` over t2b divided out: every pixel
+/// `(b_c − offset_c) / (gain_c · F(x, y))`, in t2b's photometry.
+pub fn matched_planes(b: &[Plane; 3], ph: &Photometry) -> [Plane; 3] {
+    std::array::from_fn(|c| {
+        let p = &b[c];
+        let k = 1.0 / ph.gain[c];
+        Plane::from_fn(p.w, p.h, |x, y| {
+            let f = ph
+                .falloff
+                .as_ref()
+                .map_or(1.0, |f| f.at(x as f32, y as f32));
+            (p.data[y * p.w + x] - ph.offset[c]) * k / f
+        })
+    })
+}
+
 /// The b2t view's photometry over t2b's: the per-channel gain ([`view_gain`]) and, with
 /// `falloff`, where the views' brightness ratio also varies across the frame (a beam
 /// splitter's angle-dependent split, two lenses' different vignetting), a smooth [`Falloff`]
@@ -206,6 +222,20 @@ impl Falloff {
             .sum()
     }
 
+    /// The largest `|log F|` over the frame (on a 9 × 9 grid that includes the corners).
+    pub fn strength(&self) -> f64 {
+        let mut worst = 0.0f64;
+        for j in 0..=8 {
+            for i in 0..=8 {
+                worst = worst.max(
+                    self.log_at(i as f64 / 4.0 - 1.0, j as f64 / 4.0 - 1.0)
+                        .abs(),
+                );
+            }
+        }
+        worst
+    }
+
     /// `F` at pixel `(x, y)`.
     pub fn at(&self, x: f32, y: f32) -> f32 {
         self.log_at(
@@ -254,13 +284,8 @@ impl Falloff {
             coef: std::array::from_fn(|k| th[6 + k]),
             scale,
         };
-        // The largest |log F| over a grid of the frame; implausible fields are failed fits.
-        let mut worst = 0.0f64;
-        for j in 0..=8 {
-            for i in 0..=8 {
-                worst = worst.max(f.log_at(i as f64 / 4.0 - 1.0, j as f64 / 4.0 - 1.0).abs());
-            }
-        }
+        // Implausible fields are failed fits.
+        let worst = f.strength();
         if worst < Self::MIN_EFFECT {
             tracing::trace!(worst, ?th, "photometric falloff below the threshold");
             return None;
@@ -510,8 +535,8 @@ mod tests {
 
     /// A b2t view with a radial falloff (vignetting: 75 % at the corners), a per-channel gain
     /// and an offset on top of t2b's scene moved by the velocity field: the joint fit recovers
-    /// the falloff to 1 % across the frame; without a falloff none is reported and the plain
-    /// gains stay.
+    /// the falloff to 1 % across the frame, and the view matched by it is t2b's photometry;
+    /// without a falloff none is reported and the plain gains stay.
     #[test]
     fn recovers_a_vignetting_difference_with_gain_and_offset() {
         let (w, h) = (128, 96);
@@ -544,6 +569,20 @@ mod tests {
         }
         for (got, want) in ph.offset.iter().zip(offset) {
             assert!((got - want).abs() < 0.01, "{:?}", ph.offset);
+        }
+        // Its strength is the corners' |log F| (0.144 · 2), and dividing the fit out of the
+        // view gives t2b's photometry back.
+        assert!((f.strength() - 0.288).abs() < 0.03, "{}", f.strength());
+        let matched = matched_planes(&view(true), &ph);
+        let plain = moved_view(&a, [1.0; 3], [0.0; 3], |_, _| 1.0);
+        for (m, p) in matched.iter().zip(&plain) {
+            let worst = m
+                .data
+                .iter()
+                .zip(&p.data)
+                .map(|(m, p)| (m - p).abs())
+                .fold(0.0, f32::max);
+            assert!(worst < 0.01, "matched view off by {worst}");
         }
         // No falloff: the plain per-channel gains, as without the fit.
         let flat = view(false);
