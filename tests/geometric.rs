@@ -338,3 +338,46 @@ fn a_strong_falloff_gets_a_second_velocity_pass() {
     assert!(gain > 1.5, "mean gain {gain:.3} dB");
     assert!(worst > -0.35, "a pair lost {worst:.3} dB");
 }
+
+/// Block-coded views (JPEG, MJPEG): the codec's quantisation error misleads the velocity step
+/// like noise but reads as clean to the noise estimate; the views' 8 × 8 block grid calls for
+/// the pre-blur instead, which corrects the frames better. Clean views never get it.
+#[test]
+fn block_coded_views_get_the_pre_blur() {
+    use drsc::geometric::{noise::Denoise, GeometricParams};
+    let clean = hard_pairs(6, 0.5);
+    let without = GeometricParams {
+        denoise: Some(Denoise {
+            blocky: f64::INFINITY,
+            ..Denoise::default()
+        }),
+        ..GeometricParams::default()
+    };
+    let diff = max_difference_from(&clean, without, &[0.0, 1.0]);
+    assert_eq!(diff, 0.0, "clean views were blurred as block-coded");
+    let jpeg = |t: &tch::Tensor| {
+        let img = drsc::imageio::RgbImage::from_tensor(&t.squeeze_dim(0)).unwrap();
+        let mut bytes = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 40)
+            .encode(
+                &img.to_rgb8(),
+                img.width as u32,
+                img.height as u32,
+                image::ExtendedColorType::Rgb8,
+            )
+            .unwrap();
+        drsc::imageio::decode(&bytes, "test")
+            .unwrap()
+            .to_tensor()
+            .unsqueeze(0)
+    };
+    let pairs: Vec<_> = clean
+        .iter()
+        .map(|(a, b, gt)| (jpeg(a), jpeg(b), gt.shallow_clone()))
+        .collect();
+    let (gain, worst) = gain_over(&pairs, without);
+    // Measured: +0.12 dB mean over the 4 pairs (quality 40), worst −0.18; on the README's
+    // JPEG copies of the hard splits +0.13 to +0.42 on the mean.
+    assert!(gain > 0.05, "mean gain {gain:.3} dB");
+    assert!(worst > -0.3, "a pair lost {worst:.3} dB");
+}

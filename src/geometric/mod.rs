@@ -461,9 +461,13 @@ impl GeometricCorrector {
             Some(d) => {
                 // One rig, one sensor type: the views' mean noise decides for both.
                 let (na, nb) = rayon::join(|| noise::noise_sigma(&ga), || noise::noise_sigma(&gb));
-                let sigma = d.blur_for(0.5 * (na + nb));
+                // A codec's blocks show in the full-resolution image (the reduction hides them).
+                let (ka, kb) =
+                    rayon::join(|| noise::blockiness(&a[1]), || noise::blockiness(&b[1]));
+                let sigma = d.blur_for_views(0.5 * (na + nb), ka.max(kb));
                 tracing::trace!(
                     noise = 0.5 * (na + nb) * 255.0,
+                    blocks = ka.max(kb),
                     sigma,
                     "velocity-step pre-blur"
                 );
