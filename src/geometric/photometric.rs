@@ -109,15 +109,18 @@ pub struct Photometry {
 /// The b2t view's RGB planes `b` with its photometry `ph` over t2b divided out: every pixel
 /// `(b_c − offset_c) / (gain_c · F(x, y))`, in t2b's photometry.
 pub fn matched_planes(b: &[Plane; 3], ph: &Photometry) -> [Plane; 3] {
+    let (w, h) = (b[0].w, b[0].h);
+    // F once per pixel, for all three channels.
+    let f = ph
+        .falloff
+        .as_ref()
+        .map(|f| Plane::from_fn(w, h, |x, y| f.at(x as f32, y as f32)));
     std::array::from_fn(|c| {
-        let p = &b[c];
-        let k = 1.0 / ph.gain[c];
-        Plane::from_fn(p.w, p.h, |x, y| {
-            let f = ph
-                .falloff
-                .as_ref()
-                .map_or(1.0, |f| f.at(x as f32, y as f32));
-            (p.data[y * p.w + x] - ph.offset[c]) * k / f
+        let (p, k) = (&b[c], 1.0 / ph.gain[c]);
+        Plane::from_fn(w, h, |x, y| {
+            let i = y * w + x;
+            let fi = f.as_ref().map_or(1.0, |f| f.data[i]);
+            (p.data[i] - ph.offset[c]) * k / fi
         })
     })
 }

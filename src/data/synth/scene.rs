@@ -264,11 +264,6 @@ impl Scene {
         Tensor::stack(&[bx - &x, by - &y], 0)
     }
 
-    /// Exact velocity `[2, H, W]` of an RS image (row times `times`, from [`rs_times`] of the
-    /// pair starting at `t0`): for each pixel, the displacement over the pair's readout of the
-    /// surface it shows, from where that surface is at `t0` to where it is at `t0 + 1` (output
-    /// pixels per readout). This is the geometric corrector's velocity (per view, in the view's
-    /// coordinates; constant over the readout), measured on the secant of the true motion.
     /// Exact displacement `[2, H, W]` of the surface each pixel of an RS image (row times
     /// `times`) shows, from its row time to time `t` (output pixels).
     pub(crate) fn rs_displacement(&self, times: &Tensor, t: f64) -> Tensor {
@@ -276,6 +271,11 @@ impl Scene {
             .to_kind(Kind::Float)
     }
 
+    /// Exact velocity `[2, H, W]` of an RS image (row times `times`, from [`rs_times`] of the
+    /// pair starting at `t0`): for each pixel, the displacement over the pair's readout of the
+    /// surface it shows, from where that surface is at `t0` to where it is at `t0 + 1` (output
+    /// pixels per readout). This is the geometric corrector's velocity (per view, in the view's
+    /// coordinates; constant over the readout), measured on the secant of the true motion.
     pub(crate) fn rs_velocity(&self, times: &Tensor, t0: f64) -> Tensor {
         let at = |t: f64| times.full_like(t);
         (self.flow_between(times, &at(t0 + 1.0)) - self.flow_between(times, &at(t0)))
