@@ -340,16 +340,29 @@ fn time_ms(runs: usize, mut f: impl FnMut()) -> f64 {
     )
 }
 
-/// A smooth synthetic scene (the weights are untrained, so content only matters for bf16 error).
+/// A smooth synthetic scene under a horizontal pan of 3 px per readout, read out by both
+/// cameras of an aligned rig (the weights are untrained, so content only matters for bf16
+/// error; the geometric corrector takes its usual path, no realignment).
 fn synthetic_pair(h: i64, w: i64) -> RsPair {
     tch::manual_seed(0);
     let base = Tensor::rand([1, 3, h / 8 + 1, w / 8 + 1], (Kind::Float, Device::Cpu));
-    let img = base
-        .upsample_bilinear2d([h, w], false, None, None)
-        .squeeze_dim(0);
+    let img = base.upsample_bilinear2d([h, w], false, None, None);
+    // Row `y` read at `τ` (t2b: y/(H−1), b2t: 1 − y/(H−1)) shows the scene moved by 3·τ px.
+    let read = |reverse: bool| {
+        let o = (Kind::Float, Device::Cpu);
+        let ys = Tensor::arange(h, o) / (h - 1).max(1) as f64;
+        let tau = if reverse { 1.0 - &ys } else { ys };
+        let xs = Tensor::arange(w, o).view([1, w]) + (tau * 3.0).view([h, 1]);
+        let gx = xs * (2.0 / (w - 1).max(1) as f64) - 1.0;
+        let gy = (Tensor::arange(h, o) * (2.0 / (h - 1).max(1) as f64) - 1.0)
+            .view([h, 1])
+            .expand([h, w], false);
+        let grid = Tensor::stack(&[gx, gy], 2).unsqueeze(0);
+        img.grid_sampler(&grid, 0, 1, true).squeeze_dim(0)
+    };
     RsPair {
-        b2t: img.roll([3], [2]),
-        t2b: img,
+        t2b: read(false),
+        b2t: read(true),
     }
 }
 
