@@ -96,6 +96,7 @@ fn score_pair(geo: &GeometricCorrector, s: &Sample) -> Result<[f64; 4]> {
     let exact = Velocities {
         t2b: flo(&fl, format!("{i:08}_vel_t2b.flo"))?,
         b2t: flo(&fl, format!("{i:08}_vel_b2t.flo"))?,
+        align: None,
     };
     let vel_frames = geo.frames_with(&a, &b, &exact, &times);
     // The b2t view's gain matched to t2b's by the mean ratio (the hard split's views differ).

@@ -381,3 +381,48 @@ fn block_coded_views_get_the_pre_blur() {
     assert!(gain > 0.05, "mean gain {gain:.3} dB");
     assert!(worst > -0.3, "a pair lost {worst:.3} dB");
 }
+
+/// A rig whose b2t camera is shifted, turned and scaled against t2b (no calibration): the
+/// corrector measures the misalignment on the pair (the middle rows, which both cameras expose
+/// at the same instant), resamples b2t onto t2b and corrects far better; on aligned pairs it
+/// measures nothing and the frames are the same, bit for bit.
+#[test]
+fn a_misaligned_rig_is_measured_on_the_pair_and_realigned() {
+    use drsc::geometric::{GeometricCorrector, GeometricParams};
+    let clean = hard_pairs(6, 0.5);
+    let without = GeometricParams {
+        self_align: None,
+        ..GeometricParams::default()
+    };
+    let diff = max_difference_from(&clean, without, &[0.0, 1.0]);
+    assert_eq!(diff, 0.0, "an aligned rig was realigned");
+    // b2t shows t2b's pixel x at H·x: shift (0.8, −0.5) px, 0.2°, 0.3 % about the centre.
+    let (theta, k) = (0.2f64.to_radians(), 1.003);
+    let (c, s, m) = (theta.cos() * k, theta.sin() * k, 63.5);
+    let mut rig = drsc::rig::Rig::identity((128, 128));
+    rig.homography = [
+        [c, -s, m - c * m + s * m + 0.8],
+        [s, c, m - s * m - c * m - 0.5],
+        [0.0, 0.0, 1.0],
+    ];
+    let pairs: Vec<_> = clean
+        .into_iter()
+        .map(|(a, b, gt)| {
+            let raw = rig.simulate(&b.squeeze_dim(0)).unsqueeze(0);
+            (a, raw, gt)
+        })
+        .collect();
+    let est = GeometricCorrector::default()
+        .velocities(&pairs[0].0, &pairs[0].1)
+        .align
+        .expect("the misalignment was not measured");
+    eprintln!("measured {est:?}");
+    assert!(
+        (est.tx - 0.8).abs() < 0.15 && (est.ty + 0.5).abs() < 0.15,
+        "{est:?}"
+    );
+    // Measured: +5.94 dB mean over the 4 pairs, worst +1.18.
+    let (gain, worst) = gain_over(&pairs, without);
+    assert!(gain > 3.0, "mean gain {gain:.3} dB");
+    assert!(worst > 0.5, "a pair gained only {worst:.3} dB");
+}

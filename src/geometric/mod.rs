@@ -11,6 +11,8 @@
 //!    one velocity in both views),
 //! 3. fill and smooth `v` by normalized convolution ([`fill`]); where the views differ by a
 //!    strong brightness falloff ([`photometric`]), steps 1–3 run again on b2t matched to t2b,
+//!    and where the flow at the middle rows (exposed by both cameras at the same instant) shows
+//!    that the rig itself is misaligned ([`align`]), on b2t resampled onto t2b,
 //! 4. for a time `t`, sample t2b at the point `q` solving `q = p + v(q)·(a(q) − t)` (a few
 //!    fixed-point steps on the reduced grid), likewise b2t with `1 − a`, and blend both by how
 //!    close each one's exposure time at `q` is to `t` ([`sample`]).
@@ -20,6 +22,7 @@
 //! Strong on smooth camera motion; it cannot resolve occlusions or objects whose motion
 //! changes within the readout, which is where the learned model should win.
 
+pub mod align;
 pub mod fill;
 pub mod hypotheses;
 pub mod noise;
@@ -133,6 +136,18 @@ pub struct GeometricParams {
     /// test 49.05 / 39.10 / 43.08 → 49.16 / 39.56 / 43.40, VGA hard 36.75 / 26.68 / 30.46 →
     /// 36.84 / 26.85 / 30.60; about 0.7 ms more per 640×480 pair.
     pub cross_view: bool,
+    /// Where the rig's residual misalignment measured on the pair ([`align`]: a similarity
+    /// from the flow at the middle rows, confirmed on the images there) moves a corner of the
+    /// frame by more than this many pixels, b2t is resampled onto t2b and the per-pair step
+    /// runs again on the aligned pair (`None`: never). Measured with `drsc eval` on copies of
+    /// the hard test split whose b2t images went through a similarity (bicubic; mean PSNR dB,
+    /// without → with): shift 0.25 px 34.46 → 35.51, 1 px 30.42 → 35.33, rotation 0.2° 34.32 →
+    /// 35.21, scale 0.5 % 33.98 → 35.52, an uncalibrated rig (2.5, −1.5 px, 0.3°, 0.4 %) 25.97 →
+    /// 34.75 (the aligned split: 35.71); held out, the hard valid split through (0.6, −0.4 px,
+    /// 0.15°, 0.3 %) 31.57 → 33.65 and the standard test split through (0.5, 0.3 px, 0.1°)
+    /// 35.75 → 42.14. Aligned splits are unchanged (hard test 35.71, hard valid 35.82,
+    /// standard test 43.42). A misaligned pair costs about twice the per-pair step.
+    pub self_align: Option<f64>,
 }
 
 impl Default for GeometricParams {
@@ -155,6 +170,7 @@ impl Default for GeometricParams {
             match_falloff: true,
             rematch: Some(0.12),
             cross_view: true,
+            self_align: Some(0.15),
         }
     }
 }
@@ -209,6 +225,10 @@ pub struct Velocities {
     pub t2b: Tensor,
     /// In b2t coordinates.
     pub b2t: Tensor,
+    /// The rig's misalignment measured on the pair, where it was large enough that b2t was
+    /// resampled onto t2b before the velocities were estimated ([`GeometricParams::self_align`]);
+    /// [`GeometricCorrector::views_with`] resamples b2t the same way.
+    pub align: Option<align::Misalignment>,
 }
 
 /// A pair ready to render ([`GeometricCorrector::prepare_views`]): both views RGB-packed and
@@ -235,11 +255,23 @@ impl std::fmt::Debug for PairViews {
     }
 }
 
-fn velocity_tensors((va, vb): &(Flow, Flow)) -> Velocities {
+fn velocity_tensors((va, vb): &(Flow, Flow), align: Option<align::Misalignment>) -> Velocities {
     Velocities {
         t2b: planes_to_tensor(&[&va.u, &va.v], Device::Cpu),
         b2t: planes_to_tensor(&[&vb.u, &vb.v], Device::Cpu),
+        align,
     }
+}
+
+/// One run of the velocity step on a pair.
+struct Pass {
+    /// `(t2b, b2t)` velocities (reduced grid, full-resolution pixels per readout).
+    v: (Flow, Flow),
+    /// `(t2b→b2t, b2t→t2b)` flows (reduced grid, its pixels).
+    flows: (Flow, Flow),
+    /// t2b's luma on the reduced grid, as the flow saw it.
+    luma: Plane,
+    times: PrepareTimes,
 }
 
 fn flow_of(t: &Tensor) -> Flow {
@@ -266,6 +298,17 @@ pub struct PrepareTimes {
     pub flow_ms: f64,
     /// Both velocity fields (evidence, smoothing, filling).
     pub velocity_ms: f64,
+}
+
+impl PrepareTimes {
+    /// Both runs' flow and velocity time (a pair whose velocity step ran twice).
+    fn plus(self, o: PrepareTimes) -> Self {
+        Self {
+            read_ms: self.read_ms + o.read_ms,
+            flow_ms: self.flow_ms + o.flow_ms,
+            velocity_ms: self.velocity_ms + o.velocity_ms,
+        }
+    }
 }
 
 /// `[1, 3, H, W]` RGB → planes.
@@ -296,25 +339,59 @@ impl GeometricCorrector {
         let (a, b) = (rgb(t2b), rgb(b2t));
         let read_ms = t0.elapsed().as_secs_f64() * 1e3;
         let p = &self.params;
-        let (v, mut times) = par::install(|| {
-            let (v, times) = self.velocities_of(&a, &b);
+        let (v, align, mut times) = par::install(|| {
+            let first = self.velocities_of(&a, &b);
+            let (b, align, pass) = match self.misalignment(&first, (&a, &b)) {
+                Some(m) => {
+                    let b = m.aligned(&b);
+                    let mut pass = self.velocities_of(&a, &b);
+                    pass.times = first.times.plus(pass.times);
+                    (b, Some(m), pass)
+                }
+                None => (b, None, first),
+            };
             let ph = p
                 .match_gain
-                .then(|| photometric::view_photometry(&a, &b, &v.0, p.match_falloff));
+                .then(|| photometric::view_photometry(&a, &b, &pass.v.0, p.match_falloff));
             match self.second_pass(&a, &b, ph.as_ref()) {
-                Some((v, _, again)) => (
-                    v,
-                    PrepareTimes {
-                        read_ms: 0.0,
-                        flow_ms: times.flow_ms + again.flow_ms,
-                        velocity_ms: times.velocity_ms + again.velocity_ms,
-                    },
-                ),
-                None => (v, times),
+                Some((v, _, again)) => (v, align, pass.times.plus(again)),
+                None => (pass.v, align, pass.times),
             }
         });
         times.read_ms = read_ms;
-        (velocity_tensors(&v), times)
+        (velocity_tensors(&v, align), times)
+    }
+
+    /// The rig's misalignment measured on a first pass's flows, where it moves a corner of the
+    /// frame by more than [`GeometricParams::self_align`].
+    fn misalignment(
+        &self,
+        first: &Pass,
+        (a, b): (&[Plane; 3], &[Plane; 3]),
+    ) -> Option<align::Misalignment> {
+        let size = (a[0].w, a[0].h);
+        let limit = self.params.self_align?;
+        let m = align::Misalignment::estimate(&first.luma, &first.flows.0, &first.flows.1, size)?;
+        let large = m.largest_shift() > limit;
+        tracing::debug!(?m, large, "rig misalignment measured on the pair");
+        if !(large && m.confirmed(&a[1], &b[1])) {
+            return None;
+        }
+        // Once per process: a rig this far off should be calibrated (each such pair runs the
+        // velocity step twice, and one pair cannot tell all of a rotation from motion).
+        static TOLD: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+        if !TOLD.swap(true, std::sync::atomic::Ordering::Relaxed) {
+            tracing::warn!(
+                shift_px = m.largest_shift(),
+                tx = m.tx,
+                ty = m.ty,
+                scale = m.scale,
+                rotation_deg = m.rotation.to_degrees(),
+                "the b2t view is misaligned with t2b; it is realigned per pair (2x the per-pair \
+                 cost), a rig calibration (`drsc calibrate`, then --rig) removes it once"
+            );
+        }
+        Some(m)
     }
 
     /// The per-pair step of a pair that is to be rendered here: the images are read once, for
@@ -322,19 +399,32 @@ impl GeometricCorrector {
     pub fn prepare_views(&self, t2b: &Tensor, b2t: &Tensor) -> PairViews {
         let (a, b) = (rgb(t2b), rgb(b2t));
         par::install(|| {
-            let ((v, _), packed) = rayon::join(
+            let (first, (pa, pb)) = rayon::join(
                 || self.velocities_of(&a, &b),
                 || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)),
             );
-            self.assemble(&a, &b, v, packed, true)
+            match self.misalignment(&first, (&a, &b)) {
+                Some(m) => {
+                    let b = m.aligned(&b);
+                    let (pass, pb) =
+                        rayon::join(|| self.velocities_of(&a, &b), || sample::Packed::new(&b));
+                    self.assemble(&a, &b, pass.v, (pa, pb), true)
+                }
+                None => self.assemble(&a, &b, first.v, (pa, pb), true),
+            }
         })
     }
 
     /// [`PairViews`] of a pair whose velocities are already known.
     pub fn views_with(&self, t2b: &Tensor, b2t: &Tensor, v: &Velocities) -> PairViews {
         let (a, b) = (rgb(t2b), rgb(b2t));
+        let align = v.align;
         let v = (flow_of(&v.t2b), flow_of(&v.b2t));
         par::install(|| {
+            let b = match align {
+                Some(m) => m.aligned(&b),
+                None => b,
+            };
             let packed = rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b));
             self.assemble(&a, &b, v, packed, false)
         })
@@ -447,12 +537,12 @@ impl GeometricCorrector {
             return None;
         }
         let matched = photometric::matched_planes(b, ph);
-        let (v, times) = self.velocities_of(a, &matched);
-        let ph = photometric::view_photometry(a, b, &v.0, self.params.match_falloff);
-        Some((v, ph, times))
+        let pass = self.velocities_of(a, &matched);
+        let ph = photometric::view_photometry(a, b, &pass.v.0, self.params.match_falloff);
+        Some((pass.v, ph, pass.times))
     }
 
-    fn velocities_of(&self, a: &[Plane; 3], b: &[Plane; 3]) -> ((Flow, Flow), PrepareTimes) {
+    fn velocities_of(&self, a: &[Plane; 3], b: &[Plane; 3]) -> Pass {
         let t0 = Instant::now();
         let (w, h) = (a[0].w, a[0].h);
         let ((sw, sh), _) = self.reduced((w, h));
@@ -507,7 +597,12 @@ impl GeometricCorrector {
             flow_ms: (t1 - t0).as_secs_f64() * 1e3,
             velocity_ms: t1.elapsed().as_secs_f64() * 1e3,
         };
-        (v, times)
+        Pass {
+            v,
+            flows: (f, g),
+            luma: ga,
+            times,
+        }
     }
 
     /// Both views' sample offsets for time `t` on the offset grid.

@@ -116,6 +116,7 @@ impl Correct for GuidedCorrector {
         let corrected = Velocities {
             t2b: s.v_t2b.shallow_clone(),
             b2t: s.v_b2t.shallow_clone(),
+            align: v.align,
         };
         let views = self.geometric.views_with(&s.t2b, &s.b2t, &corrected);
         Ok(Prepared::new(

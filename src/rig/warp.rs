@@ -5,6 +5,7 @@
 
 use super::{Orientation, Rig};
 use crate::imageio::{Pixels, Samples};
+use crate::warp::cubic::cubic_weights;
 use crate::Result;
 use rayon::prelude::*;
 
@@ -76,15 +77,6 @@ impl Rig {
             });
         out
     }
-}
-
-/// The four bicubic convolution weights (Keys, a = −0.75, as libtorch's `grid_sampler`) of
-/// the taps at −1, 0, 1, 2 around a sample at fraction `t` ∈ [0, 1).
-fn cubic_weights(t: f64) -> [f64; 4] {
-    const A: f64 = -0.75;
-    let near = |x: f64| ((A + 2.0) * x - (A + 3.0)) * x * x + 1.0;
-    let far = |x: f64| ((A * x - 5.0 * A) * x + 8.0 * A) * x - 4.0 * A;
-    [far(t + 1.0), near(t), near(1.0 - t), far(2.0 - t)]
 }
 
 /// An 8- or 16-bit sample.

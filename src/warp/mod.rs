@@ -10,9 +10,11 @@
 //! | [`warp_border_masked`] | BDWarping losses (§5.4) | `align_corners=false` | border | ones > 0.999 |
 //! | [`warp_zeros_masked`] | PWC-Net (§5.2) | `align_corners=false` | zeros | ones > 0.999 |
 //!
-//! [`splat`](mod@splat) holds the Gaussian forward splatting and the complementary flow reversal (§5.3).
+//! [`splat`](mod@splat) holds the Gaussian forward splatting and the complementary flow reversal (§5.3);
+//! [`cubic`] the bicubic weights of the plain-Rust resampling (rig warp, realignment).
 
 pub mod backward;
+pub mod cubic;
 pub mod splat;
 
 pub use backward::{
