@@ -14,9 +14,18 @@
 //! half (offsets growing with `y`) is what a uniform motion also produces, so one pair cannot
 //! tell them apart: the similarity assumes a rig turns and scales, it does not shear.
 //!
+//! A flow vector counts by how well the image constrains its component (untextured pixels are
+//! DIS's fill, not a measurement), a band only where most of its vectors lie on its line (an
+//! object crossing it does not), and each of the four parameters only where it lies
+//! 2.5 standard errors from zero, the bands' error growing with their velocity:
+//! DIS's flow near the middle rows is biased by a few hundredths of the motion around it, and
+//! that bias, not the rig, is what a fast object shows there.
+//!
 //! Where the similarity moves some corner of the frame by more than
-//! [`super::GeometricParams::self_align`] pixels, b2t is resampled onto t2b (bicubic, as
-//! `--rig` does) and the per-pair step runs again on the aligned pair.
+//! [`super::GeometricParams::self_align`] pixels, and the two images' middle rows match better
+//! through it than without it ([`Misalignment::confirmed`]: the check that keeps an aligned
+//! rig's pairs as they are), b2t is resampled onto t2b (bicubic, as `--rig` does) and the
+//! per-pair step runs again on the aligned pair.
 
 use crate::flow::dis::Flow;
 use crate::flow::plane::Plane;
@@ -34,12 +43,8 @@ const MARGIN: usize = 3;
 const ROUND_TRIP: f32 = 0.5;
 /// Residual scale of the robust fits (reduced-grid px).
 const HUBER: f32 = 0.25;
-/// Fewer inliers than this in a band: the band gives no estimate.
+/// Less inlier weight than this in a band: the band gives no estimate …
 const MIN_POINTS: usize = 24;
-/// Rows on each side of the middle that [`Misalignment::confirmed`] compares.
-const MIDDLE_ROWS: usize = 2;
-/// … and by how much (a share of the unshifted difference) the shift must lower theirs.
-const CONFIRM: f64 = 0.02;
 /// … nor a smaller share of its flow vectors than this.
 const INLIERS: f32 = 0.8;
 /// A band's intercept errs by about this (reduced-grid px) over 1000 flow vectors …
@@ -48,6 +53,10 @@ const NOISE: f32 = 0.05;
 const BIAS: f32 = 0.03;
 /// A parameter of the similarity nearer zero than this many standard errors is zero.
 const SIGNIFICANCE: f32 = 2.5;
+/// Rows on each side of the middle that [`Misalignment::confirmed`] compares …
+const MIDDLE_ROWS: usize = 2;
+/// … and by how much (a share of the unshifted difference) the shift must lower theirs.
+const CONFIRM: f64 = 0.02;
 
 /// A small similarity from t2b to b2t pixels (full resolution, pixel centres at integers): the
 /// b2t view shows t2b's pixel `(x, y)` at `(x, y) + shift(x, y)`, with
@@ -97,10 +106,10 @@ impl Misalignment {
     /// middle rows hold too little usable flow to say.
     pub fn estimate(luma: &Plane, f: &Flow, g: &Flow, (w, h): (usize, usize)) -> Option<Self> {
         let (sw, sh) = (f.u.w, f.u.h);
-        let texture = Texture::new(luma);
         if sw < 4 * MARGIN + BANDS || sh < 4 * MARGIN + 8 {
             return None;
         }
+        let texture = Texture::new(luma);
         let hm = (sh - 1) as f32;
         let rows: Vec<usize> = (MARGIN..sh - MARGIN)
             .filter(|&y| (1.0 - 2.0 * y as f32 / hm).abs() <= BAND)
@@ -166,21 +175,29 @@ impl Misalignment {
 
     /// Whether b2t's middle rows match t2b's better with this misalignment than without, on
     /// the full-resolution planes `t`, `b` of one channel (both views expose their middle rows
-    /// at nearly the same instant, so there the images differ by the rig alone): the mean
-    /// absolute difference over the middle rows, b2t scaled to t2b's mean there, sampled at
-    /// the shifted positions (bicubic) must be at least 2 % below the unshifted one.
-    /// This rejects what a biased flow made up.
+    /// at nearly the same instant, so there the images differ by the rig alone): the absolute
+    /// difference over the two rows above the middle, b2t scaled to t2b's mean there, sampled
+    /// at the shifted positions (bicubic), must be at least 2 % below the unshifted one, and
+    /// likewise over the two rows below. This rejects what a biased flow made up, and a fast
+    /// vertical motion across the middle (which moves the rows above and below the other way).
     pub fn confirmed(&self, t: &Plane, b: &Plane) -> bool {
         let (w, h) = (t.w, t.h);
-        if w < 2 * MARGIN + 8 || h < 8 {
+        if w < 2 * MARGIN + 8 || h < 2 * MIDDLE_ROWS + 2 {
             return false;
         }
-        let mid = (h - 1) / 2;
-        let rows: Vec<usize> =
-            (mid.saturating_sub(MIDDLE_ROWS - 1)..=(mid + MIDDLE_ROWS).min(h - 1)).collect();
+        // The rows just above and just below the middle (the middle row itself, of an odd
+        // height, in neither): motion shifts the two halves' content in opposite directions,
+        // the rig in the same one.
+        let top = h / 2 - 1;
+        let halves: [Vec<usize>; 2] = [
+            (0..MIDDLE_ROWS).map(|k| top - k).collect(),
+            (0..MIDDLE_ROWS).map(|k| h - 1 - top + k).collect(),
+        ];
         let cols = MARGIN..w - MARGIN;
-        let mean = |p: &Plane| -> f64 {
-            rows.iter()
+        let sum = |p: &Plane| -> f64 {
+            halves
+                .iter()
+                .flatten()
                 .map(|&y| {
                     p.row(y)[cols.clone()]
                         .iter()
@@ -189,26 +206,30 @@ impl Misalignment {
                 })
                 .sum()
         };
-        let (mt, mb) = (mean(t), mean(b));
+        let (mt, mb) = (sum(t), sum(b));
         if mb <= 0.0 {
             return false;
         }
         let k = mt / mb;
-        let (mut e0, mut e1) = (0.0, 0.0);
-        for &y in &rows {
-            for x in cols.clone() {
-                let tv = f64::from(t.at(x, y));
-                e0 += (tv - k * f64::from(b.at(x, y))).abs();
-                let (u, v) = self.shift(x as f64, y as f64);
-                e1 += (tv - k * bicubic(b, x as f64 + u, y as f64 + v)).abs();
+        let errors = |rows: &[usize]| {
+            let (mut e0, mut e1) = (0.0, 0.0);
+            for &y in rows {
+                for x in cols.clone() {
+                    let tv = f64::from(t.at(x, y));
+                    e0 += (tv - k * f64::from(b.at(x, y))).abs();
+                    let (u, v) = self.shift(x as f64, y as f64);
+                    e1 += (tv - k * bicubic(b, x as f64 + u, y as f64 + v)).abs();
+                }
             }
-        }
-        let ok = e1 < (1.0 - CONFIRM) * e0;
+            (e0, e1)
+        };
+        let [(a0, a1), (b0, b1)] = [errors(&halves[0]), errors(&halves[1])];
+        let ok = a1 < (1.0 - CONFIRM) * a0 && b1 < (1.0 - CONFIRM) * b0;
         tracing::debug!(
-            before = e0,
-            after = e1,
+            above = ?(a0, a1),
+            below = ?(b0, b1),
             ok,
-            "misalignment checked on the middle rows"
+            "misalignment checked on the middle rows (unshifted, shifted)"
         );
         ok
     }

@@ -141,12 +141,13 @@ pub struct GeometricParams {
     /// frame by more than this many pixels, b2t is resampled onto t2b and the per-pair step
     /// runs again on the aligned pair (`None`: never). Measured with `drsc eval` on copies of
     /// the hard test split whose b2t images went through a similarity (bicubic; mean PSNR dB,
-    /// without → with): shift 0.25 px 34.46 → 35.51, 1 px 30.42 → 35.33, rotation 0.2° 34.32 →
-    /// 35.21, scale 0.5 % 33.98 → 35.52, an uncalibrated rig (2.5, −1.5 px, 0.3°, 0.4 %) 25.97 →
+    /// without → with): shift 0.25 px 34.46 → 35.40, 1 px 30.42 → 35.33, rotation 0.2° 34.32 →
+    /// 35.17, scale 0.5 % 33.98 → 35.51, an uncalibrated rig (2.5, −1.5 px, 0.3°, 0.4 %) 25.97 →
     /// 34.75 (the aligned split: 35.71); held out, the hard valid split through (0.6, −0.4 px,
     /// 0.15°, 0.3 %) 31.57 → 33.65 and the standard test split through (0.5, 0.3 px, 0.1°)
-    /// 35.75 → 42.14. Aligned splits are unchanged (hard test 35.71, hard valid 35.82,
-    /// standard test 43.42). A misaligned pair costs about twice the per-pair step.
+    /// 35.75 → 42.14. Aligned splits are unchanged (hard test 35.71: one pair realigned,
+    /// objects 31.64 → 31.63; hard valid 35.82, standard test 43.42, bit for bit). A misaligned
+    /// pair costs about twice the per-pair step.
     pub self_align: Option<f64>,
 }
 
