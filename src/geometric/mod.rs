@@ -363,8 +363,9 @@ impl GeometricCorrector {
         (velocity_tensors(&v, align), times)
     }
 
-    /// The rig's misalignment measured on a first pass's flows, where it moves a corner of the
-    /// frame by more than [`GeometricParams::self_align`].
+    /// The rig's misalignment measured on a first pass's flows (`a`, `b`: the pair's planes),
+    /// where it moves a corner of the frame by more than [`GeometricParams::self_align`] and the
+    /// images' middle rows confirm it ([`align::Misalignment::confirmed`], on the G planes).
     fn misalignment(
         &self,
         first: &Pass,
