@@ -56,7 +56,7 @@ const SIGNIFICANCE: f32 = 2.5;
 /// Rows on each side of the middle that [`Misalignment::confirmed`] compares …
 const MIDDLE_ROWS: usize = 2;
 /// … and by how much (a share of the unshifted difference) the shift must lower theirs.
-const CONFIRM: f64 = 0.02;
+pub const CONFIRM: f64 = 0.02;
 
 /// A small similarity from t2b to b2t pixels (full resolution, pixel centres at integers): the
 /// b2t view shows t2b's pixel `(x, y)` at `(x, y) + shift(x, y)`, with
@@ -104,7 +104,136 @@ impl Misalignment {
     /// Measures the misalignment of a `w × h` pair from its t2b→b2t flow `f` and b2t→t2b flow
     /// `g` (any reduced grid of the frame's aspect, in that grid's pixels); `None` where the
     /// middle rows hold too little usable flow to say.
-    pub fn estimate(luma: &Plane, f: &Flow, g: &Flow, (w, h): (usize, usize)) -> Option<Self> {
+    pub fn estimate(luma: &Plane, f: &Flow, g: &Flow, size: (usize, usize)) -> Option<Self> {
+        Measurement::of(luma, f, g, size).map(|m| m.significant())
+    }
+
+    /// `[tx, ty, scale, rotation]`.
+    pub fn params(&self) -> [f64; 4] {
+        [self.tx, self.ty, self.scale, self.rotation]
+    }
+
+    /// The similarity of `[tx, ty, scale, rotation]` about `centre`.
+    pub fn from_params([tx, ty, scale, rotation]: [f64; 4], centre: (f64, f64)) -> Self {
+        Self {
+            tx,
+            ty,
+            scale,
+            rotation,
+            centre,
+        }
+    }
+
+    /// The composition of two small misalignments of one frame (`self` applied after `o`, to
+    /// first order: their parameters add).
+    pub fn plus(&self, o: &Self) -> Self {
+        Self {
+            tx: self.tx + o.tx,
+            ty: self.ty + o.ty,
+            scale: self.scale + o.scale,
+            rotation: self.rotation + o.rotation,
+            centre: self.centre,
+        }
+    }
+    /// Whether b2t's middle rows match t2b's better with this misalignment than without, on
+    /// the full-resolution planes `t`, `b` of one channel (both views expose their middle rows
+    /// at nearly the same instant, so there the images differ by the rig alone): the absolute
+    /// difference over the two rows above the middle, b2t scaled to t2b's mean there, sampled
+    /// at the shifted positions (bicubic), must be at least 2 % below the unshifted one, and
+    /// likewise over the two rows below. This rejects what a biased flow made up, and a fast
+    /// vertical motion across the middle (which moves the rows above and below the other way).
+    pub fn confirmed(&self, t: &Plane, b: &Plane) -> bool {
+        self.improvement(t, b).is_some_and(|i| i > CONFIRM)
+    }
+
+    /// By how much b2t's middle rows match t2b's better through this misalignment than
+    /// without it ([`Self::confirmed`]): the smaller of the rows above's and the rows below's
+    /// relative drop in absolute difference (negative where it matches worse); `None` for a
+    /// frame too small or too dark to tell.
+    pub fn improvement(&self, t: &Plane, b: &Plane) -> Option<f64> {
+        let (w, h) = (t.w, t.h);
+        if w < 2 * MARGIN + 8 || h < 2 * MIDDLE_ROWS + 2 {
+            return None;
+        }
+        // The rows just above and just below the middle (the middle row itself, of an odd
+        // height, in neither): motion shifts the two halves' content in opposite directions,
+        // the rig in the same one.
+        let top = h / 2 - 1;
+        let halves: [Vec<usize>; 2] = [
+            (0..MIDDLE_ROWS).map(|k| top - k).collect(),
+            (0..MIDDLE_ROWS).map(|k| h - 1 - top + k).collect(),
+        ];
+        let cols = MARGIN..w - MARGIN;
+        let sum = |p: &Plane| -> f64 {
+            halves
+                .iter()
+                .flatten()
+                .map(|&y| {
+                    p.row(y)[cols.clone()]
+                        .iter()
+                        .map(|&v| f64::from(v))
+                        .sum::<f64>()
+                })
+                .sum()
+        };
+        let (mt, mb) = (sum(t), sum(b));
+        if mb <= 0.0 {
+            return None;
+        }
+        let k = mt / mb;
+        let errors = |rows: &[usize]| {
+            let (mut e0, mut e1) = (0.0, 0.0);
+            for &y in rows {
+                for x in cols.clone() {
+                    let tv = f64::from(t.at(x, y));
+                    e0 += (tv - k * f64::from(b.at(x, y))).abs();
+                    let (u, v) = self.shift(x as f64, y as f64);
+                    e1 += (tv - k * bicubic(b, x as f64 + u, y as f64 + v)).abs();
+                }
+            }
+            (e0, e1)
+        };
+        let [(a0, a1), (b0, b1)] = [errors(&halves[0]), errors(&halves[1])];
+        let drop = |e0: f64, e1: f64| if e0 > 0.0 { 1.0 - e1 / e0 } else { 0.0 };
+        let better = drop(a0, a1).min(drop(b0, b1));
+        tracing::debug!(
+            above = ?(a0, a1),
+            below = ?(b0, b1),
+            better,
+            "misalignment checked on the middle rows (unshifted, shifted)"
+        );
+        Some(better)
+    }
+
+    /// The b2t view resampled onto t2b's pixels: `out(x, y) = b(x + shift)` (bicubic, Keys
+    /// a = −0.75 as `--rig`, positions clamped to the frame).
+    pub fn aligned(&self, b: &[Plane; 3]) -> [Plane; 3] {
+        let (w, h) = (b[0].w, b[0].h);
+        let m = *self;
+        let sample = |p: &Plane, x: usize, y: usize| {
+            let (u, v) = m.shift(x as f64, y as f64);
+            bicubic(p, x as f64 + u, y as f64 + v).clamp(0.0, 1.0) as f32
+        };
+        std::array::from_fn(|c| Plane::from_fn(w, h, |x, y| sample(&b[c], x, y)))
+    }
+}
+
+/// One pair's measurement of the misalignment, before any parameter is dropped: the
+/// parameters `[tx, ty, scale, rotation]` of [`Misalignment`] and their standard errors (an
+/// infinite one where the bands could not say).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Measurement {
+    pub value: [f64; 4],
+    pub se: [f64; 4],
+    /// The frame's centre, `((W−1)/2, (H−1)/2)`.
+    pub centre: (f64, f64),
+}
+
+impl Measurement {
+    /// Measures the misalignment of a `w × h` pair from its t2b→b2t flow `f` and b2t→t2b flow
+    /// `g` (any reduced grid of the frame's aspect, in that grid's pixels); `None` where the
+    /// middle rows hold too little usable flow to say.
+    pub fn of(luma: &Plane, f: &Flow, g: &Flow, (w, h): (usize, usize)) -> Option<Self> {
         let (sw, sh) = (f.u.w, f.u.h);
         if sw < 4 * MARGIN + BANDS || sh < 4 * MARGIN + 8 {
             return None;
@@ -161,89 +290,40 @@ impl Misalignment {
         if bands.len() < BANDS / 2 {
             return None;
         }
-        let [(tx, scale), (ty, rotation)] = [0, 1].map(|k| significant_line(&bands, k));
+        let [[tx, scale], [ty, rotation]] = [0, 1].map(|k| line_fit(&bands, k));
         // Reduced-grid pixels → full-resolution ones (both grids share the frame's centre).
         let (kx, ky) = (w as f64 / sw as f64, h as f64 / sh as f64);
+        let k = [kx, ky, 1.0, ky / kx];
+        let params = [tx, ty, scale, rotation];
         Some(Self {
-            tx: f64::from(tx) * kx,
-            ty: f64::from(ty) * ky,
-            scale: f64::from(scale),
-            rotation: f64::from(rotation) * ky / kx,
+            value: std::array::from_fn(|i| params[i].0 * k[i]),
+            se: std::array::from_fn(|i| params[i].1 * k[i]),
             centre: ((w as f64 - 1.0) / 2.0, (h as f64 - 1.0) / 2.0),
         })
     }
 
-    /// Whether b2t's middle rows match t2b's better with this misalignment than without, on
-    /// the full-resolution planes `t`, `b` of one channel (both views expose their middle rows
-    /// at nearly the same instant, so there the images differ by the rig alone): the absolute
-    /// difference over the two rows above the middle, b2t scaled to t2b's mean there, sampled
-    /// at the shifted positions (bicubic), must be at least 2 % below the unshifted one, and
-    /// likewise over the two rows below. This rejects what a biased flow made up, and a fast
-    /// vertical motion across the middle (which moves the rows above and below the other way).
-    pub fn confirmed(&self, t: &Plane, b: &Plane) -> bool {
-        let (w, h) = (t.w, t.h);
-        if w < 2 * MARGIN + 8 || h < 2 * MIDDLE_ROWS + 2 {
-            return false;
-        }
-        // The rows just above and just below the middle (the middle row itself, of an odd
-        // height, in neither): motion shifts the two halves' content in opposite directions,
-        // the rig in the same one.
-        let top = h / 2 - 1;
-        let halves: [Vec<usize>; 2] = [
-            (0..MIDDLE_ROWS).map(|k| top - k).collect(),
-            (0..MIDDLE_ROWS).map(|k| h - 1 - top + k).collect(),
-        ];
-        let cols = MARGIN..w - MARGIN;
-        let sum = |p: &Plane| -> f64 {
-            halves
-                .iter()
-                .flatten()
-                .map(|&y| {
-                    p.row(y)[cols.clone()]
-                        .iter()
-                        .map(|&v| f64::from(v))
-                        .sum::<f64>()
-                })
-                .sum()
-        };
-        let (mt, mb) = (sum(t), sum(b));
-        if mb <= 0.0 {
-            return false;
-        }
-        let k = mt / mb;
-        let errors = |rows: &[usize]| {
-            let (mut e0, mut e1) = (0.0, 0.0);
-            for &y in rows {
-                for x in cols.clone() {
-                    let tv = f64::from(t.at(x, y));
-                    e0 += (tv - k * f64::from(b.at(x, y))).abs();
-                    let (u, v) = self.shift(x as f64, y as f64);
-                    e1 += (tv - k * bicubic(b, x as f64 + u, y as f64 + v)).abs();
-                }
+    /// The similarity of the parameters that lie 2.5 standard errors or more from
+    /// zero (the others zero).
+    pub fn significant(&self) -> Misalignment {
+        let z = f64::from(SIGNIFICANCE);
+        let p: [f64; 4] = std::array::from_fn(|i| {
+            if self.value[i].abs() >= z * self.se[i] {
+                self.value[i]
+            } else {
+                0.0
             }
-            (e0, e1)
-        };
-        let [(a0, a1), (b0, b1)] = [errors(&halves[0]), errors(&halves[1])];
-        let ok = a1 < (1.0 - CONFIRM) * a0 && b1 < (1.0 - CONFIRM) * b0;
-        tracing::debug!(
-            above = ?(a0, a1),
-            below = ?(b0, b1),
-            ok,
-            "misalignment checked on the middle rows (unshifted, shifted)"
-        );
-        ok
+        });
+        Misalignment::from_params(p, self.centre)
     }
 
-    /// The b2t view resampled onto t2b's pixels: `out(x, y) = b(x + shift)` (bicubic, Keys
-    /// a = −0.75 as `--rig`, positions clamped to the frame).
-    pub fn aligned(&self, b: &[Plane; 3]) -> [Plane; 3] {
-        let (w, h) = (b[0].w, b[0].h);
-        let m = *self;
-        let sample = |p: &Plane, x: usize, y: usize| {
-            let (u, v) = m.shift(x as f64, y as f64);
-            bicubic(p, x as f64 + u, y as f64 + v).clamp(0.0, 1.0) as f32
-        };
-        std::array::from_fn(|c| Plane::from_fn(w, h, |x, y| sample(&b[c], x, y)))
+    /// The same measurement of a pair whose b2t view had already been resampled by `applied`
+    /// (its values, measured on the resampled view, are what remained), as one of the rig.
+    pub fn plus(&self, applied: &Misalignment) -> Self {
+        let a = applied.params();
+        Self {
+            value: std::array::from_fn(|i| self.value[i] + a[i]),
+            ..*self
+        }
     }
 }
 
@@ -312,10 +392,10 @@ struct Band {
 /// The line `c_k(x) = t + m·x` through the bands' intercepts of component `k`, each weighted
 /// by its expected error (the flow's noise over its `n` vectors, and an error that grows with
 /// the band's velocity: DIS's flow near the middle row is biased by a few hundredths of the
-/// motion), robustly (Huber on the normalised residual); each of `t`, `m` that is not
-/// [`SIGNIFICANCE`] standard errors away from zero is zero.
-fn significant_line(bands: &[Band], k: usize) -> (f32, f32) {
-    let (kappa, z) = (f64::from(BIAS), f64::from(SIGNIFICANCE));
+/// motion), robustly (Huber on the normalised residual): `[(t, its standard error), (m, its
+/// standard error)]`, the errors infinite where the bands do not spread.
+fn line_fit(bands: &[Band], k: usize) -> [(f64, f64); 2] {
+    let kappa = f64::from(BIAS);
     let var: Vec<f64> = bands
         .iter()
         .map(|b| {
@@ -337,7 +417,7 @@ fn significant_line(bands: &[Band], k: usize) -> (f32, f32) {
         }
         let det = s * sxx - sx * sx;
         if det <= 1e-12 * s * s {
-            return (0.0, 0.0);
+            return [(0.0, f64::INFINITY); 2];
         }
         m = (s * sxy - sx * sy) / det;
         t = (sy - m * sx) / s;
@@ -355,8 +435,9 @@ fn significant_line(bands: &[Band], k: usize) -> (f32, f32) {
         .sum();
     let excess = (chi2 / (bands.len() as f64 - 2.0).max(1.0)).max(1.0);
     let (se_t, se_m) = ((cov[0] * excess).sqrt(), (cov[2] * excess).sqrt());
-    let keep = |v: f64, se: f64| if v.abs() >= z * se { v as f32 } else { 0.0 };
-    (keep(t, se_t), keep(m, se_m))
+    // Rounded as the flow's own precision (f32), as the estimate always was.
+    let r = |v: f64| f64::from(v as f32);
+    [(r(t), se_t), (r(m), se_m)]
 }
 
 /// `y ≈ a + b·x` by iteratively reweighted least squares (Huber weights) over points of weight

@@ -12,7 +12,8 @@
 //! 3. fill and smooth `v` by normalized convolution ([`fill`]); where the views differ by a
 //!    strong brightness falloff ([`photometric`]), steps 1–3 run again on b2t matched to t2b,
 //!    and where the flow at the middle rows (exposed by both cameras at the same instant) shows
-//!    that the rig itself is misaligned ([`align`]), on b2t resampled onto t2b,
+//!    that the rig itself is misaligned ([`align`]), on b2t resampled onto t2b (a stream's
+//!    pairs pool that measurement and resample b2t before the first pass: [`align_stream`]),
 //! 4. for a time `t`, sample t2b at the point `q` solving `q = p + v(q)·(a(q) − t)` (a few
 //!    fixed-point steps on the reduced grid), likewise b2t with `1 − a`, and blend both by how
 //!    close each one's exposure time at `q` is to `t` ([`sample`]).
@@ -23,12 +24,15 @@
 //! changes within the readout, which is where the learned model should win.
 
 pub mod align;
+pub mod align_stream;
 pub mod fill;
 pub mod hypotheses;
 pub mod noise;
 pub mod photometric;
 pub mod sample;
 pub mod velocity;
+
+pub use align_stream::{RigReport, RigTracker};
 
 use crate::flow::dis::{dis_flow, DisParams, Flow};
 use crate::flow::par;
@@ -327,6 +331,24 @@ fn rgb(t: &Tensor) -> [Plane; 3] {
     }
 }
 
+/// Once per process: a rig this far off should be calibrated (a pair realigned on its own runs
+/// the velocity step twice, and one pair cannot tell all of a rotation from motion).
+fn warn_misaligned(m: &align::Misalignment, pooled: bool) {
+    static TOLD: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+    if !TOLD.swap(true, std::sync::atomic::Ordering::Relaxed) {
+        tracing::warn!(
+            shift_px = m.largest_shift(),
+            tx = m.tx,
+            ty = m.ty,
+            scale = m.scale,
+            rotation_deg = m.rotation.to_degrees(),
+            pooled,
+            "the b2t view is misaligned with t2b; it is realigned (per pair, or from a stream's \
+             pooled estimate), a rig calibration (`drsc calibrate`, then --rig) removes it once"
+        );
+    }
+}
+
 impl GeometricCorrector {
     /// Estimates the velocity fields of a pair (`[1, 3, H, W]` RGB images in [0, 1]): the
     /// per-pair step (flows, velocities); frames then cost one [`Self::frame`] each.
@@ -336,84 +358,146 @@ impl GeometricCorrector {
 
     /// [`Self::velocities`] and where its time went (for `drsc bench`).
     pub fn velocities_timed(&self, t2b: &Tensor, b2t: &Tensor) -> (Velocities, PrepareTimes) {
+        let (v, times, _) = self.velocities_hinted(t2b, b2t, None);
+        (v, times)
+    }
+
+    /// [`Self::velocities_timed`] of a pair of a stream whose pooled misalignment is `hint`
+    /// ([`RigTracker::hint`]), and what was done about the rig.
+    pub fn velocities_hinted(
+        &self,
+        t2b: &Tensor,
+        b2t: &Tensor,
+        hint: Option<align::Misalignment>,
+    ) -> (Velocities, PrepareTimes, RigReport) {
         let t0 = Instant::now();
         let (a, b) = (rgb(t2b), rgb(b2t));
         let read_ms = t0.elapsed().as_secs_f64() * 1e3;
         let p = &self.params;
-        let (v, align, mut times) = par::install(|| {
-            let first = self.velocities_of(&a, &b);
-            let (b, align, pass) = match self.misalignment(&first, (&a, &b)) {
+        let (v, report, mut times) = par::install(|| {
+            let hint = self.usable_hint(hint);
+            let b1 = hint.map(|h| h.aligned(&b));
+            let first = self.velocities_of(&a, b1.as_ref().unwrap_or(&b));
+            let (again, report) = self.realignment(&first, &a, &b, b1.as_ref(), hint);
+            let (b, pass) = match again {
                 Some(m) => {
                     let b = m.aligned(&b);
                     let mut pass = self.velocities_of(&a, &b);
                     pass.times = first.times.plus(pass.times);
-                    (b, Some(m), pass)
+                    (b, pass)
                 }
-                None => (b, None, first),
+                None => (b1.unwrap_or(b), first),
             };
             let ph = p
                 .match_gain
                 .then(|| photometric::view_photometry(&a, &b, &pass.v.0, p.match_falloff));
             match self.second_pass(&a, &b, ph.as_ref()) {
-                Some((v, _, again)) => (v, align, pass.times.plus(again)),
-                None => (pass.v, align, pass.times),
+                Some((v, _, again)) => (v, report, pass.times.plus(again)),
+                None => (pass.v, report, pass.times),
             }
         });
         times.read_ms = read_ms;
-        (velocity_tensors(&v, align), times)
+        (velocity_tensors(&v, report.applied), times, report)
     }
 
-    /// The rig's misalignment measured on a first pass's flows (`a`, `b`: the pair's planes),
-    /// where it moves a corner of the frame by more than [`GeometricParams::self_align`] and the
-    /// images' middle rows confirm it ([`align::Misalignment::confirmed`], on the G planes).
-    fn misalignment(
+    /// A stream's pooled misalignment where realignment is on ([`GeometricParams::self_align`])
+    /// and it moves a corner of the frame by more than that.
+    fn usable_hint(&self, hint: Option<align::Misalignment>) -> Option<align::Misalignment> {
+        let limit = self.params.self_align?;
+        hint.filter(|h| h.largest_shift() > limit)
+    }
+
+    /// What to do about the rig after a first pass on `a` and `b1` (b2t resampled by `hint`;
+    /// `None`: b2t `b` as it came): the misalignment to resample `b` by for a second pass, where
+    /// what the pass measured moves a corner of the frame by more than
+    /// [`GeometricParams::self_align`] and the images' middle rows confirm it
+    /// ([`align::Misalignment::confirmed`], on the G planes), and the pair's [`RigReport`].
+    fn realignment(
         &self,
         first: &Pass,
-        (a, b): (&[Plane; 3], &[Plane; 3]),
-    ) -> Option<align::Misalignment> {
+        a: &[Plane; 3],
+        b: &[Plane; 3],
+        b1: Option<&[Plane; 3]>,
+        hint: Option<align::Misalignment>,
+    ) -> (Option<align::Misalignment>, RigReport) {
+        let Some(limit) = self.params.self_align else {
+            return (None, RigReport::default());
+        };
         let size = (a[0].w, a[0].h);
-        let limit = self.params.self_align?;
-        let m = align::Misalignment::estimate(&first.luma, &first.flows.0, &first.flows.1, size)?;
-        let large = m.largest_shift() > limit;
-        tracing::debug!(?m, large, "rig misalignment measured on the pair");
-        if !(large && m.confirmed(&a[1], &b[1])) {
-            return None;
-        }
-        // Once per process: a rig this far off should be calibrated (each such pair runs the
-        // velocity step twice, and one pair cannot tell all of a rotation from motion).
-        static TOLD: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-        if !TOLD.swap(true, std::sync::atomic::Ordering::Relaxed) {
-            tracing::warn!(
-                shift_px = m.largest_shift(),
-                tx = m.tx,
-                ty = m.ty,
-                scale = m.scale,
-                rotation_deg = m.rotation.to_degrees(),
-                "the b2t view is misaligned with t2b; it is realigned per pair (2x the per-pair \
-                 cost), a rig calibration (`drsc calibrate`, then --rig) removes it once"
+        let raw = align::Measurement::of(&first.luma, &first.flows.0, &first.flows.1, size);
+        // This pair's own estimate (of what the hint left), tested where it is large.
+        let mut tested = None;
+        let own = raw.map(|r| r.significant()).filter(|m| {
+            let large = m.largest_shift() > limit;
+            tracing::debug!(
+                ?m,
+                large,
+                pooled = hint.is_some(),
+                "rig misalignment measured on the pair"
             );
+            if !large {
+                return false;
+            }
+            tested = m.improvement(&a[1], &b1.unwrap_or(b)[1]);
+            tested.is_some_and(|i| i > align::CONFIRM)
+        });
+        let again = match (own, hint) {
+            (Some(m), Some(h)) => Some(m.plus(&h)),
+            (m, None) => m,
+            (None, Some(_)) => None,
+        };
+        let applied = again.or(hint);
+        if let Some(h) = hint {
+            // The stream's evidence for the misalignment applied: this pair's images.
+            tested = applied.unwrap_or(h).improvement(&a[1], &b[1]);
         }
-        Some(m)
+        if let Some(m) = applied {
+            warn_misaligned(&m, hint.is_some());
+        }
+        let report = RigReport {
+            applied,
+            pooled: hint.is_some(),
+            measured: raw.map(|r| hint.map_or(r, |h| r.plus(&h))),
+            check: tested,
+        };
+        (again, report)
     }
 
     /// The per-pair step of a pair that is to be rendered here: the images are read once, for
     /// both the velocities and the packed views ([`Self::render`]).
     pub fn prepare_views(&self, t2b: &Tensor, b2t: &Tensor) -> PairViews {
+        self.prepare_views_hinted(t2b, b2t, None).0
+    }
+
+    /// [`Self::prepare_views`] of a pair of a stream whose pooled misalignment is `hint`
+    /// ([`RigTracker::hint`]; b2t is resampled by it before the velocity step), and what was
+    /// done about the rig (for the stream's [`RigTracker::record`] and its client).
+    pub fn prepare_views_hinted(
+        &self,
+        t2b: &Tensor,
+        b2t: &Tensor,
+        hint: Option<align::Misalignment>,
+    ) -> (PairViews, RigReport) {
         let (a, b) = (rgb(t2b), rgb(b2t));
         par::install(|| {
+            let hint = self.usable_hint(hint);
+            let b1 = hint.map(|h| h.aligned(&b));
+            let seen = b1.as_ref().unwrap_or(&b);
             let (first, (pa, pb)) = rayon::join(
-                || self.velocities_of(&a, &b),
-                || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(&b)),
+                || self.velocities_of(&a, seen),
+                || rayon::join(|| sample::Packed::new(&a), || sample::Packed::new(seen)),
             );
-            match self.misalignment(&first, (&a, &b)) {
+            let (again, report) = self.realignment(&first, &a, &b, b1.as_ref(), hint);
+            let views = match again {
                 Some(m) => {
                     let b = m.aligned(&b);
                     let (pass, pb) =
                         rayon::join(|| self.velocities_of(&a, &b), || sample::Packed::new(&b));
                     self.assemble(&a, &b, pass.v, (pa, pb), true)
                 }
-                None => self.assemble(&a, &b, first.v, (pa, pb), true),
-            }
+                None => self.assemble(&a, b1.as_ref().unwrap_or(&b), first.v, (pa, pb), true),
+            };
+            (views, report)
         })
     }
 

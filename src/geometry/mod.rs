@@ -9,9 +9,11 @@
 
 pub mod encodings;
 pub mod padding;
+pub mod realignment;
 
 pub use encodings::{
     distortion_b2t, distortion_t2b, encoding_tensor, ref_rows, row_map_tensor, time_map_b2t,
     time_map_t2b, TimeMap,
 };
 pub use padding::{crop_hw, pad_hw, padded_size, PadMode, SIZE_MULTIPLE};
+pub use realignment::Realignment;
