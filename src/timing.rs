@@ -8,6 +8,7 @@
 //! is checked when it is built, the rest (how many frames an fps gives) by
 //! [`TimingSpec::frame_count`] before any schedule is made.
 
+use crate::geometry::Realignment;
 use crate::model_info::ModelInfo;
 use crate::schedule::{Schedule, MAX_SCHEDULE_FRAMES};
 use crate::{Error, Result};
@@ -270,6 +271,10 @@ pub struct FramesJson {
     pub readout_us: Option<f64>,
     pub model: ModelInfo,
     pub frames: Vec<FrameEntry>,
+    /// How the pair's b2t image was resampled onto t2b before correction (a misaligned rig),
+    /// if it was.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub realigned: Option<Realignment>,
 }
 
 impl FramesJson {
@@ -297,6 +302,7 @@ impl FramesJson {
             readout_us: timing.readout_us(),
             model,
             frames,
+            realigned: None,
         }
     }
 

@@ -66,6 +66,7 @@ fn job(frames: usize, deadline: Option<Instant>) -> Job {
         schedule: Schedule::uniform(frames).unwrap(),
         deadline,
         method: None,
+        rig_hint: None,
     }
 }
 

@@ -426,3 +426,86 @@ fn a_misaligned_rig_is_measured_on_the_pair_and_realigned() {
     assert!(gain > 3.0, "mean gain {gain:.3} dB");
     assert!(worst > 0.5, "a pair gained only {worst:.3} dB");
 }
+
+/// A stream's pairs (a video, a WebSocket session) come from one rig: pooled over them, the
+/// misalignment is measured far more precisely than on any one pair (a rotation and a scale
+/// too small for one pair to claim), and later pairs are resampled by it before their
+/// velocity step (one step per pair, not two). An aligned rig's stream gets no hint and the
+/// same frames as pairs corrected on their own.
+#[test]
+fn a_stream_pools_the_rigs_misalignment_over_its_pairs() {
+    use drsc::geometric::RigTracker;
+    use drsc::infer::{correct_all, correct_in_stream};
+    let sched = Schedule::uniform(9).unwrap();
+    let geo = Geometric::default();
+    let stream = |pairs: &[(tch::Tensor, tch::Tensor, tch::Tensor)]| {
+        let mut tracker = RigTracker::new();
+        let mut out = Vec::new();
+        for (a, b, gt) in pairs {
+            let pair = RsPair {
+                t2b: a.squeeze_dim(0),
+                b2t: b.squeeze_dim(0),
+            };
+            let alone = psnr(&correct_all(&geo, &pair, &sched).unwrap(), gt, 8);
+            let (frames, rig) = correct_in_stream(&geo, &pair, &sched, tracker.hint()).unwrap();
+            tracker.record(&rig);
+            out.push((psnr(&frames, gt, 8), alone, rig));
+        }
+        (out, tracker)
+    };
+
+    let clean = hard_pairs(10, 0.5);
+    let (aligned, tracker) = stream(&clean);
+    assert_eq!(tracker.hint(), None, "an aligned rig got a hint");
+    for (i, (s, alone, rig)) in aligned.iter().enumerate() {
+        assert!(!rig.pooled, "pair {i}: {rig:?}");
+        assert_eq!(s, alone, "pair {i}");
+    }
+
+    // 0.25°, 0.25 % and a (0.3, −0.2)-px shift about the centre.
+    let (theta, k) = (0.25f64.to_radians(), 1.0025);
+    let (c, s, m) = (theta.cos() * k, theta.sin() * k, 63.5);
+    let mut rig = drsc::rig::Rig::identity((128, 128));
+    rig.homography = [
+        [c, -s, m - c * m + s * m + 0.3],
+        [s, c, m - s * m - c * m - 0.2],
+        [0.0, 0.0, 1.0],
+    ];
+    let pairs: Vec<_> = clean
+        .into_iter()
+        .map(|(a, b, gt)| (a, rig.simulate(&b.squeeze_dim(0)).unsqueeze(0), gt))
+        .collect();
+    let (scores, tracker) = stream(&pairs);
+    let pooled = tracker.hint().expect("no pooled misalignment");
+    eprintln!("pooled {pooled:?}");
+    assert!(
+        (pooled.tx - 0.3).abs() < 0.1 && (pooled.ty + 0.2).abs() < 0.1,
+        "{pooled:?}"
+    );
+    assert!(
+        (pooled.rotation.to_degrees() - 0.25).abs() < 0.08,
+        "{pooled:?}"
+    );
+    let hinted: Vec<_> = scores.iter().filter(|(_, _, r)| r.pooled).collect();
+    assert!(
+        hinted.len() >= 6,
+        "{} pairs got the stream's hint",
+        hinted.len()
+    );
+    let gain = hinted.iter().map(|(s, a, _)| s - a).sum::<f64>() / hinted.len() as f64;
+    let worst = hinted
+        .iter()
+        .map(|(s, a, _)| s - a)
+        .fold(f64::MAX, f64::min);
+    for (i, (s, a, r)) in scores.iter().enumerate() {
+        eprintln!(
+            "pair {i}: stream {s:.2} dB, alone {a:.2} dB, {:?}",
+            r.realignment()
+        );
+    }
+    // Measured: 6 of the 8 pairs hinted (from the third on), +1.00 dB mean over them, worst
+    // −0.64 (a pair whose own estimate happened to suit it better; +6.2 on the best).
+    eprintln!("mean gain {gain:.3} dB, worst {worst:.3} dB");
+    assert!(gain > 0.4, "mean gain {gain:.3} dB");
+    assert!(worst > -1.0, "a pair lost {worst:.3} dB");
+}

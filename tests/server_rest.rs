@@ -921,3 +921,46 @@ async fn tiff_bmp_and_webp_pairs_are_corrected_like_png() {
     }
     s.stop().await;
 }
+
+/// A pair from a rig whose b2t camera is shifted by 0.8 px: the answer's `frames.json` says how
+/// b2t was resampled onto t2b (measured on this pair alone: REST has no stream to pool); an
+/// aligned pair's says nothing.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_misaligned_pairs_realignment_is_in_frames_json() {
+    use crate::common::scene::Scene;
+    let s = geometric_server(96).await;
+    let scene = Scene {
+        h: 96,
+        w: 96,
+        v: (4.0, -1.0),
+        a: [[0.0, 0.0], [0.0, 0.0]],
+        seed: 44,
+    };
+    let rig = shifted_rig(96, 0.8);
+    let png = tensor_png;
+    let t2b = png(&scene.t2b());
+    for (b2t, shifted) in [
+        (png(&rig.simulate(&scene.b2t())), true),
+        (png(&scene.b2t()), false),
+    ] {
+        let resp = client()
+            .post(s.url("/v1/correct?frames=3&format=json"))
+            .multipart(form(t2b.clone(), b2t))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(resp.status(), 200);
+        let v: serde_json::Value = resp.json().await.unwrap();
+        let r = &v["realigned"];
+        if shifted {
+            let tx = r["tx_px"]
+                .as_f64()
+                .unwrap_or_else(|| panic!("not realigned: {r}"));
+            assert!((tx - 0.8).abs() < 0.15, "{r}");
+            assert_eq!(r["pooled"], false, "{r}");
+        } else {
+            assert!(r.is_null(), "an aligned pair was realigned: {r}");
+        }
+    }
+    s.stop().await;
+}

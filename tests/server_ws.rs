@@ -579,3 +579,74 @@ async fn session_loop_over_channels_with_a_fake_engine() {
         1
     );
 }
+
+/// A WebSocket stream from a rig whose b2t camera is shifted by 0.8 px: each pair's
+/// `PairDone` says how b2t was resampled, the first from that pair alone, the later ones from
+/// the misalignment pooled over the stream's pairs (and all near the true shift).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_reports_the_rig_realignment_pooled_over_its_pairs() {
+    use crate::common::scene::Scene;
+    let s = geometric_server(96).await;
+    let rig = shifted_rig(96, 0.8);
+    let png = tensor_png;
+    let pairs: Vec<PairBytes> = (0..8u64)
+        .map(|i| {
+            let scene = Scene {
+                h: 96,
+                w: 96,
+                v: (2.0 + i as f64, 1.0 - 0.5 * i as f64),
+                a: [[0.0, 0.0], [0.0, 0.0]],
+                seed: 40 + i,
+            };
+            PairBytes {
+                seq: i,
+                capture_ts_ns: i as i64 * 33_333_000,
+                t2b: png(&scene.t2b()),
+                b2t: png(&rig.simulate(&scene.b2t())),
+            }
+        })
+        .collect();
+    let opts = StreamOptions {
+        timing: RawTiming {
+            frames: Some(2),
+            ..Default::default()
+        }
+        .validate(Names::API)
+        .unwrap(),
+        encoding: v1::Encoding::RawRgb8,
+        policy: v1::DropPolicy::Block,
+        // One pair at a time: each pair starts after the one before it is measured.
+        window: 1,
+        pace: None,
+        token: None,
+        method: None,
+        rig: None,
+    };
+    let r = stream::run(&s.ws_url(), pairs, &opts).await.unwrap();
+    assert!(r.errors.is_empty(), "{:?}", r.errors);
+    let realigned: Vec<_> = r
+        .pairs
+        .iter()
+        .map(|p| match &p.outcome {
+            Outcome::Done { realigned, .. } => *realigned,
+            other => panic!("pair {}: {other:?}", p.seq),
+        })
+        .collect();
+    for (i, m) in realigned.iter().enumerate() {
+        eprintln!("pair {i}: {m:?}");
+        let m = m.unwrap_or_else(|| panic!("pair {i} was not realigned"));
+        assert!(
+            (m.tx_px - 0.8).abs() < 0.15 && m.ty_px.abs() < 0.15,
+            "pair {i}: {m:?}"
+        );
+    }
+    assert!(
+        !realigned[0].unwrap().pooled,
+        "the first pair had nothing to pool"
+    );
+    assert!(
+        realigned[3..].iter().all(|m| m.unwrap().pooled),
+        "later pairs did not use the stream's estimate"
+    );
+    s.stop().await;
+}

@@ -546,3 +546,80 @@ async fn stream_sends_a_video_pair_with_live_pacing_and_writes_the_gs_video() {
     }
     server.stop().await;
 }
+
+/// A video through a calibration that has drifted (`--rig` now shifts b2t 1 px off t2b): the
+/// corrector measures the offset on the video's pairs, pools it, realigns every later pair from
+/// the pooled estimate, and says so in `frames.json`; the GS video is nearly as good as the
+/// one from the aligned video.
+#[test]
+fn correct_video_pools_a_drifted_rigs_offset_and_reports_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SynthVideoConfig {
+        width: 96,
+        height: 72,
+        ..small(6)
+    };
+    let v = clip(dir.path(), "v", cfg);
+    let mut rig = drsc::rig::Rig::identity((96, 72));
+    rig.homography[0][2] = 1.0;
+    let rig_path = dir.path().join("rig.json");
+    rig.save(&rig_path).unwrap();
+    let (t2b, b2t) = (v.join("t2b.mkv"), v.join("b2t.mkv"));
+    let correct = |out: &Path, rig: Option<&Path>| {
+        let mut args = vec![
+            "correct-video",
+            "--t2b",
+            s(&t2b),
+            "--b2t",
+            s(&b2t),
+            "--out",
+            s(out),
+            "--codec",
+            "ffv1",
+            "--method",
+            "geometric",
+            // Two pairs in the engine at once: a pair's hint is pooled from those finished
+            // before it was submitted.
+            "--window",
+            "2",
+        ];
+        if let Some(r) = rig {
+            args.extend(["--rig", s(r)]);
+        }
+        ok(&drsc(&args));
+    };
+    let (aligned, drifted) = (dir.path().join("a/gs.mkv"), dir.path().join("d/gs.mkv"));
+    correct(&aligned, None);
+    correct(&drifted, Some(&rig_path));
+    let gt = frames_of(&v.join("gt.mkv"));
+    let (pa, pd) = (
+        mean_psnr(&frames_of(&aligned), &gt),
+        mean_psnr(&frames_of(&drifted), &gt),
+    );
+    // Measured: 51.15 dB aligned, 49.41 through the drifted rig (b2t resampled twice, and a
+    // column lost at the edge of a 96-px frame); a 1-px offset left in costs camera motion
+    // about 10 dB (README, "Rig calibration").
+    eprintln!("aligned {pa:.2} dB, through the drifted rig {pd:.2} dB");
+    assert!(pd > pa - 2.5, "aligned {pa:.2} dB, drifted {pd:.2} dB");
+
+    let m = json(&dir.path().join("a/gs.frames.json"));
+    assert_eq!(m["realigned_pairs"], 0, "an aligned video was realigned");
+    let m = json(&dir.path().join("d/gs.frames.json"));
+    let frames = m["frames"].as_array().unwrap();
+    eprintln!("{}", serde_json::to_string(&m["rig_misalignment"]).unwrap());
+    for f in frames {
+        let r = &f["realigned"];
+        let tx = r["tx_px"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("not realigned: {f}"));
+        assert!((tx.abs() - 1.0).abs() < 0.25, "{f}");
+        assert!(r["ty_px"].as_f64().unwrap().abs() < 0.25, "{f}");
+    }
+    assert!(
+        frames[4..].iter().all(|f| f["realigned"]["pooled"] == true),
+        "later pairs did not use the pooled estimate"
+    );
+    assert_eq!(m["realigned_pairs"], 6);
+    let tx = m["rig_misalignment"]["tx"].as_f64().unwrap();
+    assert!((tx.abs() - 1.0).abs() < 0.2, "{}", m["rig_misalignment"]);
+}

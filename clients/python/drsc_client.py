@@ -333,8 +333,9 @@ class Frame:
 
 @dataclass
 class PairResult:
-    """How one pair ended: outcome ``done`` (engine_ms), ``dropped`` (reason) or ``error``
-    (code, message)."""
+    """How one pair ended: outcome ``done`` (engine_ms, and ``realigned`` when the server
+    resampled the pair's b2t image onto t2b for a misaligned rig: a dict with tx_px, ty_px,
+    scale, rotation_deg and pooled), ``dropped`` (reason) or ``error`` (code, message)."""
 
     seq: int
     outcome: str
@@ -344,6 +345,7 @@ class PairResult:
     code: Optional[str] = None
     message: Optional[str] = None
     latency_ms: float = 0.0
+    realigned: Optional[dict] = None
 
 
 @dataclass
@@ -513,7 +515,25 @@ def _session(ws, url, config, pairs, policy, pace_s, on_pair, keep_frames) -> St
         elif kind == "pair_done":
             answered += 1
             d = m.pair_done
-            finish(PairResult(d.seq, "done", frames.pop(d.seq, []), engine_ms=d.engine_ms))
+            realigned = None
+            if d.HasField("realigned"):
+                r = d.realigned
+                realigned = {
+                    "tx_px": r.tx_px,
+                    "ty_px": r.ty_px,
+                    "scale": r.scale,
+                    "rotation_deg": r.rotation_deg,
+                    "pooled": r.pooled,
+                }
+            finish(
+                PairResult(
+                    d.seq,
+                    "done",
+                    frames.pop(d.seq, []),
+                    engine_ms=d.engine_ms,
+                    realigned=realigned,
+                )
+            )
         elif kind == "dropped":
             answered += 1
             frames.pop(m.dropped.seq, None)

@@ -236,6 +236,7 @@ fn engine_ms(factory: Factory, pair: &RsPair, times: &[f64], runs: usize) -> Res
         Pixels::from_rgb8(w, h, RgbImage::from_tensor(t)?.to_rgb8())
     };
     let job = Job {
+        rig_hint: None,
         t2b: px(&pair.t2b)?,
         b2t: px(&pair.b2t)?,
         schedule: Schedule::from_times(times)?,

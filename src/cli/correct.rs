@@ -3,7 +3,7 @@
 use super::model_args::ModelArgs;
 use super::values::MethodArg;
 use crate::imageio;
-use crate::infer::correct_all;
+use crate::infer::correct_in_stream;
 use crate::pair::RsPair;
 pub use crate::timing::{FrameEntry, FramesJson};
 use crate::timing::{Names, RawTiming, TimingSpec};
@@ -95,7 +95,8 @@ pub fn run(a: CorrectArgs) -> Result<()> {
     let corrector = spec.build(0)?;
     let info = corrector.info();
     let started = std::time::Instant::now();
-    let frames = correct_all(corrector.as_ref(), &pair, &schedule)?;
+    // A pair on its own: the rig's misalignment is measured on it alone (no stream to pool).
+    let (frames, rig) = correct_in_stream(corrector.as_ref(), &pair, &schedule, None)?;
     tracing::info!(
         frames = schedule.len(),
         calls = schedule.calls.len(),
@@ -103,7 +104,8 @@ pub fn run(a: CorrectArgs) -> Result<()> {
         "corrected"
     );
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
-    let json = FramesJson::new((w, h), &timing, info, &schedule.times);
+    let mut json = FramesJson::new((w, h), &timing, info, &schedule.times);
+    json.realigned = rig.realignment();
     for entry in &json.frames {
         let img = imageio::RgbImage::from_tensor(&frames.get(entry.index as i64))?;
         imageio::write_png(&img, &a.out.join(&entry.file))?;

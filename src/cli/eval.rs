@@ -56,6 +56,12 @@ pub struct EvalArgs {
     /// Score only the first N pairs.
     #[arg(long)]
     pub limit: Option<usize>,
+    /// The pairs come from one rig: correct them in order as one stream, the rig's
+    /// misalignment pooled over them as over a video's or a WebSocket session's pairs
+    /// (the geometric corrector; without it, each pair measures the rig on its own, as a
+    /// single REST request does).
+    #[arg(long)]
+    pub stream: bool,
     #[command(flatten)]
     pub model: ModelArgs,
 }
@@ -91,16 +97,27 @@ pub fn run(a: EvalArgs) -> Result<()> {
         let corrector = crate::geometric::GeometricCorrector {
             params: a.model.geometric.into(),
         };
-        subjects.push(Subject::new(
+        let s = Subject::new(
             "geometric",
             Box::new(Geometric::with_corrector(corrector, device)),
-        ));
+        );
+        subjects.push(if a.stream { s.in_stream() } else { s });
     }
     let bar = ProgressBar::new(data.len() as u64);
     let rep = evaluate(&subjects, &data, device, a.border, |i, _| {
         bar.set_position(i as u64)
     })?;
     bar.finish_and_clear();
+    for s in &subjects {
+        if let Some((pairs, pooled)) = s.stream_rig() {
+            tracing::info!(
+                corrector = s.name(),
+                realigned_pairs = pairs,
+                ?pooled,
+                "rig misalignment pooled over the stream"
+            );
+        }
+    }
     let md = rep.markdown();
     print!("{md}");
     if let Some(p) = &a.markdown {

@@ -1,6 +1,7 @@
 //! The WebSocket stream client: Config → Ready, pairs sent within the granted credits (policy
 //! `block`) or paced freely (`drop-oldest`), frames collected per pair, End, close.
 
+use crate::geometric::align_stream::Realignment;
 use crate::proto::v1::{self, client_message, server_message, ClientMessage, ServerMessage};
 use crate::proto::SUBPROTOCOL_V1;
 use crate::timing::{FrameTimes, TimingSpec};
@@ -57,9 +58,19 @@ pub struct FrameOut {
 #[derive(Debug, Clone, Serialize, PartialEq)]
 #[serde(rename_all = "snake_case", tag = "outcome")]
 pub enum Outcome {
-    Done { engine_ms: f64 },
-    Dropped { reason: String },
-    Error { code: String, message: String },
+    Done {
+        engine_ms: f64,
+        /// How the server resampled the pair's b2t image onto t2b (a misaligned rig).
+        #[serde(skip_serializing_if = "Option::is_none")]
+        realigned: Option<Realignment>,
+    },
+    Dropped {
+        reason: String,
+    },
+    Error {
+        code: String,
+        message: String,
+    },
 }
 
 /// Everything about one pair.
@@ -264,7 +275,16 @@ pub async fn run_source(
                         answered += 1;
                         done(PairResult {
                             seq: d.seq,
-                            outcome: Outcome::Done { engine_ms: d.engine_ms },
+                            outcome: Outcome::Done {
+                                engine_ms: d.engine_ms,
+                                realigned: d.realigned.map(|r| Realignment {
+                                    tx_px: r.tx_px,
+                                    ty_px: r.ty_px,
+                                    scale: r.scale,
+                                    rotation_deg: r.rotation_deg,
+                                    pooled: r.pooled,
+                                }),
+                            },
                             frames: frames.remove(&d.seq).unwrap_or_default(),
                             latency_ms: latency(d.seq, &mut sent_at),
                         }, &mut report)?;

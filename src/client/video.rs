@@ -128,9 +128,9 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
     };
     let mut written = 0u64;
     let on_pair = |p: &PairResult| -> Result<()> {
-        if !matches!(p.outcome, Outcome::Done { .. }) {
+        let Outcome::Done { realigned, .. } = p.outcome else {
             return Ok(());
-        }
+        };
         for f in &p.frames {
             if (f.width as usize, f.height as usize) != (w, h) {
                 return Err(Error::Video(format!(
@@ -149,6 +149,7 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
                 pair_time_s,
                 offset_us,
                 time_s: offset_us.map(|_| f.timestamp_ns as f64 * 1e-9),
+                realigned,
             })?;
             written += 1;
         }

@@ -109,7 +109,7 @@ pub(crate) fn run_batch(
             continue;
         }
         let prep = RsPair::from_pixels(&e.job.t2b, &e.job.b2t)
-            .and_then(|pair| corrector.prepare(&pair, &e.job.schedule));
+            .and_then(|pair| corrector.prepare_hinted(&pair, &e.job.schedule, e.job.rig_hint));
         match prep {
             Ok(p) => preps.push(Some(p)),
             Err(err) => {
@@ -217,6 +217,7 @@ pub(crate) fn run_batch(
                 batch_calls: total_units,
                 batch_jobs: entries.len(),
             },
+            rig: p.rig,
         }));
     }
     Ok(results

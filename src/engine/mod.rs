@@ -22,6 +22,8 @@ pub use pool::{Engine, EngineConfig, Factory, HookAction, Hooks};
 pub use queue::Ticket;
 pub use stats::EngineMetrics;
 
+use crate::geometric::align::Misalignment;
+use crate::geometric::RigReport;
 use crate::imageio::Pixels;
 use crate::model_info::ModelInfo;
 use crate::schedule::Schedule;
@@ -41,6 +43,10 @@ pub struct Job {
     /// Which of the engine's correctors runs it, by [`ModelInfo::method`] (`geometric`,
     /// `network`, `guided`); `None`: the primary one (what `--method` chose).
     pub method: Option<String>,
+    /// The rig misalignment pooled over the stream this pair belongs to
+    /// ([`crate::geometric::RigTracker::hint`]): b2t is resampled by it before the per-pair
+    /// step (correctors that realign the rig); `None` for a pair on its own.
+    pub rig_hint: Option<Misalignment>,
 }
 
 /// The frames of one job.
@@ -53,6 +59,8 @@ pub struct Output {
     /// Normalised scan time of each frame.
     pub times: Vec<f64>,
     pub timing: Timing,
+    /// What the corrector did about the rig's misalignment (realigned b2t, and by what).
+    pub rig: RigReport,
 }
 
 /// Where a job's time went inside the engine.

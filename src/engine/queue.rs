@@ -311,6 +311,7 @@ mod tests {
             schedule: Schedule::uniform(n).unwrap(),
             deadline: None,
             method: None,
+            rig_hint: None,
         }
     }
 

@@ -6,7 +6,8 @@ use super::metrics::Reference;
 use super::{score_against, score_still};
 use crate::data::readers::{load, Dataset, Sample};
 use crate::data::synth::read_scene_info;
-use crate::infer::{correct_all, Correct};
+use crate::geometric::RigTracker;
+use crate::infer::{correct_all, correct_in_stream, Correct};
 use crate::pair::{bgr_to_rgb, RsPair};
 use crate::schedule::Schedule;
 use crate::{Error, Result};
@@ -25,6 +26,16 @@ pub const UNGROUPED: &str = "all";
 pub struct Subject {
     pub name: String,
     pub corrector: Box<dyn Correct>,
+    /// The split's pairs come from one rig: its misalignment pools over them in order, as
+    /// over a video's or a WebSocket stream's pairs ([`Subject::in_stream`]).
+    stream: Option<std::sync::Mutex<StreamRig>>,
+}
+
+/// A [`Subject::in_stream`]'s pooled rig, and how many pairs it realigned.
+#[derive(Debug, Default)]
+struct StreamRig {
+    tracker: RigTracker,
+    realigned: usize,
 }
 
 impl Subject {
@@ -32,7 +43,21 @@ impl Subject {
         Self {
             name: name.into(),
             corrector,
+            stream: None,
         }
+    }
+
+    /// The same, correcting the split's pairs in order as one stream of one rig (its
+    /// misalignment pooled over them: [`RigTracker`]).
+    pub fn in_stream(mut self) -> Self {
+        self.stream = Some(Default::default());
+        self
+    }
+
+    /// Pairs a [`Subject::in_stream`] realigned so far, and the pooled misalignment now.
+    pub fn stream_rig(&self) -> Option<(usize, Option<crate::geometric::align::Misalignment>)> {
+        let s = self.stream.as_ref()?.lock().ok()?;
+        Some((s.realigned, s.tracker.hint()))
     }
 
     pub fn name(&self) -> &str {
@@ -41,7 +66,20 @@ impl Subject {
 
     /// The frames of `pair` at the schedule's times → `[N, 3, H, W]` RGB on the CPU.
     fn correct(&self, pair: &RsPair, sched: &Schedule) -> Result<Tensor> {
-        Ok(correct_all(self.corrector.as_ref(), pair, sched)?.to_device(Device::Cpu))
+        let frames = match &self.stream {
+            Some(s) => {
+                let mut s = s
+                    .lock()
+                    .map_err(|_| Error::Internal("the stream's rig lock is poisoned".into()))?;
+                let (frames, rig) =
+                    correct_in_stream(self.corrector.as_ref(), pair, sched, s.tracker.hint())?;
+                s.tracker.record(&rig);
+                s.realigned += usize::from(rig.applied.is_some());
+                frames
+            }
+            None => correct_all(self.corrector.as_ref(), pair, sched)?,
+        };
+        Ok(frames.to_device(Device::Cpu))
     }
 }
 

@@ -10,6 +10,8 @@
 //! [`correct`] drives the three steps for one pair (CLI, eval, training's pseudo-targets), with
 //! a cancellation check between batches; the engine drives them across requests.
 
+use crate::geometric::align::Misalignment;
+use crate::geometric::RigReport;
 use crate::model_info::ModelInfo;
 use crate::pair::RsPair;
 use crate::schedule::Schedule;
@@ -42,6 +44,8 @@ pub struct Prepared {
     /// The corrector's per-pair state that is not a tensor (the geometric corrector: packed
     /// views and velocity planes), read back with [`Prepared::state`].
     state: Option<Box<dyn Any + Send>>,
+    /// What was done about the rig's misalignment (correctors that realign b2t on the pair).
+    pub rig: RigReport,
 }
 
 impl std::fmt::Debug for Prepared {
@@ -52,6 +56,7 @@ impl std::fmt::Debug for Prepared {
             .field("tensors", &self.tensors.len())
             .field("unit_times", &self.unit_times)
             .field("state", &self.state.is_some())
+            .field("rig", &self.rig)
             .finish()
     }
 }
@@ -71,7 +76,14 @@ impl Prepared {
             tensors,
             unit_times,
             state: None,
+            rig: RigReport::default(),
         }
+    }
+
+    /// The same with the corrector's report on the rig's misalignment attached.
+    pub fn with_rig(mut self, rig: RigReport) -> Self {
+        self.rig = rig;
+        self
     }
 
     /// The same with the corrector's own per-pair `state` attached.
@@ -136,6 +148,22 @@ pub trait Correct: Send {
     /// [`Error::InvalidImage`] / [`Error::InvalidArgument`] for inputs it cannot correct.
     fn prepare(&self, pair: &RsPair, schedule: &Schedule) -> Result<Prepared>;
 
+    /// [`Correct::prepare`] of a pair of a stream whose pooled rig misalignment is `hint`
+    /// ([`crate::geometric::RigTracker::hint`]); a corrector that does not realign the rig
+    /// ignores it.
+    ///
+    /// # Errors
+    /// As [`Correct::prepare`].
+    fn prepare_hinted(
+        &self,
+        pair: &RsPair,
+        schedule: &Schedule,
+        hint: Option<Misalignment>,
+    ) -> Result<Prepared> {
+        let _ = hint;
+        self.prepare(pair, schedule)
+    }
+
     /// Runs the units `range` of each `(prepared, range)` part as one batch; returns one output
     /// per part (rows in unit order; the layout is the corrector's own, read by `assemble`).
     fn run(&self, parts: &[(&Prepared, Range<usize>)]) -> Result<Vec<Tensor>>;
@@ -183,6 +211,36 @@ pub fn correct<C: Correct + ?Sized>(
         return Err(Error::InvalidArgument("no frame times given".into()));
     }
     let prep = c.prepare(pair, schedule)?;
+    run_prepared(c, &prep, schedule, cancelled)
+}
+
+/// [`correct_all`] of a pair of a stream whose pooled rig misalignment is `hint`
+/// ([`crate::geometric::RigTracker::hint`]), and what the corrector did about the rig (for
+/// the stream's [`crate::geometric::RigTracker::record`]).
+///
+/// # Errors
+/// As [`correct`].
+pub fn correct_in_stream<C: Correct + ?Sized>(
+    c: &C,
+    pair: &RsPair,
+    schedule: &Schedule,
+    hint: Option<Misalignment>,
+) -> Result<(Tensor, RigReport)> {
+    if schedule.is_empty() {
+        return Err(Error::InvalidArgument("no frame times given".into()));
+    }
+    let prep = c.prepare_hinted(pair, schedule, hint)?;
+    Ok((run_prepared(c, &prep, schedule, &|| false)?, prep.rig))
+}
+
+/// The frames of a prepared pair: its units in batches of [`Batching::max_units`], then
+/// [`Correct::assemble`].
+fn run_prepared<C: Correct + ?Sized>(
+    c: &C,
+    prep: &Prepared,
+    schedule: &Schedule,
+    cancelled: &dyn Fn() -> bool,
+) -> Result<Tensor> {
     let step = c.batching().max_units.max(1);
     let mut outs = Vec::new();
     let mut start = 0;
@@ -191,10 +249,10 @@ pub fn correct<C: Correct + ?Sized>(
             return Err(Error::Cancelled("the request was abandoned".into()));
         }
         let end = (start + step).min(prep.units);
-        outs.extend(c.run(&[(&prep, start..end)])?);
+        outs.extend(c.run(&[(prep, start..end)])?);
         start = end;
     }
-    c.assemble(&prep, &outs, schedule)
+    c.assemble(prep, &outs, schedule)
 }
 
 /// [`correct`] without cancellation.

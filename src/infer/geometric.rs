@@ -4,6 +4,7 @@
 //! Pairs are not batched together (each has its own fields); the engine runs them one by one.
 
 use super::correct::{frames_in_order, one_per_part, Batching, Correct, Prepared};
+use crate::geometric::align::Misalignment;
 use crate::geometric::{GeometricCorrector, PairViews};
 use crate::model_info::ModelInfo;
 use crate::pair::{check_size, RsPair};
@@ -58,6 +59,15 @@ impl Correct for Geometric {
     }
 
     fn prepare(&self, pair: &RsPair, schedule: &Schedule) -> Result<Prepared> {
+        self.prepare_hinted(pair, schedule, None)
+    }
+
+    fn prepare_hinted(
+        &self,
+        pair: &RsPair,
+        schedule: &Schedule,
+        hint: Option<Misalignment>,
+    ) -> Result<Prepared> {
         let (h, w) = pair.size();
         check_size(h, w)?;
         if schedule.is_empty() {
@@ -73,8 +83,12 @@ impl Correct for Geometric {
             .to_device(self.device)
             .to_kind(Kind::Float)
             .unsqueeze(0);
-        let views = self.corrector.prepare_views(&a, &b);
-        Ok(Prepared::new((h, w), schedule.len(), vec![], schedule.times.clone()).with_state(views))
+        let (views, rig) = self.corrector.prepare_views_hinted(&a, &b, hint);
+        Ok(
+            Prepared::new((h, w), schedule.len(), vec![], schedule.times.clone())
+                .with_state(views)
+                .with_rig(rig),
+        )
     }
 
     fn run(&self, parts: &[(&Prepared, Range<usize>)]) -> Result<Vec<Tensor>> {

@@ -7,6 +7,7 @@ use super::correct::{frames_in_order, one_per_part, Batching, Correct, Prepared}
 use crate::device::device_name;
 use crate::flow::dis::Flow;
 use crate::flow::plane::{planes_from_tensor, planes_to_tensor, Plane};
+use crate::geometric::align::Misalignment;
 use crate::geometric::{GeometricCorrector, PairViews, Velocities};
 use crate::guided::{GuidedModel, PairState, PRESET_NAME};
 use crate::model_info::ModelInfo;
@@ -95,6 +96,15 @@ impl Correct for GuidedCorrector {
     }
 
     fn prepare(&self, pair: &RsPair, schedule: &Schedule) -> Result<Prepared> {
+        self.prepare_hinted(pair, schedule, None)
+    }
+
+    fn prepare_hinted(
+        &self,
+        pair: &RsPair,
+        schedule: &Schedule,
+        hint: Option<Misalignment>,
+    ) -> Result<Prepared> {
         let (h, w) = pair.size();
         check_size(h, w)?;
         if schedule.is_empty() {
@@ -110,7 +120,7 @@ impl Correct for GuidedCorrector {
             .to_device(Device::Cpu)
             .to_kind(Kind::Float)
             .unsqueeze(0);
-        let v = self.geometric.velocities(&a, &b);
+        let (v, _, rig) = self.geometric.velocities_hinted(&a, &b, hint);
         let s = tch::no_grad(|| self.model.pair(&a, &b, &v.t2b, &v.b2t));
         // The views packed once, with the corrected velocities, for every frame of the pair.
         let corrected = Velocities {
@@ -125,7 +135,8 @@ impl Correct for GuidedCorrector {
             vec![s.t2b, s.b2t, s.v_t2b, s.v_b2t, s.features],
             schedule.times.clone(),
         )
-        .with_state(views))
+        .with_state(views)
+        .with_rig(rig))
     }
 
     fn run(&self, parts: &[(&Prepared, Range<usize>)]) -> Result<Vec<Tensor>> {

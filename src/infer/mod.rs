@@ -25,7 +25,7 @@ pub mod select;
 pub use crate::model_info::ModelInfo;
 pub use crate::pair::{check_size, RsPair, MIN_SIDE};
 pub use crate::schedule::{Call, MidTime, Schedule};
-pub use correct::{correct, correct_all, Batching, Correct, Prepared};
+pub use correct::{correct, correct_all, correct_in_stream, Batching, Correct, Prepared};
 pub use geometric::Geometric;
 pub use guided::GuidedCorrector;
 pub use model::Model;

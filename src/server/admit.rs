@@ -8,6 +8,7 @@
 
 use super::{ApiError, AppState};
 use crate::engine::{Job, Ticket};
+use crate::geometric::align::Misalignment;
 use crate::imageio;
 use crate::pair::check_size;
 use crate::rig::Rig;
@@ -33,6 +34,8 @@ pub struct Submission {
     pub method: Option<String>,
     /// The rig calibration to align b2t with (already resolved against the server's `--rig`).
     pub rig: Option<Arc<Rig>>,
+    /// The stream's pooled rig misalignment ([`crate::geometric::RigTracker::hint`]).
+    pub rig_hint: Option<Misalignment>,
 }
 
 /// A pair handed to the engine.
@@ -229,6 +232,7 @@ pub async fn admit(state: &AppState, s: Submission) -> Result<Admitted, ApiError
         schedule,
         deadline: Some(s.deadline),
         method: s.method,
+        rig_hint: s.rig_hint,
     })?;
     Ok(Admitted {
         ticket,

@@ -193,6 +193,8 @@ pub fn encode(out: &Output, manifest: &FramesJson, format: Format) -> EncodeResu
                 readout_us: Option<f64>,
                 model: &'a crate::model_info::ModelInfo,
                 frames: Vec<JsonFrame<'a>>,
+                #[serde(skip_serializing_if = "Option::is_none")]
+                realigned: Option<crate::geometry::Realignment>,
             }
             let b64 = base64::engine::general_purpose::STANDARD;
             let frames = manifest
@@ -210,6 +212,7 @@ pub fn encode(out: &Output, manifest: &FramesJson, format: Format) -> EncodeResu
                 readout_us: manifest.readout_us,
                 model: &manifest.model,
                 frames,
+                realigned: manifest.realigned,
             })
             .map_err(|e| enc_err("json", e))?
         }
@@ -356,6 +359,7 @@ mod tests {
             frames: frames.clone(),
             times: (0..7).map(|k| k as f64 / 6.0).collect(),
             timing: Timing::default(),
+            rig: Default::default(),
         };
         let pngs = super::png_frames(&out).unwrap();
         assert_eq!(pngs.len(), 7);

@@ -289,6 +289,7 @@ async fn handle(
             deadline,
             method: method.clone(),
             rig: rig.clone(),
+            rig_hint: None,
         },
     )
     .await?;
@@ -297,7 +298,8 @@ async fn handle(
     let out = admitted.ticket.await?;
     let model = served_model(state, method.as_deref())?;
     let method_name = model.method.clone();
-    let manifest = FramesJson::new((out.width, out.height), &timing, model, &out.times);
+    let mut manifest = FramesJson::new((out.width, out.height), &timing, model, &out.times);
+    manifest.realigned = out.rig.realignment();
     let t = Instant::now();
     let (out, encoded) = tokio::task::spawn_blocking(move || {
         let e = encode::encode(&out, &manifest, format);

@@ -28,6 +28,7 @@ use super::encode::EncodeResult;
 use super::options::{parse_method, RigChoice};
 use super::{ApiError, AppState};
 use crate::engine::{EngineError, Output};
+use crate::geometric::RigTracker;
 use crate::proto::v1::{self, client_message, config, server_message, ServerMessage};
 use crate::proto::SUBPROTOCOL_V1;
 use crate::rig::Rig;
@@ -222,6 +223,8 @@ struct Session {
     /// drop-oldest: the newest pair, held while every pair in flight has started.
     waiting: Option<v1::Pair>,
     out: Outbox,
+    /// The rig's misalignment pooled over the stream's corrected pairs (one rig per stream).
+    rig: RigTracker,
 }
 
 /// Runs one session until the client leaves, ends, idles out, or the server shuts down.
@@ -265,6 +268,7 @@ where
         outstanding: VecDeque::new(),
         waiting: None,
         out,
+        rig: RigTracker::new(),
     };
     let mut ping = tokio::time::interval_at(
         tokio::time::Instant::now() + ws.ping_interval,
@@ -395,6 +399,7 @@ impl Session {
         let cfg = self.cfg.as_ref();
         let encoding = cfg.map_or(v1::Encoding::Png, |c| c.encoding);
         let mut moved = false;
+        let rig = &mut self.rig;
         for p in self.outstanding.iter_mut() {
             loop {
                 let step = match &mut p.stage {
@@ -417,7 +422,10 @@ impl Session {
                 p.stage = match (old, step) {
                     (_, Step::Admitted(Ok(a))) => Stage::Queued(a),
                     (_, Step::Admitted(Err(e))) => Stage::Done(refusal(p.seq, &e)),
-                    (Stage::Queued(a), Step::Ran(Ok(o))) => Stage::Finished(o, a.permit),
+                    (Stage::Queued(a), Step::Ran(Ok(o))) => {
+                        rig.record(&o.rig);
+                        Stage::Finished(o, a.permit)
+                    }
                     (_, Step::Ran(Err(e))) => Stage::Done(refusal(p.seq, &ApiError::from(e))),
                     (Stage::Finished(mut o, permit), Step::Encode) => {
                         let (frames, w, h) = (std::mem::take(&mut o.frames), o.width, o.height);
@@ -672,6 +680,7 @@ impl Session {
             deadline: Instant::now() + state.cfg.request_timeout,
             method: cfg.method.clone(),
             rig: cfg.rig.clone(),
+            rig_hint: self.rig.hint(),
         };
         let fut = async move { admit(&state, sub).await };
         let pending = Pending {
@@ -740,6 +749,13 @@ fn answer(
             seq,
             frames: n as u32,
             engine_ms: o.timing.engine.as_secs_f64() * 1e3,
+            realigned: o.rig.realignment().map(|r| v1::Realignment {
+                tx_px: r.tx_px,
+                ty_px: r.ty_px,
+                scale: r.scale,
+                rotation_deg: r.rotation_deg,
+                pooled: r.pooled,
+            }),
         })),
     });
     msgs.push(credit());

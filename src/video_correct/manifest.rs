@@ -2,6 +2,7 @@
 //! the `frames.json` of `drsc correct` extended with the pair each frame comes from and its
 //! time in the source video.
 
+use crate::geometric::align_stream::Realignment;
 use crate::{Error, Result};
 use serde::Serialize;
 use std::io::{BufWriter, Write};
@@ -28,6 +29,9 @@ pub struct VideoFrameEntry {
     /// clock (when the readout is known).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub time_s: Option<f64>,
+    /// How the pair's b2t frame was resampled onto t2b (a misaligned rig), if it was.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub realigned: Option<Realignment>,
 }
 
 /// Streams `{ header…, "frames": [ … ], trailer… }` to a file.
@@ -121,6 +125,7 @@ mod tests {
                 pair_time_s: i as f64 / 30.0,
                 offset_us: None,
                 time_s: None,
+                realigned: None,
             })
             .unwrap();
         }

@@ -9,6 +9,8 @@
 pub mod manifest;
 
 use crate::engine::{EngineError, Infer, Job};
+use crate::geometric::align::Misalignment;
+use crate::geometric::RigTracker;
 use crate::imageio::Pixels;
 use crate::model_info::ModelInfo;
 use crate::rig::Rig;
@@ -109,6 +111,13 @@ pub struct VideoSummary {
     /// Peak resident memory of this process (`VmHWM`), MB; ffmpeg children not included.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub peak_rss_mb: Option<f64>,
+    /// Pairs whose b2t frame was resampled onto t2b (the rig's misalignment measured on the
+    /// video; `frames.json` says by what, per frame) …
+    pub realigned_pairs: u64,
+    /// … and the misalignment pooled over the last pairs at the end, when there is one (a
+    /// calibration, `drsc calibrate` then `--rig`, would remove it before correction).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rig_misalignment: Option<Misalignment>,
     pub manifest: PathBuf,
 }
 
@@ -334,6 +343,8 @@ pub fn correct_video(
     let (mut next_pair, mut pairs_done, mut written) = (0u64, 0u64, 0u64);
     let mut eof = false;
     let mut interrupted = false;
+    // One rig for the whole video: its misalignment pools over the pairs.
+    let (mut tracker, mut realigned_pairs) = (RigTracker::new(), 0u64);
     let (mut unpaired_t2b, mut unpaired_b2t) = (0u64, 0u64);
     loop {
         if !eof && !interrupted && stop.load(Ordering::SeqCst) {
@@ -347,6 +358,7 @@ pub fn correct_video(
             match (t2b.next_frame()?, b2t.next_frame()?) {
                 (Some(a), Some(b)) => {
                     let job = Job {
+                        rig_hint: tracker.hint(),
                         t2b: Pixels::from_rgb8(w, h, a)?,
                         b2t: align_b2t(job.rig.as_ref(), b, w, h)?,
                         schedule: schedule.clone(),
@@ -375,6 +387,9 @@ pub fn correct_video(
         };
         let out = rt.block_on(ticket).map_err(|e| engine_error(pair, e))?;
         let pair_time_s = (first_frame + pair + skip_t2b) as f64 / in_fps.as_f64();
+        tracker.record(&out.rig);
+        let realigned = out.rig.realignment();
+        realigned_pairs += u64::from(realigned.is_some());
         for (rgb, &time) in out.frames.iter().zip(&out.times) {
             let file = match &mut sink {
                 Sink::Video(enc) => {
@@ -398,6 +413,7 @@ pub fn correct_video(
                 pair_time_s,
                 offset_us,
                 time_s: offset_us.map(|o| pair_time_s + o * 1e-6),
+                realigned,
             })?;
             written += 1;
         }
@@ -430,6 +446,8 @@ pub fn correct_video(
         seconds,
         pairs_per_second: pairs_done as f64 / seconds.max(1e-9),
         peak_rss_mb: peak_rss_mb(),
+        realigned_pairs,
+        rig_misalignment: tracker.hint(),
         manifest: manifest_path,
     };
     manifest.finish(&summary)?;

@@ -45,6 +45,7 @@ impl Infer for FakeEngine {
                 frames,
                 times,
                 timing: Timing::default(),
+                rig: Default::default(),
             }));
         });
         Ok(Ticket::new(rx, None))

@@ -235,6 +235,28 @@ impl TestServer {
 }
 
 /// A PNG of `w`x`h` with a pattern depending on `seed`.
+/// A ready server with the geometric corrector, taking pairs up to `side × side`.
+pub async fn geometric_server(side: usize) -> TestServer {
+    let mut o = Opts {
+        geometric: true,
+        ..Opts::default()
+    };
+    o.server.limits.max_pixels = side * side;
+    TestServer::ready(o).await
+}
+
+/// A `[3, H, W]` image in [0, 1] as PNG bytes.
+pub fn tensor_png(t: &tch::Tensor) -> Vec<u8> {
+    drsc::imageio::encode_png(&drsc::imageio::RgbImage::from_tensor(t).unwrap()).unwrap()
+}
+
+/// A rig whose b2t camera sees the scene shifted by `dx` pixels against t2b.
+pub fn shifted_rig(side: usize, dx: f64) -> drsc::rig::Rig {
+    let mut rig = drsc::rig::Rig::identity((side, side));
+    rig.homography[0][2] = dx;
+    rig
+}
+
 pub fn png(w: u32, h: u32, seed: u32) -> Vec<u8> {
     let img = image::RgbImage::from_fn(w, h, |x, y| {
         image::Rgb([

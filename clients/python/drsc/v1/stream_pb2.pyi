@@ -130,14 +130,30 @@ class Frame(_message.Message):
     def __init__(self, seq: _Optional[int] = ..., index: _Optional[int] = ..., time: _Optional[float] = ..., timestamp_ns: _Optional[int] = ..., offset_us: _Optional[float] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., encoding: _Optional[_Union[Encoding, str]] = ..., image: _Optional[bytes] = ...) -> None: ...
 
 class PairDone(_message.Message):
-    __slots__ = ("seq", "frames", "engine_ms")
+    __slots__ = ("seq", "frames", "engine_ms", "realigned")
     SEQ_FIELD_NUMBER: _ClassVar[int]
     FRAMES_FIELD_NUMBER: _ClassVar[int]
     ENGINE_MS_FIELD_NUMBER: _ClassVar[int]
+    REALIGNED_FIELD_NUMBER: _ClassVar[int]
     seq: int
     frames: int
     engine_ms: float
-    def __init__(self, seq: _Optional[int] = ..., frames: _Optional[int] = ..., engine_ms: _Optional[float] = ...) -> None: ...
+    realigned: Realignment
+    def __init__(self, seq: _Optional[int] = ..., frames: _Optional[int] = ..., engine_ms: _Optional[float] = ..., realigned: _Optional[_Union[Realignment, _Mapping]] = ...) -> None: ...
+
+class Realignment(_message.Message):
+    __slots__ = ("tx_px", "ty_px", "scale", "rotation_deg", "pooled")
+    TX_PX_FIELD_NUMBER: _ClassVar[int]
+    TY_PX_FIELD_NUMBER: _ClassVar[int]
+    SCALE_FIELD_NUMBER: _ClassVar[int]
+    ROTATION_DEG_FIELD_NUMBER: _ClassVar[int]
+    POOLED_FIELD_NUMBER: _ClassVar[int]
+    tx_px: float
+    ty_px: float
+    scale: float
+    rotation_deg: float
+    pooled: bool
+    def __init__(self, tx_px: _Optional[float] = ..., ty_px: _Optional[float] = ..., scale: _Optional[float] = ..., rotation_deg: _Optional[float] = ..., pooled: _Optional[bool] = ...) -> None: ...
 
 class Dropped(_message.Message):
     __slots__ = ("seq", "reason")
