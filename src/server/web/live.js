@@ -11,6 +11,7 @@ const live = {
   done: 0,
   frames: 0,
   engineMs: 0,
+  realigned: null, // the last pair's realignment (PairDone.realigned)
   t0: 0,
   ending: false,
   pumping: false,
@@ -54,7 +55,15 @@ function liveProgress() {
   const s = (performance.now() - live.t0) / 1000;
   liveStatus(live.done + "/" + live.sent + " pairs corrected, " + live.frames + " GS frames, " +
     (live.done / Math.max(s, 1e-3)).toFixed(1) + " pairs/s, engine " +
-    (live.done ? (live.engineMs / live.done).toFixed(0) : "?") + " ms/pair");
+    (live.done ? (live.engineMs / live.done).toFixed(0) : "?") + " ms/pair" +
+    (live.realigned ? ", " + realignedText(live.realigned) : ""));
+}
+
+// The rig's misalignment the server measured and removed on the last pair.
+function realignedText(r) {
+  return "b2t realigned by (" + r.tx_px.toFixed(2) + ", " + r.ty_px.toFixed(2) + ") px, " +
+    r.rotation_deg.toFixed(3) + "°, scale " + (100 * r.scale).toFixed(2) + " %" +
+    (r.pooled ? " (pooled over the stream)" : "");
 }
 
 async function pump() {
@@ -110,6 +119,7 @@ function onServer(ev) {
     case "pair_done":
       live.done += 1;
       live.engineMs += m.engine_ms;
+      live.realigned = m.realigned;
       liveProgress();
       break;
     case "credit":
@@ -146,7 +156,7 @@ async function startLive() {
   const t = token();
   const url = proto + "//" + location.host + "/v1/stream" + (t ? "?token=" + encodeURIComponent(t) : "");
   Object.assign(live, { credits: 0, next: 0, sent: 0, done: 0, frames: 0, engineMs: 0,
-    t0: performance.now(), ending: false });
+    realigned: null, t0: performance.now(), ending: false });
   const ws = new WebSocket(url, "drsc.v1");
   ws.binaryType = "arraybuffer";
   live.ws = ws;

@@ -132,8 +132,13 @@ const pb = (() => {
           time: one(f, 3, 0), timestamp_ns: one(f, 4, 0), offset_us: one(f, 5, 0),
           width: one(f, 6, 0), height: one(f, 7, 0), encoding: one(f, 8, 0),
           image: one(f, 9, new Uint8Array(0)) };
-        case "pair_done": return { kind, seq: one(f, 1, 0), frames: one(f, 2, 0),
-          engine_ms: one(f, 3, 0) };
+        case "pair_done": {
+          // realigned: how b2t was resampled onto t2b (a misaligned rig), when it was.
+          const r = f[4] ? fields(one(f, 4)) : null;
+          return { kind, seq: one(f, 1, 0), frames: one(f, 2, 0), engine_ms: one(f, 3, 0),
+            realigned: r && { tx_px: one(r, 1, 0), ty_px: one(r, 2, 0), scale: one(r, 3, 0),
+              rotation_deg: one(r, 4, 0), pooled: !!one(r, 5, 0) } };
+        }
         case "dropped": return { kind, seq: one(f, 1, 0), reason: str(f, 2) };
         case "error": return { kind, seq: f[1] ? one(f, 1) : null, code: str(f, 2),
           message: str(f, 3) };
