@@ -56,7 +56,13 @@ const SIGNIFICANCE: f32 = 2.5;
 /// Rows on each side of the middle that [`Misalignment::confirmed`] compares …
 const MIDDLE_ROWS: usize = 2;
 /// … and by how much (a share of the unshifted difference) the shift must lower theirs.
-pub const CONFIRM: f64 = 0.02;
+const CONFIRM: f64 = 0.02;
+
+/// Whether a [`Misalignment::improvement`] confirms the misalignment tested (the middle rows'
+/// difference at least 2 % lower above and below the middle).
+pub fn confirms(improvement: Option<f64>) -> bool {
+    improvement.is_some_and(|i| i > CONFIRM)
+}
 
 /// A small similarity from t2b to b2t pixels (full resolution, pixel centres at integers): the
 /// b2t view shows t2b's pixel `(x, y)` at `(x, y) + shift(x, y)`, with
@@ -143,7 +149,7 @@ impl Misalignment {
     /// likewise over the two rows below. This rejects what a biased flow made up, and a fast
     /// vertical motion across the middle (which moves the rows above and below the other way).
     pub fn confirmed(&self, t: &Plane, b: &Plane) -> bool {
-        self.improvement(t, b).is_some_and(|i| i > CONFIRM)
+        confirms(self.improvement(t, b))
     }
 
     /// By how much b2t's middle rows match t2b's better through this misalignment than
@@ -406,22 +412,16 @@ fn line_fit(bands: &[Band], k: usize) -> [(f64, f64); 2] {
     let mut w: Vec<f64> = var.iter().map(|v| 1.0 / v).collect();
     let (mut t, mut m, mut cov) = (0.0, 0.0, [0.0; 3]);
     for _ in 0..6 {
-        let (mut s, mut sx, mut sy, mut sxx, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut sums = LineSums::default();
         for (b, &wi) in bands.iter().zip(&w) {
-            let (x, y) = (f64::from(b.x), f64::from(b.c[k]));
-            s += wi;
-            sx += wi * x;
-            sy += wi * y;
-            sxx += wi * x * x;
-            sxy += wi * x * y;
+            sums.add(f64::from(b.x), f64::from(b.c[k]), wi);
         }
-        let det = s * sxx - sx * sx;
-        if det <= 1e-12 * s * s {
+        let det = sums.det();
+        if det <= 1e-12 * sums.s * sums.s {
             return [(0.0, f64::INFINITY); 2];
         }
-        m = (s * sxy - sx * sy) / det;
-        t = (sy - m * sx) / s;
-        cov = [sxx / det, -sx / det, s / det];
+        (t, m) = sums.line(det);
+        cov = [sums.sxx / det, -sums.sx / det, sums.s / det];
         for ((b, wi), &v) in bands.iter().zip(w.iter_mut()).zip(&var) {
             let r = (f64::from(b.c[k]) - t - m * f64::from(b.x)).abs() / v.sqrt();
             *wi = (2.0 / r.max(2.0)) / v;
@@ -440,6 +440,37 @@ fn line_fit(bands: &[Band], k: usize) -> [(f64, f64); 2] {
     [(r(t), se_t), (r(m), se_m)]
 }
 
+/// The weighted sums behind a least-squares line `y = t + m·x`.
+#[derive(Debug, Default)]
+struct LineSums {
+    s: f64,
+    sx: f64,
+    sy: f64,
+    sxx: f64,
+    sxy: f64,
+}
+
+impl LineSums {
+    fn add(&mut self, x: f64, y: f64, w: f64) {
+        self.s += w;
+        self.sx += w * x;
+        self.sy += w * y;
+        self.sxx += w * x * x;
+        self.sxy += w * x * y;
+    }
+
+    /// The normal equations' determinant (zero when `x` does not spread).
+    fn det(&self) -> f64 {
+        self.s * self.sxx - self.sx * self.sx
+    }
+
+    /// `(t, m)`, given a nonzero [`Self::det`].
+    fn line(&self, det: f64) -> (f64, f64) {
+        let m = (self.s * self.sxy - self.sx * self.sy) / det;
+        ((self.sy - m * self.sx) / self.s, m)
+    }
+}
+
 /// `y ≈ a + b·x` by iteratively reweighted least squares (Huber weights) over points of weight
 /// `prior`: `((a, b), the weight of the points within 2 Huber scales)`; `None` when `x` does
 /// not spread.
@@ -447,21 +478,15 @@ fn weighted_robust_line(x: &[f32], y: &[f32], prior: &[f32]) -> Option<((f32, f3
     let mut w: Vec<f64> = prior.iter().map(|&p| f64::from(p)).collect();
     let mut fit = (0.0f64, 0.0f64);
     for _ in 0..6 {
-        let (mut s, mut sx, mut sy, mut sxx, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
+        let mut sums = LineSums::default();
         for ((&xi, &yi), &wi) in x.iter().zip(y).zip(&w) {
-            let (xi, yi) = (f64::from(xi), f64::from(yi));
-            s += wi;
-            sx += wi * xi;
-            sy += wi * yi;
-            sxx += wi * xi * xi;
-            sxy += wi * xi * yi;
+            sums.add(f64::from(xi), f64::from(yi), wi);
         }
-        let det = s * sxx - sx * sx;
-        if s <= 0.0 || det <= 1e-9 * s * s {
+        let det = sums.det();
+        if sums.s <= 0.0 || det <= 1e-9 * sums.s * sums.s {
             return None;
         }
-        let b = (s * sxy - sx * sy) / det;
-        fit = ((sy - b * sx) / s, b);
+        fit = sums.line(det);
         for (((&xi, &yi), wi), &p) in x.iter().zip(y).zip(w.iter_mut()).zip(prior) {
             let r = (f64::from(yi) - fit.0 - fit.1 * f64::from(xi)).abs();
             *wi = f64::from(p) * (f64::from(HUBER) / r.max(f64::from(HUBER)));

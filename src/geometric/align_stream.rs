@@ -12,7 +12,7 @@
 //! can show the misalignment on their own. What remains on a pair is measured on it as before
 //! (and corrected there where it is large), so the pool keeps following the rig.
 
-use super::align::{Measurement, Misalignment, CONFIRM};
+use super::align::{confirms, Measurement, Misalignment};
 pub use crate::geometry::Realignment;
 use std::collections::VecDeque;
 
@@ -118,7 +118,7 @@ impl RigTracker {
     pub fn hint(&self) -> Option<Misalignment> {
         let tested: Vec<f64> = self.recent.iter().filter_map(|(_, c)| *c).collect();
         let count = |f: &dyn Fn(f64) -> bool| tested.iter().filter(|&&c| f(c)).count();
-        let (confirmed, better) = (count(&|c| c > CONFIRM), count(&|c| c > 0.0));
+        let (confirmed, better) = (count(&|c| confirms(Some(c))), count(&|c| c > 0.0));
         if confirmed < 2 || 2 * better < tested.len() {
             return None;
         }

@@ -439,7 +439,7 @@ impl GeometricCorrector {
                 return false;
             }
             tested = m.improvement(&a[1], &b1.unwrap_or(b)[1]);
-            tested.is_some_and(|i| i > align::CONFIRM)
+            align::confirms(tested)
         });
         let again = match (own, hint) {
             (Some(m), Some(h)) => Some(m.plus(&h)),
