@@ -242,6 +242,36 @@ fn averaging_agreeing_views_reduces_independent_noise() {
     assert!(worst > -0.05, "a pair lost {worst:.3} dB");
 }
 
+/// Averaging near motion boundaries where the views are noisy: on `--hard` pairs with moving,
+/// occluding objects whose views carry independent sensor-like noise (±8 levels, σ ≈ 4.6), the
+/// views' average wherever they agree, boundaries included, removes more noise than the
+/// boundaries' exposure-time blend; on the same pairs without noise nothing changes.
+#[test]
+fn noisy_views_are_averaged_near_motion_boundaries_too() {
+    use drsc::geometric::GeometricParams;
+    let clean = hard_pairs(6, 1.0);
+    let without = GeometricParams {
+        agree_noisy: f64::INFINITY,
+        ..GeometricParams::default()
+    };
+    let diff = max_difference_from(&clean, without, &[0.0, 0.5, 1.0]);
+    assert_eq!(diff, 0.0, "clean views were averaged near a boundary");
+    let noisy: Vec<_> = clean
+        .into_iter()
+        .enumerate()
+        .map(|(i, (a, b, gt))| {
+            let (sa, sb) = (200 + 2 * i as u32, 201 + 2 * i as u32);
+            (with_noise(&a, sa, 8.0), with_noise(&b, sb, 8.0), gt)
+        })
+        .collect();
+    // Measured: +0.046 dB mean over the 4 pairs, worst +0.024 (these 128-px sinusoid scenes
+    // have few boundary cells; ±4 levels: +0.001; the photo-based hard splits with σ ≈ 2.6
+    // gain +0.12 to +0.18 dB, README "Sensor noise").
+    let (gain, worst) = gain_over(&noisy, without);
+    assert!(gain > 0.02, "mean gain {gain:.3} dB");
+    assert!(worst > -0.02, "a pair lost {worst:.3} dB");
+}
+
 /// The noise-adaptive pre-blur of the velocity step: on `--hard` pairs whose views carry
 /// sensor-like noise (±8 levels, independent per view) it corrects better than the sharp
 /// luma, and on the same pairs without noise it changes nothing at all.

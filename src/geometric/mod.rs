@@ -98,6 +98,19 @@ pub struct GeometricParams {
     /// of what it hides. Against averaging everywhere: standard split objects −0.09 → −0.01
     /// dB, hard split camera +0.17 → +0.16, with input noise camera +0.72 → +0.42.
     pub agree_edge: f32,
+    /// … unless the views are noisy: where their estimated noise (full resolution, G plane,
+    /// the mean of the two views; [`noise::noise_sigma`], in [0, 1]) reads at least this, the
+    /// views are averaged near motion boundaries too (`f64::INFINITY`: never). There the
+    /// noise that the boundaries' exposure-time blend passes on costs more than the rare
+    /// occluder seen in its background's colour. Measured with `drsc eval` on copies of the
+    /// hard splits whose RS images got independent uniform noise per image and channel (σ ≈
+    /// 2.6 levels, reading 2.0–2.6; camera / objects / mean dB, against never): hard valid
+    /// 39.30 / 32.63 / 34.85 → 39.65 / 32.72 / 35.03, hard test 40.77 / 31.57 / 34.64 → 40.98 /
+    /// 31.64 / 34.76, VGA hard valid 31.95 → 32.16 and test 34.76 → 34.85 (mean); σ ≈ 1.4
+    /// (reading 1.34) hard valid 35.42 → 35.52, test 35.14 → 35.23. Clean views read 0.2–0.7
+    /// levels and are never averaged there (always averaging would cost the clean standard
+    /// valid split 0.08 dB): every clean split scores the same, bit for bit.
+    pub agree_noisy: f64,
     /// Flows and velocities are estimated on a copy scaled to at most this many pixels on the
     /// long side (the velocity field is smooth; this bounds the cost on large frames).
     pub max_side: i64,
@@ -168,6 +181,7 @@ impl Default for GeometricParams {
             blend_tau: 0.05,
             agree: 0.04,
             agree_edge: 4.0,
+            agree_noisy: 1.0 / 255.0,
             max_side: 320,
             offset_side: 160,
             hypotheses: Some(hypotheses::HypothesisParams::default()),
@@ -501,6 +515,19 @@ impl GeometricCorrector {
         })
     }
 
+    /// Whether the views `a`, `b` are noisy enough to be averaged near motion boundaries too
+    /// ([`GeometricParams::agree_noisy`]): the mean of their G planes' estimated noise.
+    fn noisy(&self, a: &[Plane; 3], b: &[Plane; 3]) -> bool {
+        let limit = self.params.agree_noisy;
+        if !limit.is_finite() || self.params.agree <= 0.0 {
+            return false;
+        }
+        let (na, nb) = rayon::join(|| noise::noise_sigma(&a[1]), || noise::noise_sigma(&b[1]));
+        let n = 0.5 * f64::from(na + nb);
+        tracing::trace!(noise = n * 255.0, "views' noise at full resolution");
+        n >= limit
+    }
+
     /// [`PairViews`] of a pair whose velocities are already known.
     pub fn views_with(&self, t2b: &Tensor, b2t: &Tensor, v: &Velocities) -> PairViews {
         let (a, b) = (rgb(t2b), rgb(b2t));
@@ -537,12 +564,17 @@ impl GeometricCorrector {
                 .as_ref()
                 .map(|hp| hypotheses::Boundaries::new(v, (&pa, &pb), hp))
         };
-        let (gain, boundaries) = rayon::join(
+        let ((gain, boundaries), noisy) = rayon::join(
             || {
-                p.match_gain
-                    .then(|| photometric::view_photometry(a, b, &v.0, p.match_falloff))
+                rayon::join(
+                    || {
+                        p.match_gain
+                            .then(|| photometric::view_photometry(a, b, &v.0, p.match_falloff))
+                    },
+                    || boundaries_of(&v),
+                )
             },
-            || boundaries_of(&v),
+            || self.noisy(a, b),
         );
         let again = second_pass
             .then(|| self.second_pass(a, b, gain.as_ref()))
@@ -557,7 +589,7 @@ impl GeometricCorrector {
         tracing::trace!(?gain, "b2t gain over t2b");
         let size = (a[0].w, a[0].h);
         let edges = match &boundaries {
-            Some(b) if self.params.agree > 0.0 => {
+            Some(b) if self.params.agree > 0.0 && !noisy => {
                 let grid = self.params.offset_grid(size.0, size.1);
                 Some(b.edges(size, grid, self.params.agree_edge))
             }
