@@ -103,13 +103,14 @@ pub struct GeometricParams {
     /// views are averaged near motion boundaries too (`f64::INFINITY`: never). There the
     /// noise that the boundaries' exposure-time blend passes on costs more than the rare
     /// occluder seen in its background's colour. Measured with `drsc eval` on copies of the
-    /// hard splits whose RS images got independent uniform noise per image and channel (σ ≈
-    /// 2.6 levels, reading 2.0–2.6; camera / objects / mean dB, against never): hard valid
-    /// 39.30 / 32.63 / 34.85 → 39.65 / 32.72 / 35.03, hard test 40.77 / 31.57 / 34.64 → 40.98 /
-    /// 31.64 / 34.76, VGA hard valid 31.95 → 32.16 and test 34.76 → 34.85 (mean); σ ≈ 1.4
-    /// (reading 1.34) hard valid 35.42 → 35.52, test 35.14 → 35.23. Clean views read 0.2–0.7
-    /// levels and are never averaged there (always averaging would cost the clean standard
-    /// valid split 0.08 dB): every clean split scores the same, bit for bit.
+    /// hard splits whose RS images went through ffmpeg `noise=alls=8:allf=u:all_seed=N` (a
+    /// seed per image, so the two views' noise is independent; reading 2.2–2.6 levels; camera /
+    /// objects / mean dB, against never): hard valid 39.37 / 32.40 / 34.72 → 39.74 / 32.48 /
+    /// 34.90, hard test 40.82 / 31.65 / 34.70 → 41.03 / 31.72 / 34.82, VGA hard valid 32.11 →
+    /// 32.34 and test 34.85 → 34.95 (mean); `alls=4` (reading 1.2) hard test 35.06 → 35.11.
+    /// Clean views read 0.2–0.7 levels and are never averaged there (always averaging would
+    /// cost the clean standard valid split 0.08 dB): every clean split scores the same, bit
+    /// for bit.
     pub agree_noisy: f64,
     /// Flows and velocities are estimated on a copy scaled to at most this many pixels on the
     /// long side (the velocity field is smooth; this bounds the cost on large frames).
