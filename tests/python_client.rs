@@ -347,6 +347,23 @@ except c.ApiError as e:
             .contains("fps needs readout_us"),
         "{e}"
     );
+    // The rig session reaches the server as the `session` field (a malformed id is named).
+    let code = format!(
+        r#"
+import json, drsc_client as c
+try:
+    c.correct_pair({a:?}, {b:?}, url={url:?}, rig_session="two words")
+    print(json.dumps({{"raised": None}}))
+except c.ApiError as e:
+    print(json.dumps({{"raised": type(e).__name__, "status": e.status, "message": e.message}}))
+"#,
+        a = s(&a),
+        b = s(&b),
+        url = srv.http()
+    );
+    let e = ok_json(&py_code(&code), "correct_pair with a malformed rig_session");
+    assert_eq!(e["status"], 400, "{e}");
+    assert!(e["message"].as_str().unwrap().contains("session"), "{e}");
 
     // The CLI: images of different sizes give exit 1 and the server's message.
     let small = dir.path().join("small.png");

@@ -964,3 +964,63 @@ async fn a_misaligned_pairs_realignment_is_in_frames_json() {
     }
     s.stop().await;
 }
+
+/// Successive pairs of one rig that name the same `session` pool its misalignment, as a
+/// WebSocket stream's pairs do: once the pool is confident, a pair's b2t is resampled by the
+/// pooled estimate (`realigned.pooled`); a pair without the session, or of another one, is
+/// measured alone; a malformed session id is a 400 that names it.
+#[tokio::test]
+async fn a_rest_session_pools_the_rigs_misalignment_over_its_pairs() {
+    use crate::common::scene::Scene;
+    let s = geometric_server(96).await;
+    let rig = shifted_rig(96, 0.8);
+    let pair = |seed: u64| {
+        let scene = Scene {
+            h: 96,
+            w: 96,
+            v: (4.0, -1.0),
+            a: [[0.0, 0.0], [0.0, 0.0]],
+            seed,
+        };
+        (
+            tensor_png(&scene.t2b()),
+            tensor_png(&rig.simulate(&scene.b2t())),
+        )
+    };
+    let post = |query: &str, (t2b, b2t): (Vec<u8>, Vec<u8>)| {
+        client()
+            .post(s.url(&format!("/v1/correct?frames=3&format=json{query}")))
+            .multipart(form(t2b, b2t))
+            .send()
+    };
+    let mut pooled = Vec::new();
+    for seed in 50..55 {
+        let resp = post("&session=rig-a", pair(seed)).await.unwrap();
+        assert_eq!(resp.status(), 200);
+        let v: serde_json::Value = resp.json().await.unwrap();
+        let r = &v["realigned"];
+        let tx = r["tx_px"]
+            .as_f64()
+            .unwrap_or_else(|| panic!("not realigned: {r}"));
+        assert!((tx - 0.8).abs() < 0.15, "{r}");
+        pooled.push(r["pooled"] == true);
+    }
+    assert!(!pooled[0], "the session's first pair is measured alone");
+    assert!(
+        pooled[3] && pooled[4],
+        "the pool did not take over: {pooled:?}"
+    );
+    for query in ["", "&session=rig-b"] {
+        let resp = post(query, pair(55)).await.unwrap();
+        let v: serde_json::Value = resp.json().await.unwrap();
+        assert_eq!(v["realigned"]["pooled"], false, "{query}: {v}");
+    }
+    let resp = post("&session=two%20words", pair(56)).await.unwrap();
+    assert_eq!(resp.status(), 400);
+    let v: serde_json::Value = resp.json().await.unwrap();
+    assert!(
+        v["error"]["message"].as_str().unwrap().contains("session"),
+        "{v}"
+    );
+    s.stop().await;
+}

@@ -233,11 +233,15 @@ def correct_pair(
     session: Optional[requests.Session] = None,
     method: Optional[str] = None,
     rig: Optional[Union[str, os.PathLike]] = None,
+    rig_session: Optional[str] = None,
 ) -> RestResult:
     """``POST {url}/v1/correct`` with parts ``t2b``, ``b2t`` (PNG, JPEG, TIFF, BMP or WebP paths or bytes) and
     the timing as form fields; reads the zip answer (``frame_NNN.png`` + ``frames.json``).
     ``method``: the server corrector (``geometric``, ``network``, ``guided``; default the
-    server's); ``rig``: a rig.json path or text, or ``"none"`` (default the server's ``--rig``).
+    server's); ``rig``: a rig.json path or text, or ``"none"`` (default the server's ``--rig``);
+    ``rig_session``: an id of your choice (1-128 characters of ``A-Z a-z 0-9 - _ . :``, e.g. a
+    UUID) shared by successive pairs of one rig, so that the server pools the rig's
+    misalignment over them (``manifest["realigned"]["pooled"]``).
 
     Raises :class:`ApiError` with the server's code and message for any error answer."""
     a, b = _read(t2b, "t2b"), _read(b2t, "b2t")
@@ -248,6 +252,8 @@ def correct_pair(
     rig_text = _rig_text(rig)
     if rig_text is not None:
         fields["rig"] = rig_text
+    if rig_session is not None:
+        fields["session"] = rig_session
     http = session or requests
     r = http.post(
         url.rstrip("/") + "/v1/correct",

@@ -192,6 +192,22 @@ fn presented(req: &Request) -> Option<String> {
         .map(|(_, v)| v.into_owned())
 }
 
+/// A short tag of the token a REST request presents (the first 8 bytes of its SHA-256, hex;
+/// `None` without one), from its headers and query parameters: what keeps one key's
+/// [`super::rig_sessions`] apart from another's.
+pub fn token_tag(headers: &axum::http::HeaderMap, query: &[(String, String)]) -> Option<String> {
+    let token = match headers.get(header::AUTHORIZATION) {
+        Some(v) => v
+            .to_str()
+            .ok()?
+            .split_once(' ')
+            .map(|(_, t)| t.trim().to_string())?,
+        None => query.iter().find(|(k, _)| k == "token")?.1.clone(),
+    };
+    let d = Sha256::digest(token.as_bytes());
+    Some(d[..8].iter().map(|b| format!("{b:02x}")).collect())
+}
+
 fn unauthorized(message: &str, challenge: &'static str) -> Response {
     let mut resp = ApiError::new(StatusCode::UNAUTHORIZED, "unauthorized", message).into_response();
     resp.headers_mut().insert(

@@ -8,6 +8,7 @@
 //! * [`admit`]: the one admission path of REST and WebSocket pairs (probe, size match, limits,
 //!   schedule, pixel budget, decode, submit).
 //! * [`options`]: the per-request `method` and `rig` options of REST and WebSocket.
+//!   [`rig_sessions`]: the rig misalignment pooled over a REST client's `session`.
 //! * [`auth`]: bearer tokens from `--api-keys-file` on `/v1/*`. [`body`]: draining unread
 //!   request bodies so that early errors reach the client. [`tls`]: the rustls listener.
 //! * [`error`]: [`ApiError`], the JSON error every route returns, and the middleware that turns
@@ -25,6 +26,7 @@ pub mod metrics;
 pub mod openapi;
 pub mod options;
 pub mod rest;
+pub mod rig_sessions;
 pub mod tls;
 pub mod web;
 pub mod ws;
@@ -153,6 +155,8 @@ pub struct AppState {
     pub budget: Arc<admit::PixelBudget>,
     /// Accepted bearer tokens; `None`: `/v1/*` is open.
     pub keys: Option<Arc<auth::ApiKeys>>,
+    /// The rig's misalignment pooled per REST `session` ([`rig_sessions`]).
+    pub rig_sessions: Arc<rig_sessions::RigSessions>,
 }
 
 /// Counts open WebSocket sessions (each holds a [`SessionGuard`]).
@@ -205,6 +209,7 @@ impl AppState {
             shutdown_tx: Arc::new(shutdown_tx),
             shutdown_at: Arc::default(),
             sessions: Arc::default(),
+            rig_sessions: Arc::default(),
         }
     }
 

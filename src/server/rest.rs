@@ -3,6 +3,7 @@
 use super::admit::{admit, Submission};
 use super::encode::{self, Format};
 use super::options::{parse_method, RigChoice};
+use super::rig_sessions::parse_session;
 use super::{ApiError, AppState};
 use crate::engine::{EngineError, EngineInfo};
 use crate::timing::{parse_times, FramesJson, Names, RawTiming};
@@ -73,6 +74,12 @@ pub struct CorrectParams {
     /// A rig calibration: the JSON text of a `rig.json` (as a form field or a file part), or
     /// `none` to skip the server's `--rig`.
     rig: Option<String>,
+    /// A session id of the client's choice (1–128 characters of `A–Z a–z 0–9 - _ . :`; pick
+    /// an unguessable one, e.g. a UUID) for successive pairs of one rig: the rig's
+    /// misalignment is pooled over the session's pairs, as over a WebSocket stream's
+    /// (`frames.json` `realigned.pooled`). Sessions are forgotten after 15 minutes without a
+    /// request.
+    session: Option<String>,
 }
 
 /// Parameters as given, before validation.
@@ -82,6 +89,7 @@ struct RawParams {
     format: Option<String>,
     method: Option<Option<String>>,
     rig: Option<RigChoice>,
+    session: Option<String>,
 }
 
 fn parse_num<T: std::str::FromStr>(name: &str, v: &str) -> Result<T, ApiError> {
@@ -101,6 +109,7 @@ impl RawParams {
             "format" if self.format.is_none() => self.format = Some(value.to_string()),
             "method" if self.method.is_none() => self.method = Some(parse_method(value)?),
             "rig" if self.rig.is_none() => self.rig = Some(RigChoice::parse(value)?),
+            "session" if self.session.is_none() => self.session = Some(parse_session(value)?),
             // The API token (read by the auth layer), accepted here as a query parameter only.
             "token" if from_query => {}
             n if PARAMS.contains(&n) => return Err(dup()),
@@ -111,7 +120,7 @@ impl RawParams {
 }
 
 /// The parameters of `POST /v1/correct` besides the image parts.
-const PARAMS: [&str; 7] = [
+const PARAMS: [&str; 8] = [
     "frames",
     "times",
     "fps",
@@ -119,6 +128,7 @@ const PARAMS: [&str; 7] = [
     "format",
     "method",
     "rig",
+    "session",
 ];
 
 fn unknown_param(name: &str) -> ApiError {
@@ -279,6 +289,14 @@ async fn handle(
         .rig
         .unwrap_or_default()
         .resolve(state.cfg.rig.as_ref());
+    // One key's sessions never mix with another's.
+    let session = params.session.take().map(|id| {
+        match super::auth::token_tag(headers, &pairs).filter(|_| state.keys.is_some()) {
+            Some(tag) => format!("{tag}/{id}"),
+            None => id,
+        }
+    });
+    let rig_hint = session.as_deref().and_then(|s| state.rig_sessions.hint(s));
     let admitted = admit(
         state,
         Submission {
@@ -289,13 +307,16 @@ async fn handle(
             deadline,
             method: method.clone(),
             rig: rig.clone(),
-            rig_hint: None,
+            rig_hint,
         },
     )
     .await?;
     let decode_time = admitted.decode_time;
     // Dropping this future (client gone, deadline) drops the ticket: queued work is freed.
     let out = admitted.ticket.await?;
+    if let Some(s) = &session {
+        state.rig_sessions.record(s, &out.rig);
+    }
     let model = served_model(state, method.as_deref())?;
     let method_name = model.method.clone();
     let mut manifest = FramesJson::new((out.width, out.height), &timing, model, &out.times);
