@@ -242,6 +242,27 @@ mod tests {
     use super::*;
 
     #[test]
+    fn a_tokens_tag_is_the_same_by_header_or_query_and_differs_between_tokens() {
+        let mut h = axum::http::HeaderMap::new();
+        assert_eq!(token_tag(&h, &[]), None);
+        let q = |t: &str| vec![("token".to_string(), t.to_string())];
+        h.insert(
+            header::AUTHORIZATION,
+            HeaderValue::from_static("Bearer alpha"),
+        );
+        let a = token_tag(&h, &[]).expect("a tag");
+        assert_eq!(a.len(), 16);
+        assert_eq!(
+            token_tag(&axum::http::HeaderMap::new(), &q("alpha")),
+            Some(a.clone())
+        );
+        assert_ne!(
+            token_tag(&axum::http::HeaderMap::new(), &q("beta")),
+            Some(a)
+        );
+    }
+
+    #[test]
     fn tokens_are_matched_by_digest_and_reloaded() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("keys");
