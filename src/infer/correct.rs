@@ -13,12 +13,12 @@
 use crate::geometric::align::Misalignment;
 use crate::geometric::RigReport;
 use crate::model_info::ModelInfo;
-use crate::pair::RsPair;
+use crate::pair::{check_size, RsPair};
 use crate::schedule::Schedule;
 use crate::{Error, Result};
 use std::any::Any;
 use std::ops::Range;
-use tch::{Device, Tensor};
+use tch::{Device, Kind, Tensor};
 
 /// How a corrector's units may be batched.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -199,6 +199,23 @@ pub trait Correct: Send {
     }
 }
 
+/// [`Error::InvalidArgument`] for a schedule without frames (checked before any per-pair work).
+pub(crate) fn require_frames(schedule: &Schedule) -> Result<()> {
+    if schedule.is_empty() {
+        return Err(Error::InvalidArgument("no frame times given".into()));
+    }
+    Ok(())
+}
+
+/// The views of `pair` as `[1, 3, H, W]` float tensors on `device`, once its size is checked
+/// ([`check_size`]).
+pub(crate) fn float_views(pair: &RsPair, device: Device) -> Result<(Tensor, Tensor)> {
+    let (h, w) = pair.size();
+    check_size(h, w)?;
+    let batch = |t: &Tensor| t.to_device(device).to_kind(Kind::Float).unsqueeze(0);
+    Ok((batch(&pair.t2b), batch(&pair.b2t)))
+}
+
 /// Corrects one pair: `[N, 3, H, W]` RGB frames in [0, 1], in the schedule's order.
 /// `cancelled` is asked between batches; when it says yes, [`Error::Cancelled`].
 pub fn correct<C: Correct + ?Sized>(
@@ -207,9 +224,7 @@ pub fn correct<C: Correct + ?Sized>(
     schedule: &Schedule,
     cancelled: &dyn Fn() -> bool,
 ) -> Result<Tensor> {
-    if schedule.is_empty() {
-        return Err(Error::InvalidArgument("no frame times given".into()));
-    }
+    require_frames(schedule)?;
     let prep = c.prepare(pair, schedule)?;
     run_prepared(c, &prep, schedule, cancelled)
 }
@@ -226,9 +241,7 @@ pub fn correct_in_stream<C: Correct + ?Sized>(
     schedule: &Schedule,
     hint: Option<Misalignment>,
 ) -> Result<(Tensor, RigReport)> {
-    if schedule.is_empty() {
-        return Err(Error::InvalidArgument("no frame times given".into()));
-    }
+    require_frames(schedule)?;
     let prep = c.prepare_hinted(pair, schedule, hint)?;
     Ok((run_prepared(c, &prep, schedule, &|| false)?, prep.rig))
 }

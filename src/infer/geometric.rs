@@ -3,15 +3,17 @@
 //! ([`PairViews`], the prepared pair's state), and a unit is one frame rendered from them.
 //! Pairs are not batched together (each has its own fields); the engine runs them one by one.
 
-use super::correct::{frames_in_order, one_per_part, Batching, Correct, Prepared};
+use super::correct::{
+    float_views, frames_in_order, one_per_part, require_frames, Batching, Correct, Prepared,
+};
 use crate::geometric::align::Misalignment;
 use crate::geometric::{GeometricCorrector, PairViews};
 use crate::model_info::ModelInfo;
-use crate::pair::{check_size, RsPair};
+use crate::pair::RsPair;
 use crate::schedule::Schedule;
-use crate::{Error, Result};
+use crate::Result;
 use std::ops::Range;
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Tensor};
 
 /// [`GeometricCorrector`] on a device.
 #[derive(Debug, Clone)]
@@ -68,21 +70,9 @@ impl Correct for Geometric {
         schedule: &Schedule,
         hint: Option<Misalignment>,
     ) -> Result<Prepared> {
+        let (a, b) = float_views(pair, self.device)?;
+        require_frames(schedule)?;
         let (h, w) = pair.size();
-        check_size(h, w)?;
-        if schedule.is_empty() {
-            return Err(Error::InvalidArgument("no frame times given".into()));
-        }
-        let a = pair
-            .t2b
-            .to_device(self.device)
-            .to_kind(Kind::Float)
-            .unsqueeze(0);
-        let b = pair
-            .b2t
-            .to_device(self.device)
-            .to_kind(Kind::Float)
-            .unsqueeze(0);
         let (views, rig) = self.corrector.prepare_views_hinted(&a, &b, hint);
         Ok(
             Prepared::new((h, w), schedule.len(), vec![], schedule.times.clone())

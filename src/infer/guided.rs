@@ -3,7 +3,9 @@
 //! (its sample positions from the corrected velocities, the blend head, the plain-Rust sampler).
 //! Pairs are not batched together (each has its own fields), as for the geometric corrector.
 
-use super::correct::{frames_in_order, one_per_part, Batching, Correct, Prepared};
+use super::correct::{
+    float_views, frames_in_order, one_per_part, require_frames, Batching, Correct, Prepared,
+};
 use crate::device::device_name;
 use crate::flow::dis::Flow;
 use crate::flow::plane::{planes_from_tensor, planes_to_tensor, Plane};
@@ -11,11 +13,11 @@ use crate::geometric::align::Misalignment;
 use crate::geometric::{GeometricCorrector, PairViews, Velocities};
 use crate::guided::{GuidedModel, PairState, PRESET_NAME};
 use crate::model_info::ModelInfo;
-use crate::pair::{check_size, RsPair};
+use crate::pair::RsPair;
 use crate::schedule::Schedule;
-use crate::{Error, Result};
+use crate::Result;
 use std::ops::Range;
-use tch::{Device, Kind, Tensor};
+use tch::{Device, Tensor};
 
 /// A [`GuidedModel`] serving frames (CPU: the sampler is plain Rust; the networks are small).
 #[derive(Debug)]
@@ -105,21 +107,9 @@ impl Correct for GuidedCorrector {
         schedule: &Schedule,
         hint: Option<Misalignment>,
     ) -> Result<Prepared> {
+        let (a, b) = float_views(pair, Device::Cpu)?;
+        require_frames(schedule)?;
         let (h, w) = pair.size();
-        check_size(h, w)?;
-        if schedule.is_empty() {
-            return Err(Error::InvalidArgument("no frame times given".into()));
-        }
-        let a = pair
-            .t2b
-            .to_device(Device::Cpu)
-            .to_kind(Kind::Float)
-            .unsqueeze(0);
-        let b = pair
-            .b2t
-            .to_device(Device::Cpu)
-            .to_kind(Kind::Float)
-            .unsqueeze(0);
         let (v, _, rig) = self.geometric.velocities_hinted(&a, &b, hint);
         let s = tch::no_grad(|| self.model.pair(&a, &b, &v.t2b, &v.b2t));
         // The views packed once, with the corrected velocities, for every frame of the pair.
