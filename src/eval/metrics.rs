@@ -21,15 +21,23 @@ fn crop(x: &Tensor, border: i64) -> Tensor {
 }
 
 /// PSNR in dB of two `[C, H, W]` images in [0, 1] (quantised to 8 bits, border cropped).
-/// Identical images give `f64::INFINITY`.
+/// Identical images score [`psnr_ceiling`] of the compared size, not infinity.
 pub fn psnr(a: &Tensor, b: &Tensor, border: i64) -> f64 {
     let a = crop(&quantize(a), border);
     let b = crop(&quantize(b), border);
-    let mse = f64::try_from((a - b).square().mean(Kind::Double)).unwrap_or(f64::NAN);
-    if mse == 0.0 {
-        return f64::INFINITY;
-    }
-    20.0 * (255.0 / mse.sqrt()).log10()
+    let mse = f64::try_from((&a - &b).square().mean(Kind::Double)).unwrap_or(f64::NAN);
+    psnr_of_mse(mse, a.numel())
+}
+
+/// The PSNR (dB) that identical 8-bit images of `samples` values (channels × rows × columns,
+/// after the border crop) score: that of a one-level error in a single sample, `10·log10(255²·
+/// samples)`, the highest finite PSNR at that size (99.6 dB for 3 × 216 × 216, a 256-px frame
+/// inside the 20-px border). The official script returns infinity there, which makes every
+/// mean that includes such a frame infinite (and JSON has no infinity); this keeps means finite
+/// and ordered, as no other frame scores above it. Reports count such frames
+/// ([`super::report::Score::exact`]).
+pub fn psnr_ceiling(samples: usize) -> f64 {
+    10.0 * (255.0f64 * 255.0 * samples.max(1) as f64).log10()
 }
 
 /// The 11-tap Gaussian (σ = 1.5) of `cv2.getGaussianKernel`, `[11]` f64.
@@ -151,13 +159,14 @@ impl Reference {
     fn score_quantized(&self, a: &Tensor) -> (Vec<f64>, Vec<f64>) {
         let n = self.q.size()[0];
         let nan = || vec![f64::NAN; n as usize];
+        let per_frame = self.q.numel() / n.max(1) as usize;
         let mse = (a - &self.q)
             .square()
             .mean_dim([1i64, 2, 3].as_slice(), false, Kind::Double);
         let psnrs = Vec::<f64>::try_from(mse)
             .unwrap_or_else(|_| nan())
             .into_iter()
-            .map(psnr_of_mse)
+            .map(|m| psnr_of_mse(m, per_frame))
             .collect();
         let a = a.to_kind(Kind::Float);
         let k = separable(a.device());
@@ -180,12 +189,20 @@ impl Reference {
     }
 }
 
-/// PSNR in dB of an 8-bit MSE (infinite for identical images).
-fn psnr_of_mse(m: f64) -> f64 {
+/// PSNR in dB of an 8-bit MSE over `samples` values ([`psnr_ceiling`] for identical images).
+fn psnr_of_mse(m: f64, samples: usize) -> f64 {
     if m == 0.0 {
-        f64::INFINITY
+        psnr_ceiling(samples)
     } else {
         20.0 * (255.0 / m.sqrt()).log10()
+    }
+}
+
+impl Reference {
+    /// What a frame identical to its reference frame scores ([`psnr_ceiling`]).
+    pub fn ceiling(&self) -> f64 {
+        let n = self.q.size()[0].max(1) as usize;
+        psnr_ceiling(self.q.numel() / n)
     }
 }
 
@@ -197,7 +214,19 @@ mod tests {
     #[test]
     fn identical_and_known_values() {
         let a = Tensor::rand([3, 40, 50], (Kind::Float, Device::Cpu));
-        assert!(psnr(&a, &a, 1).is_infinite());
+        // Identical: the one-level-error bound of 3 × 38 × 48 samples, above any real score.
+        let top = psnr(&a, &a, 1);
+        assert!((top - psnr_ceiling(3 * 38 * 48)).abs() < 1e-9, "{top}");
+        // One sample one level off (inside the crop) scores the same: no error scores higher.
+        let q = quantize(&a);
+        let v = f64::try_from(q.get(0).get(5).get(5)).unwrap();
+        let _ = q
+            .get(0)
+            .get(5)
+            .get(5)
+            .fill_(if v < 255.0 { v + 1.0 } else { v - 1.0 });
+        let near = psnr(&a, &(q / 255.0).to_kind(Kind::Float), 1);
+        assert!((near - top).abs() < 1e-9, "{near} vs {top}");
         assert!((ssim(&a, &a, 1) - 1.0).abs() < 1e-12);
         // A constant offset of 10 levels: MSE 100, PSNR = 20·log10(255/10).
         let b = (quantize(&a).clamp(0.0, 200.0) / 255.0).to_kind(Kind::Float);
@@ -231,7 +260,9 @@ mod tests {
             );
         }
         let (p, s) = psnr_ssim_frames(&gt, &gt, 0);
-        assert!(p.iter().all(|v| v.is_infinite()));
+        let top = Reference::new(&gt, 0).ceiling();
+        assert!((top - psnr_ceiling(3 * 48 * 40)).abs() < 1e-9);
+        assert!(p.iter().all(|&v| v == top), "{p:?}");
         assert!(s.iter().all(|v| (v - 1.0).abs() < 1e-6));
     }
 

@@ -3,7 +3,7 @@
 //! (t2b as is, b2t as is, the mean of the pair), with timing.
 
 use super::metrics::Reference;
-use super::{score_against, score_still};
+use super::{score_against, score_still, FrameMeans};
 use crate::data::readers::{load, Dataset, Sample};
 use crate::data::synth::read_scene_info;
 use crate::geometric::RigTracker;
@@ -89,12 +89,16 @@ pub struct Score {
     pub psnr: f64,
     pub ssim: f64,
     pub pairs: usize,
+    /// Frames identical to their GT, which score [`super::metrics::psnr_ceiling`] (the
+    /// official script's infinity would make the mean infinite).
+    pub exact: usize,
 }
 
 impl Score {
-    fn add(&mut self, p: f64, s: f64) {
-        self.psnr += p;
-        self.ssim += s;
+    fn add(&mut self, f: &FrameMeans) {
+        self.psnr += f.psnr;
+        self.ssim += f.ssim;
+        self.exact += f.exact;
         self.pairs += 1;
     }
 
@@ -217,7 +221,7 @@ pub fn evaluate(
             // The GT's quantisation and SSIM statistics, once for all methods; the baselines
             // are still images, scored against every GT frame.
             let reference = Reference::new(&gt, border);
-            let mut scores: Vec<(f64, f64)> =
+            let mut scores: Vec<FrameMeans> =
                 outs.iter().map(|o| score_against(o, &reference)).collect();
             for still in [
                 pair.t2b.shallow_clone(),
@@ -226,17 +230,17 @@ pub fn evaluate(
             ] {
                 scores.push(score_still(&still, &reference));
             }
-            for (m, &(p, q)) in names.iter().zip(scores.iter()) {
+            for (m, f) in names.iter().zip(scores.iter()) {
                 let add = |t: &mut Table, key: &str| {
                     t.entry(m.clone())
                         .or_default()
                         .entry(key.to_string())
                         .or_default()
-                        .add(p, q)
+                        .add(f)
                 };
                 add(&mut seqs, &s.seq);
                 add(&mut groups, &group);
-                total.entry(m.clone()).or_default().add(p, q);
+                total.entry(m.clone()).or_default().add(f);
             }
             split.score += t.elapsed().as_secs_f64();
             progress(i + 1, data.len());
@@ -313,6 +317,20 @@ impl EvalReport {
             s.push_str(&format!(" {m} {t:.3} s;"));
         }
         s.pop();
+        let exact: Vec<String> = self
+            .methods
+            .iter()
+            .filter_map(|m| self.mean.get(m).map(|x| (m, x.exact)))
+            .filter(|(_, n)| *n > 0)
+            .map(|(m, n)| format!("{m} {n}"))
+            .collect();
+        if !exact.is_empty() {
+            s.push_str(&format!(
+                "\nframes identical to the GT (scored as a one-level error in one sample, the \
+                 highest finite PSNR, where the official script gives infinity): {}",
+                exact.join(", ")
+            ));
+        }
         let t = &self.time;
         s.push_str(&format!(
             "\nwall time {:.1} s: correcting {:.1} s, scoring {:.1} s, waiting for decoded pairs \

@@ -177,33 +177,42 @@ impl ApiKeys {
     }
 }
 
-/// The token a request presents: `Authorization: Bearer …`, else the `token` query parameter.
-fn presented(req: &Request) -> Option<String> {
-    if let Some(v) = req.headers().get(header::AUTHORIZATION) {
-        let v = v.to_str().ok()?;
-        let (scheme, token) = v.split_once(' ')?;
+/// The token a request presents: `Authorization: Bearer …`, else the `token` query parameter
+/// (`query_token` looks it up in whatever form the caller holds the query). An Authorization
+/// header of another scheme presents no token.
+fn token_of(
+    headers: &axum::http::HeaderMap,
+    query_token: impl FnOnce() -> Option<String>,
+) -> Option<String> {
+    if let Some(v) = headers.get(header::AUTHORIZATION) {
+        let (scheme, token) = v.to_str().ok()?.split_once(' ')?;
         return scheme
             .eq_ignore_ascii_case("bearer")
             .then(|| token.trim().to_string());
     }
-    let query = req.uri().query()?;
-    form_urlencoded::parse(query.as_bytes())
-        .find(|(k, _)| k == "token")
-        .map(|(_, v)| v.into_owned())
+    query_token()
+}
+
+/// The token a request presents, from the raw request (the middleware's view).
+fn presented(req: &Request) -> Option<String> {
+    token_of(req.headers(), || {
+        form_urlencoded::parse(req.uri().query()?.as_bytes())
+            .find(|(k, _)| k == "token")
+            .map(|(_, v)| v.into_owned())
+    })
 }
 
 /// A short tag of the token a REST request presents (the first 8 bytes of its SHA-256, hex;
-/// `None` without one), from its headers and query parameters: what keeps one key's
-/// [`super::rig_sessions`] apart from another's.
+/// `None` without one), from its headers and parsed query parameters: what keeps one key's
+/// [`super::rig_sessions`] apart from another's. The token is found as
+/// [`require_token`] finds it.
 pub fn token_tag(headers: &axum::http::HeaderMap, query: &[(String, String)]) -> Option<String> {
-    let token = match headers.get(header::AUTHORIZATION) {
-        Some(v) => v
-            .to_str()
-            .ok()?
-            .split_once(' ')
-            .map(|(_, t)| t.trim().to_string())?,
-        None => query.iter().find(|(k, _)| k == "token")?.1.clone(),
-    };
+    let token = token_of(headers, || {
+        query
+            .iter()
+            .find(|(k, _)| k == "token")
+            .map(|(_, v)| v.clone())
+    })?;
     let d = Sha256::digest(token.as_bytes());
     Some(d[..8].iter().map(|b| format!("{b:02x}")).collect())
 }
@@ -260,6 +269,13 @@ mod tests {
             token_tag(&axum::http::HeaderMap::new(), &q("beta")),
             Some(a)
         );
+        // As the middleware: a header of another scheme presents no token, and the header
+        // wins over the query.
+        h.insert(
+            header::AUTHORIZATION,
+            HeaderValue::from_static("Basic YWxwaGE="),
+        );
+        assert_eq!(token_tag(&h, &q("alpha")), None);
     }
 
     #[test]
