@@ -3,7 +3,8 @@
 //! Inputs: PNG (8- or 16-bit, gray, gray+alpha, RGB, RGBA), JPEG, TIFF (8-, 16-bit or float
 //! samples: what machine-vision camera software writes), BMP and WebP. Everything becomes a
 //! planar RGB `f32` image in [0, 1] (alpha is dropped, gray is replicated; 16-bit and float
-//! sources keep 16 bits). Outputs are 8-bit RGB.
+//! sources keep 16 bits). Outputs are 8-bit RGB, or 16-bit PNG ([`Depth::Sixteen`]) so that a
+//! 16-bit source's precision reaches the frames.
 //! The network works in BGR internally; that convention lives in [`crate::pair`], not here.
 
 use crate::{Error, Result};
@@ -287,6 +288,127 @@ pub fn encode_png(img: &RgbImage) -> Result<Vec<u8>> {
     encode(img, ImageFormat::Png)
 }
 
+/// Bits per sample of output frames.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Depth {
+    /// 8-bit RGB (`round(255·v)`): every format.
+    #[default]
+    Eight,
+    /// 16-bit RGB (`round(65535·v)`): PNG only; keeps what a 16-bit source resolves.
+    Sixteen,
+}
+
+impl Depth {
+    /// 8 or 16.
+    pub fn bits(self) -> u8 {
+        match self {
+            Self::Eight => 8,
+            Self::Sixteen => 16,
+        }
+    }
+
+    /// Bytes of one interleaved RGB pixel (3 or 6).
+    pub fn bytes_per_pixel(self) -> usize {
+        match self {
+            Self::Eight => 3,
+            Self::Sixteen => 6,
+        }
+    }
+
+    /// The depth that keeps a source of `bits` per sample: 16 above 8.
+    pub fn keeping(bits: u8) -> Self {
+        if bits > 8 {
+            Self::Sixteen
+        } else {
+            Self::Eight
+        }
+    }
+
+    /// From `8` or `16` (`what` names the parameter in the error).
+    ///
+    /// # Errors
+    /// [`Error::InvalidArgument`] for anything else.
+    pub fn parse(s: &str, what: &str) -> Result<Self> {
+        match s.trim() {
+            "8" => Ok(Self::Eight),
+            "16" => Ok(Self::Sixteen),
+            other => Err(Error::InvalidArgument(format!(
+                "{what} {other:?}: expected 8 or 16 (bits per sample of the frames)"
+            ))),
+        }
+    }
+}
+
+/// A sample in [0, 1] as 16 bits, `round(65535·v)` (clamped).
+#[inline]
+pub fn to_u16(v: f32) -> u16 {
+    (f64::from(v.clamp(0.0, 1.0)) * 65535.0).round() as u16
+}
+
+impl RgbImage {
+    /// Interleaved 16-bit RGB, big-endian (PNG's byte order), `round(65535·v)`.
+    pub fn to_rgb16_be(&self) -> Vec<u8> {
+        let n = self.width * self.height;
+        let mut out = vec![0u8; n * 6];
+        for c in 0..3 {
+            for i in 0..n {
+                let b = to_u16(self.data[c * n + i]).to_be_bytes();
+                out[i * 6 + c * 2..i * 6 + c * 2 + 2].copy_from_slice(&b);
+            }
+        }
+        out
+    }
+}
+
+/// Interleaved RGB `rgb` (8-bit, or 16-bit big-endian for [`Depth::Sixteen`]) of a `w × h`
+/// frame as PNG; `fast` trades size for speed (the server's choice).
+///
+/// # Errors
+/// [`Error::InvalidImage`] if `rgb` is not `w·h` pixels of that depth; encoder failures.
+pub fn png_interleaved(
+    rgb: &[u8],
+    w: usize,
+    h: usize,
+    depth: Depth,
+    fast: bool,
+) -> Result<Vec<u8>> {
+    if rgb.len() != w * h * depth.bytes_per_pixel() {
+        return Err(Error::InvalidImage(format!(
+            "a {w}x{h} {}-bit RGB frame needs {} bytes, got {}",
+            depth.bits(),
+            w * h * depth.bytes_per_pixel(),
+            rgb.len()
+        )));
+    }
+    let fail = |e: png::EncodingError| Error::Decode {
+        what: "png encoder".into(),
+        reason: e.to_string(),
+    };
+    let mut out = Vec::new();
+    let mut enc = png::Encoder::new(&mut out, w as u32, h as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(match depth {
+        Depth::Eight => png::BitDepth::Eight,
+        Depth::Sixteen => png::BitDepth::Sixteen,
+    });
+    if fast {
+        enc.set_compression(png::Compression::Fast);
+    }
+    let mut wr = enc.write_header().map_err(fail)?;
+    wr.write_image_data(rgb).map_err(fail)?;
+    wr.finish().map_err(fail)?;
+    Ok(out)
+}
+
+/// Writes a frame as a PNG file of `depth` bits per sample.
+pub fn write_png_depth(img: &RgbImage, path: &Path, depth: Depth) -> Result<()> {
+    let bytes = match depth {
+        Depth::Eight => encode_png(img)?,
+        Depth::Sixteen => png_interleaved(&img.to_rgb16_be(), img.width, img.height, depth, false)?,
+    };
+    std::fs::write(path, bytes).map_err(|e| Error::io(path, e))
+}
+
 /// Encodes 8-bit RGB as JPEG (quality 90).
 pub fn encode_jpeg(img: &RgbImage) -> Result<Vec<u8>> {
     let buf = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.to_rgb8())
@@ -486,5 +608,32 @@ mod tests {
         assert_eq!(img.to_rgb8(), rgb);
         let back = decode(&encode_png(&img).unwrap(), "png").unwrap();
         assert_eq!(back.to_rgb8(), rgb);
+    }
+
+    /// A 16-bit source written at [`Depth::Sixteen`] reads back sample for sample; at 8 bits
+    /// it would lose the low byte.
+    #[test]
+    fn sixteen_bit_frames_round_trip_through_png() {
+        let rgb16 = image::ImageBuffer::<image::Rgb<u16>, _>::from_fn(5, 3, |x, y| {
+            image::Rgb([
+                (x * 13001 + y) as u16,
+                (y * 20001 + 7) as u16,
+                65535 - x as u16,
+            ])
+        });
+        let img = decode(&png_bytes(DynamicImage::ImageRgb16(rgb16.clone())), "rgb16").unwrap();
+        assert_eq!(Depth::keeping(img.source_bits), Depth::Sixteen);
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f.png");
+        write_png_depth(&img, &path, Depth::Sixteen).unwrap();
+        let back = image::open(&path).unwrap();
+        assert_eq!(back.color(), image::ColorType::Rgb16);
+        assert_eq!(back.to_rgb16().into_raw(), rgb16.into_raw());
+        write_png_depth(&img, &path, Depth::Eight).unwrap();
+        assert_eq!(image::open(&path).unwrap().color(), image::ColorType::Rgb8);
+        assert!(png_interleaved(&[0; 10], 5, 3, Depth::Sixteen, true).is_err());
+        assert_eq!(Depth::parse(" 16", "depth").unwrap(), Depth::Sixteen);
+        let e = Depth::parse("12", "depth").unwrap_err().to_string();
+        assert!(e.contains("depth") && e.contains("8 or 16"), "{e}");
     }
 }

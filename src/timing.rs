@@ -270,6 +270,8 @@ pub struct FramesJson {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub readout_us: Option<f64>,
     pub model: ModelInfo,
+    /// Bits per sample of the frame PNGs (8, or 16 when asked for: `--depth`, `depth=16`).
+    pub bits: u8,
     pub frames: Vec<FrameEntry>,
     /// How the pair's b2t image was resampled onto t2b before correction (a misaligned rig),
     /// if it was.
@@ -301,6 +303,7 @@ impl FramesJson {
             height,
             readout_us: timing.readout_us(),
             model,
+            bits: 8,
             frames,
             realigned: None,
         }

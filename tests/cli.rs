@@ -378,3 +378,59 @@ fn bench_times_the_geometric_path_on_a_given_pair() {
     let r = bench(&missing, &[]);
     assert_fails(&r, "nope.png");
 }
+
+/// 16-bit inputs give 16-bit frames by default, with the precision 8 bits would round away
+/// (a still scene: every frame is the input); `--depth 8` writes 8-bit ones.
+#[test]
+fn correct_keeps_sixteen_bit_inputs_sixteen_bit() {
+    let d = tempfile::tempdir().unwrap();
+    let (w, h) = (48u32, 40u32);
+    let src = image::ImageBuffer::<image::Rgb<u16>, _>::from_fn(w, h, |x, y| {
+        let v = |k: u32| (1000 + x * 811 + y * 997 + k * 3001 + (x * y * 37) % 251) as u16;
+        image::Rgb([v(0), v(1), v(2)])
+    });
+    let (a, b) = (d.path().join("a.png"), d.path().join("b.png"));
+    src.save(&a).unwrap();
+    src.save(&b).unwrap();
+    let run = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "correct",
+            "--t2b",
+            s(&a),
+            "--b2t",
+            s(&b),
+            "--out",
+            s(out),
+            "--method",
+            "geometric",
+            "--frames",
+            "3",
+        ];
+        args.extend_from_slice(extra);
+        let r = drsc(&args);
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        let json: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("frames.json")).unwrap())
+                .unwrap();
+        (
+            image::open(out.join("frame_001.png")).unwrap(),
+            json["bits"].clone(),
+        )
+    };
+    let (img, bits) = run(&d.path().join("deep"), &[]);
+    assert_eq!(bits, 16);
+    assert_eq!(img.color(), image::ColorType::Rgb16);
+    let got = img.to_rgb16().into_raw();
+    let want = src.into_raw();
+    let err: f64 = got
+        .iter()
+        .zip(&want)
+        .map(|(&g, &w)| (f64::from(g) - f64::from(w)).abs())
+        .sum::<f64>()
+        / want.len() as f64;
+    // 8 bits would be off by 64 levels of 65535 on average here.
+    assert!(err < 4.0, "mean error {err} of 65535");
+    let (img, bits) = run(&d.path().join("shallow"), &["--depth", "8"]);
+    assert_eq!(bits, 8);
+    assert_eq!(img.color(), image::ColorType::Rgb8);
+}

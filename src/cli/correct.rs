@@ -1,7 +1,7 @@
 //! `drsc correct`: one pair in, PNG frames + `frames.json` out.
 
 use super::model_args::ModelArgs;
-use super::values::MethodArg;
+use super::values::{DepthArg, MethodArg};
 use crate::imageio;
 use crate::infer::correct_in_stream;
 use crate::pair::RsPair;
@@ -35,6 +35,10 @@ pub struct CorrectArgs {
     /// to t2b before correction.
     #[arg(long, env = "DRSC_RIG")]
     pub rig: Option<PathBuf>,
+    /// Bits per sample of the frame PNGs: `auto` writes 16 when either input has more than 8
+    /// (16-bit PNG or TIFF, float TIFF), so their precision is not rounded away.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub depth: DepthArg,
 }
 
 /// How many frames, at which times. Exactly one of `--frames`, `--times`, `--fps`.
@@ -79,6 +83,7 @@ pub fn run(a: CorrectArgs) -> Result<()> {
     let timing = a.timing.spec()?;
     let t2b = imageio::read(&a.t2b)?;
     let mut b2t = imageio::read(&a.b2t)?;
+    let depth = a.depth.resolve(t2b.source_bits.max(b2t.source_bits));
     if let Some(path) = &a.rig {
         let rig = crate::rig::Rig::load(path)?;
         rig.check_size((b2t.width, b2t.height))?;
@@ -106,12 +111,18 @@ pub fn run(a: CorrectArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
     let mut json = FramesJson::new((w, h), &timing, info, &schedule.times);
     json.realigned = rig.realignment();
+    json.bits = depth.bits();
     for entry in &json.frames {
         let img = imageio::RgbImage::from_tensor(&frames.get(entry.index as i64))?;
-        imageio::write_png(&img, &a.out.join(&entry.file))?;
+        imageio::write_png_depth(&img, &a.out.join(&entry.file), depth)?;
     }
     let path = a.out.join("frames.json");
     std::fs::write(&path, json.to_json()).map_err(|e| Error::io(&path, e))?;
-    println!("wrote {} frames to {}", schedule.len(), a.out.display());
+    println!(
+        "wrote {} frames ({}-bit PNG) to {}",
+        schedule.len(),
+        depth.bits(),
+        a.out.display()
+    );
     Ok(())
 }

@@ -118,3 +118,30 @@ impl From<MethodArg> for Method {
         }
     }
 }
+
+/// Bits per sample of the frames `drsc correct` writes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum DepthArg {
+    /// 16-bit PNGs when either input has more than 8 bits per sample (16-bit PNG or TIFF,
+    /// float TIFF), else 8-bit: a deep source keeps its precision.
+    #[default]
+    Auto,
+    /// 8-bit PNGs.
+    #[value(name = "8")]
+    Eight,
+    /// 16-bit PNGs.
+    #[value(name = "16")]
+    Sixteen,
+}
+
+impl DepthArg {
+    /// The depth for inputs of `bits` per sample (the deeper of the two).
+    pub fn resolve(self, bits: u8) -> crate::imageio::Depth {
+        use crate::imageio::Depth;
+        match self {
+            Self::Auto => Depth::keeping(bits),
+            Self::Eight => Depth::Eight,
+            Self::Sixteen => Depth::Sixteen,
+        }
+    }
+}
