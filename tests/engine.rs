@@ -67,6 +67,7 @@ fn job(frames: usize, deadline: Option<Instant>) -> Job {
         deadline,
         method: None,
         rig_hint: None,
+        depth: Default::default(),
     }
 }
 

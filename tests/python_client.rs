@@ -364,6 +364,19 @@ except c.ApiError as e:
     let e = ok_json(&py_code(&code), "correct_pair with a malformed rig_session");
     assert_eq!(e["status"], 400, "{e}");
     assert!(e["message"].as_str().unwrap().contains("session"), "{e}");
+    // `depth=16` reaches the server: the frames come back as 16-bit PNGs.
+    let code = format!(
+        r#"
+import io, json, zipfile, drsc_client as c
+r = c.correct_pair({a:?}, {b:?}, url={url:?}, depth=16)
+print(json.dumps({{"bits": r.manifest["bits"], "frames": len(r.frames)}}))
+"#,
+        a = s(&a),
+        b = s(&b),
+        url = srv.http()
+    );
+    let e = ok_json(&py_code(&code), "correct_pair with depth=16");
+    assert_eq!(e["bits"], 16, "{e}");
 
     // The CLI: images of different sizes give exit 1 and the server's message.
     let small = dir.path().join("small.png");

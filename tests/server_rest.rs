@@ -1024,3 +1024,76 @@ async fn a_rest_session_pools_the_rigs_misalignment_over_its_pairs() {
     );
     s.stop().await;
 }
+
+/// `depth=16` answers 16-bit PNG frames (zip and json) that keep what a 16-bit source resolves
+/// (a still pair: every frame is the input, to well under one 8-bit level); without it the
+/// frames stay 8-bit; 8-bit previews and other depths are refused naming `depth`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn depth_16_keeps_a_sixteen_bit_pair_sixteen_bit() {
+    use base64::Engine;
+    let (w, h) = (48u32, 40u32);
+    let s = geometric_server(48).await;
+    let src = image::ImageBuffer::<image::Rgb<u16>, _>::from_fn(w, h, |x, y| {
+        let v = |k: u32| (900 + x * 811 + y * 997 + k * 3001 + (x * y * 37) % 251) as u16;
+        image::Rgb([v(0), v(1), v(2)])
+    });
+    let png16 = {
+        let mut c = std::io::Cursor::new(Vec::new());
+        image::DynamicImage::ImageRgb16(src.clone())
+            .write_to(&mut c, image::ImageFormat::Png)
+            .unwrap();
+        c.into_inner()
+    };
+    let post = |query: &'static str| {
+        client()
+            .post(s.url(&format!("/v1/correct?frames=3{query}")))
+            .multipart(form(png16.clone(), png16.clone()))
+            .send()
+    };
+    let mean_err = |img: &image::DynamicImage| {
+        let got = img.to_rgb16().into_raw();
+        got.iter()
+            .zip(src.as_raw())
+            .map(|(&g, &w)| (f64::from(g) - f64::from(w)).abs())
+            .sum::<f64>()
+            / got.len() as f64
+    };
+    let resp = post("&format=json&depth=16").await.unwrap();
+    assert_eq!(resp.status(), 200);
+    let v: serde_json::Value = resp.json().await.unwrap();
+    assert_eq!(v["bits"], 16, "{}", v["bits"]);
+    for f in v["frames"].as_array().expect("frames") {
+        let png = base64::engine::general_purpose::STANDARD
+            .decode(f["png_base64"].as_str().unwrap())
+            .unwrap();
+        let img = image::load_from_memory(&png).unwrap();
+        assert_eq!(img.color(), image::ColorType::Rgb16);
+        // 8 bits would be off by 64 levels of 65535 on average.
+        assert!(mean_err(&img) < 4.0, "{}", mean_err(&img));
+    }
+    let body = post("&format=zip&depth=16")
+        .await
+        .unwrap()
+        .bytes()
+        .await
+        .unwrap();
+    let mut zip = zip::ZipArchive::new(std::io::Cursor::new(body.to_vec())).unwrap();
+    let manifest: serde_json::Value =
+        serde_json::from_reader(zip.by_name("frames.json").unwrap()).unwrap();
+    assert_eq!(manifest["bits"], 16);
+    let mut png = Vec::new();
+    std::io::Read::read_to_end(&mut zip.by_name("frame_001.png").unwrap(), &mut png).unwrap();
+    assert_eq!(
+        image::load_from_memory(&png).unwrap().color(),
+        image::ColorType::Rgb16
+    );
+    // The default stays 8-bit, whatever the source.
+    let v: serde_json::Value = post("&format=json").await.unwrap().json().await.unwrap();
+    assert_eq!(v["bits"], 8);
+    for query in ["&format=gif&depth=16", "&format=json&depth=12"] {
+        let (status, _, message) = json_error(post(query).await.unwrap()).await;
+        assert_eq!(status, 400, "{query}");
+        assert!(message.contains("depth"), "{query}: {message}");
+    }
+    s.stop().await;
+}

@@ -212,7 +212,7 @@ class RestFrame:
 @dataclass
 class RestResult:
     """The frames of one pair and ``frames.json`` as the server wrote it (``manifest``:
-    width, height, readout_us, model, frames[{index, file, time, offset_us}])."""
+    width, height, readout_us, model, bits, frames[{index, file, time, offset_us}])."""
 
     manifest: dict
     frames: list
@@ -234,6 +234,7 @@ def correct_pair(
     method: Optional[str] = None,
     rig: Optional[Union[str, os.PathLike]] = None,
     rig_session: Optional[str] = None,
+    depth: Optional[int] = None,
 ) -> RestResult:
     """``POST {url}/v1/correct`` with parts ``t2b``, ``b2t`` (PNG, JPEG, TIFF, BMP or WebP paths or bytes) and
     the timing as form fields; reads the zip answer (``frame_NNN.png`` + ``frames.json``).
@@ -241,7 +242,8 @@ def correct_pair(
     server's); ``rig``: a rig.json path or text, or ``"none"`` (default the server's ``--rig``);
     ``rig_session``: an id of your choice (1-128 characters of ``A-Z a-z 0-9 - _ . :``, e.g. a
     UUID) shared by successive pairs of one rig, so that the server pools the rig's
-    misalignment over them (``manifest["realigned"]["pooled"]``).
+    misalignment over them (``manifest["realigned"]["pooled"]``); ``depth``: ``16`` for 16-bit
+    PNG frames (keeps what a 16-bit source resolves; ``manifest["bits"]``), default 8.
 
     Raises :class:`ApiError` with the server's code and message for any error answer."""
     a, b = _read(t2b, "t2b"), _read(b2t, "b2t")
@@ -254,6 +256,8 @@ def correct_pair(
         fields["rig"] = rig_text
     if rig_session is not None:
         fields["session"] = rig_session
+    if depth is not None:
+        fields["depth"] = str(depth)
     http = session or requests
     r = http.post(
         url.rstrip("/") + "/v1/correct",

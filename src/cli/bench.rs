@@ -237,6 +237,7 @@ fn engine_ms(factory: Factory, pair: &RsPair, times: &[f64], runs: usize) -> Res
     };
     let job = Job {
         rig_hint: None,
+        depth: crate::imageio::Depth::Eight,
         t2b: px(&pair.t2b)?,
         b2t: px(&pair.b2t)?,
         schedule: Schedule::from_times(times)?,

@@ -9,6 +9,7 @@ use super::queue::Entry;
 use super::stats::EngineMetrics;
 use super::{EngineError, Output, Timing};
 use crate::geometry::{self, SIZE_MULTIPLE};
+use crate::imageio::Depth;
 use crate::infer::correct::one_per_part;
 use crate::infer::{Correct, Prepared};
 use crate::pair::RsPair;
@@ -131,8 +132,9 @@ pub(crate) fn run_batch(
     };
     let total_units: usize = units.iter().sum();
     let mut rows: Vec<Vec<Tensor>> = entries.iter().map(|_| Vec::new()).collect();
-    // Correctors that render 8-bit frames themselves: the frames of each job, as they come.
-    let rgb8 = corrector.renders_rgb8();
+    // Correctors that render 8-bit frames themselves: the frames of each job, as they come
+    // (a batch with a 16-bit job takes the float path for all).
+    let rgb8 = corrector.renders_rgb8() && entries.iter().all(|e| e.job.depth == Depth::Eight);
     let mut bytes: Vec<Vec<Vec<u8>>> = entries.iter().map(|_| Vec::new()).collect();
     for chunk in plan {
         let now = Instant::now();
@@ -203,13 +205,18 @@ pub(crate) fn run_batch(
             }
             frames
         } else {
-            to_rgb8(&corrector.assemble(p, &rows[i], &e.job.schedule)?, h, w)?
+            let frames = corrector.assemble(p, &rows[i], &e.job.schedule)?;
+            match e.job.depth {
+                Depth::Eight => to_rgb8(&frames, h, w)?,
+                Depth::Sixteen => to_rgb16_be(&frames, h, w)?,
+            }
         };
         metrics.gs_frames.inc_by(frames.len() as u64);
         results[i] = Some(Ok(Output {
             width: w,
             height: h,
             frames,
+            depth: e.job.depth,
             times: e.job.schedule.times.clone(),
             timing: Timing {
                 queue_wait: started.saturating_duration_since(e.enqueued),
@@ -232,6 +239,28 @@ pub(crate) fn run_batch(
 /// calling thread's pool): libtorch's clamp, scale, round, cast and permute were five passes
 /// over the frames, a fifth of the geometric corrector's time per pair.
 pub fn to_rgb8(frames: &Tensor, h: usize, w: usize) -> Result<Vec<Vec<u8>>> {
+    interleave(frames, h, w, 1, |v, out| {
+        out[0] = crate::geometric::sample::to_byte(v)
+    })
+}
+
+/// `[N, 3, H, W]` RGB in [0, 1] → N interleaved 16-bit RGB buffers, big-endian (PNG's order),
+/// `round(65535·v)`, clamped.
+pub fn to_rgb16_be(frames: &Tensor, h: usize, w: usize) -> Result<Vec<Vec<u8>>> {
+    interleave(frames, h, w, 2, |v, out| {
+        out.copy_from_slice(&crate::imageio::to_u16(v).to_be_bytes())
+    })
+}
+
+/// `[N, 3, H, W]` → N interleaved RGB buffers of `bytes` per sample, each sample written by
+/// `put`.
+fn interleave(
+    frames: &Tensor,
+    h: usize,
+    w: usize,
+    bytes: usize,
+    put: impl Fn(f32, &mut [u8]) + Sync,
+) -> Result<Vec<Vec<u8>>> {
     use rayon::prelude::*;
     let s = frames.size();
     if s.len() != 4 || s[1] != 3 || s[2] as usize != h || s[3] as usize != w {
@@ -247,22 +276,24 @@ pub fn to_rgb8(frames: &Tensor, h: usize, w: usize) -> Result<Vec<Vec<u8>>> {
         .to_kind(Kind::Float)
         .contiguous()
         .f_copy_data(&mut planar, n * 3 * per)?;
-    let byte = crate::geometric::sample::to_byte;
-    let mut out: Vec<Vec<u8>> = (0..n).map(|_| vec![0u8; per * 3]).collect();
+    let px_bytes = 3 * bytes;
+    let mut out: Vec<Vec<u8>> = (0..n).map(|_| vec![0u8; per * px_bytes]).collect();
     crate::flow::par::install(|| {
         out.iter_mut()
             .zip(planar.chunks(3 * per))
             .for_each(|(rgb, src)| {
                 let (r, gb) = src.split_at(per);
                 let (g, b) = gb.split_at(per);
-                rgb.par_chunks_mut(3 * w.max(1))
+                rgb.par_chunks_mut(px_bytes * w.max(1))
                     .enumerate()
                     .for_each(|(y, row)| {
                         let o = y * w;
-                        for (x, px) in row.chunks_exact_mut(3).enumerate() {
-                            px[0] = byte(r[o + x]);
-                            px[1] = byte(g[o + x]);
-                            px[2] = byte(b[o + x]);
+                        for (x, px) in row.chunks_exact_mut(px_bytes).enumerate() {
+                            let (pr, pgb) = px.split_at_mut(bytes);
+                            let (pg, pb) = pgb.split_at_mut(bytes);
+                            put(r[o + x], pr);
+                            put(g[o + x], pg);
+                            put(b[o + x], pb);
                         }
                     });
             });
@@ -314,5 +345,18 @@ mod tests {
         }
         let bad = Tensor::zeros([1, 3, 4, 4], (Kind::Float, Device::Cpu));
         assert!(super::to_rgb8(&bad, 4, 5).is_err());
+        // 16 bits: two big-endian bytes a sample, round(65535·v).
+        let out = super::to_rgb16_be(&t, 2, 3).unwrap();
+        for n in 0..2 {
+            for i in 0..6 {
+                for c in 0..3 {
+                    let x = f64::from(v[n * 18 + c * 6 + i].clamp(0.0, 1.0));
+                    let got =
+                        u16::from_be_bytes([out[n][6 * i + 2 * c], out[n][6 * i + 2 * c + 1]]);
+                    assert_eq!(got, (x * 65535.0).round() as u16);
+                }
+            }
+        }
+        assert!(super::to_rgb16_be(&bad, 4, 5).is_err());
     }
 }

@@ -24,7 +24,7 @@ pub use stats::EngineMetrics;
 
 use crate::geometric::align::Misalignment;
 use crate::geometric::RigReport;
-use crate::imageio::Pixels;
+use crate::imageio::{Depth, Pixels};
 use crate::model_info::ModelInfo;
 use crate::schedule::Schedule;
 use serde::Serialize;
@@ -47,6 +47,8 @@ pub struct Job {
     /// ([`crate::geometric::RigTracker::hint`]): b2t is resampled by it before the per-pair
     /// step (correctors that realign the rig); `None` for a pair on its own.
     pub rig_hint: Option<Misalignment>,
+    /// Bits per sample of the frames it returns.
+    pub depth: Depth,
 }
 
 /// The frames of one job.
@@ -54,8 +56,11 @@ pub struct Job {
 pub struct Output {
     pub width: usize,
     pub height: usize,
-    /// `N` frames, each interleaved 8-bit RGB, `H·W·3` bytes, rows top to bottom.
+    /// `N` frames, each interleaved RGB, rows top to bottom: 8-bit (`H·W·3` bytes), or 16-bit
+    /// big-endian (`H·W·6` bytes, PNG's order) for [`Depth::Sixteen`].
     pub frames: Vec<Vec<u8>>,
+    /// Bits per sample of `frames` (the job's).
+    pub depth: Depth,
     /// Normalised scan time of each frame.
     pub times: Vec<f64>,
     pub timing: Timing,

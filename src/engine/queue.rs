@@ -312,6 +312,7 @@ mod tests {
             deadline: None,
             method: None,
             rig_hint: None,
+            depth: Default::default(),
         }
     }
 

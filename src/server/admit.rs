@@ -36,6 +36,8 @@ pub struct Submission {
     pub rig: Option<Arc<Rig>>,
     /// The stream's pooled rig misalignment ([`crate::geometric::RigTracker::hint`]).
     pub rig_hint: Option<Misalignment>,
+    /// Bits per sample of the frames.
+    pub depth: imageio::Depth,
 }
 
 /// A pair handed to the engine.
@@ -99,7 +101,8 @@ impl PixelBudget {
     pub fn reserve(&self, n: usize) -> Result<PixelPermit, ApiError> {
         if n > self.limit {
             return Err(ApiError::too_large(format!(
-                "the pair needs {n} pixels of working memory (W·H·(2 + frames)); this server \
+                "the pair needs {n} pixels of working memory (W·H·(2 + frames), 16-bit frames \
+                 counting twice); this server \
                  holds at most {} for all requests (--max-inflight-pixels)",
                 self.limit
             )));
@@ -198,9 +201,10 @@ pub async fn admit(state: &AppState, s: Submission) -> Result<Admitted, ApiError
         )));
     }
     let schedule = s.timing.schedule(h)?;
-    let permit = state
-        .budget
-        .reserve(w.saturating_mul(h).saturating_mul(n.saturating_add(2)))?;
+    let permit = state.budget.reserve(w.saturating_mul(h).saturating_mul(
+        // 16-bit frames hold twice the bytes: each counts as two.
+        (n * usize::from(s.depth.bits() / 8)).saturating_add(2),
+    ))?;
     let t = Instant::now();
     let (t2b, b2t, rig) = (s.t2b, s.b2t, s.rig);
     // Both images at once, b2t on a scoped thread: the pair's latency pays for one decode, not
@@ -233,6 +237,7 @@ pub async fn admit(state: &AppState, s: Submission) -> Result<Admitted, ApiError
         deadline: Some(s.deadline),
         method: s.method,
         rig_hint: s.rig_hint,
+        depth: s.depth,
     })?;
     Ok(Admitted {
         ticket,

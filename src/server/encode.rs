@@ -1,6 +1,7 @@
 //! Response formats of `POST /v1/correct`: zip (default), multipart/mixed, APNG, GIF, JSON.
 
 use crate::engine::Output;
+use crate::imageio::Depth;
 use crate::timing::{FrameEntry, FramesJson};
 use crate::{Error, Result};
 use base64::Engine as _;
@@ -102,21 +103,27 @@ fn enc_err(what: &'static str, e: impl std::fmt::Display) -> EncodeError {
 
 /// One frame (interleaved RGB8) as PNG, fast compression.
 pub fn png_frame(rgb: &[u8], w: usize, h: usize) -> EncodeResult<Vec<u8>> {
-    let mut out = Vec::new();
-    let mut enc = png::Encoder::new(&mut out, w as u32, h as u32);
-    enc.set_color(png::ColorType::Rgb);
-    enc.set_depth(png::BitDepth::Eight);
-    enc.set_compression(png::Compression::Fast);
-    let mut wr = enc.write_header().map_err(|e| enc_err("png encoder", e))?;
-    wr.write_image_data(rgb)
-        .map_err(|e| enc_err("png encoder", e))?;
-    wr.finish().map_err(|e| enc_err("png encoder", e))?;
-    Ok(out)
+    png_frame_of(rgb, w, h, Depth::Eight)
 }
 
-/// Every frame of `out` as PNG ([`par_frames`]).
+/// One frame of `depth` (interleaved RGB; 16-bit big-endian) as PNG, fast compression.
+fn png_frame_of(rgb: &[u8], w: usize, h: usize, depth: Depth) -> EncodeResult<Vec<u8>> {
+    crate::imageio::png_interleaved(rgb, w, h, depth, true).map_err(|e| enc_err("png encoder", e))
+}
+
+/// Every frame of `out` as PNG of its depth ([`par_frames`]).
 pub fn png_frames(out: &Output) -> EncodeResult<Vec<Vec<u8>>> {
-    par_frames(&out.frames, |rgb| png_frame(rgb, out.width, out.height))
+    par_frames(&out.frames, |rgb| {
+        png_frame_of(rgb, out.width, out.height, out.depth)
+    })
+}
+
+/// The 8-bit previews (APNG, GIF) refuse 16-bit frames (the API asks for PNG frames first).
+fn eight_bit(out: &Output, what: &'static str) -> EncodeResult<()> {
+    match out.depth {
+        Depth::Eight => Ok(()),
+        Depth::Sixteen => Err(enc_err(what, "16-bit frames (an 8-bit preview format)")),
+    }
 }
 
 /// `encode` of every frame, in order, in parallel on scoped threads, one per available core at
@@ -192,6 +199,7 @@ pub fn encode(out: &Output, manifest: &FramesJson, format: Format) -> EncodeResu
                 #[serde(skip_serializing_if = "Option::is_none")]
                 readout_us: Option<f64>,
                 model: &'a crate::model_info::ModelInfo,
+                bits: u8,
                 frames: Vec<JsonFrame<'a>>,
                 #[serde(skip_serializing_if = "Option::is_none")]
                 realigned: Option<crate::geometry::Realignment>,
@@ -211,6 +219,7 @@ pub fn encode(out: &Output, manifest: &FramesJson, format: Format) -> EncodeResu
                 height: h,
                 readout_us: manifest.readout_us,
                 model: &manifest.model,
+                bits: manifest.bits,
                 frames,
                 realigned: manifest.realigned,
             })
@@ -269,6 +278,7 @@ fn multipart_body(out: &Output, manifest: &FramesJson, boundary: &str) -> Encode
 const PREVIEW_DELAY_MS: u16 = 100;
 
 fn apng_body(out: &Output) -> EncodeResult<Vec<u8>> {
+    eight_bit(out, "apng")?;
     let mut buf = Vec::new();
     let mut enc = png::Encoder::new(&mut buf, out.width as u32, out.height as u32);
     enc.set_color(png::ColorType::Rgb);
@@ -288,6 +298,7 @@ fn apng_body(out: &Output) -> EncodeResult<Vec<u8>> {
 
 fn gif_body(out: &Output) -> EncodeResult<Vec<u8>> {
     use image::codecs::gif::{GifEncoder, Repeat};
+    eight_bit(out, "gif")?;
     let mut buf = Vec::new();
     {
         let mut enc = GifEncoder::new_with_speed(&mut buf, 10);
@@ -345,6 +356,7 @@ mod tests {
     #[test]
     fn png_frames_keep_order_and_content() {
         use crate::engine::{Output, Timing};
+        use crate::imageio::Depth;
         let (w, h) = (5usize, 3usize);
         let frames: Vec<Vec<u8>> = (0..7u8)
             .map(|k| {
@@ -357,6 +369,7 @@ mod tests {
             width: w,
             height: h,
             frames: frames.clone(),
+            depth: Depth::Eight,
             times: (0..7).map(|k| k as f64 / 6.0).collect(),
             timing: Timing::default(),
             rig: Default::default(),
@@ -371,8 +384,26 @@ mod tests {
         let none = Output {
             frames: vec![],
             times: vec![],
-            ..out
+            ..out.clone()
         };
         assert!(super::png_frames(&none).unwrap().is_empty());
+        // 16-bit frames: 16-bit PNGs of the same samples; no 8-bit preview of them.
+        let deep = Output {
+            frames: frames.iter().map(|f| f.repeat(2)).collect(),
+            depth: Depth::Sixteen,
+            ..out.clone()
+        };
+        for (png, f) in super::png_frames(&deep).unwrap().iter().zip(&deep.frames) {
+            let img = image::load_from_memory(png).unwrap();
+            assert_eq!(img.color(), image::ColorType::Rgb16);
+            let be: Vec<u8> = img
+                .to_rgb16()
+                .into_raw()
+                .iter()
+                .flat_map(|v| v.to_be_bytes())
+                .collect();
+            assert_eq!(&be, f);
+        }
+        assert!(super::apng_body(&deep).is_err() && super::gif_body(&deep).is_err());
     }
 }

@@ -6,6 +6,7 @@ use super::options::{parse_method, RigChoice};
 use super::rig_sessions::parse_session;
 use super::{ApiError, AppState};
 use crate::engine::{EngineError, EngineInfo};
+use crate::imageio::Depth;
 use crate::timing::{parse_times, FramesJson, Names, RawTiming};
 use axum::error_handling::HandleErrorLayer;
 use axum::extract::multipart::{Multipart, MultipartError, MultipartRejection};
@@ -80,6 +81,9 @@ pub struct CorrectParams {
     /// (`frames.json` `realigned.pooled`). Sessions are forgotten after 15 minutes without a
     /// request.
     session: Option<String>,
+    /// Bits per sample of the frame PNGs: 8 (default) or 16 (zip, multipart, json; keeps what
+    /// a 16-bit PNG or TIFF source resolves; `frames.json` `bits`).
+    depth: Option<u8>,
 }
 
 /// Parameters as given, before validation.
@@ -90,6 +94,7 @@ struct RawParams {
     method: Option<Option<String>>,
     rig: Option<RigChoice>,
     session: Option<String>,
+    depth: Option<Depth>,
 }
 
 fn parse_num<T: std::str::FromStr>(name: &str, v: &str) -> Result<T, ApiError> {
@@ -110,6 +115,7 @@ impl RawParams {
             "method" if self.method.is_none() => self.method = Some(parse_method(value)?),
             "rig" if self.rig.is_none() => self.rig = Some(RigChoice::parse(value)?),
             "session" if self.session.is_none() => self.session = Some(parse_session(value)?),
+            "depth" if self.depth.is_none() => self.depth = Some(Depth::parse(value, name)?),
             // The API token (read by the auth layer), accepted here as a query parameter only.
             "token" if from_query => {}
             n if PARAMS.contains(&n) => return Err(dup()),
@@ -120,7 +126,7 @@ impl RawParams {
 }
 
 /// The parameters of `POST /v1/correct` besides the image parts.
-const PARAMS: [&str; 8] = [
+const PARAMS: [&str; 9] = [
     "frames",
     "times",
     "fps",
@@ -129,6 +135,7 @@ const PARAMS: [&str; 8] = [
     "method",
     "rig",
     "session",
+    "depth",
 ];
 
 fn unknown_param(name: &str) -> ApiError {
@@ -283,6 +290,13 @@ async fn handle(
                 .unwrap_or("*/*"),
         ),
     };
+    let depth = params.depth.unwrap_or_default();
+    if depth == Depth::Sixteen && matches!(format, Format::Apng | Format::Gif) {
+        return Err(ApiError::bad_request(format!(
+            "depth 16 needs PNG frames (format zip, multipart or json); {} previews are 8-bit",
+            format.content_type()
+        )));
+    }
     let timing = std::mem::take(&mut params.timing).validate(Names::API)?;
     let method = params.method.flatten();
     let rig = params
@@ -308,6 +322,7 @@ async fn handle(
             method: method.clone(),
             rig: rig.clone(),
             rig_hint,
+            depth,
         },
     )
     .await?;
@@ -321,6 +336,7 @@ async fn handle(
     let method_name = model.method.clone();
     let mut manifest = FramesJson::new((out.width, out.height), &timing, model, &out.times);
     manifest.realigned = out.rig.realignment();
+    manifest.bits = out.depth.bits();
     let t = Instant::now();
     let (out, encoded) = tokio::task::spawn_blocking(move || {
         let e = encode::encode(&out, &manifest, format);

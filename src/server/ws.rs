@@ -121,6 +121,9 @@ enum Stage {
 }
 
 /// What [`Session::poll_progress`] found a pair's stage ready for.
+// A value that lives for one poll, on the stack; boxing the engine's output would cost an
+// allocation per pair for nothing.
+#[allow(clippy::large_enum_variant)]
 enum Step {
     Admitted(Result<Admitted, ApiError>),
     Ran(Result<Output, EngineError>),
@@ -681,6 +684,7 @@ impl Session {
             method: cfg.method.clone(),
             rig: cfg.rig.clone(),
             rig_hint: self.rig.hint(),
+            depth: crate::imageio::Depth::Eight,
         };
         let fut = async move { admit(&state, sub).await };
         let pending = Pending {

@@ -359,6 +359,7 @@ pub fn correct_video(
                 (Some(a), Some(b)) => {
                     let job = Job {
                         rig_hint: tracker.hint(),
+                        depth: crate::imageio::Depth::Eight,
                         t2b: Pixels::from_rgb8(w, h, a)?,
                         b2t: align_b2t(job.rig.as_ref(), b, w, h)?,
                         schedule: schedule.clone(),

@@ -43,6 +43,7 @@ impl Infer for FakeEngine {
                 width: w,
                 height: h,
                 frames,
+                depth: Default::default(),
                 times,
                 timing: Timing::default(),
                 rig: Default::default(),

@@ -234,7 +234,6 @@ impl TestServer {
     }
 }
 
-/// A PNG of `w`x`h` with a pattern depending on `seed`.
 /// A ready server with the geometric corrector, taking pairs up to `side × side`.
 pub async fn geometric_server(side: usize) -> TestServer {
     let mut o = Opts {
@@ -257,6 +256,7 @@ pub fn shifted_rig(side: usize, dx: f64) -> drsc::rig::Rig {
     rig
 }
 
+/// A PNG of `w`x`h` with a pattern depending on `seed`.
 pub fn png(w: u32, h: u32, seed: u32) -> Vec<u8> {
     let img = image::RgbImage::from_fn(w, h, |x, y| {
         image::Rgb([
