@@ -623,3 +623,82 @@ fn correct_video_pools_a_drifted_rigs_offset_and_reports_it() {
     let tx = m["rig_misalignment"]["tx"].as_f64().unwrap();
     assert!((tx.abs() - 1.0).abs() < 0.2, "{}", m["rig_misalignment"]);
 }
+
+/// `src` re-encoded by ffmpeg as FFV1 with 16-bit planes (what a 10–16-bit camera recording
+/// converted losslessly gives).
+fn deep_copy(src: &Path, dst: &Path) {
+    let st = Command::new(drsc::video::ffmpeg_bin())
+        .args(["-nostdin", "-v", "error", "-y", "-i", s(src)])
+        .args([
+            "-c:v",
+            "ffv1",
+            "-level",
+            "3",
+            "-pix_fmt",
+            "gbrp16le",
+            s(dst),
+        ])
+        .status()
+        .unwrap();
+    assert!(st.success(), "ffmpeg could not write {}", dst.display());
+}
+
+/// A 16-bit source gives 16-bit GS frames where the output holds them (PNG frames, FFV1) —
+/// the same correction as at 8 bits, with the precision 8 bits round away — and 8-bit H.264,
+/// which refuses `--depth 16` by name.
+#[test]
+fn correct_video_keeps_a_deep_source_deep() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = clip(dir.path(), "v", small(2));
+    let (t2b, b2t) = (dir.path().join("t2b16.mkv"), dir.path().join("b2t16.mkv"));
+    deep_copy(&v.join("t2b.mkv"), &t2b);
+    deep_copy(&v.join("b2t.mkv"), &b2t);
+    assert_eq!(probe(&t2b).unwrap().bits, 16);
+    let run = |out: &str, extra: &[&str]| {
+        let mut args = vec![
+            "correct-video",
+            "--t2b",
+            s(&t2b),
+            "--b2t",
+            s(&b2t),
+            "--out",
+            out,
+        ];
+        args.extend_from_slice(&["--frames", "3", "--method", "geometric"]);
+        args.extend_from_slice(extra);
+        drsc(&args)
+    };
+    let deep = dir.path().join("deep");
+    ok(&run(&format!("{}/", deep.display()), &[]));
+    assert_eq!(json(&deep.join("frames.json"))["bits"], 16);
+    let shallow = dir.path().join("shallow");
+    ok(&run(&format!("{}/", shallow.display()), &["--depth", "8"]));
+    assert_eq!(json(&shallow.join("frames.json"))["bits"], 8);
+    let mut fine = 0usize;
+    for k in 0..6 {
+        let name = format!("frame_{k:06}.png");
+        let a = image::open(deep.join(&name)).unwrap();
+        assert_eq!(a.color(), image::ColorType::Rgb16, "{name}");
+        let b = image::open(shallow.join(&name))
+            .unwrap()
+            .to_rgb8()
+            .into_raw();
+        let a = a.to_rgb16().into_raw();
+        fine += a.iter().filter(|&&x| x % 257 != 0).count();
+        for (x, y) in a.iter().zip(&b) {
+            assert!(
+                (f64::from(*x) / 257.0 - f64::from(*y)).abs() <= 0.51,
+                "{name}"
+            );
+        }
+    }
+    assert!(fine > 1000, "only {fine} samples between the 8-bit levels");
+    let mkv = dir.path().join("gs16.mkv");
+    ok(&run(s(&mkv), &["--codec", "ffv1"]));
+    assert_eq!(probe(&mkv).unwrap().bits, 16);
+    let mp4 = dir.path().join("gs.mp4");
+    ok(&run(s(&mp4), &[]));
+    assert_eq!(json(&dir.path().join("gs.frames.json"))["bits"], 8);
+    let e = error_line(&run(s(&mp4), &["--depth", "16"]));
+    assert!(e.contains("16-bit") && e.contains("ffv1"), "{e}");
+}

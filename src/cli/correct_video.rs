@@ -1,7 +1,7 @@
 //! `drsc correct-video`: two RS videos → a GS video (or PNG frames), through the engine.
 
 use super::model_args::ModelArgs;
-use super::values::MethodArg;
+use super::values::{DepthArg, MethodArg};
 use crate::engine::{Engine, EngineConfig, EngineMetrics, Factory, Hooks, Infer};
 use crate::video::Codec;
 use crate::video_correct::{correct_video, FramesPerPair, VideoJob, VideoOutput};
@@ -71,6 +71,10 @@ pub struct CorrectVideoArgs {
     /// Also write the run's summary (pairs, frames, fps, peak memory) as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Bits per sample of the GS frames: `auto` keeps a 10-, 12- or 16-bit source at 16 bits
+    /// where the output holds them (PNG frames, `--codec ffv1` or `png`; H.264 is 8-bit).
+    #[arg(long, value_enum, default_value = "auto")]
+    pub depth: DepthArg,
 }
 
 impl CorrectVideoArgs {
@@ -108,6 +112,7 @@ impl CorrectVideoArgs {
             offset_frames: self.offset_frames,
             window: self.window,
             rig: self.rig.as_deref().map(crate::rig::Rig::load).transpose()?,
+            depth: self.depth.fixed(),
         })
     }
 

@@ -119,7 +119,7 @@ impl From<MethodArg> for Method {
     }
 }
 
-/// Bits per sample of the frames `drsc correct` writes.
+/// Bits per sample of the frames `drsc correct` and `drsc correct-video` write.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum DepthArg {
     /// 16-bit PNGs when either input has more than 8 bits per sample (16-bit PNG or TIFF,
@@ -135,6 +135,14 @@ pub enum DepthArg {
 }
 
 impl DepthArg {
+    /// The depth asked for; `None` for `auto`.
+    pub fn fixed(self) -> Option<crate::imageio::Depth> {
+        match self {
+            Self::Auto => None,
+            other => Some(other.resolve(8)),
+        }
+    }
+
     /// The depth for inputs of `bits` per sample (the deeper of the two).
     pub fn resolve(self, bits: u8) -> crate::imageio::Depth {
         use crate::imageio::Depth;

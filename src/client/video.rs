@@ -51,17 +51,19 @@ pub struct VideoStreamSummary {
     pub errors: Vec<String>,
 }
 
-fn png(rgb: &[u8], w: usize, h: usize) -> Result<Vec<u8>> {
-    use image::ImageEncoder;
-    let mut out = Vec::new();
-    image::codecs::png::PngEncoder::new_with_quality(
-        &mut out,
-        image::codecs::png::CompressionType::Fast,
-        image::codecs::png::FilterType::Sub,
-    )
-    .write_image(rgb, w as u32, h as u32, image::ExtendedColorType::Rgb8)
-    .map_err(|e| Error::Video(format!("encoding a frame as PNG: {e}")))?;
-    Ok(out)
+/// A decoded video frame as PNG, at its depth (a 10- or 12-bit source's frames go up as
+/// 16-bit PNGs, so the server corrects them at full precision).
+fn png(px: &crate::imageio::Pixels) -> Result<Vec<u8>> {
+    use crate::imageio::{png_interleaved, Depth, Samples};
+    let (w, h) = (px.width, px.height);
+    match &px.samples {
+        Samples::U8(rgb) => png_interleaved(rgb, w, h, Depth::Eight, true),
+        Samples::U16(v) => {
+            let be: Vec<u8> = v.iter().flat_map(|s| s.to_be_bytes()).collect();
+            png_interleaved(&be, w, h, Depth::Sixteen, true)
+        }
+    }
+    .map_err(|e| Error::Video(format!("encoding a frame as PNG: {e}")))
 }
 
 /// Streams the two videos to `url` and writes the GS video.
@@ -100,14 +102,14 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
     let mut seq = 0u64;
     let source = std::iter::from_fn(|| {
         let pair = (|| -> Result<Option<PairBytes>> {
-            let (Some(a), Some(b)) = (t2b.next_frame()?, b2t.next_frame()?) else {
+            let (Some(a), Some(b)) = (t2b.next_pixels()?, b2t.next_pixels()?) else {
                 return Ok(None);
             };
             let p = PairBytes {
                 seq,
                 capture_ts_ns: (seq as f64 * period_ns).round() as i64,
-                t2b: png(&a, w, h)?,
-                b2t: png(&b, w, h)?,
+                t2b: png(&a)?,
+                b2t: png(&b)?,
             };
             seq += 1;
             Ok(Some(p))

@@ -2,19 +2,23 @@
 
 use super::probe::{probe, VideoInfo};
 use super::process::{ffmpeg_bin, Proc};
+use crate::imageio::{Depth, Pixels, Samples};
 use crate::{Error, Result};
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{ChildStdout, Stdio};
 
-/// Streams the frames of a video's first video stream as interleaved 8-bit RGB, one at a time
-/// (nothing but the frame being read is held in memory; the pipe buffers at most a few).
+/// Streams the frames of a video's first video stream as interleaved RGB, one at a time
+/// (nothing but the frame being read is held in memory; the pipe buffers at most a few): 8-bit,
+/// or 16-bit little-endian (`rgb48le`) for a source of more than 8 bits per sample, so that a
+/// 10- or 12-bit camera's precision reaches the corrector.
 pub struct Decoder {
     path: PathBuf,
     pub info: VideoInfo,
     proc: Option<Proc>,
     out: Option<ChildStdout>,
     frame_bytes: usize,
+    deep: bool,
 }
 
 impl std::fmt::Debug for Decoder {
@@ -35,6 +39,7 @@ impl Decoder {
     /// [`Error::Video`] when ffmpeg/ffprobe are missing or the file is not a readable video.
     pub fn open(path: &Path, start: Option<f64>, duration: Option<f64>) -> Result<Self> {
         let info = probe(path)?;
+        let deep = info.bits > 8;
         let mut args: Vec<String> = vec!["-nostdin".into(), "-v".into(), "error".into()];
         if let Some(s) = start.filter(|s| *s > 0.0) {
             args.extend(["-ss".into(), format!("{s}")]);
@@ -52,7 +57,7 @@ impl Decoder {
                 "-f",
                 "rawvideo",
                 "-pix_fmt",
-                "rgb24",
+                if deep { "rgb48le" } else { "rgb24" },
                 "-",
             ]
             .map(String::from),
@@ -62,14 +67,46 @@ impl Decoder {
         let out = proc.child.stdout.take();
         Ok(Self {
             path: path.to_path_buf(),
-            frame_bytes: info.width * info.height * 3,
+            frame_bytes: info.width * info.height * if deep { 6 } else { 3 },
+            deep,
             info,
             proc: Some(proc),
             out,
         })
     }
 
-    /// The next frame (`H·W·3` bytes, rows top to bottom), `None` at the end of the stream.
+    /// The next frame as [`Pixels`] (8- or 16-bit samples, as decoded), `None` at the end.
+    ///
+    /// # Errors
+    /// As [`Decoder::next_frame`].
+    pub fn next_pixels(&mut self) -> Result<Option<Pixels>> {
+        let (w, h) = (self.info.width, self.info.height);
+        Ok(match self.next_frame()? {
+            None => None,
+            Some(raw) if self.deep => Some(Pixels {
+                width: w,
+                height: h,
+                samples: Samples::U16(
+                    raw.chunks_exact(2)
+                        .map(|b| u16::from_le_bytes([b[0], b[1]]))
+                        .collect(),
+                ),
+            }),
+            Some(raw) => Some(Pixels::from_rgb8(w, h, raw)?),
+        })
+    }
+
+    /// Bits per sample of the decoded frames: 16 for a deep source, else 8.
+    pub fn depth(&self) -> Depth {
+        if self.deep {
+            Depth::Sixteen
+        } else {
+            Depth::Eight
+        }
+    }
+
+    /// The next frame's raw bytes (`H·W·3`, or `H·W·6` little-endian for a deep source; rows
+    /// top to bottom), `None` at the end of the stream.
     ///
     /// # Errors
     /// [`Error::Video`] when ffmpeg fails (with its message) or the stream ends inside a frame.

@@ -2,6 +2,7 @@
 
 use super::probe::Rational;
 use super::process::{ffmpeg_bin, Proc};
+use crate::imageio::Depth;
 use crate::{Error, Result};
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -38,8 +39,14 @@ impl Codec {
         }
     }
 
+    /// Whether the codec stores 16-bit samples (FFV1 and PNG; H.264 here is 8-bit).
+    pub fn holds_16_bit(self) -> bool {
+        self != Codec::H264
+    }
+
     /// ffmpeg output options.
-    fn args(self, crf: u8, (w, h): (usize, usize), mp4: bool) -> Vec<String> {
+    fn args(self, crf: u8, (w, h): (usize, usize), mp4: bool, depth: Depth) -> Vec<String> {
+        let deep = depth == Depth::Sixteen;
         let mut a: Vec<String> = match self {
             Codec::H264 => vec![
                 "-c:v".into(),
@@ -51,12 +58,24 @@ impl Codec {
                 "-pix_fmt".into(),
                 "yuv420p".into(),
             ],
-            Codec::Ffv1 => ["-c:v", "ffv1", "-level", "3", "-pix_fmt", "bgr0"]
-                .map(String::from)
-                .to_vec(),
-            Codec::Png => ["-c:v", "png", "-pix_fmt", "rgb24"]
-                .map(String::from)
-                .to_vec(),
+            Codec::Ffv1 => [
+                "-c:v",
+                "ffv1",
+                "-level",
+                "3",
+                "-pix_fmt",
+                if deep { "gbrp16le" } else { "bgr0" },
+            ]
+            .map(String::from)
+            .to_vec(),
+            Codec::Png => [
+                "-c:v",
+                "png",
+                "-pix_fmt",
+                if deep { "rgb48be" } else { "rgb24" },
+            ]
+            .map(String::from)
+            .to_vec(),
         };
         // 4:2:0 needs even sides: pad one black row/column rather than rescale.
         if self == Codec::H264 && (w % 2 == 1 || h % 2 == 1) {
@@ -89,18 +108,41 @@ impl std::fmt::Debug for Encoder {
 }
 
 impl Encoder {
-    /// Starts ffmpeg writing `path` (overwritten) at `fps`, `width`×`height` RGB input.
+    /// Starts ffmpeg writing `path` (overwritten) at `fps`, `width`×`height` 8-bit RGB input.
     ///
     /// # Errors
     /// [`Error::InvalidArgument`] for a codec the container cannot hold or a CRF above 51,
     /// [`Error::Video`] when ffmpeg is missing.
     pub fn create(
         path: &Path,
-        (width, height): (usize, usize),
+        size: (usize, usize),
         fps: Rational,
         codec: Codec,
         crf: u8,
     ) -> Result<Self> {
+        Self::create_with_depth(path, size, fps, codec, crf, Depth::Eight)
+    }
+
+    /// [`Encoder::create`] for frames of `depth`: 16-bit frames are big-endian `rgb48be`
+    /// (the engine's [`crate::engine::Output`]) and stored at 16 bits (FFV1 `gbrp16le`, PNG
+    /// `rgb48be`).
+    ///
+    /// # Errors
+    /// As [`Encoder::create`]; [`Error::InvalidArgument`] for 16 bits with H.264.
+    pub fn create_with_depth(
+        path: &Path,
+        (width, height): (usize, usize),
+        fps: Rational,
+        codec: Codec,
+        crf: u8,
+        depth: Depth,
+    ) -> Result<Self> {
+        if depth == Depth::Sixteen && !codec.holds_16_bit() {
+            return Err(Error::InvalidArgument(format!(
+                "{}: 16-bit frames need --codec ffv1 or png (h264 is 8-bit here)",
+                path.display()
+            )));
+        }
         let ext = path
             .extension()
             .map(|e| e.to_string_lossy().to_ascii_lowercase())
@@ -126,8 +168,12 @@ impl Encoder {
         if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
         }
+        let input = match depth {
+            Depth::Eight => "rgb24",
+            Depth::Sixteen => "rgb48be",
+        };
         let mut args: Vec<String> = [
-            "-nostdin", "-v", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24",
+            "-nostdin", "-v", "error", "-y", "-f", "rawvideo", "-pix_fmt", input,
         ]
         .map(String::from)
         .to_vec();
@@ -139,7 +185,7 @@ impl Encoder {
             "-i".into(),
             "-".into(),
         ]);
-        args.extend(codec.args(crf, (width, height), ext == "mp4" || ext == "mov"));
+        args.extend(codec.args(crf, (width, height), ext == "mp4" || ext == "mov", depth));
         args.push(path.display().to_string());
         let bin = ffmpeg_bin();
         let mut proc = Proc::spawn(&bin, &args, Stdio::piped(), Stdio::null())?;
@@ -148,12 +194,12 @@ impl Encoder {
             path: path.to_path_buf(),
             proc: Some(proc),
             stdin,
-            frame_bytes: width * height * 3,
+            frame_bytes: width * height * depth.bytes_per_pixel(),
             written: 0,
         })
     }
 
-    /// Appends one frame (`H·W·3` bytes of interleaved RGB).
+    /// Appends one frame (interleaved RGB: `H·W·3` bytes, or `H·W·6` big-endian at 16 bits).
     ///
     /// # Errors
     /// [`Error::InvalidImage`] for a frame of another size; [`Error::Video`] when ffmpeg has

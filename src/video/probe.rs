@@ -82,6 +82,9 @@ pub struct VideoInfo {
     /// Frames in the stream (packets counted by ffprobe).
     pub frames: u64,
     pub codec: String,
+    /// Bits per sample of the decoded pictures (8; 10, 12 or 16 for deep sources such as
+    /// `yuv420p10le` or FFV1 `gbrp16le`), from `bits_per_raw_sample`, else the pixel format.
+    pub bits: u8,
 }
 
 #[derive(serde::Deserialize)]
@@ -99,6 +102,36 @@ struct ProbeStream {
     avg_frame_rate: Option<String>,
     nb_read_packets: Option<String>,
     nb_frames: Option<String>,
+    pix_fmt: Option<String>,
+    bits_per_raw_sample: Option<String>,
+}
+
+/// Bits per sample of an ffmpeg pixel format name: the depth it states (`yuv420p10le` 10,
+/// `gbrp16le` and `gray16be` 16, `rgb48be` and `rgba64le` 16, `p010le` 10), else 8 (`nv12`,
+/// `nv16`, `rgb24` name chroma layouts or bits per pixel, not per sample).
+fn pix_fmt_bits(name: &str) -> u8 {
+    let n = name.trim_end_matches("le").trim_end_matches("be");
+    if ["rgb48", "bgr48", "rgba64", "bgra64"]
+        .iter()
+        .any(|p| n.starts_with(p))
+    {
+        return 16;
+    }
+    if n.starts_with("nv") {
+        return if n == "nv20" { 10 } else { 8 };
+    }
+    let digits = n.len() - n.trim_end_matches(|c: char| c.is_ascii_digit()).len();
+    let tail = &n[n.len() - digits..];
+    // Semi-planar p010 / p016 / p210 / p416: the last two digits.
+    let tail = if n.len() == 4 && n.starts_with('p') {
+        &tail[1..]
+    } else {
+        tail
+    };
+    match tail.parse::<u8>() {
+        Ok(b) if (9..=16).contains(&b) => b,
+        _ => 8,
+    }
 }
 
 /// Probes the first video stream of `path` (any container ffmpeg reads).
@@ -120,7 +153,8 @@ pub fn probe(path: &Path) -> Result<VideoInfo> {
         "v:0",
         "-count_packets",
         "-show_entries",
-        "stream=codec_name,width,height,r_frame_rate,avg_frame_rate,nb_read_packets,nb_frames",
+        "stream=codec_name,width,height,r_frame_rate,avg_frame_rate,nb_read_packets,nb_frames,\
+         pix_fmt,bits_per_raw_sample",
         "-of",
         "json",
     ]
@@ -161,12 +195,19 @@ fn parse(json: &str) -> std::result::Result<VideoInfo, String> {
         .flatten()
         .find_map(|n| n.parse::<u64>().ok())
         .unwrap_or(0);
+    let bits = s
+        .bits_per_raw_sample
+        .as_deref()
+        .and_then(|b| b.parse::<u8>().ok())
+        .filter(|b| (1..=32).contains(b))
+        .unwrap_or_else(|| s.pix_fmt.as_deref().map_or(8, pix_fmt_bits));
     Ok(VideoInfo {
         width,
         height,
         fps,
         frames,
         codec: s.codec_name.unwrap_or_default(),
+        bits,
     })
 }
 
@@ -205,7 +246,27 @@ mod tests {
         let j = r#"{"streams":[{"codec_name":"h264","width":64,"height":48,
             "r_frame_rate":"30/1","avg_frame_rate":"30/1","nb_read_packets":"12"}]}"#;
         let v = parse(j).unwrap();
-        assert_eq!((v.width, v.height, v.frames), (64, 48, 12));
+        assert_eq!((v.width, v.height, v.frames, v.bits), (64, 48, 12, 8));
+        let deep = r#"{"streams":[{"width":64,"height":48,"r_frame_rate":"30/1",
+            "pix_fmt":"yuv420p10le","bits_per_raw_sample":"10"}]}"#;
+        assert_eq!(parse(deep).unwrap().bits, 10);
+        let deep = r#"{"streams":[{"width":64,"height":48,"r_frame_rate":"30/1",
+            "pix_fmt":"rgb48be"}]}"#;
+        assert_eq!(parse(deep).unwrap().bits, 16);
+        for (f, b) in [
+            ("yuv420p", 8),
+            ("gray", 8),
+            ("bgr0", 8),
+            ("yuv444p12le", 12),
+            ("gbrp16le", 16),
+            ("gray16be", 16),
+            ("rgba64le", 16),
+            ("p010le", 10),
+            ("rgb24", 8),
+            ("nv12", 8),
+        ] {
+            assert_eq!(pix_fmt_bits(f), b, "{f}");
+        }
         assert_eq!(v.fps.as_f64(), 30.0);
         assert!(parse(r#"{"streams":[]}"#)
             .unwrap_err()

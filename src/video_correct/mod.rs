@@ -11,7 +11,7 @@ pub mod manifest;
 use crate::engine::{EngineError, Infer, Job};
 use crate::geometric::align::Misalignment;
 use crate::geometric::RigTracker;
-use crate::imageio::Pixels;
+use crate::imageio::{Depth, Pixels};
 use crate::model_info::ModelInfo;
 use crate::rig::Rig;
 use crate::schedule::Schedule;
@@ -83,6 +83,10 @@ pub struct VideoJob {
     pub window: usize,
     /// Rig calibration applied to every b2t frame before correction.
     pub rig: Option<Rig>,
+    /// Bits per sample of the GS frames; `None`: 16 when either video has more than 8 (a
+    /// 10-, 12- or 16-bit source) and the output holds them (PNG frames, FFV1, PNG codec),
+    /// else 8.
+    pub depth: Option<Depth>,
 }
 
 /// Progress after each written pair.
@@ -136,6 +140,8 @@ struct Header<'a> {
     offset_frames: i64,
     #[serde(skip_serializing_if = "Option::is_none")]
     codec: Option<Codec>,
+    /// Bits per sample of the GS frames.
+    bits: u8,
     model: &'a ModelInfo,
     #[serde(skip_serializing_if = "Option::is_none")]
     rig: Option<&'a Rig>,
@@ -209,8 +215,7 @@ pub fn peak_rss_mb() -> Option<f64> {
 }
 
 /// The b2t frame, aligned by the rig if there is one.
-fn align_b2t(rig: Option<&Rig>, rgb: Vec<u8>, w: usize, h: usize) -> Result<Pixels> {
-    let raw = Pixels::from_rgb8(w, h, rgb)?;
+fn align_b2t(rig: Option<&Rig>, raw: Pixels) -> Result<Pixels> {
     match rig {
         Some(rig) => rig.apply_pixels(&raw),
         None => Ok(raw),
@@ -258,6 +263,11 @@ pub fn correct_video(
         rig.check_size((w, h))?;
     }
     let schedule = schedule_of(&job.per_pair, job.readout_us, h)?;
+    let depth = match (job.depth, &job.output) {
+        (Some(d), _) => d,
+        (None, VideoOutput::Video { codec, .. }) if !codec.holds_16_bit() => Depth::Eight,
+        (None, _) => Depth::keeping(t2b.info.bits.max(b2t.info.bits)),
+    };
     let n = schedule.len();
     let in_fps = t2b.info.fps;
     let out_fps = output_fps(&job.per_pair, in_fps, n)?;
@@ -297,9 +307,14 @@ pub fn correct_video(
 
     let manifest_path = job.output.manifest_path();
     let mut sink = match &job.output {
-        VideoOutput::Video { path, codec, crf } => {
-            Sink::Video(Encoder::create(path, (w, h), out_fps, *codec, *crf)?)
-        }
+        VideoOutput::Video { path, codec, crf } => Sink::Video(Encoder::create_with_depth(
+            path,
+            (w, h),
+            out_fps,
+            *codec,
+            *crf,
+            depth,
+        )?),
         VideoOutput::Frames { dir } => {
             std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
             Sink::Frames(dir.clone())
@@ -320,6 +335,7 @@ pub fn correct_video(
             VideoOutput::Video { codec, .. } => Some(*codec),
             VideoOutput::Frames { .. } => None,
         },
+        bits: depth.bits(),
         model,
         rig: job.rig.as_ref(),
     };
@@ -355,13 +371,13 @@ pub fn correct_video(
             );
         }
         if !eof && !interrupted && inflight.len() < job.window {
-            match (t2b.next_frame()?, b2t.next_frame()?) {
+            match (t2b.next_pixels()?, b2t.next_pixels()?) {
                 (Some(a), Some(b)) => {
                     let job = Job {
                         rig_hint: tracker.hint(),
-                        depth: crate::imageio::Depth::Eight,
-                        t2b: Pixels::from_rgb8(w, h, a)?,
-                        b2t: align_b2t(job.rig.as_ref(), b, w, h)?,
+                        depth,
+                        t2b: a,
+                        b2t: align_b2t(job.rig.as_ref(), b)?,
                         schedule: schedule.clone(),
                         deadline: None,
                         method: None,
@@ -400,8 +416,8 @@ pub fn correct_video(
                 Sink::Frames(dir) => {
                     let name = format!("frame_{written:06}.png");
                     let path = dir.join(&name);
-                    image::save_buffer(&path, rgb, w as u32, h as u32, image::ColorType::Rgb8)
-                        .map_err(|e| Error::Video(format!("{}: {e}", path.display())))?;
+                    let png = crate::imageio::png_interleaved(rgb, w, h, out.depth, false)?;
+                    std::fs::write(&path, png).map_err(|e| Error::io(&path, e))?;
                     Some(name)
                 }
             };
