@@ -33,7 +33,7 @@ const LAYERS: &[(&str, u32)] = &[
     ("train", 9),
     ("server", 9),
     ("client", 10),
-    ("video", 0),
+    ("video", 1),
     ("rig", 5),
     ("video_correct", 9),
     ("cli", 11),
