@@ -11,7 +11,8 @@
 //! * [`stats`]: Prometheus metrics the engine updates.
 //!
 //! The async side sees only [`Infer`] and the plain data types of this module (no `tch`
-//! types): requests carry compact decoded images (8/16-bit), outputs carry 8-bit frames.
+//! types): requests carry compact decoded images (8/16-bit), outputs carry 8-bit frames
+//! (16-bit for a job that asks for them, [`Job::depth`]).
 
 pub mod batching;
 pub mod pool;

@@ -174,8 +174,8 @@ pub trait Correct: Send {
     fn assemble(&self, prep: &Prepared, outs: &[Tensor], schedule: &Schedule) -> Result<Tensor>;
 
     /// Whether the units are frames that [`Correct::run_rgb8`] renders straight to 8-bit RGB;
-    /// the engine, which sends 8-bit frames, then uses it instead of `run`, `assemble` and
-    /// rounding.
+    /// the engine then uses it instead of `run`, `assemble` and rounding for batches of 8-bit
+    /// jobs (16-bit ones take the float path).
     fn renders_rgb8(&self) -> bool {
         false
     }
