@@ -928,6 +928,8 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--t2b", required=True, help="top-to-bottom RS image (PNG, JPEG, TIFF, BMP or WebP)")
     r.add_argument("--b2t", required=True, help="bottom-to-top RS image, same size")
     r.add_argument("--out", required=True, help="folder for frame_NNN.png and frames.json")
+    r.add_argument("--depth", type=int, choices=[8, 16], default=None,
+                   help="bits per sample of the frame PNGs (default 8; 16 keeps a 16-bit source's precision)")
     _timing_args(r)
     s = sub.add_parser("stream", help="stream a folder of pairs or two videos over /v1/stream")
     s.add_argument("--url", default=DEFAULT_WS_URL, help="stream URL")
@@ -959,7 +961,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         if a.cmd == "rest":
             res = correct_pair(a.t2b, a.b2t, _timing(a), url=a.url, token=a.token,
-                               method=_method(a), rig=a.rig)
+                               method=_method(a), rig=a.rig, depth=a.depth)
             out = write_rest_result(res, a.out)
             print(json.dumps({"frames": len(res.frames), "width": res.width,
                               "height": res.height, "out": str(out),
