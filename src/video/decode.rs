@@ -18,7 +18,6 @@ pub struct Decoder {
     proc: Option<Proc>,
     out: Option<ChildStdout>,
     frame_bytes: usize,
-    deep: bool,
 }
 
 impl std::fmt::Debug for Decoder {
@@ -39,7 +38,7 @@ impl Decoder {
     /// [`Error::Video`] when ffmpeg/ffprobe are missing or the file is not a readable video.
     pub fn open(path: &Path, start: Option<f64>, duration: Option<f64>) -> Result<Self> {
         let info = probe(path)?;
-        let deep = info.bits > 8;
+        let deep = Depth::keeping(info.bits) == Depth::Sixteen;
         let mut args: Vec<String> = vec!["-nostdin".into(), "-v".into(), "error".into()];
         if let Some(s) = start.filter(|s| *s > 0.0) {
             args.extend(["-ss".into(), format!("{s}")]);
@@ -67,8 +66,7 @@ impl Decoder {
         let out = proc.child.stdout.take();
         Ok(Self {
             path: path.to_path_buf(),
-            frame_bytes: info.width * info.height * if deep { 6 } else { 3 },
-            deep,
+            frame_bytes: info.width * info.height * Depth::keeping(info.bits).bytes_per_pixel(),
             info,
             proc: Some(proc),
             out,
@@ -83,7 +81,7 @@ impl Decoder {
         let (w, h) = (self.info.width, self.info.height);
         Ok(match self.next_frame()? {
             None => None,
-            Some(raw) if self.deep => Some(Pixels {
+            Some(raw) if Depth::keeping(self.info.bits) == Depth::Sixteen => Some(Pixels {
                 width: w,
                 height: h,
                 samples: Samples::U16(
@@ -94,15 +92,6 @@ impl Decoder {
             }),
             Some(raw) => Some(Pixels::from_rgb8(w, h, raw)?),
         })
-    }
-
-    /// Bits per sample of the decoded frames: 16 for a deep source, else 8.
-    pub fn depth(&self) -> Depth {
-        if self.deep {
-            Depth::Sixteen
-        } else {
-            Depth::Eight
-        }
     }
 
     /// The next frame's raw bytes (`H·W·3`, or `H·W·6` little-endian for a deep source; rows
