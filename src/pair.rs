@@ -6,6 +6,22 @@ use crate::imageio::{Pixels, RgbImage};
 use crate::{Error, Result};
 use tch::Tensor;
 
+/// Largest accepted `|sync_offset|`, in readouts ([`RsPair::sync_offset`]).
+pub const MAX_SYNC_OFFSET: f64 = 0.5;
+
+/// [`Error::InvalidArgument`] naming a sync offset that is not finite or exceeds
+/// [`MAX_SYNC_OFFSET`].
+pub fn check_sync_offset(d: f64) -> Result<()> {
+    if d.is_finite() && d.abs() <= MAX_SYNC_OFFSET {
+        Ok(())
+    } else {
+        Err(Error::InvalidArgument(format!(
+            "sync offset {d} must lie in [-{MAX_SYNC_OFFSET}, {MAX_SYNC_OFFSET}] readouts (the \
+             b2t readout's start after t2b's, as a fraction of the readout)"
+        )))
+    }
+}
+
 /// Smallest accepted image side (the network downsamples by 32; below this there is no image
 /// content to speak of and the row-time maps degenerate).
 pub const MIN_SIDE: usize = 8;
@@ -15,6 +31,11 @@ pub const MIN_SIDE: usize = 8;
 pub struct RsPair {
     pub t2b: Tensor,
     pub b2t: Tensor,
+    /// The rig's sub-frame trigger offset, in readouts: b2t starts reading this long after
+    /// t2b (negative: before; 0 for a rig whose cameras are triggered together). From the
+    /// rig calibration ([`crate::rig::Rig::sync_offset`]) or `--sync-offset`;
+    /// [`crate::geometric::GeometricParams::sync_offset`] says what it changes.
+    pub sync_offset: f64,
 }
 
 impl RsPair {
@@ -25,6 +46,7 @@ impl RsPair {
         Ok(Self {
             t2b: t2b.to_tensor(),
             b2t: b2t.to_tensor(),
+            sync_offset: 0.0,
         })
     }
 
@@ -35,6 +57,7 @@ impl RsPair {
         Ok(Self {
             t2b: t2b.to_tensor(),
             b2t: b2t.to_tensor(),
+            sync_offset: 0.0,
         })
     }
 
@@ -51,7 +74,20 @@ impl RsPair {
         Ok(Self {
             t2b: rgb.get(0),
             b2t: rgb.get(1),
+            sync_offset: 0.0,
         })
+    }
+
+    /// The pair with b2t's readout starting `sync_offset` readouts after t2b's
+    /// ([`Self::sync_offset`]).
+    ///
+    /// # Errors
+    /// [`Error::InvalidArgument`] for an offset that is not finite or outside
+    /// [`MAX_SYNC_OFFSET`] (half a readout: beyond it the views share too few instants).
+    pub fn with_sync_offset(mut self, sync_offset: f64) -> Result<Self> {
+        check_sync_offset(sync_offset)?;
+        self.sync_offset = sync_offset;
+        Ok(self)
     }
 
     /// `(H, W)`.

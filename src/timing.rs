@@ -277,6 +277,10 @@ pub struct FramesJson {
     /// if it was.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub realigned: Option<Realignment>,
+    /// The rig's trigger offset the pair was corrected with (readouts; absent: 0). The frames'
+    /// times stay on t2b's clock.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sync_offset: Option<f64>,
 }
 
 impl FramesJson {
@@ -306,6 +310,7 @@ impl FramesJson {
             bits: 8,
             frames,
             realigned: None,
+            sync_offset: None,
         }
     }
 

@@ -434,3 +434,90 @@ fn correct_keeps_sixteen_bit_inputs_sixteen_bit() {
     assert_eq!(bits, 8);
     assert_eq!(img.color(), image::ColorType::Rgb8);
 }
+
+/// `--sync-offset` (a rig whose b2t camera starts reading late) reaches the geometric
+/// corrector and `frames.json`, equals a rig file's `sync_offset`, and is refused where it
+/// cannot be honoured: out of range, or for the SelfDRSC network, which assumes cameras that
+/// start together.
+#[test]
+fn correct_takes_the_rigs_trigger_offset() {
+    let d = tempfile::tempdir().unwrap();
+    let (a, b) = write_pair(d.path(), 64, 48);
+    let run = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "correct",
+            "--t2b",
+            s(&a),
+            "--b2t",
+            s(&b),
+            "--out",
+            s(out),
+            "--frames",
+            "3",
+        ];
+        args.extend_from_slice(extra);
+        drsc(&args)
+    };
+    let read = |out: &Path| {
+        let r = |f: &str| std::fs::read(out.join(f)).unwrap();
+        let json: serde_json::Value = serde_json::from_slice(&r("frames.json")).unwrap();
+        (
+            json["sync_offset"].clone(),
+            r("frame_000.png"),
+            r("frame_002.png"),
+        )
+    };
+    let geo = ["--method", "geometric"];
+    let (plain, late, rigged) = (d.path().join("p"), d.path().join("l"), d.path().join("r"));
+    assert!(run(&plain, &geo).status.success());
+    let r = run(&late, &[&geo[..], &["--sync-offset", "-0.2"]].concat());
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let (p, l) = (read(&plain), read(&late));
+    assert_eq!(p.0, serde_json::Value::Null, "no offset, no field");
+    assert_eq!(l.0, serde_json::json!(-0.2));
+    assert!(p.1 != l.1 && p.2 != l.2, "the offset changes the frames");
+    // The same offset from a rig file (which also resamples b2t: compared with the flag on
+    // a rig file without one).
+    let mut rig = drsc::rig::Rig::identity((64, 48));
+    let (rig0, rig_path) = (d.path().join("rig0.json"), d.path().join("rig.json"));
+    std::fs::write(&rig0, serde_json::to_string(&rig).unwrap()).unwrap();
+    rig.sync_offset = -0.2;
+    std::fs::write(&rig_path, serde_json::to_string(&rig).unwrap()).unwrap();
+    let flagged = d.path().join("f");
+    let r = run(&rigged, &[&geo[..], &["--rig", s(&rig_path)]].concat());
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let args = [&geo[..], &["--rig", s(&rig0), "--sync-offset", "-0.2"]].concat();
+    assert!(run(&flagged, &args).status.success());
+    let (rf, ff) = (read(&rigged), read(&flagged));
+    assert_eq!(rf.0, serde_json::json!(-0.2));
+    assert!(
+        rf == ff,
+        "the rig file's offset and the flag give the same frames"
+    );
+    // Refused.
+    let bad = d.path().join("bad");
+    assert_fails(
+        &run(&bad, &[&geo[..], &["--sync-offset", "0.8"]].concat()),
+        "sync offset",
+    );
+    assert_fails(
+        &run(&bad, &[&geo[..], &["--sync-offset", "NaN"]].concat()),
+        "sync offset",
+    );
+    let lite = tiny_model(d.path(), Preset::Lite);
+    let net = [
+        "--method",
+        "network",
+        "--model",
+        s(&lite),
+        "--sync-offset",
+        "0.1",
+    ];
+    assert_fails(&run(&bad, &net), "geometric");
+    rig.sync_offset = 0.9;
+    std::fs::write(&rig_path, serde_json::to_string(&rig).unwrap()).unwrap();
+    assert_fails(
+        &run(&bad, &[&geo[..], &["--rig", s(&rig_path)]].concat()),
+        "sync offset",
+    );
+}

@@ -53,6 +53,7 @@ fn the_default_model_gives_sane_frames_and_auto_picks_the_better_corrector() {
     let pair = RsPair {
         t2b: scene.t2b(),
         b2t: scene.b2t(),
+        sync_offset: 0.0,
     };
     let times = [0.0, 0.25, 0.5, 0.75, 1.0];
     let sched = Schedule::from_times(&times).unwrap();

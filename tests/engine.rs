@@ -68,6 +68,7 @@ fn job(frames: usize, deadline: Option<Instant>) -> Job {
         method: None,
         rig_hint: None,
         depth: Default::default(),
+        sync_offset: 0.0,
     }
 }
 

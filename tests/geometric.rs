@@ -7,6 +7,7 @@ fn gains(scene: &Scene) -> (f64, f64) {
     let pair = RsPair {
         t2b: scene.t2b(),
         b2t: scene.b2t(),
+        sync_offset: 0.0,
     };
     let times = [0.0, 0.25, 0.5, 0.75, 1.0];
     let sched = Schedule::from_times(&times).unwrap();
@@ -61,6 +62,17 @@ fn geometric_corrector_beats_naive_baselines_on_camera_motion() {
 /// `(t2b, b2t, 9 GT frames)`, RGB, with a share `objects` of the sequences showing moving,
 /// occluding objects. The `--hard` distribution also gives b2t up to 6 % per-channel gain.
 fn hard_pairs(sequences: usize, objects: f64) -> Vec<(tch::Tensor, tch::Tensor, tch::Tensor)> {
+    synth_pairs(sequences, objects, true, 0.0)
+}
+
+/// [`hard_pairs`], from the standard distribution unless `hard`, and from a rig whose b2t
+/// camera starts reading `sync_offset` readouts after t2b.
+fn synth_pairs(
+    sequences: usize,
+    objects: f64,
+    hard: bool,
+    sync_offset: f64,
+) -> Vec<(tch::Tensor, tch::Tensor, tch::Tensor)> {
     use drsc::data::synth::{synth_from_images, SynthConfig};
     let dir = tempfile::tempdir().unwrap();
     let photos = dir.path().join("photos");
@@ -86,8 +98,9 @@ fn hard_pairs(sequences: usize, objects: f64) -> Vec<(tch::Tensor, tch::Tensor, 
         seed: 5,
         flows: false,
         objects,
-        hard: true,
+        hard,
         displacements: false,
+        sync_offset,
     };
     synth_from_images(&photos, &out, &cfg, |_, _| {}).unwrap();
     let data = drsc::data::readers::open(&out.join("train")).unwrap();
@@ -475,6 +488,7 @@ fn a_stream_pools_the_rigs_misalignment_over_its_pairs() {
             let pair = RsPair {
                 t2b: a.squeeze_dim(0),
                 b2t: b.squeeze_dim(0),
+                sync_offset: 0.0,
             };
             let alone = psnr(&correct_all(&geo, &pair, &sched).unwrap(), gt, 8);
             let (frames, rig) = correct_in_stream(&geo, &pair, &sched, tracker.hint()).unwrap();
@@ -538,4 +552,37 @@ fn a_stream_pools_the_rigs_misalignment_over_its_pairs() {
     eprintln!("mean gain {gain:.3} dB, worst {worst:.3} dB");
     assert!(gain > 0.4, "mean gain {gain:.3} dB");
     assert!(worst > -1.0, "a pair lost {worst:.3} dB");
+}
+
+/// A rig whose b2t camera starts reading a tenth of a readout late: modelled
+/// ([`drsc::geometric::GeometricCorrector::for_pair`]), the corrector scores about as on the
+/// same scenes from a rig triggered together; assumed simultaneous, it loses several dB on
+/// moving objects (each is misplaced by its motion relative to the camera's over the offset).
+#[test]
+fn a_trigger_offset_between_the_cameras_is_modelled() {
+    let late = synth_pairs(6, 0.5, false, 0.1);
+    let together = synth_pairs(6, 0.5, false, 0.0);
+    let c = drsc::geometric::GeometricCorrector::default();
+    let times: Vec<f64> = (0..9).map(|i| i as f64 / 8.0).collect();
+    let (mut modelled, mut assumed, mut reference) = (0.0, 0.0, 0.0);
+    for (i, ((a, b, gt), (a0, b0, gt0))) in late.iter().zip(&together).enumerate() {
+        let m = psnr(&c.for_pair(0.1).frames(a, b, &times), gt, 8);
+        let z = psnr(&c.frames(a, b, &times), gt, 8);
+        let r = psnr(&c.frames(a0, b0, &times), gt0, 8);
+        eprintln!("pair {i}: modelled {m:.2} dB, assumed simultaneous {z:.2}, rig together {r:.2}");
+        assert!(
+            m > z,
+            "pair {i}: the modelled offset scores {m:.2} dB, ignoring it {z:.2}"
+        );
+        let n = late.len() as f64;
+        (modelled, assumed, reference) = (modelled + m / n, assumed + z / n, reference + r / n);
+    }
+    assert!(
+        modelled > assumed + 1.5,
+        "modelled {modelled:.2} dB against {assumed:.2} ignoring the offset"
+    );
+    assert!(
+        modelled > reference - 0.7,
+        "modelled {modelled:.2} dB against {reference:.2} from a rig triggered together"
+    );
 }

@@ -18,6 +18,7 @@ fn scene_pair(h: i64, w: i64) -> RsPair {
     RsPair {
         t2b: s.t2b(),
         b2t: s.b2t(),
+        sync_offset: 0.0,
     }
 }
 

@@ -36,6 +36,7 @@ fn dataset(dir: &Path, seqs: usize) -> PathBuf {
         objects: 1.0,
         hard: false,
         displacements: false,
+        sync_offset: 0.0,
     };
     synth_from_images(&photos, &out, &cfg, |_, _| {}).unwrap();
     out

@@ -102,6 +102,7 @@ fn pair_from_bgr(l: &Tensor) -> RsPair {
     RsPair {
         t2b: l.get(0).get(0).index_select(0, &rgb),
         b2t: l.get(0).get(1).index_select(0, &rgb),
+        sync_offset: 0.0,
     }
 }
 

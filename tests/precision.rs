@@ -11,6 +11,7 @@ fn bf16_frames_are_finite_and_close_to_f32() {
     let pair = RsPair {
         t2b: img.shallow_clone(),
         b2t: img.roll([5], [2]),
+        sync_offset: 0.0,
     };
     let s = Schedule::uniform(3).unwrap();
     let model = || Model::deterministic(Preset::Lite.config(), 1.0, Device::Cpu);

@@ -41,6 +41,7 @@ fn geometric_psnr(t2b: &Tensor, b2t: &Tensor, gt: &Tensor) -> f64 {
     let pair = RsPair {
         t2b: t2b.shallow_clone(),
         b2t: b2t.shallow_clone(),
+        sync_offset: 0.0,
     };
     let out = Geometric::default()
         .correct(&pair, &Schedule::from_times(&[0.5]).unwrap())

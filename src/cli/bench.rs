@@ -243,6 +243,7 @@ fn engine_ms(factory: Factory, pair: &RsPair, times: &[f64], runs: usize) -> Res
         schedule: Schedule::from_times(times)?,
         deadline: None,
         method: None,
+        sync_offset: 0.0,
     };
     let rt = tokio::runtime::Builder::new_current_thread()
         .build()
@@ -365,6 +366,7 @@ fn synthetic_pair(h: i64, w: i64) -> RsPair {
     RsPair {
         t2b: read(false),
         b2t: read(true),
+        sync_offset: 0.0,
     }
 }
 

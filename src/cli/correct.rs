@@ -35,6 +35,12 @@ pub struct CorrectArgs {
     /// to t2b before correction.
     #[arg(long, env = "DRSC_RIG")]
     pub rig: Option<PathBuf>,
+    /// The rig's trigger offset, in readouts: the b2t camera starts reading this long after
+    /// t2b (negative: before), e.g. a 1.5 ms trigger delay on a 30 ms readout is 0.05. The
+    /// frames' times stay on t2b's clock. Overrides the `--rig` file's `sync_offset`; the
+    /// geometric corrector only.
+    #[arg(long, allow_hyphen_values = true)]
+    pub sync_offset: Option<f64>,
     /// Bits per sample of the frame PNGs: `auto` writes 16 when either input has more than 8
     /// (16-bit PNG or TIFF, float TIFF), so their precision is not rounded away.
     #[arg(long, value_enum, default_value = "auto")]
@@ -84,12 +90,15 @@ pub fn run(a: CorrectArgs) -> Result<()> {
     let t2b = imageio::read(&a.t2b)?;
     let mut b2t = imageio::read(&a.b2t)?;
     let depth = a.depth.resolve(t2b.source_bits.max(b2t.source_bits));
+    let mut sync_offset = 0.0;
     if let Some(path) = &a.rig {
         let rig = crate::rig::Rig::load(path)?;
         rig.check_size((b2t.width, b2t.height))?;
         b2t = imageio::RgbImage::from_tensor(&rig.apply(&b2t.to_tensor()))?;
+        sync_offset = rig.sync_offset;
     }
-    let pair = RsPair::from_images(&t2b, &b2t)?;
+    let pair =
+        RsPair::from_images(&t2b, &b2t)?.with_sync_offset(a.sync_offset.unwrap_or(sync_offset))?;
     let (h, w) = pair.size();
     let schedule = timing.schedule(h)?;
     let spec = a.model.spec(a.method);
@@ -111,6 +120,7 @@ pub fn run(a: CorrectArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
     let mut json = FramesJson::new((w, h), &timing, info, &schedule.times);
     json.realigned = rig.realignment();
+    json.sync_offset = (pair.sync_offset != 0.0).then_some(pair.sync_offset);
     json.bits = depth.bits();
     for entry in &json.frames {
         let img = imageio::RgbImage::from_tensor(&frames.get(entry.index as i64))?;

@@ -68,6 +68,11 @@ pub struct CorrectVideoArgs {
     /// photometrically matched to t2b before correction.
     #[arg(long, env = "DRSC_RIG")]
     pub rig: Option<PathBuf>,
+    /// The rig's trigger offset, in readouts: the b2t camera starts reading this long after
+    /// t2b (negative: before), as for `drsc correct`; overrides the `--rig` file's. Whole
+    /// frames of offset are `--offset-frames`.
+    #[arg(long, allow_hyphen_values = true)]
+    pub sync_offset: Option<f64>,
     /// Also write the run's summary (pairs, frames, fps, peak memory) as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -113,6 +118,7 @@ impl CorrectVideoArgs {
             window: self.window,
             rig: self.rig.as_deref().map(crate::rig::Rig::load).transpose()?,
             depth: self.depth.fixed(),
+            sync_offset: self.sync_offset,
         })
     }
 

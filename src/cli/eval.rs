@@ -62,6 +62,11 @@ pub struct EvalArgs {
     /// single REST request does).
     #[arg(long)]
     pub stream: bool,
+    /// The rig's trigger offset for every pair, in readouts (b2t starts reading this long
+    /// after t2b; `drsc correct --sync-offset`). Default: each sequence's own, as `drsc synth
+    /// --sync-offset` records it in `scene.json`, else 0.
+    #[arg(long, allow_hyphen_values = true)]
+    pub sync_offset: Option<f64>,
     #[command(flatten)]
     pub model: ModelArgs,
 }
@@ -104,7 +109,10 @@ pub fn run(a: EvalArgs) -> Result<()> {
         subjects.push(if a.stream { s.in_stream() } else { s });
     }
     let bar = ProgressBar::new(data.len() as u64);
-    let rep = evaluate(&subjects, &data, device, a.border, |i, _| {
+    if let Some(d) = a.sync_offset {
+        crate::pair::check_sync_offset(d)?;
+    }
+    let rep = evaluate(&subjects, &data, device, a.border, a.sync_offset, |i, _| {
         bar.set_position(i as u64)
     })?;
     bar.finish_and_clear();

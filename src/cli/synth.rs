@@ -71,6 +71,11 @@ pub struct SynthArgs {
     /// difference between the two views (the GT keeps t2b's photometry).
     #[arg(long)]
     pub hard: bool,
+    /// Sub-frame trigger offset of the simulated rig, in readouts: the b2t camera starts
+    /// reading this long after t2b (negative: before); `drsc correct --sync-offset` takes the
+    /// same value.
+    #[arg(long, default_value_t = 0.0, allow_hyphen_values = true)]
+    pub sync_offset: f64,
     /// Video: source framerate.
     #[arg(long, default_value_t = 15360.0)]
     pub src_fps: f64,
@@ -166,6 +171,12 @@ pub fn run(a: SynthArgs) -> Result<()> {
             a.objects
         )));
     }
+    if !(-0.5..=0.5).contains(&a.sync_offset) {
+        return Err(Error::InvalidArgument(format!(
+            "--sync-offset {} must lie in [-0.5, 0.5] readouts",
+            a.sync_offset
+        )));
+    }
     let cfg = SynthConfig {
         sequences: a.sequences,
         pairs_per_seq: a.pairs_per_seq,
@@ -177,6 +188,7 @@ pub fn run(a: SynthArgs) -> Result<()> {
         objects: a.objects,
         hard: a.hard,
         displacements: a.displacements,
+        sync_offset: a.sync_offset,
     };
     let bar = ProgressBar::new(0);
     let s = synth_from_images(images, &a.out, &cfg, |i, n| {

@@ -110,6 +110,7 @@ pub(crate) fn run_batch(
             continue;
         }
         let prep = RsPair::from_pixels(&e.job.t2b, &e.job.b2t)
+            .and_then(|pair| pair.with_sync_offset(e.job.sync_offset))
             .and_then(|pair| corrector.prepare_hinted(&pair, &e.job.schedule, e.job.rig_hint));
         match prep {
             Ok(p) => preps.push(Some(p)),

@@ -50,6 +50,9 @@ pub struct Job {
     pub rig_hint: Option<Misalignment>,
     /// Bits per sample of the frames it returns.
     pub depth: Depth,
+    /// The rig's trigger offset ([`crate::pair::RsPair::sync_offset`]; 0: cameras triggered
+    /// together).
+    pub sync_offset: f64,
 }
 
 /// The frames of one job.

@@ -313,6 +313,7 @@ mod tests {
             method: None,
             rig_hint: None,
             depth: Default::default(),
+            sync_offset: 0.0,
         }
     }
 

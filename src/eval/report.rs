@@ -144,21 +144,28 @@ pub struct EvalReport {
     pub pairs: usize,
 }
 
-/// The group of a sample: its sequence's `scene.json` group, else [`UNGROUPED`].
-fn group_of(s: &Sample) -> String {
+/// The group of a sample (its sequence's `scene.json` group, else [`UNGROUPED`]) and its rig's
+/// trigger offset (`scene.json`'s, else 0).
+fn scene_of(s: &Sample) -> (String, f64) {
     s.t2b
         .parent()
         .and_then(|rs| rs.parent())
         .and_then(read_scene_info)
-        .map_or_else(|| UNGROUPED.to_string(), |i| i.group)
+        .map_or_else(
+            || (UNGROUPED.to_string(), 0.0),
+            |i| (i.group, i.sync_offset),
+        )
 }
 
 /// Evaluates every subject on every pair of `data` (which must have GT), with the baselines.
+/// `sync_offset`: the rig's trigger offset ([`RsPair::sync_offset`]) for every pair; `None`:
+/// each sequence's own (`drsc synth --sync-offset` records it in its `scene.json`), else 0.
 pub fn evaluate(
     subjects: &[Subject],
     data: &Dataset,
     device: Device,
     border: i64,
+    sync_offset: Option<f64>,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<EvalReport> {
     if !data.has_gt() {
@@ -188,14 +195,14 @@ pub fn evaluate(
     std::thread::scope(|scope| -> Result<()> {
         scope.spawn(move || {
             for s in samples {
-                if tx.send(load(s, true).map(|l| (l, group_of(s)))).is_err() {
+                if tx.send(load(s, true).map(|l| (l, scene_of(s)))).is_err() {
                     return;
                 }
             }
         });
         for (i, s) in data.samples.iter().enumerate() {
             let t = Instant::now();
-            let (l, group) = rx
+            let (l, (group, own_sync)) = rx
                 .recv()
                 .map_err(|_| Error::Internal("the evaluation loader stopped".into()))??;
             split.load_wait += t.elapsed().as_secs_f64();
@@ -208,6 +215,7 @@ pub fn evaluate(
             let on_device = RsPair {
                 t2b: pair.t2b.to_device(device),
                 b2t: pair.b2t.to_device(device),
+                sync_offset: sync_offset.unwrap_or(own_sync),
             };
             let mut outs = Vec::new();
             for sub in subjects {

@@ -111,7 +111,7 @@ impl Misalignment {
     /// `g` (any reduced grid of the frame's aspect, in that grid's pixels); `None` where the
     /// middle rows hold too little usable flow to say.
     pub fn estimate(luma: &Plane, f: &Flow, g: &Flow, size: (usize, usize)) -> Option<Self> {
-        Measurement::of(luma, f, g, size).map(|m| m.significant())
+        Measurement::of(luma, f, g, size, 0.0).map(|m| m.significant())
     }
 
     /// `[tx, ty, scale, rotation]`.
@@ -238,8 +238,10 @@ pub struct Measurement {
 impl Measurement {
     /// Measures the misalignment of a `w × h` pair from its t2b→b2t flow `f` and b2t→t2b flow
     /// `g` (any reduced grid of the frame's aspect, in that grid's pixels); `None` where the
-    /// middle rows hold too little usable flow to say.
-    pub fn of(luma: &Plane, f: &Flow, g: &Flow, (w, h): (usize, usize)) -> Option<Self> {
+    /// middle rows hold too little usable flow to say. `sync`: the rig's trigger offset
+    /// ([`super::GeometricParams::sync_offset`]), which moves the rows where the views are
+    /// read at the same instant (the bands) to `(1 + sync)/2` of the frame.
+    pub fn of(luma: &Plane, f: &Flow, g: &Flow, (w, h): (usize, usize), sync: f32) -> Option<Self> {
         let (sw, sh) = (f.u.w, f.u.h);
         if sw < 4 * MARGIN + BANDS || sh < 4 * MARGIN + 8 {
             return None;
@@ -247,7 +249,7 @@ impl Measurement {
         let texture = Texture::new(luma);
         let hm = (sh - 1) as f32;
         let rows: Vec<usize> = (MARGIN..sh - MARGIN)
-            .filter(|&y| (1.0 - 2.0 * y as f32 / hm).abs() <= BAND)
+            .filter(|&y| (1.0 + sync - 2.0 * y as f32 / hm).abs() <= BAND)
             .collect();
         let span = (sw - 2 * MARGIN) as f32 / BANDS as f32;
         let cx = (sw - 1) as f32 / 2.0;
@@ -258,7 +260,7 @@ impl Measurement {
                 let x1 = MARGIN + ((k + 1) as f32 * span).round() as usize;
                 let mut pts = Vec::with_capacity((x1 - x0) * rows.len());
                 for &y in &rows {
-                    let factor = 1.0 - 2.0 * y as f32 / hm;
+                    let factor = 1.0 + sync - 2.0 * y as f32 / hm;
                     for x in x0..x1 {
                         let (fx, fy) = (f.u.at(x, y), f.v.at(x, y));
                         let (qx, qy) = (x as f32 + fx, y as f32 + fy);

@@ -127,20 +127,27 @@ const DIRS: [(f32, f32); 8] = [
 
 /// Both views' sample positions of the GS pixel `(px, py)` at time `t` under the constant
 /// velocity `(ux, uy)` (full-resolution pixels per readout): t2b row `y` is exposed at
-/// `y/hm`, b2t at `1 − y/hm`, so `q_y` solves a linear equation in each view.
+/// `y/hm`, b2t at `1 − y/hm` of its own clock (on which the frame lies at `tb`:
+/// [`super::view_times`]), so `q_y` solves a linear equation in each view.
 #[inline]
-fn positions(px: f32, py: f32, (ux, uy): (f32, f32), t: f32, hm: f32) -> ((f32, f32), (f32, f32)) {
+fn positions(
+    px: f32,
+    py: f32,
+    (ux, uy): (f32, f32),
+    [t, tb]: [f32; 2],
+    hm: f32,
+) -> ((f32, f32), (f32, f32)) {
     let ka = 1.0 - uy / hm;
     let kb = 1.0 + uy / hm;
     // |v_y| < H per readout keeps both positive; a larger one is no valid hypothesis.
     let qay = if ka > 0.05 { (py - uy * t) / ka } else { py };
     let qby = if kb > 0.05 {
-        (py + uy * (1.0 - t)) / kb
+        (py + uy * (1.0 - tb)) / kb
     } else {
         py
     };
     let (a, b) = (qay / hm, 1.0 - qby / hm);
-    ((px + ux * (a - t), qay), (px + ux * (b - t), qby))
+    ((px + ux * (a - t), qay), (px + ux * (b - tb), qby))
 }
 
 /// Where a field has a motion boundary within the hypotheses' reach: per point of the field's
@@ -268,7 +275,7 @@ impl Boundaries {
 }
 
 /// Replaces the fixed-point offsets `da`, `db` (offset grid, full-resolution pixels) of the
-/// frame at `t` by the best-agreeing constant-velocity hypothesis where one agrees clearly
+/// frame at `ts` (its time on each view's clock, [`super::view_times`]) by the best-agreeing constant-velocity hypothesis where one agrees clearly
 /// better. `v`: `(t2b, b2t)` velocities on the velocity grid, `b`: the pair's [`Boundaries`];
 /// `(w, h)`: the frame.
 pub fn select(
@@ -277,10 +284,10 @@ pub fn select(
     v: &(Flow, Flow),
     b: &Boundaries,
     (w, h): (usize, usize),
-    t: f32,
+    ts: [f32; 2],
     p: &HypothesisParams,
 ) -> (Flow, Flow) {
-    select_with(da, db, v, b, (w, h), t, p, true)
+    select_with(da, db, v, b, (w, h), ts, p, true)
 }
 
 /// [`select`], with the AVX2 costs where the CPU has them when `simd`.
@@ -291,10 +298,11 @@ fn select_with(
     v: &(Flow, Flow),
     b: &Boundaries,
     (w, h): (usize, usize),
-    t: f32,
+    ts: [f32; 2],
     p: &HypothesisParams,
     simd: bool,
 ) -> (Flow, Flow) {
+    let [t, tb] = ts;
     #[cfg(not(target_arch = "x86_64"))]
     let _ = simd;
     let (views, kink) = (&b.views, &b.kink);
@@ -349,7 +357,7 @@ fn select_with(
             let (xa, ya) = to_v(qa.0, qa.1);
             let (xb, yb) = to_v(qb.0, qb.1);
             let dv = kink.0.sample(xa, ya).max(kink.1.sample(xb, yb));
-            let lever = (qa.1 / hm - t).abs().max((1.0 - qb.1 / hm - t).abs()) + 0.05;
+            let lever = (qa.1 / hm - t).abs().max((1.0 - qb.1 / hm - tb).abs()) + 0.05;
             dv * lever > min_shift
         })
         .collect();
@@ -386,7 +394,7 @@ fn select_with(
                 // fixed point does (it cannot win) and is not rendered.
                 let u0a = v.0.u.sample2(&v.0.v, ca.0, ca.1);
                 let u0b = v.1.u.sample2(&v.1.v, cb.0, cb.1);
-                let lever = (qa.1 / hm - t).abs().max((1.0 - qb.1 / hm - t).abs()) + 0.05;
+                let lever = (qa.1 / hm - t).abs().max((1.0 - qb.1 / hm - tb).abs()) + 0.05;
                 // The neighbours' velocities, in slot order (radius, direction, field).
                 ux.clear();
                 uy.clear();
@@ -406,6 +414,7 @@ fn select_with(
                         px,
                         py,
                         t,
+                        tb,
                         hm,
                         wm,
                         hmax,
@@ -429,7 +438,7 @@ fn select_with(
                     *o = if near(u, u0a) && near(u, u0b) {
                         c0
                     } else {
-                        let (ha, hb) = positions(px, py, u, t, hm);
+                        let (ha, hb) = positions(px, py, u, ts, hm);
                         cost(ha, hb)
                     };
                 }
@@ -502,7 +511,7 @@ fn select_with(
                     };
                     let c = to_v(qx, qy);
                     let u = field.u.nearest2(&field.v, c.0 + r * dx, c.1 + r * dy);
-                    let (ha, hb) = positions(px, py, u, t, hm);
+                    let (ha, hb) = positions(px, py, u, ts, hm);
                     dur[gx] = ha.0 - px;
                     dvr[gx] = ha.1 - py;
                     eur[gx] = hb.0 - px;
@@ -673,7 +682,7 @@ mod tests {
         let v = (v.clone(), v);
         let view = Packed::new(&[img.clone(), img.clone(), img]);
         let b = Boundaries::new(&v, (&view, &view), &hp);
-        let (da, db) = select(&zero, &zero, &v, &b, (w, h), 0.5, &hp);
+        let (da, db) = select(&zero, &zero, &v, &b, (w, h), [0.5; 2], &hp);
         // Cells left of the step, whose window lies where both views agree exactly.
         for gy in 0..24 {
             for gx in 0..14 {
@@ -727,7 +736,7 @@ mod tests {
             let hp = HypothesisParams::default();
             let ((a, b), v, (da, db)) = stripes(w, h, t);
             let bd = Boundaries::new(&v, (&a, &b), &hp);
-            let (sa, sb) = select(&da, &db, &v, &bd, (w, h), t, &hp);
+            let (sa, sb) = select(&da, &db, &v, &bd, (w, h), [t; 2], &hp);
             [sa.u.data, sa.v.data, sb.u.data, sb.v.data]
         };
         let on_thread = |poison: bool| {
@@ -784,15 +793,23 @@ mod tests {
         let v = (va, vb);
         let bd = Boundaries::new(&v, (&a, &b), &hp);
         let (mut outside, mut moved) = (0usize, 0usize);
-        for t in [0.0f32, 0.3, 0.5, 0.9] {
+        // The last two: b2t's readout starts later / earlier than t2b's (a trigger offset).
+        for (t, tb) in [
+            (0.0f32, 0.0),
+            (0.3, 0.3),
+            (0.5, 0.5),
+            (0.9, 0.9),
+            (0.4, 0.3),
+            (0.2, 0.35),
+        ] {
             let grid = (w / 2, h / 2);
             let da = super::super::sample::offsets(&v.0, (w, h), grid, t, false, 3);
-            let db = super::super::sample::offsets(&v.1, (w, h), grid, t, true, 3);
+            let db = super::super::sample::offsets(&v.1, (w, h), grid, tb, true, 3);
             // On a fresh thread each: the costs stay in its scratch buffer.
             let run = |simd: bool| {
                 std::thread::scope(|s| {
                     s.spawn(|| {
-                        let (sa, sb) = select_with(&da, &db, &v, &bd, (w, h), t, &hp, simd);
+                        let (sa, sb) = select_with(&da, &db, &v, &bd, (w, h), [t, tb], &hp, simd);
                         let costs = SCRATCH.with(|c| c.borrow().0.clone());
                         ([sa.u.data, sa.v.data, sb.u.data, sb.v.data], costs)
                     })
@@ -830,7 +847,7 @@ mod tests {
         let ((a, b), v, (da, db)) = stripes(w, h, t);
         let hp = HypothesisParams::default();
         let bd = Boundaries::new(&v, (&a, &b), &hp);
-        let (sa, _) = select(&da, &db, &v, &bd, (w, h), t, &hp);
+        let (sa, _) = select(&da, &db, &v, &bd, (w, h), [t; 2], &hp);
         // Left of the step, within the 6-px radius, on rows far from the middle (where the
         // velocity moves the samples): the t2b offset of 10 px per readout, 10·(a − t).
         let mut found = 0;

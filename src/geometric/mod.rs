@@ -167,6 +167,13 @@ pub struct GeometricParams {
     /// objects 31.64 → 31.63; hard valid 35.82, standard test 43.42, bit for bit). A misaligned
     /// pair costs about twice the per-pair step.
     pub self_align: Option<f64>,
+    /// The rig's sub-frame trigger offset, in readouts: the b2t camera starts reading this
+    /// long after t2b (negative: before), so b2t row `y` is exposed at `1 − y/(H−1) + δ` on
+    /// t2b's clock, which the frames' times keep. It moves the row where the two views agree
+    /// (the flow's zero) from the middle row to `(1 + δ)/2` of the frame. A property of the
+    /// pair (its rig: [`crate::rig::Rig::sync_offset`], `--sync-offset`), not a tunable:
+    /// [`GeometricCorrector::for_pair`] sets it; [`Self::mode_name`] ignores it.
+    pub sync_offset: f64,
 }
 
 impl Default for GeometricParams {
@@ -191,6 +198,7 @@ impl Default for GeometricParams {
             rematch: Some(0.12),
             cross_view: true,
             self_align: Some(0.15),
+            sync_offset: 0.0,
         }
     }
 }
@@ -211,13 +219,22 @@ impl GeometricParams {
 
     /// `full` (the default), `fast` ([`Self::fast`]) or `custom`: what `/v1/models` reports.
     pub fn mode_name(&self) -> &'static str {
-        if *self == Self::default() {
+        let tunables = Self {
+            sync_offset: 0.0,
+            ..*self
+        };
+        if tunables == Self::default() {
             "full"
-        } else if *self == Self::fast() {
+        } else if tunables == Self::fast() {
             "fast"
         } else {
             "custom"
         }
+    }
+
+    /// [`Self::sync_offset`] in `f32`, as the per-pixel loops use it.
+    pub fn sync(&self) -> f32 {
+        self.sync_offset as f32
     }
 
     /// The grid `(gw, gh)` on which the sample positions of a `w × h` frame are solved: the
@@ -265,6 +282,8 @@ pub struct PairViews {
     /// Offset-grid cells at motion boundaries, where the views are not averaged
     /// ([`GeometricParams::agree`]; known when the hypothesis test is on).
     edges: Option<Vec<bool>>,
+    /// The pair's [`GeometricParams::sync_offset`].
+    sync: f32,
 }
 
 impl std::fmt::Debug for PairViews {
@@ -273,6 +292,13 @@ impl std::fmt::Debug for PairViews {
             .field("size", &self.size)
             .finish()
     }
+}
+
+/// The time `t` (t2b's clock) on each view's own clock, `[t2b, b2t]`: b2t's readout starts
+/// `sync` readouts later ([`GeometricParams::sync_offset`]), so the frame at `t` lies at
+/// `t − sync` of it. The samplers see each view as if its readout started at 0.
+pub fn view_times(t: f64, sync: f32) -> [f32; 2] {
+    [t as f32, (t - f64::from(sync)) as f32]
 }
 
 fn velocity_tensors((va, vb): &(Flow, Flow), align: Option<align::Misalignment>) -> Velocities {
@@ -365,6 +391,17 @@ fn warn_misaligned(m: &align::Misalignment, pooled: bool) {
 }
 
 impl GeometricCorrector {
+    /// This corrector for a pair whose b2t readout starts `sync_offset` readouts after t2b's
+    /// ([`GeometricParams::sync_offset`]).
+    pub fn for_pair(&self, sync_offset: f64) -> Self {
+        Self {
+            params: GeometricParams {
+                sync_offset,
+                ..self.params
+            },
+        }
+    }
+
     /// Estimates the velocity fields of a pair (`[1, 3, H, W]` RGB images in [0, 1]): the
     /// per-pair step (flows, velocities); frames then cost one [`Self::frame`] each.
     pub fn velocities(&self, t2b: &Tensor, b2t: &Tensor) -> Velocities {
@@ -403,9 +440,9 @@ impl GeometricCorrector {
                 }
                 None => (b1.unwrap_or(b), first),
             };
-            let ph = p
-                .match_gain
-                .then(|| photometric::view_photometry(&a, &b, &pass.v.0, p.match_falloff));
+            let ph = p.match_gain.then(|| {
+                photometric::view_photometry(&a, &b, (&pass.v.0, p.sync()), p.match_falloff)
+            });
             match self.second_pass(&a, &b, ph.as_ref()) {
                 Some((v, _, again)) => (v, report, pass.times.plus(again)),
                 None => (pass.v, report, pass.times),
@@ -439,7 +476,8 @@ impl GeometricCorrector {
             return (None, RigReport::default());
         };
         let size = (a[0].w, a[0].h);
-        let raw = align::Measurement::of(&first.luma, &first.flows.0, &first.flows.1, size);
+        let (f, g) = (&first.flows.0, &first.flows.1);
+        let raw = align::Measurement::of(&first.luma, f, g, size, self.params.sync());
         // This pair's own estimate (of what the hint left), tested where it is large.
         let mut tested = None;
         let own = raw.map(|r| r.significant()).filter(|m| {
@@ -569,8 +607,9 @@ impl GeometricCorrector {
             || {
                 rayon::join(
                     || {
-                        p.match_gain
-                            .then(|| photometric::view_photometry(a, b, &v.0, p.match_falloff))
+                        p.match_gain.then(|| {
+                            photometric::view_photometry(a, b, (&v.0, p.sync()), p.match_falloff)
+                        })
                     },
                     || boundaries_of(&v),
                 )
@@ -611,6 +650,7 @@ impl GeometricCorrector {
             v,
             boundaries,
             edges,
+            sync: p.sync(),
         }
     }
 
@@ -657,7 +697,8 @@ impl GeometricCorrector {
         }
         let matched = photometric::matched_planes(b, ph);
         let pass = self.velocities_of(a, &matched);
-        let ph = photometric::view_photometry(a, b, &pass.v.0, self.params.match_falloff);
+        let p = &self.params;
+        let ph = photometric::view_photometry(a, b, (&pass.v.0, p.sync()), p.match_falloff);
         Some((pass.v, ph, pass.times))
     }
 
@@ -727,14 +768,14 @@ impl GeometricCorrector {
     /// Both views' sample offsets for time `t` on the offset grid.
     fn offsets(&self, p: &PairViews, t: f64) -> (Flow, Flow) {
         let (w, h) = p.size;
-        let (steps, t) = (self.params.steps, t as f32);
+        let (steps, ts) = (self.params.steps, view_times(t, p.sync));
         let grid = self.params.offset_grid(w, h);
         let (da, db) = rayon::join(
-            || sample::offsets(&p.v.0, (w, h), grid, t, false, steps),
-            || sample::offsets(&p.v.1, (w, h), grid, t, true, steps),
+            || sample::offsets(&p.v.0, (w, h), grid, ts[0], false, steps),
+            || sample::offsets(&p.v.1, (w, h), grid, ts[1], true, steps),
         );
         match (&self.params.hypotheses, &p.boundaries) {
-            (Some(hp), Some(b)) => hypotheses::select(&da, &db, &p.v, b, (w, h), t, hp),
+            (Some(hp), Some(b)) => hypotheses::select(&da, &db, &p.v, b, (w, h), ts, hp),
             _ => (da, db),
         }
     }
@@ -751,11 +792,11 @@ impl GeometricCorrector {
         t: f64,
     ) -> (Flow, Flow) {
         let (va, vb) = (flow_of(&v.t2b), flow_of(&v.b2t));
-        let (steps, t) = (self.params.steps, t as f32);
+        let (steps, ts) = (self.params.steps, view_times(t, self.params.sync()));
         par::install(|| {
             rayon::join(
-                || sample::offsets_at(&va, (w, h), xs, ys, t, false, steps),
-                || sample::offsets_at(&vb, (w, h), xs, ys, t, true, steps),
+                || sample::offsets_at(&va, (w, h), xs, ys, ts[0], false, steps),
+                || sample::offsets_at(&vb, (w, h), xs, ys, ts[1], true, steps),
             )
         })
     }
@@ -851,7 +892,8 @@ impl GeometricCorrector {
             except: p.edges.as_deref(),
         };
         par::install(|| {
-            sample::render_into(&p.t2b, &p.b2t, &da, &db, t as f32, tau, agree, corr, out)
+            let ts = view_times(t, p.sync);
+            sample::render_into(&p.t2b, &p.b2t, &da, &db, ts, tau, agree, corr, out)
         });
     }
 

@@ -39,7 +39,7 @@ const SAMPLES: usize = 10_000;
 /// (any grid of the frame's aspect, full-resolution pixels per readout).
 type Pairs = Vec<(f32, f32, [(f32, f32); 3])>;
 
-fn correspondences(a: &[Plane; 3], b: &[Plane; 3], v: &Flow) -> Pairs {
+fn correspondences(a: &[Plane; 3], b: &[Plane; 3], v: &Flow, sync: f32) -> Pairs {
     let (w, h) = (a[0].w, a[0].h);
     let hm = (h as f32 - 1.0).max(1.0);
     let (kx, ky) = (v.u.w as f32 / w as f32, v.u.h as f32 / h as f32);
@@ -52,14 +52,15 @@ fn correspondences(a: &[Plane; 3], b: &[Plane; 3], v: &Flow) -> Pairs {
                 let (xf, yf) = (x as f32, y as f32);
                 let (ux, uy) =
                     v.u.sample2(&v.v, (xf + 0.5) * kx - 0.5, (yf + 0.5) * ky - 0.5);
-                // Row `y` of t2b is exposed at `y/hm`, row `q_y` of b2t at `1 − q_y/hm`: the
-                // scene point moves by `v·(1 − q_y/hm − y/hm)` between the two.
+                // Row `y` of t2b is exposed at `y/hm`, row `q_y` of b2t at `1 − q_y/hm + δ`
+                // (`sync`: GeometricParams::sync_offset): the scene point moves by
+                // `v·(1 + δ − q_y/hm − y/hm)` between the two.
                 let k = 1.0 + uy / hm;
                 if k < 0.05 {
                     return None;
                 }
-                let qy = (yf + uy * (1.0 - yf / hm)) / k;
-                let qx = xf + ux * (1.0 - qy / hm - yf / hm);
+                let qy = (yf + uy * (1.0 + sync - yf / hm)) / k;
+                let qx = xf + ux * (1.0 + sync - qy / hm - yf / hm);
                 if !(0.0..=w as f32 - 1.0).contains(&qx) || !(0.0..=hm).contains(&qy) {
                     return None;
                 }
@@ -86,7 +87,7 @@ fn correspondences(a: &[Plane; 3], b: &[Plane; 3], v: &Flow) -> Pairs {
 /// the frame's aspect, full-resolution pixels per readout). Channels without enough unclipped
 /// correspondences, or with an implausible ratio, get 1.
 pub fn view_gain(a: &[Plane; 3], b: &[Plane; 3], v: &Flow) -> [f32; 3] {
-    gain_of(&correspondences(a, b, v))
+    gain_of(&correspondences(a, b, v, 0.0))
 }
 
 fn gain_of(pairs: &Pairs) -> [f32; 3] {
@@ -129,8 +130,13 @@ pub fn matched_planes(b: &[Plane; 3], ph: &Photometry) -> [Plane; 3] {
 /// `falloff`, where the views' brightness ratio also varies across the frame (a beam
 /// splitter's angle-dependent split, two lenses' different vignetting), a smooth [`Falloff`]
 /// fitted jointly with per-channel gains and offsets (then those replace the plain gains).
-pub fn view_photometry(a: &[Plane; 3], b: &[Plane; 3], v: &Flow, falloff: bool) -> Photometry {
-    let pairs = correspondences(a, b, v);
+pub fn view_photometry(
+    a: &[Plane; 3],
+    b: &[Plane; 3],
+    (v, sync): (&Flow, f32),
+    falloff: bool,
+) -> Photometry {
+    let pairs = correspondences(a, b, v, sync);
     let gain = gain_of(&pairs);
     match falloff
         .then(|| Falloff::fit(&pairs, gain, (a[0].w, a[0].h)))
@@ -555,7 +561,7 @@ mod tests {
                 |x, y| if falloff { vig(x, y) } else { 1.0 },
             )
         };
-        let ph = view_photometry(&a, &view(true), &v, true);
+        let ph = view_photometry(&a, &view(true), (&v, 0.0), true);
         let f = ph.falloff.expect("a falloff");
         // The fit's gains absorb F's level: compare the product, relative to the centre.
         let c = f.at(63.5, 47.5) * ph.gain[1];
@@ -589,10 +595,13 @@ mod tests {
         }
         // No falloff: the plain per-channel gains, as without the fit.
         let flat = view(false);
-        let ph = view_photometry(&a, &flat, &v, true);
+        let ph = view_photometry(&a, &flat, (&v, 0.0), true);
         assert_eq!(ph.falloff, None);
         assert_eq!(ph.gain, view_gain(&a, &flat, &v));
-        assert_eq!(view_photometry(&a, &view(true), &v, false).falloff, None);
+        assert_eq!(
+            view_photometry(&a, &view(true), (&v, 0.0), false).falloff,
+            None
+        );
     }
 
     /// The regional pre-test skips the fit on views that differ by gains and offsets alone
@@ -605,7 +614,7 @@ mod tests {
         let a = tex(w, h);
         let (gain, offset) = ([1.04f32, 0.97, 1.01], [0.01f32, -0.01, 0.0]);
         let spread_of = |b: &[Plane; 3]| {
-            let pairs = correspondences(&a, b, &v);
+            let pairs = correspondences(&a, b, &v, 0.0);
             Falloff::regional_spread(&pairs, gain_of(&pairs), (w, h))
         };
         let flat = spread_of(&moved_view(&a, gain, offset, |_, _| 1.0));
@@ -617,7 +626,7 @@ mod tests {
         let b = moved_view(&a, gain, offset, radial(w, h, 0.045));
         let spread = spread_of(&b);
         assert!(spread > Falloff::MIN_SPREAD, "falloff spread {spread}");
-        assert!(view_photometry(&a, &b, &v, true).falloff.is_some());
+        assert!(view_photometry(&a, &b, (&v, 0.0), true).falloff.is_some());
     }
 
     /// Black or saturated views give no estimate: gain 1.

@@ -399,7 +399,7 @@ pub fn render_corrected(
         &b,
         da,
         db,
-        t,
+        [t, t],
         tau,
         off,
         corr,
@@ -420,7 +420,8 @@ pub enum FrameOut<'a> {
 /// [`render_corrected`] of [`Packed`] views into `out`, with agreement averaging: where the
 /// two views' samples agree within `agree.tol` (mean absolute RGB difference, in [0, 1]; 0:
 /// off), they are averaged instead of blended by exposure time, except in the cells
-/// `agree.except` of the offset grid.
+/// `agree.except` of the offset grid. `ts`: the frame's time on each view's clock, `[t2b,
+/// b2t]` ([`super::view_times`]; equal for a rig whose cameras start reading together).
 ///
 /// Per pixel, each view's exposure-time weight is computed first. Without agreement averaging,
 /// a view whose weight is below `NEGLIGIBLE` of the other's is not sampled (away from the
@@ -442,7 +443,7 @@ pub fn render_into(
     b: &Packed,
     da: &Flow,
     db: &Flow,
-    t: f32,
+    ts: [f32; 2],
     tau: f32,
     agree: Agreement<'_>,
     corr: Option<BlendPlanes<'_>>,
@@ -454,7 +455,7 @@ pub fn render_into(
         FrameOut::Rgb8(o) => o.len(),
     };
     assert_eq!(len, 3 * w * h, "render_into: output of the wrong size");
-    Frame::new(a, b, da, db, t, tau, corr, agree).render(out);
+    Frame::new(a, b, da, db, ts, tau, corr, agree).render(out);
 }
 
 impl Frame<'_> {
@@ -541,7 +542,7 @@ impl<'a> Frame<'a> {
         b: &'a Packed,
         da: &'a Flow,
         db: &'a Flow,
-        t: f32,
+        [ta, tb]: [f32; 2],
         tau: f32,
         corr: Option<BlendPlanes<'a>>,
         agree: Agreement<'a>,
@@ -561,8 +562,8 @@ impl<'a> Frame<'a> {
                 0.0
             },
             except: agree.except,
-            wt_a: RowWeights::new(h, t, tau, false),
-            wt_b: RowWeights::new(h, t, tau, true),
+            wt_a: RowWeights::new(h, ta, tau, false),
+            wt_b: RowWeights::new(h, tb, tau, true),
             #[cfg(target_arch = "x86_64")]
             simd: avx2::Columns::new(&tx, a, corr.is_none()),
             tx,
@@ -847,14 +848,14 @@ mod tests {
                 tol: agree,
                 except: None,
             };
-            render_into(&a, &b, &da, &db, 0.3, 0.05, agree, None, out);
+            render_into(&a, &b, &da, &db, [0.3; 2], 0.05, agree, None, out);
             let mut bytes = vec![0u8; 3 * w * h];
             render_into(
                 &a,
                 &b,
                 &da,
                 &db,
-                0.3,
+                [0.3; 2],
                 0.05,
                 agree,
                 None,
@@ -948,7 +949,8 @@ mod tests {
             };
             let (da, db) = (field(1.3), field(-0.9));
             let except: Vec<bool> = (0..grid.0 * grid.1).map(|k| k % 3 == 1).collect();
-            for t in [0.0f32, 0.3, 0.5, 1.0] {
+            // The last: b2t's readout starts a tenth of a readout late.
+            for t in [[0.0f32; 2], [0.3; 2], [0.5; 2], [1.0; 2], [0.45, 0.35]] {
                 for (tol, ex) in [(0.0, None), (0.04, None), (0.04, Some(&except[..]))] {
                     let agree = Agreement { tol, except: ex };
                     let simd = Frame::new(&a, &b, &da, &db, t, 0.05, None, agree);
@@ -970,14 +972,14 @@ mod tests {
                     };
                     let (got, want) = (planar(&simd), planar(&scalar));
                     for (i, (g, e)) in got.iter().zip(&want).enumerate() {
-                        assert!(g == e, "{w}x{h} t {t} tol {tol} float {i}: {g} vs {e}");
+                        assert!(g == e, "{w}x{h} t {t:?} tol {tol} float {i}: {g} vs {e}");
                     }
-                    assert_eq!(bytes(&simd), bytes(&scalar), "{w}x{h} t {t} tol {tol}");
+                    assert_eq!(bytes(&simd), bytes(&scalar), "{w}x{h} t {t:?} tol {tol}");
                     compared += 1;
                 }
             }
         }
-        assert_eq!(compared, 48);
+        assert_eq!(compared, 60);
     }
 
     /// Agreement averaging: the renderer equals its per-pixel formula; views that show the same
@@ -1022,7 +1024,7 @@ mod tests {
                 except: except.then_some(&rows[..]),
             };
             let frame = FrameOut::Planar(&mut out);
-            render_into(&pa, &pb, &zero, &zero, 0.0, 0.05, agree, None, frame);
+            render_into(&pa, &pb, &zero, &zero, [0.0; 2], 0.05, agree, None, frame);
             out
         };
         // Over the rows where the exposure-time blend takes one view alone (elsewhere both

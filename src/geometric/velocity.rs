@@ -36,8 +36,9 @@ pub struct Evidence {
 /// [`Evidence::field`] turns it into the view's velocity field, alone or after adding the other
 /// view's [`Evidence::transferred`].
 ///
-/// t2b row `y` is exposed at `a = y/(H−1)`, so `f = v·(1 − 2a − f_y/(H−1))`; for b2t (time
-/// `b = 1 − y/(H−1)`) the factor is `1 − 2b + g_y/(H−1)`.
+/// t2b row `y` is exposed at `a = y/(H−1)`, so `f = v·(1 − 2a − f_y/(H−1) + δ)`; for b2t (row
+/// `y` read at `b = 1 − y/(H−1)` of its own readout, which starts `δ` after t2b's:
+/// [`GeometricParams::sync_offset`]) the factor is `1 − 2b + g_y/(H−1) − δ`.
 pub fn evidence(
     src: &Plane,
     dst: &Plane,
@@ -50,6 +51,7 @@ pub fn evidence(
     let hm = (h as f32 - 1.0).max(1.0);
     let min_factor = p.min_factor as f32;
     let round_trip = p.round_trip as f32;
+    let sync = p.sync();
     let st = (p.aperture > 0.0).then(|| Aperture::new(src, p.aperture as f32));
     // c = factor²·reliability and c·v = factor·reliability·f (no division by ~0).
     let mut c = vec![0.0f32; w * h];
@@ -64,9 +66,9 @@ pub fn evidence(
             for x in 0..w {
                 let (fx, fy) = (flow.u.at(x, y), flow.v.at(x, y));
                 let factor = if b2t {
-                    1.0 - 2.0 * a + fy / hm
+                    1.0 - 2.0 * a + fy / hm - sync
                 } else {
-                    1.0 - 2.0 * a - fy / hm
+                    1.0 - 2.0 * a - fy / hm + sync
                 };
                 if factor.abs() < min_factor {
                     continue;

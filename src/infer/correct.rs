@@ -207,6 +207,20 @@ pub(crate) fn require_frames(schedule: &Schedule) -> Result<()> {
     Ok(())
 }
 
+/// [`Error::InvalidArgument`] for a pair whose cameras do not start reading together
+/// ([`RsPair::sync_offset`]) given to a corrector that assumes they do (`what`: its name).
+pub(crate) fn require_simultaneous(pair: &RsPair, what: &str) -> Result<()> {
+    if pair.sync_offset == 0.0 {
+        return Ok(());
+    }
+    Err(Error::InvalidArgument(format!(
+        "the {what} assumes cameras that start reading together, but this pair's b2t readout \
+         starts {} readouts after t2b's (sync offset); use the geometric corrector (method \
+         geometric), which models the offset",
+        pair.sync_offset
+    )))
+}
+
 /// The views of `pair` as `[1, 3, H, W]` float tensors on `device`, once its size is checked
 /// ([`check_size`]).
 pub(crate) fn float_views(pair: &RsPair, device: Device) -> Result<(Tensor, Tensor)> {

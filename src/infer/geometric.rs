@@ -73,7 +73,10 @@ impl Correct for Geometric {
         let (a, b) = float_views(pair, self.device)?;
         require_frames(schedule)?;
         let (h, w) = pair.size();
-        let (views, rig) = self.corrector.prepare_views_hinted(&a, &b, hint);
+        let (views, rig) = self
+            .corrector
+            .for_pair(pair.sync_offset)
+            .prepare_views_hinted(&a, &b, hint);
         Ok(
             Prepared::new((h, w), schedule.len(), vec![], schedule.times.clone())
                 .with_state(views)

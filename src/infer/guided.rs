@@ -4,7 +4,8 @@
 //! Pairs are not batched together (each has its own fields), as for the geometric corrector.
 
 use super::correct::{
-    float_views, frames_in_order, one_per_part, require_frames, Batching, Correct, Prepared,
+    float_views, frames_in_order, one_per_part, require_frames, require_simultaneous, Batching,
+    Correct, Prepared,
 };
 use crate::device::device_name;
 use crate::flow::dis::Flow;
@@ -107,6 +108,7 @@ impl Correct for GuidedCorrector {
         schedule: &Schedule,
         hint: Option<Misalignment>,
     ) -> Result<Prepared> {
+        require_simultaneous(pair, "guided model")?;
         let (a, b) = float_views(pair, Device::Cpu)?;
         require_frames(schedule)?;
         let (h, w) = pair.size();

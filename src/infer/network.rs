@@ -2,7 +2,7 @@
 //! (three frames at scan times 0, the call's middle time and 1, SELFDRSC.md §4); calls of
 //! same-size pairs batch together.
 
-use super::correct::{one_per_part, Batching, Correct, Prepared};
+use super::correct::{one_per_part, require_simultaneous, Batching, Correct, Prepared};
 use super::model::Model;
 use crate::geometry::{self, PadMode, SIZE_MULTIPLE};
 use crate::model_info::ModelInfo;
@@ -126,6 +126,7 @@ impl Correct for NetworkCorrector {
     }
 
     fn prepare(&self, pair: &RsPair, schedule: &Schedule) -> Result<Prepared> {
+        require_simultaneous(pair, "SelfDRSC network")?;
         let (x, enc) = self.padded_inputs(pair, &schedule.calls)?;
         Ok(Prepared::new(
             pair.size(),

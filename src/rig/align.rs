@@ -279,6 +279,7 @@ pub fn estimate(pairs: &[(Tensor, Tensor)]) -> Result<Calibration> {
             "drsc calibrate from {} static pair(s)",
             pairs.len()
         )),
+        sync_offset: 0.0,
     };
     // Gain/offset per channel by least squares over the interior of the warped view (on
     // block means).

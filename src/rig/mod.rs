@@ -87,6 +87,18 @@ pub struct Rig {
     /// Free-form note (how it was made).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub note: Option<String>,
+    /// The cameras' trigger offset, in readouts: b2t starts reading this long after t2b
+    /// (negative: before; absent: 0, cameras triggered together). A timing property of the
+    /// rig that static pairs cannot show; set it by hand (e.g. a measured trigger delay over
+    /// the readout time). The geometric corrector models it
+    /// ([`crate::geometric::GeometricParams::sync_offset`]); the learned ones refuse a
+    /// non-zero offset.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub sync_offset: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl Rig {
@@ -101,6 +113,7 @@ impl Rig {
             offset: [0.0; 3],
             residual_px: None,
             note: None,
+            sync_offset: 0.0,
         }
     }
 
@@ -147,6 +160,7 @@ impl Rig {
         if nums.into_iter().any(|v| !v.is_finite()) {
             return Err("homography, gain and offset must be finite numbers".into());
         }
+        crate::pair::check_sync_offset(self.sync_offset).map_err(|e| e.to_string())?;
         if self.size[0] < 8 || self.size[1] < 8 {
             return Err(format!("size {:?} is too small", self.size));
         }

@@ -206,6 +206,7 @@ pub async fn admit(state: &AppState, s: Submission) -> Result<Admitted, ApiError
         (n * usize::from(s.depth.bits() / 8)).saturating_add(2),
     ))?;
     let t = Instant::now();
+    let sync_offset = s.rig.as_ref().map_or(0.0, |r| r.sync_offset);
     let (t2b, b2t, rig) = (s.t2b, s.b2t, s.rig);
     // Both images at once, b2t on a scoped thread: the pair's latency pays for one decode, not
     // two. (Not rayon's pool: its idle threads spin for a while after the decode, just when the
@@ -238,6 +239,7 @@ pub async fn admit(state: &AppState, s: Submission) -> Result<Admitted, ApiError
         method: s.method,
         rig_hint: s.rig_hint,
         depth: s.depth,
+        sync_offset,
     })?;
     Ok(Admitted {
         ticket,

@@ -83,6 +83,9 @@ pub struct VideoJob {
     pub window: usize,
     /// Rig calibration applied to every b2t frame before correction.
     pub rig: Option<Rig>,
+    /// The rig's trigger offset in readouts ([`crate::pair::RsPair::sync_offset`]); `None`:
+    /// the rig file's, else 0.
+    pub sync_offset: Option<f64>,
     /// Bits per sample of the GS frames; `None`: 16 when either video has more than 8 (a
     /// 10-, 12- or 16-bit source) and the output holds them (PNG frames, FFV1, PNG codec),
     /// else 8.
@@ -263,6 +266,10 @@ pub fn correct_video(
         rig.check_size((w, h))?;
     }
     let schedule = schedule_of(&job.per_pair, job.readout_us, h)?;
+    let sync_offset = job
+        .sync_offset
+        .unwrap_or_else(|| job.rig.as_ref().map_or(0.0, |r| r.sync_offset));
+    crate::pair::check_sync_offset(sync_offset)?;
     let depth = match (job.depth, &job.output) {
         (Some(d), _) => d,
         (None, VideoOutput::Video { codec, .. }) if !codec.holds_16_bit() => Depth::Eight,
@@ -381,6 +388,7 @@ pub fn correct_video(
                         schedule: schedule.clone(),
                         deadline: None,
                         method: None,
+                        sync_offset,
                     };
                     let ticket = engine.submit(job).map_err(|e| engine_error(next_pair, e))?;
                     inflight.push_back((next_pair, ticket));

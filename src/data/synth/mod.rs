@@ -66,6 +66,10 @@ pub struct SynthConfig {
     /// (`FL/%08d_disp_{t2b,b2t}_{k}.flo`: 18 flows per pair, for motion ceilings such as
     /// `examples/motion_ceiling.rs`).
     pub displacements: bool,
+    /// Sub-frame trigger offset of the rig: the b2t readout starts this many readouts after
+    /// t2b's (negative: before). Row `y` of b2t is exposed at `1 − y/(H−1) + sync_offset` on
+    /// t2b's clock; the GT times stay t2b's (`k/8`).
+    pub sync_offset: f64,
 }
 
 impl SynthConfig {
@@ -92,6 +96,7 @@ impl Default for SynthConfig {
             objects: 1.0,
             hard: false,
             displacements: false,
+            sync_offset: 0.0,
         }
     }
 }
@@ -106,6 +111,14 @@ pub struct SceneInfo {
     pub objects: usize,
     /// The background photo's file name.
     pub photo: String,
+    /// The simulated rig's trigger offset ([`SynthConfig::sync_offset`]); `drsc eval`
+    /// corrects the sequence's pairs with it.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub sync_offset: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 /// File name of [`SceneInfo`] in a sequence folder.
@@ -221,6 +234,7 @@ pub fn synth_from_images(
                     .file_name()
                     .map(|n| n.to_string_lossy().into_owned())
                     .unwrap_or_default(),
+                sync_offset: cfg.sync_offset,
             };
             let text =
                 serde_json::to_string_pretty(&info).map_err(|e| Error::Internal(e.to_string()))?;
@@ -229,7 +243,10 @@ pub fn synth_from_images(
             for i in 0..cfg.pairs_per_seq {
                 let t0 = i as f64 * PAIR_PERIOD;
                 let (h, w) = (cfg.height, cfg.width);
-                let (t2b_times, b2t_times) = (rs_times(h, w, t0, false), rs_times(h, w, t0, true));
+                let (t2b_times, b2t_times) = (
+                    rs_times(h, w, t0, false),
+                    rs_times(h, w, t0 + cfg.sync_offset, true),
+                );
                 write_bgr(
                     &scene.render(&t2b_times),
                     &dir.join(format!("RS/{i:08}_rs_t2b.png")),

@@ -15,8 +15,9 @@ pub(super) struct Cell {
     /// The GS pixel (full-resolution position).
     pub px: f32,
     pub py: f32,
-    /// The frame's time.
+    /// The frame's time on each view's clock ([`super::super::view_times`]).
     pub t: f32,
+    pub tb: f32,
     /// `H − 1` (at least 1), `W − 1`, `H − 1`.
     pub hm: f32,
     pub wm: f32,
@@ -60,7 +61,7 @@ pub(super) unsafe fn costs(
     let (va, vb) = views;
     let (vwm, vhm) = (s((va.size().0 - 1) as f32), s((va.size().1 - 1) as f32));
     let (lever, min_shift, c0) = (s(c.lever), s(c.min_shift), s(c.c0));
-    let later = s(1.0 - c.t);
+    let (later, tb) = (s(1.0 - c.tb), s(c.tb));
     for k in (0..out.len()).step_by(8) {
         let ux = _mm256_loadu_ps(ux.as_ptr().add(k));
         let uy = _mm256_loadu_ps(uy.as_ptr().add(k));
@@ -80,7 +81,7 @@ pub(super) unsafe fn costs(
         let a = _mm256_div_ps(qay, hm);
         let b = _mm256_sub_ps(one, _mm256_div_ps(qby, hm));
         let qax = _mm256_add_ps(px, _mm256_mul_ps(ux, _mm256_sub_ps(a, t)));
-        let qbx = _mm256_add_ps(px, _mm256_mul_ps(ux, _mm256_sub_ps(b, t)));
+        let qbx = _mm256_add_ps(px, _mm256_mul_ps(ux, _mm256_sub_ps(b, tb)));
         // Inside the frame, both samples (a sample off it scores a full mismatch).
         let within = |q: __m256, hi: __m256| {
             _mm256_and_ps(
