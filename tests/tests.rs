@@ -21,6 +21,7 @@ mod parity_train;
 mod precision;
 mod python_client;
 mod rig;
+mod rig_sync;
 mod server_auth;
 mod server_memory;
 mod server_options;

@@ -1,24 +1,136 @@
-//! `drsc calibrate`: a rig file from pairs of a static scene.
+//! `drsc calibrate`: a rig file from pairs of a static scene (the spatial and photometric
+//! mapping of b2t onto t2b) and, from pairs of a moving scene, the cameras' trigger offset.
 
+use crate::data::readers;
 use crate::imageio;
-use crate::rig::estimate;
+use crate::pair::bgr_to_rgb;
+use crate::rig::{estimate, estimate_sync_offset, Rig};
 use crate::{Error, Result};
 use std::path::PathBuf;
+use tch::Tensor;
+
+/// At most this many moving pairs (spread over the folder) go into the offset's estimate.
+const MAX_MOVING: usize = 32;
+/// A shift fitted with the offset (no static pairs) smaller than this (px) is not written.
+const MIN_SHIFT: f64 = 0.05;
 
 #[derive(Debug, clap::Args)]
 pub struct CalibrateArgs {
     /// t2b image(s) of a static scene (repeat the flag for several pairs).
-    #[arg(long, required = true)]
+    #[arg(long, required_unless_present_any = ["moving"])]
     pub t2b: Vec<PathBuf>,
     /// The b2t image(s), in the same order, as the b2t camera records them (unflipped).
-    #[arg(long, required = true)]
+    #[arg(long, required_unless_present_any = ["moving"])]
     pub b2t: Vec<PathBuf>,
+    /// Pairs of a moving scene (a folder of `N_t2b.png` / `N_b2t.png`, or the RS-GOPRO
+    /// layout): the cameras' trigger offset is estimated on them (`sync_offset` in the rig
+    /// file). Pan or rotate the camera; pairs that move differently (left, then right) tell
+    /// the offset from a residual shift of the rig when no static pairs are given.
+    #[arg(long)]
+    pub moving: Option<PathBuf>,
+    /// Start from this rig file instead of static pairs (with `--moving`: add the trigger
+    /// offset to an existing calibration).
+    #[arg(long, conflicts_with_all = ["t2b", "b2t"])]
+    pub rig: Option<PathBuf>,
     /// Output rig file.
     #[arg(long, default_value = "rig.json")]
     pub out: PathBuf,
 }
 
 pub fn run(a: CalibrateArgs) -> Result<()> {
+    let spatial = if let Some(path) = &a.rig {
+        Some(Rig::load(path)?)
+    } else if a.t2b.is_empty() && a.b2t.is_empty() {
+        None
+    } else {
+        Some(static_calibration(&a)?)
+    };
+    let rig = match (spatial, &a.moving) {
+        (Some(rig), None) => rig,
+        (spatial, Some(dir)) => with_sync_offset(spatial, dir)?,
+        (None, None) => {
+            return Err(Error::InvalidArgument(
+                "give static pairs (--t2b/--b2t), --rig or --moving".into(),
+            ))
+        }
+    };
+    rig.save(&a.out)?;
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+/// The rig `spatial` (the identity when there is none) with the trigger offset estimated on
+/// the moving pairs in `dir`, aligned by it first.
+fn with_sync_offset(spatial: Option<Rig>, dir: &std::path::Path) -> Result<Rig> {
+    let data = readers::open(dir)?;
+    if data.is_empty() {
+        return Err(Error::InvalidArgument(format!(
+            "{}: no moving pairs found",
+            dir.display()
+        )));
+    }
+    let n = data.samples.len();
+    let k = n.min(MAX_MOVING);
+    let mut pairs: Vec<(Tensor, Tensor)> = Vec::with_capacity(k);
+    let mut rig = spatial.clone();
+    for i in 0..k {
+        let s = &data.samples[i * n / k];
+        let x = bgr_to_rgb(&readers::load(s, false)?.x, 1);
+        let (t2b, b2t) = (x.get(0), x.get(1));
+        let (h, w) = (t2b.size()[1] as usize, t2b.size()[2] as usize);
+        let r = rig.get_or_insert_with(|| Rig::identity((w, h)));
+        r.check_size((w, h))?;
+        pairs.push((t2b, r.apply(&b2t)));
+    }
+    let mut rig = rig.ok_or_else(|| Error::Internal("no moving pair was read".into()))?;
+    let fix_shift = spatial.is_some();
+    let e = estimate_sync_offset(&pairs, fix_shift)?;
+    println!(
+        "trigger offset {:+.3} readouts (b2t starts reading {} t2b) from {} moving pair(s), \
+         {} flow vectors; model cost {:.4} against {:.4} with simultaneous cameras, \
+         sharpness {:.3}{}",
+        e.offset,
+        if e.offset >= 0.0 { "after" } else { "before" },
+        e.pairs,
+        e.points,
+        e.cost,
+        e.cost_at_zero,
+        e.spread,
+        if fix_shift {
+            String::new()
+        } else {
+            format!(
+                "; residual shift of the rig ({:.2}, {:.2}) px",
+                e.shift.0, e.shift.1
+            )
+        }
+    );
+    if e.spread < 0.02 {
+        let w = "the moving pairs hardly tell the trigger offset apart (too little motion, or,                  without static pairs, the same motion in every pair): the offset is uncertain";
+        tracing::warn!("{w}");
+        eprintln!("drsc calibrate: warning: {w}");
+    }
+    rig.sync_offset = (e.offset * 1000.0).round() / 1000.0;
+    if !fix_shift && e.shift.0.hypot(e.shift.1) > MIN_SHIFT {
+        // No spatial calibration was given: the fitted shift is the rig's (t2b pixel x shows
+        // what b2t shows at x + shift).
+        rig.homography[0][2] += e.shift.0;
+        rig.homography[1][2] += e.shift.1;
+    }
+    let note = format!(
+        "trigger offset from {} moving pair(s) of {}",
+        e.pairs,
+        dir.display()
+    );
+    rig.note = Some(match rig.note.take() {
+        Some(n) => format!("{n}; {note}"),
+        None => note,
+    });
+    Ok(rig)
+}
+
+/// The spatial and photometric calibration from the static pairs of `a`.
+fn static_calibration(a: &CalibrateArgs) -> Result<Rig> {
     if a.t2b.len() != a.b2t.len() {
         return Err(Error::InvalidArgument(format!(
             "{} --t2b images but {} --b2t images: give them in pairs",
@@ -43,12 +155,10 @@ pub fn run(a: CalibrateArgs) -> Result<()> {
         pairs.push((ti.to_tensor(), bi.to_tensor()));
     }
     let cal = estimate(&pairs)?;
-    cal.rig.save(&a.out)?;
     let m = cal.rig.homography;
     println!(
-        "wrote {}: orientation {:?}, homography [{:.5} {:.5} {:.3}; {:.5} {:.5} {:.3}; {:.2e} {:.2e} 1], \
+        "static pairs: orientation {:?}, homography [{:.5} {:.5} {:.3}; {:.5} {:.5} {:.3}; {:.2e} {:.2e} 1], \
          gain {:.3?}, offset {:.3?}; residual misalignment {:.3} px, photometric RMSE {:.2} (8-bit)",
-        a.out.display(),
         cal.rig.orientation,
         m[0][0],
         m[0][1],
@@ -67,5 +177,5 @@ pub fn run(a: CalibrateArgs) -> Result<()> {
         tracing::warn!("{w}");
         eprintln!("drsc calibrate: warning: {w}");
     }
-    Ok(())
+    Ok(cal.rig)
 }

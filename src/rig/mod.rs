@@ -21,9 +21,11 @@
 //! aligned b2t.
 
 mod align;
+pub mod sync;
 mod warp;
 
 pub use align::{estimate, Calibration};
+pub use sync::{estimate_sync_offset, SyncEstimate};
 
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
