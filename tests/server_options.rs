@@ -291,3 +291,34 @@ async fn a_stream_config_names_its_method_and_rig() {
     assert!(ws_config(&s, "", "{}").await.0.is_none(), "not a rig.json");
     s.stop().await;
 }
+
+/// A rig file's trigger offset (`sync_offset`) reaches the geometric corrector through a
+/// request's `rig` and is reported in frames.json; the network, which assumes cameras that
+/// start together, answers 400 naming the corrector that models it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rigs_trigger_offset_reaches_the_corrector() {
+    let s = TestServer::ready(Opts {
+        alternative: true,
+        ..Opts::default()
+    })
+    .await;
+    let (a, b) = (png(W, H, 5), png(W, H, 6));
+    let mut rig = Rig::identity((W as usize, H as usize));
+    let plain = serde_json::to_string(&rig).unwrap();
+    rig.sync_offset = 0.1;
+    let late = serde_json::to_string(&rig).unwrap();
+    let geo = |r: &str| vec![("method", "geometric".to_string()), ("rig", r.to_string())];
+    let (p, l) = (
+        correct(&s, &geo(&plain), &a, &b).await,
+        correct(&s, &geo(&late), &a, &b).await,
+    );
+    assert_eq!((p.status, l.status), (200, 200), "{}", l.body);
+    assert_eq!(p.body.get("sync_offset"), None);
+    assert_eq!(l.body["sync_offset"], 0.1);
+    assert_ne!(p.frames, l.frames, "the offset changes the frames");
+    let net = correct(&s, &[("rig", late)], &a, &b).await;
+    assert_eq!(net.status, 400, "{}", net.body);
+    let msg = net.body["error"]["message"].as_str().unwrap();
+    assert!(msg.contains("sync offset") && msg.contains("geometric"), "{msg}");
+    s.stop().await;
+}

@@ -203,6 +203,8 @@ pub fn encode(out: &Output, manifest: &FramesJson, format: Format) -> EncodeResu
                 frames: Vec<JsonFrame<'a>>,
                 #[serde(skip_serializing_if = "Option::is_none")]
                 realigned: Option<crate::geometry::Realignment>,
+                #[serde(skip_serializing_if = "Option::is_none")]
+                sync_offset: Option<f64>,
             }
             let b64 = base64::engine::general_purpose::STANDARD;
             let frames = manifest
@@ -222,6 +224,7 @@ pub fn encode(out: &Output, manifest: &FramesJson, format: Format) -> EncodeResu
                 bits: manifest.bits,
                 frames,
                 realigned: manifest.realigned,
+                sync_offset: manifest.sync_offset,
             })
             .map_err(|e| enc_err("json", e))?
         }
