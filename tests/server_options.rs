@@ -319,6 +319,9 @@ async fn a_rigs_trigger_offset_reaches_the_corrector() {
     let net = correct(&s, &[("rig", late)], &a, &b).await;
     assert_eq!(net.status, 400, "{}", net.body);
     let msg = net.body["error"]["message"].as_str().unwrap();
-    assert!(msg.contains("sync offset") && msg.contains("geometric"), "{msg}");
+    assert!(
+        msg.contains("sync offset") && msg.contains("geometric"),
+        "{msg}"
+    );
     s.stop().await;
 }

@@ -702,3 +702,36 @@ fn correct_video_keeps_a_deep_source_deep() {
     let e = error_line(&run(s(&mp4), &["--depth", "16"]));
     assert!(e.contains("16-bit") && e.contains("ffv1"), "{e}");
 }
+
+/// `correct-video --sync-offset` (the b2t camera starts reading late) reaches the corrector
+/// and the manifest; out of range it is refused by name.
+#[test]
+fn correct_video_takes_the_trigger_offset() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = clip(dir.path(), "v", small(2));
+    let run = |out: &Path, extra: &[&str]| {
+        let mut args = vec!["correct-video", "--t2b"];
+        let (t, b) = (v.join("t2b.mkv"), v.join("b2t.mkv"));
+        let out = format!("{}/", out.display());
+        let owned = [
+            s(&t).to_string(),
+            "--b2t".into(),
+            s(&b).to_string(),
+            "--out".into(),
+            out,
+        ];
+        args.extend(owned.iter().map(String::as_str));
+        args.extend_from_slice(&["--frames", "3", "--method", "geometric"]);
+        args.extend_from_slice(extra);
+        drsc(&args)
+    };
+    let (plain, late) = (dir.path().join("plain"), dir.path().join("late"));
+    ok(&run(&plain, &[]));
+    ok(&run(&late, &["--sync-offset", "0.1"]));
+    assert_eq!(json(&plain.join("frames.json")).get("sync_offset"), None);
+    assert_eq!(json(&late.join("frames.json"))["sync_offset"], 0.1);
+    let frame = |d: &Path| std::fs::read(d.join("frame_000001.png")).unwrap();
+    assert_ne!(frame(&plain), frame(&late), "the offset changes the frames");
+    let e = error_line(&run(&dir.path().join("bad"), &["--sync-offset", "-0.6"]));
+    assert!(e.contains("sync offset"), "{e}");
+}

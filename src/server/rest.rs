@@ -337,10 +337,7 @@ async fn handle(
     let mut manifest = FramesJson::new((out.width, out.height), &timing, model, &out.times);
     manifest.realigned = out.rig.realignment();
     manifest.bits = out.depth.bits();
-    manifest.sync_offset = rig
-        .as_ref()
-        .map(|r| r.sync_offset)
-        .filter(|&d| d != 0.0);
+    manifest.sync_offset = rig.as_ref().map(|r| r.sync_offset).filter(|&d| d != 0.0);
     let t = Instant::now();
     let (out, encoded) = tokio::task::spawn_blocking(move || {
         let e = encode::encode(&out, &manifest, format);

@@ -148,6 +148,9 @@ struct Header<'a> {
     model: &'a ModelInfo,
     #[serde(skip_serializing_if = "Option::is_none")]
     rig: Option<&'a Rig>,
+    /// The trigger offset the pairs were corrected with (readouts; absent: 0).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    sync_offset: Option<f64>,
 }
 
 /// Checks that two probed inputs can be paired: same size and frame rate.
@@ -345,6 +348,7 @@ pub fn correct_video(
         bits: depth.bits(),
         model,
         rig: job.rig.as_ref(),
+        sync_offset: (sync_offset != 0.0).then_some(sync_offset),
     };
     let mut manifest = ManifestWriter::create(&manifest_path, &header)?;
     tracing::info!(
