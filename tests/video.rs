@@ -704,11 +704,19 @@ fn correct_video_keeps_a_deep_source_deep() {
 }
 
 /// `correct-video --sync-offset` (the b2t camera starts reading late) reaches the corrector
-/// and the manifest; out of range it is refused by name.
+/// and the manifest, `auto` estimates it on the first pairs of a rig whose b2t camera starts
+/// 0.12 readouts late; out of range it is refused by name.
 #[test]
 fn correct_video_takes_the_trigger_offset() {
     let dir = tempfile::tempdir().unwrap();
-    let v = clip(dir.path(), "v", small(2));
+    let cfg = SynthVideoConfig {
+        width: 128,
+        height: 96,
+        motion: 8.0,
+        sync_offset: 0.12,
+        ..small(24)
+    };
+    let v = clip(dir.path(), "v", cfg);
     let run = |out: &Path, extra: &[&str]| {
         let mut args = vec!["correct-video", "--t2b"];
         let (t, b) = (v.join("t2b.mkv"), v.join("b2t.mkv"));
@@ -732,6 +740,18 @@ fn correct_video_takes_the_trigger_offset() {
     assert_eq!(json(&late.join("frames.json"))["sync_offset"], 0.1);
     let frame = |d: &Path| std::fs::read(d.join("frame_000001.png")).unwrap();
     assert_ne!(frame(&plain), frame(&late), "the offset changes the frames");
+    let auto = dir.path().join("auto");
+    ok(&run(&auto, &["--sync-offset", "auto"]));
+    let got = json(&auto.join("frames.json"))["sync_offset"]
+        .as_f64()
+        .unwrap();
+    assert!((got - 0.12).abs() < 0.03, "estimated {got}");
     let e = error_line(&run(&dir.path().join("bad"), &["--sync-offset", "-0.6"]));
     assert!(e.contains("sync offset"), "{e}");
+    let r = run(&dir.path().join("bad"), &["--sync-offset", "soon"]);
+    let e = String::from_utf8_lossy(&r.stderr);
+    assert!(
+        !r.status.success() && e.contains("auto") && !e.contains("panicked"),
+        "{e}"
+    );
 }

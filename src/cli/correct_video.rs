@@ -4,7 +4,7 @@ use super::model_args::ModelArgs;
 use super::values::{DepthArg, MethodArg};
 use crate::engine::{Engine, EngineConfig, EngineMetrics, Factory, Hooks, Infer};
 use crate::video::Codec;
-use crate::video_correct::{correct_video, FramesPerPair, VideoJob, VideoOutput};
+use crate::video_correct::{correct_video, FramesPerPair, SyncOffset, VideoJob, VideoOutput};
 use crate::{Error, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 use std::path::PathBuf;
@@ -69,10 +69,11 @@ pub struct CorrectVideoArgs {
     #[arg(long, env = "DRSC_RIG")]
     pub rig: Option<PathBuf>,
     /// The rig's trigger offset, in readouts: the b2t camera starts reading this long after
-    /// t2b (negative: before), as for `drsc correct`; overrides the `--rig` file's. Whole
-    /// frames of offset are `--offset-frames`.
-    #[arg(long, allow_hyphen_values = true)]
-    pub sync_offset: Option<f64>,
+    /// t2b (negative: before), as for `drsc correct`; overrides the `--rig` file's. `auto`:
+    /// estimated on the first pairs (as `drsc calibrate --moving` does). Whole frames of
+    /// offset are `--offset-frames`.
+    #[arg(long, allow_hyphen_values = true, value_parser = parse_sync)]
+    pub sync_offset: Option<SyncOffset>,
     /// Also write the run's summary (pairs, frames, fps, peak memory) as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -80,6 +81,16 @@ pub struct CorrectVideoArgs {
     /// where the output holds them (PNG frames, `--codec ffv1` or `png`; H.264 is 8-bit).
     #[arg(long, value_enum, default_value = "auto")]
     pub depth: DepthArg,
+}
+
+/// `--sync-offset`: `auto` or a number of readouts.
+fn parse_sync(s: &str) -> std::result::Result<SyncOffset, String> {
+    if s == "auto" {
+        return Ok(SyncOffset::Estimate);
+    }
+    s.parse::<f64>()
+        .map(SyncOffset::Fixed)
+        .map_err(|_| format!("{s:?} is neither `auto` nor a number of readouts"))
 }
 
 impl CorrectVideoArgs {
@@ -118,7 +129,7 @@ impl CorrectVideoArgs {
             window: self.window,
             rig: self.rig.as_deref().map(crate::rig::Rig::load).transpose()?,
             depth: self.depth.fixed(),
-            sync_offset: self.sync_offset,
+            sync_offset: self.sync_offset.unwrap_or_default(),
         })
     }
 

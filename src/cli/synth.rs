@@ -100,6 +100,7 @@ fn parse_hw(s: &str) -> Result<(usize, usize)> {
 }
 
 pub fn run(a: SynthArgs) -> Result<()> {
+    crate::pair::check_sync_offset(a.sync_offset)?;
     if a.video_out {
         let (height, width) = parse_hw(&a.size)?;
         let cfg = SynthVideoConfig {
@@ -112,6 +113,7 @@ pub fn run(a: SynthArgs) -> Result<()> {
             seed: a.seed,
             codec: a.codec,
             crf: a.crf,
+            sync_offset: a.sync_offset,
             ..Default::default()
         };
         let bar = ProgressBar::new(cfg.frames as u64);
@@ -169,12 +171,6 @@ pub fn run(a: SynthArgs) -> Result<()> {
         return Err(Error::InvalidArgument(format!(
             "--objects {} must lie in [0, 1] (the share of sequences with moving objects)",
             a.objects
-        )));
-    }
-    if !(-0.5..=0.5).contains(&a.sync_offset) {
-        return Err(Error::InvalidArgument(format!(
-            "--sync-offset {} must lie in [-0.5, 0.5] readouts",
-            a.sync_offset
         )));
     }
     let cfg = SynthConfig {

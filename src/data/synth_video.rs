@@ -37,6 +37,9 @@ pub struct SynthVideoConfig {
     pub codec: Codec,
     /// H.264 quality when `codec` is h264.
     pub crf: u8,
+    /// The rig's trigger offset: each b2t frame's readout starts this many readouts after
+    /// its t2b frame's (`drsc synth --sync-offset`).
+    pub sync_offset: f64,
 }
 
 impl Default for SynthVideoConfig {
@@ -52,6 +55,7 @@ impl Default for SynthVideoConfig {
             seed: 0,
             codec: Codec::Ffv1,
             crf: 18,
+            sync_offset: 0.0,
         }
     }
 }
@@ -221,7 +225,11 @@ pub fn synth_video(
             t0 + cfg.gt_time,
             (Kind::Double, Device::Cpu),
         ));
-        let imgs = [scene.frame_rows(t0, false), scene.frame_rows(t0, true), gs];
+        let imgs = [
+            scene.frame_rows(t0, false),
+            scene.frame_rows(t0 + cfg.sync_offset, true),
+            gs,
+        ];
         for (enc, img) in encs.iter_mut().zip(&imgs) {
             enc.write_frame(&to_rgb8(img)?)?;
         }

@@ -7,6 +7,9 @@
 //! manifest written as it goes ([`manifest::ManifestWriter`]).
 
 pub mod manifest;
+mod sync;
+
+pub use sync::SyncOffset;
 
 use crate::engine::{EngineError, Infer, Job};
 use crate::geometric::align::Misalignment;
@@ -83,9 +86,9 @@ pub struct VideoJob {
     pub window: usize,
     /// Rig calibration applied to every b2t frame before correction.
     pub rig: Option<Rig>,
-    /// The rig's trigger offset in readouts ([`crate::pair::RsPair::sync_offset`]); `None`:
-    /// the rig file's, else 0.
-    pub sync_offset: Option<f64>,
+    /// The rig's trigger offset ([`crate::pair::RsPair::sync_offset`]): the rig file's, a
+    /// given one, or estimated on the first pairs.
+    pub sync_offset: SyncOffset,
     /// Bits per sample of the GS frames; `None`: 16 when either video has more than 8 (a
     /// 10-, 12- or 16-bit source) and the output holds them (PNG frames, FFV1, PNG codec),
     /// else 8.
@@ -269,10 +272,6 @@ pub fn correct_video(
         rig.check_size((w, h))?;
     }
     let schedule = schedule_of(&job.per_pair, job.readout_us, h)?;
-    let sync_offset = job
-        .sync_offset
-        .unwrap_or_else(|| job.rig.as_ref().map_or(0.0, |r| r.sync_offset));
-    crate::pair::check_sync_offset(sync_offset)?;
     let depth = match (job.depth, &job.output) {
         (Some(d), _) => d,
         (None, VideoOutput::Video { codec, .. }) if !codec.holds_16_bit() => Depth::Eight,
@@ -308,6 +307,12 @@ pub fn correct_video(
         );
     }
     let total = avail_t2b.min(avail_b2t);
+    let sync_offset = match job.sync_offset {
+        SyncOffset::Rig => job.rig.as_ref().map_or(0.0, |r| r.sync_offset),
+        SyncOffset::Fixed(d) => d,
+        SyncOffset::Estimate => sync::estimate(job, (skip_t2b, skip_b2t))?,
+    };
+    crate::pair::check_sync_offset(sync_offset)?;
     if t2b.skip(skip_t2b)? < skip_t2b || b2t.skip(skip_b2t)? < skip_b2t {
         return Err(Error::InvalidArgument(format!(
             "--offset-frames {} skips past the end of a video",

@@ -1,0 +1,74 @@
+//! `correct-video --sync-offset auto`: the cameras' trigger offset estimated on the videos'
+//! first pairs ([`crate::rig::estimate_sync_offset`]) before they are corrected.
+
+use super::{align_b2t, VideoJob};
+use crate::rig::estimate_sync_offset;
+use crate::video::Decoder;
+use crate::Result;
+use tch::Tensor;
+
+/// Pairs read from the start of the videos …
+const SCAN: usize = 96;
+/// … of which every this-many-th is used (more varied motion than consecutive pairs).
+const STRIDE: usize = 4;
+/// Below this sharpness the pairs cannot tell the offset ([`crate::rig::SyncEstimate::spread`]).
+const MIN_SPREAD: f64 = 0.02;
+
+/// What to correct the videos' pairs with.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum SyncOffset {
+    /// The rig file's `sync_offset` (0 without one).
+    #[default]
+    Rig,
+    /// This offset, readouts.
+    Fixed(f64),
+    /// Estimated on the first pairs (after the rig's alignment).
+    Estimate,
+}
+
+/// The offset estimated on the first pairs of `job`'s videos (`skip`: frames skipped at the
+/// start of each, `--offset-frames`), or the rig's where the pairs cannot tell it (too little
+/// motion, or without a rig the same motion throughout), with a warning.
+pub(super) fn estimate(job: &VideoJob, (skip_t2b, skip_b2t): (u64, u64)) -> Result<f64> {
+    let mut t2b = Decoder::open(&job.t2b, job.start, job.duration)?;
+    let mut b2t = Decoder::open(&job.b2t, job.start, job.duration)?;
+    t2b.skip(skip_t2b)?;
+    b2t.skip(skip_b2t)?;
+    let mut pairs: Vec<(Tensor, Tensor)> = Vec::new();
+    for i in 0..SCAN {
+        let (Some(a), Some(b)) = (t2b.next_pixels()?, b2t.next_pixels()?) else {
+            break;
+        };
+        if i % STRIDE == 0 {
+            let b = align_b2t(job.rig.as_ref(), b)?;
+            pairs.push((a.to_tensor(), b.to_tensor()));
+        }
+    }
+    let fallback = job.rig.as_ref().map_or(0.0, |r| r.sync_offset);
+    let e = match estimate_sync_offset(&pairs, job.rig.is_some()) {
+        Ok(e) => e,
+        Err(err) => {
+            tracing::warn!(%err, fallback, "the trigger offset could not be estimated");
+            return Ok(fallback);
+        }
+    };
+    if e.spread < MIN_SPREAD {
+        tracing::warn!(
+            estimate = e.offset,
+            sharpness = e.spread,
+            fallback,
+            "the first pairs cannot tell the trigger offset (too little or too uniform \
+             motion): keeping the rig's; `drsc calibrate --moving` on varied motion measures it"
+        );
+        return Ok(fallback);
+    }
+    let offset = (e.offset * 1000.0).round() / 1000.0;
+    tracing::info!(
+        offset,
+        pairs = e.pairs,
+        cost = e.cost,
+        cost_simultaneous = e.cost_at_zero,
+        "trigger offset estimated on the first pairs"
+    );
+    Ok(offset)
+}
