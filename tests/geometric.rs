@@ -76,18 +76,7 @@ fn synth_pairs(
     use drsc::data::synth::{synth_from_images, SynthConfig};
     let dir = tempfile::tempdir().unwrap();
     let photos = dir.path().join("photos");
-    std::fs::create_dir_all(&photos).unwrap();
-    for i in 0..3u64 {
-        let s = Scene {
-            h: 200,
-            w: 200,
-            v: (0.0, 0.0),
-            a: [[0.0, 0.0], [0.0, 0.0]],
-            seed: 60 + i,
-        };
-        let img = drsc::imageio::RgbImage::from_tensor(&s.gs(0.0)).unwrap();
-        drsc::imageio::write_png(&img, &photos.join(format!("p{i}.png"))).unwrap();
-    }
+    crate::common::scene::write_scene_photos(&photos, 3, 60);
     let out = dir.path().join("synth");
     let cfg = SynthConfig {
         sequences,

@@ -2,7 +2,6 @@
 //! `drsc synth` rigs whose b2t camera starts late or early, with and without a residual shift
 //! of the rig, and `drsc calibrate --moving`.
 
-use crate::common::scene::Scene;
 use drsc::data::synth::{synth_from_images, SynthConfig};
 use drsc::rig::estimate_sync_offset;
 use std::path::Path;
@@ -12,18 +11,7 @@ use tch::Tensor;
 /// objects) of a rig whose b2t camera starts `sync_offset` readouts late into `out`.
 fn synth_rig(out: &Path, sync_offset: f64) {
     let photos = out.join("photos");
-    std::fs::create_dir_all(&photos).unwrap();
-    for i in 0..3u64 {
-        let s = Scene {
-            h: 200,
-            w: 200,
-            v: (0.0, 0.0),
-            a: [[0.0, 0.0], [0.0, 0.0]],
-            seed: 70 + i,
-        };
-        let img = drsc::imageio::RgbImage::from_tensor(&s.gs(0.0)).unwrap();
-        drsc::imageio::write_png(&img, &photos.join(format!("p{i}.png"))).unwrap();
-    }
+    crate::common::scene::write_scene_photos(&photos, 3, 70);
     let cfg = SynthConfig {
         sequences: 10,
         pairs_per_seq: 1,

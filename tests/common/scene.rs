@@ -98,3 +98,20 @@ pub fn psnr(a: &Tensor, b: &Tensor, border: i64) -> f64 {
     let mse = f64::try_from((crop(a) - crop(b)).square().mean(Kind::Double)).unwrap();
     10.0 * (1.0 / mse.max(1e-12)).log10()
 }
+
+/// Writes `n` still frames of analytic scenes (200 × 200, seeds `seed`, `seed + 1`, …) into
+/// `dir` as `p{i}.png`: photos for `drsc synth`.
+pub fn write_scene_photos(dir: &std::path::Path, n: u64, seed: u64) {
+    std::fs::create_dir_all(dir).unwrap();
+    for i in 0..n {
+        let s = Scene {
+            h: 200,
+            w: 200,
+            v: (0.0, 0.0),
+            a: [[0.0, 0.0], [0.0, 0.0]],
+            seed: seed + i,
+        };
+        let img = drsc::imageio::RgbImage::from_tensor(&s.gs(0.0)).unwrap();
+        drsc::imageio::write_png(&img, &dir.join(format!("p{i}.png"))).unwrap();
+    }
+}
