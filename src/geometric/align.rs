@@ -157,17 +157,33 @@ impl Misalignment {
     /// relative drop in absolute difference (negative where it matches worse); `None` for a
     /// frame too small or too dark to tell.
     pub fn improvement(&self, t: &Plane, b: &Plane) -> Option<f64> {
+        self.improvement_at(t, b, 0.0)
+    }
+
+    /// [`Self::improvement`] for a rig whose b2t camera starts reading `sync` readouts late
+    /// ([`super::GeometricParams::sync_offset`]): the rows compared are those around row
+    /// `(1 + sync)(H−1)/2`, where both views are read at the same instant.
+    pub fn improvement_at(&self, t: &Plane, b: &Plane, sync: f32) -> Option<f64> {
         let (w, h) = (t.w, t.h);
         if w < 2 * MARGIN + 8 || h < 2 * MIDDLE_ROWS + 2 {
             return None;
         }
-        // The rows just above and just below the middle (the middle row itself, of an odd
-        // height, in neither): motion shifts the two halves' content in opposite directions,
-        // the rig in the same one.
-        let top = h / 2 - 1;
+        // The rows just above and just below the simultaneous row (that row itself, where it
+        // falls on one, in neither): motion shifts the two halves' content in opposite
+        // directions, the rig in the same one.
+        let c = (h - 1) as f64 * (1.0 + f64::from(sync)) / 2.0;
+        let (lo, hi) = if c.fract() == 0.0 {
+            (c - 1.0, c + 1.0)
+        } else {
+            (c.floor(), c.ceil())
+        };
+        if lo < (MIDDLE_ROWS - 1) as f64 || hi + (MIDDLE_ROWS - 1) as f64 > (h - 1) as f64 {
+            return None;
+        }
+        let (top, bottom) = (lo as usize, hi as usize);
         let halves: [Vec<usize>; 2] = [
             (0..MIDDLE_ROWS).map(|k| top - k).collect(),
-            (0..MIDDLE_ROWS).map(|k| h - 1 - top + k).collect(),
+            (0..MIDDLE_ROWS).map(|k| bottom + k).collect(),
         ];
         let cols = MARGIN..w - MARGIN;
         let sum = |p: &Plane| -> f64 {

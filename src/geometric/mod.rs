@@ -491,7 +491,7 @@ impl GeometricCorrector {
             if !large {
                 return false;
             }
-            tested = m.improvement(&a[1], &b1.unwrap_or(b)[1]);
+            tested = m.improvement_at(&a[1], &b1.unwrap_or(b)[1], self.params.sync());
             align::confirms(tested)
         });
         let again = match (own, hint) {
@@ -502,7 +502,9 @@ impl GeometricCorrector {
         let applied = again.or(hint);
         if let Some(h) = hint {
             // The stream's evidence for the misalignment applied: this pair's images.
-            tested = applied.unwrap_or(h).improvement(&a[1], &b[1]);
+            tested = applied
+                .unwrap_or(h)
+                .improvement_at(&a[1], &b[1], self.params.sync());
         }
         if let Some(m) = applied {
             warn_misaligned(&m, hint.is_some());
