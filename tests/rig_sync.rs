@@ -156,3 +156,42 @@ fn calibrate_moving_writes_the_offset_and_names_bad_input() {
         err(&r)
     );
 }
+
+/// `eval` and `synth` name an offset outside ±0.5 readouts before doing any work.
+#[test]
+fn eval_and_synth_refuse_an_offset_out_of_range() {
+    let d = tempfile::tempdir().unwrap();
+    let dir = d.path().to_str().unwrap();
+    for args in [
+        vec![
+            "eval",
+            "--data",
+            dir,
+            "--methods",
+            "geometric",
+            "--sync-offset",
+            "0.9",
+        ],
+        vec![
+            "synth",
+            "--images",
+            dir,
+            "--out",
+            dir,
+            "--sync-offset",
+            "-0.7",
+        ],
+    ] {
+        let r = std::process::Command::new(env!("CARGO_BIN_EXE_drsc"))
+            .args(&args)
+            .env("RUST_LOG", "warn")
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(!r.status.success(), "{args:?} succeeded");
+        assert!(
+            err.contains("sync offset") && !err.contains("panicked"),
+            "{args:?}: {err}"
+        );
+    }
+}

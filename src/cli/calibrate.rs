@@ -105,12 +105,13 @@ fn with_sync_offset(spatial: Option<Rig>, dir: &std::path::Path) -> Result<Rig> 
             )
         }
     );
-    if e.spread < 0.02 {
-        let w = "the moving pairs hardly tell the trigger offset apart (too little motion, or,                  without static pairs, the same motion in every pair): the offset is uncertain";
+    if !e.tells() {
+        let w = "the moving pairs hardly tell the trigger offset apart (too little motion, or, \
+                 without static pairs, the same motion in every pair): the offset is uncertain";
         tracing::warn!("{w}");
         eprintln!("drsc calibrate: warning: {w}");
     }
-    rig.sync_offset = (e.offset * 1000.0).round() / 1000.0;
+    rig.sync_offset = e.rounded();
     if !fix_shift && e.shift.0.hypot(e.shift.1) > MIN_SHIFT {
         // No spatial calibration was given: the fitted shift is the rig's (t2b pixel x shows
         // what b2t shows at x + shift).

@@ -73,6 +73,9 @@ pub struct EvalArgs {
 
 pub fn run(a: EvalArgs) -> Result<()> {
     crate::alloc::keep_freed_memory();
+    if let Some(d) = a.sync_offset {
+        crate::pair::check_sync_offset(d)?;
+    }
     let mut data = match readers::open_split(&a.data, "test") {
         Some(d) => d?,
         None => readers::open(&a.data)?,
@@ -109,9 +112,6 @@ pub fn run(a: EvalArgs) -> Result<()> {
         subjects.push(if a.stream { s.in_stream() } else { s });
     }
     let bar = ProgressBar::new(data.len() as u64);
-    if let Some(d) = a.sync_offset {
-        crate::pair::check_sync_offset(d)?;
-    }
     let rep = evaluate(&subjects, &data, device, a.border, a.sync_offset, |i, _| {
         bar.set_position(i as u64)
     })?;

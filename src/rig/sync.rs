@@ -45,6 +45,8 @@ const PHOTO: f32 = 0.06;
 const CAP: f64 = 1.0;
 /// Fewer usable flow vectors than this per pair: the pair is skipped.
 const MIN_POINTS: usize = 200;
+/// Below this [`SyncEstimate::spread`] the pairs cannot tell the offset.
+const MIN_SPREAD: f64 = 0.02;
 /// Search step of the first pass over the offset, readouts.
 const COARSE_STEP: f64 = 0.01;
 
@@ -68,6 +70,18 @@ pub struct SyncEstimate {
     /// cost at the offset, minus 1: near zero when the pairs cannot tell the offset apart
     /// (no motion, or — with the shift free — the same motion in every pair).
     pub spread: f64,
+}
+
+impl SyncEstimate {
+    /// Whether the pairs tell the offset apart (its cost rises clearly either side).
+    pub fn tells(&self) -> bool {
+        self.spread >= MIN_SPREAD
+    }
+
+    /// The offset to the search's finest step (0.001 readouts), as a rig file keeps it.
+    pub fn rounded(&self) -> f64 {
+        (self.offset * 1000.0).round() / 1000.0
+    }
 }
 
 /// One pair's usable flow vectors: `(band, y, f_x, f_y)` on the reduced grid, with its height.

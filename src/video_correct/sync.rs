@@ -11,8 +11,6 @@ use tch::Tensor;
 const SCAN: usize = 96;
 /// … of which every this-many-th is used (more varied motion than consecutive pairs).
 const STRIDE: usize = 4;
-/// Below this sharpness the pairs cannot tell the offset ([`crate::rig::SyncEstimate::spread`]).
-const MIN_SPREAD: f64 = 0.02;
 
 /// What to correct the videos' pairs with.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -52,7 +50,7 @@ pub(super) fn estimate(job: &VideoJob, (skip_t2b, skip_b2t): (u64, u64)) -> Resu
             return Ok(fallback);
         }
     };
-    if e.spread < MIN_SPREAD {
+    if !e.tells() {
         tracing::warn!(
             estimate = e.offset,
             sharpness = e.spread,
@@ -62,7 +60,7 @@ pub(super) fn estimate(job: &VideoJob, (skip_t2b, skip_b2t): (u64, u64)) -> Resu
         );
         return Ok(fallback);
     }
-    let offset = (e.offset * 1000.0).round() / 1000.0;
+    let offset = e.rounded();
     tracing::info!(
         offset,
         pairs = e.pairs,
