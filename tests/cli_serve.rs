@@ -149,6 +149,38 @@ async fn stream_command_writes_the_frames_of_a_folder_of_pairs() {
     let f = std::fs::read(jpg.path().join("2_frame_001.jpg")).unwrap();
     assert_eq!(image::guess_format(&f).unwrap(), image::ImageFormat::Jpeg);
     assert_eq!(decode_rgb8(&f).0, 32);
+
+    // A trigger offset: out of range, refused before connecting (a usage error); in range,
+    // sent in the Config, which this server (the network corrector) refuses by name.
+    let stream_with = |d: &'static str| {
+        let (url, p) = (s.ws_url(), pairs.path().to_path_buf());
+        let o = out.path().join(format!("sync{d}"));
+        tokio::task::spawn_blocking(move || {
+            Command::new(env!("CARGO_BIN_EXE_drsc"))
+                .args(["stream", "--url", &url, "--frames", "2", "--sync-offset", d])
+                .arg("--pairs")
+                .arg(&p)
+                .arg("--out")
+                .arg(&o)
+                .output()
+                .unwrap()
+        })
+    };
+    let res = stream_with("0.7").await.unwrap();
+    assert_eq!(
+        res.status.code(),
+        Some(2),
+        "a bad flag value is a usage error"
+    );
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(err.contains("drsc: error: sync offset 0.7"), "{err}");
+    let res = stream_with("-0.1").await.unwrap();
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        err.contains("refused the config") && err.contains("geometric"),
+        "{err}"
+    );
     s.stop().await;
 }
 

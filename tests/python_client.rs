@@ -377,6 +377,33 @@ print(json.dumps({{"bits": r.manifest["bits"], "frames": len(r.frames)}}))
     );
     let e = ok_json(&py_code(&code), "correct_pair with depth=16");
     assert_eq!(e["bits"], 16, "{e}");
+    // `sync_offset` reaches the server (the geometric corrector models it; frames.json says
+    // so), and an out-of-range one comes back as the server's 400.
+    let code = format!(
+        r#"
+import json, drsc_client as c
+r = c.correct_pair({a:?}, {b:?}, url={url:?}, sync_offset=-0.05)
+try:
+    c.correct_pair({a:?}, {b:?}, url={url:?}, sync_offset=0.8)
+    bad = None
+except c.ApiError as e:
+    bad = {{"status": e.status, "message": e.message}}
+print(json.dumps({{"sync_offset": r.manifest.get("sync_offset"), "bad": bad}}))
+"#,
+        a = s(&a),
+        b = s(&b),
+        url = srv.http()
+    );
+    let e = ok_json(&py_code(&code), "correct_pair with sync_offset");
+    assert_eq!(e["sync_offset"], -0.05, "{e}");
+    assert_eq!(e["bad"]["status"], 400, "{e}");
+    assert!(
+        e["bad"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("sync_offset"),
+        "{e}"
+    );
 
     // The CLI: images of different sizes give exit 1 and the server's message.
     let small = dir.path().join("small.png");
@@ -585,6 +612,33 @@ except c.ApiError as e:
             .as_str()
             .unwrap()
             .contains("fps needs readout_us"),
+        "{e}"
+    );
+    // The trigger offset goes in the Config; Ready reports it (report.sync_offset); an
+    // out-of-range one is refused at Config.
+    let code = format!(
+        r#"
+import json, drsc_client as c
+r = c.stream_folder({pairs:?}, c.Timing(frames=2), url={url:?}, sync_offset=0.1)
+try:
+    c.stream_folder({pairs:?}, c.Timing(frames=2), url={url:?}, sync_offset=0.9)
+    bad = None
+except c.ApiError as e:
+    bad = {{"code": e.code, "message": e.message}}
+print(json.dumps({{"sync_offset": r.sync_offset, "done": r.count("done"), "bad": bad}}))
+"#,
+        pairs = s(&pairs),
+        url = srv.ws()
+    );
+    let e = ok_json(&py_code(&code), "stream with a sync offset");
+    assert_eq!(e["sync_offset"], 0.1, "{e}");
+    assert_eq!(e["done"], 5, "every pair but the odd-sized one: {e}");
+    assert_eq!(e["bad"]["code"], "bad_config", "{e}");
+    assert!(
+        e["bad"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("sync_offset"),
         "{e}"
     );
 }

@@ -1,6 +1,6 @@
 //! Per-request correction options over REST and WebSocket: `method` (a corrector the server runs
-//! beside its primary one) and `rig` (a calibration for b2t: the request's own, the server's
-//! `--rig`, or `none`).
+//! beside its primary one), `rig` (a calibration for b2t: the request's own, the server's
+//! `--rig`, or `none`) and `sync_offset` (the cameras' trigger offset).
 
 use crate::common::server::*;
 use base64::Engine as _;
@@ -198,6 +198,17 @@ async fn a_rig_calibration_aligns_b2t_per_request_or_server_wide() {
 }
 
 async fn ws_config(s: &TestServer, method: &str, rig: &str) -> (Option<v1::Ready>, WsConn) {
+    ws_config_with(s, method, rig, None).await
+}
+
+/// A stream configured for 3 raw frames with `method`, `rig` and `sync_offset`: its Ready (or
+/// `None` after a `bad_config` error).
+async fn ws_config_with(
+    s: &TestServer,
+    method: &str,
+    rig: &str,
+    sync_offset: Option<f64>,
+) -> (Option<v1::Ready>, WsConn) {
     let mut req = s.ws_url().into_client_request().unwrap();
     req.headers_mut()
         .insert("sec-websocket-protocol", "drsc.v1".parse().unwrap());
@@ -208,6 +219,7 @@ async fn ws_config(s: &TestServer, method: &str, rig: &str) -> (Option<v1::Ready
             encoding: v1::Encoding::RawRgb8 as i32,
             method: method.into(),
             rig: rig.into(),
+            sync_offset,
             ..Default::default()
         })),
     };
@@ -293,8 +305,9 @@ async fn a_stream_config_names_its_method_and_rig() {
 }
 
 /// A rig file's trigger offset (`sync_offset`) reaches the geometric corrector through a
-/// request's `rig` and is reported in frames.json; the network, which assumes cameras that
-/// start together, answers 400 naming the corrector that models it.
+/// request's `rig`, or the request's own `sync_offset` (REST field, stream Config), which
+/// overrides the rig's; frames.json and Ready report it; the network, which assumes cameras
+/// that start together, answers 400 naming the corrector that models it (a stream: bad_config).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_rigs_trigger_offset_reaches_the_corrector() {
     let s = TestServer::ready(Opts {
@@ -316,12 +329,53 @@ async fn a_rigs_trigger_offset_reaches_the_corrector() {
     assert_eq!(p.body.get("sync_offset"), None);
     assert_eq!(l.body["sync_offset"], 0.1);
     assert_ne!(p.frames, l.frames, "the offset changes the frames");
-    let net = correct(&s, &[("rig", late)], &a, &b).await;
+    let net = correct(&s, &[("rig", late.clone())], &a, &b).await;
     assert_eq!(net.status, 400, "{}", net.body);
     let msg = net.body["error"]["message"].as_str().unwrap();
     assert!(
         msg.contains("sync offset") && msg.contains("geometric"),
         "{msg}"
     );
+
+    // The request's own `sync_offset` gives the same frames as the rig's, and overrides it.
+    let with = |r: &str, d: &str| {
+        let mut f = geo(r);
+        f.push(("sync_offset", d.to_string()));
+        f
+    };
+    let given = correct(&s, &with(&plain, "0.1"), &a, &b).await;
+    assert_eq!(given.status, 200, "{}", given.body);
+    assert_eq!(given.body["sync_offset"], 0.1);
+    assert_eq!(given.frames, l.frames);
+    let overridden = correct(&s, &with(&late, "0"), &a, &b).await;
+    assert_eq!(overridden.body.get("sync_offset"), None);
+    assert_eq!(overridden.frames, p.frames);
+    for bad in ["0.7", "soon"] {
+        let r = correct(&s, &with(&plain, bad), &a, &b).await;
+        assert_eq!(r.status, 400, "{bad}: {}", r.body);
+        let msg = r.body["error"]["message"].as_str().unwrap();
+        assert!(
+            msg.starts_with("sync_offset: ") && msg.contains(bad),
+            "{msg}"
+        );
+    }
+    let net = correct(&s, &[("sync_offset", "-0.1".into())], &a, &b).await;
+    assert_eq!(net.status, 400, "{}", net.body);
+
+    // A stream's Config carries it too: reported in Ready, the same frames as REST's; a
+    // corrector that cannot model it, or an out-of-range value, is refused at Config.
+    let (ready, mut ws) = ws_config_with(&s, "geometric", &plain, Some(0.1)).await;
+    assert_eq!(ready.expect("Ready").sync_offset, 0.1);
+    assert_eq!(ws_pair(&mut ws, &a, &b).await, l.frames);
+    let (ready, mut ws) = ws_config_with(&s, "geometric", &late, None).await;
+    assert_eq!(ready.expect("Ready").sync_offset, 0.1, "the rig's");
+    assert_eq!(ws_pair(&mut ws, &a, &b).await, l.frames);
+    let (ready, _) = ws_config_with(&s, "geometric", &late, Some(0.0)).await;
+    assert_eq!(ready.expect("Ready").sync_offset, 0.0, "overridden");
+    assert!(ws_config_with(&s, "", &plain, Some(0.1)).await.0.is_none());
+    assert!(ws_config_with(&s, "geometric", "", Some(0.6))
+        .await
+        .0
+        .is_none());
     s.stop().await;
 }

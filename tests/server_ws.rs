@@ -165,6 +165,7 @@ async fn frames_come_in_order_with_absolute_timestamps() {
         token: None,
         method: None,
         rig: None,
+        sync_offset: None,
     };
     let r = stream::run(&s.ws_url(), pairs.clone(), &opts)
         .await
@@ -621,6 +622,7 @@ async fn a_stream_reports_the_rig_realignment_pooled_over_its_pairs() {
         token: None,
         method: None,
         rig: None,
+        sync_offset: None,
     };
     let r = stream::run(&s.ws_url(), pairs, &opts).await.unwrap();
     assert!(r.errors.is_empty(), "{:?}", r.errors);

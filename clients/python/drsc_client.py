@@ -235,6 +235,7 @@ def correct_pair(
     rig: Optional[Union[str, os.PathLike]] = None,
     rig_session: Optional[str] = None,
     depth: Optional[int] = None,
+    sync_offset: Optional[float] = None,
 ) -> RestResult:
     """``POST {url}/v1/correct`` with parts ``t2b``, ``b2t`` (PNG, JPEG, TIFF, BMP or WebP paths or bytes) and
     the timing as form fields; reads the zip answer (``frame_NNN.png`` + ``frames.json``).
@@ -243,7 +244,10 @@ def correct_pair(
     ``rig_session``: an id of your choice (1-128 characters of ``A-Z a-z 0-9 - _ . :``, e.g. a
     UUID) shared by successive pairs of one rig, so that the server pools the rig's
     misalignment over them (``manifest["realigned"]["pooled"]``); ``depth``: ``16`` for 16-bit
-    PNG frames (keeps what a 16-bit source resolves; ``manifest["bits"]``), default 8.
+    PNG frames (keeps what a 16-bit source resolves; ``manifest["bits"]``), default 8;
+    ``sync_offset``: the cameras' trigger offset in readouts, in [-0.5, 0.5] (b2t starts
+    reading this long after t2b; default the rig's, else 0; only the geometric corrector models
+    it; ``manifest["sync_offset"]``).
 
     Raises :class:`ApiError` with the server's code and message for any error answer."""
     a, b = _read(t2b, "t2b"), _read(b2t, "b2t")
@@ -258,6 +262,8 @@ def correct_pair(
         fields["session"] = rig_session
     if depth is not None:
         fields["depth"] = str(depth)
+    if sync_offset is not None:
+        fields["sync_offset"] = repr(float(sync_offset))
     http = session or requests
     r = http.post(
         url.rstrip("/") + "/v1/correct",
@@ -363,6 +369,8 @@ class StreamReport:
     window: int
     model: str
     max_frames: int
+    # The trigger offset the server corrects this stream's pairs with (readouts; 0: none).
+    sync_offset: float = 0.0
     # In the order the answers completed.
     pairs: list = field(default_factory=list)
     # Connection-level errors ("code: message") and pairs left unanswered.
@@ -401,6 +409,7 @@ def stream_pairs(
     open_timeout: float = 30.0,
     method: Optional[str] = None,
     rig: Optional[Union[str, os.PathLike]] = None,
+    sync_offset: Optional[float] = None,
 ) -> StreamReport:
     """Streams ``pairs`` over ``GET /v1/stream`` and collects every answer.
 
@@ -409,7 +418,8 @@ def stream_pairs(
     stale pairs. ``pace_s`` waits that long between pairs (a live camera). ``pairs`` is read
     only when a pair may be sent, so a generator that decodes video holds one pair at a time.
     ``on_pair`` gets each answered pair as it completes; with ``keep_frames`` False the report
-    keeps outcomes but not frames. ``method`` and ``rig`` as in :func:`correct_pair`.
+    keeps outcomes but not frames. ``method``, ``rig`` and ``sync_offset`` as in
+    :func:`correct_pair` (``report.sync_offset``: the offset the server uses).
 
     Raises :class:`ApiError` when the server refuses the upgrade (HTTP status and JSON error)
     or the Config (``bad_config``)."""
@@ -423,6 +433,8 @@ def stream_pairs(
     config.window = int(window)
     config.method = method or ""
     config.rig = _rig_text(rig) or ""
+    if sync_offset is not None:
+        config.sync_offset = float(sync_offset)
     t0 = time.monotonic()
     try:
         with ws_connect(
@@ -454,7 +466,8 @@ def _session(ws, url, config, pairs, policy, pace_s, on_pair, keep_frames) -> St
         m = pb.ServerMessage.FromString(data)
         kind = m.WhichOneof("msg")
         if kind == "ready":
-            report = StreamReport(m.ready.window, m.ready.model, m.ready.max_frames)
+            report = StreamReport(m.ready.window, m.ready.model, m.ready.max_frames,
+                                  sync_offset=m.ready.sync_offset)
         elif kind == "error":
             raise ApiError(m.error.code, m.error.message, context="server refused the config: ")
     credits = report.window
@@ -802,6 +815,7 @@ def stream_videos(
     token: Optional[str] = None,
     method: Optional[str] = None,
     rig: Optional[Union[str, os.PathLike]] = None,
+    sync_offset: Optional[float] = None,
 ) -> dict:
     """Streams two recorded RS videos (same size and frame rate) pair by pair and writes the
     GS video ``out`` plus ``<stem>.frames.json`` beside it (per GS frame: the pair, its scan
@@ -863,6 +877,7 @@ def stream_videos(
             source(), timing, url=url, encoding="raw", policy=policy, window=window,
             pace_s=(1.0 / float(a.fps)) if live else None, token=token,
             on_pair=on_pair, keep_frames=False, method=method, rig=rig,
+            sync_offset=sync_offset,
         )
     summary = {
         "pairs_sent": len(report.pairs),
@@ -871,6 +886,7 @@ def stream_videos(
         "pairs_failed": report.count("error"),
         "gs_frames": len(entries),
         "output_fps": str(out_fps),
+        "sync_offset": report.sync_offset,
         "wall_s": report.wall_s,
         "out": str(out),
         "manifest": str(manifest_path),
@@ -908,6 +924,9 @@ def _timing_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", choices=["auto", "geometric", "network", "guided"],
                    default="auto", help="server corrector (default: the server's)")
     p.add_argument("--rig", help="rig.json for b2t, or 'none' (default: the server's --rig)")
+    p.add_argument("--sync-offset", type=float, default=None,
+                   help="cameras' trigger offset in readouts, in [-0.5, 0.5] (b2t starts this "
+                        "long after t2b; default: the rig's)")
 
 
 def _method(a: argparse.Namespace) -> Optional[str]:
@@ -961,7 +980,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         if a.cmd == "rest":
             res = correct_pair(a.t2b, a.b2t, _timing(a), url=a.url, token=a.token,
-                               method=_method(a), rig=a.rig, depth=a.depth)
+                               method=_method(a), rig=a.rig, depth=a.depth,
+                               sync_offset=a.sync_offset)
             out = write_rest_result(res, a.out)
             print(json.dumps({"frames": len(res.frames), "width": res.width,
                               "height": res.height, "out": str(out),
@@ -974,13 +994,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             summary = stream_videos(a.t2b_video, a.b2t_video, a.out, _timing(a), url=a.url,
                                     codec=a.codec, crf=a.crf, live=a.live, policy=a.policy,
                                     window=a.window, token=a.token, method=_method(a),
-                                    rig=a.rig)
+                                    rig=a.rig, sync_offset=a.sync_offset)
             print(json.dumps(summary))
             errors = summary["errors"]
         else:
             report = stream_folder(a.pairs, _timing(a), url=a.url, encoding=a.encoding,
                                    policy=a.policy, window=a.window, token=a.token,
-                                   method=_method(a), rig=a.rig,
+                                   method=_method(a), rig=a.rig, sync_offset=a.sync_offset,
                                    capture_interval_us=a.capture_interval_us, live=a.live)
             written = write_stream_result(report, a.out)
             errors = report.errors + [f"pair {p.seq}: {p.code}: {p.message}"

@@ -79,6 +79,10 @@ pub struct StreamArgs {
     /// turns off the server's --rig.
     #[arg(long)]
     pub rig: Option<String>,
+    /// The cameras' trigger offset in readouts, in [−0.5, 0.5] (b2t starts reading this long
+    /// after t2b); overrides the rig's `sync_offset`. Only the geometric corrector models it.
+    #[arg(long, allow_hyphen_values = true)]
+    pub sync_offset: Option<f64>,
 }
 
 impl StreamArgs {
@@ -100,6 +104,14 @@ impl StreamArgs {
                 ))
             }
         }
+    }
+
+    /// `--sync-offset`, checked here so that an out-of-range value fails before connecting.
+    fn sync_offset(&self) -> Result<Option<f64>> {
+        if let Some(d) = self.sync_offset {
+            crate::pair::check_sync_offset(d)?;
+        }
+        Ok(self.sync_offset)
     }
 }
 
@@ -131,6 +143,7 @@ fn run_videos(a: &StreamArgs, t2b: &std::path::Path, b2t: &std::path::Path) -> R
         token: a.token.clone(),
         method: a.method(),
         rig: a.rig()?,
+        sync_offset: a.sync_offset()?,
     };
     let s = runtime()?.block_on(client::video::stream_videos(&a.url, &job))?;
     println!(
@@ -189,6 +202,7 @@ pub fn run(a: StreamArgs) -> Result<()> {
         token: a.token.clone(),
         method: a.method(),
         rig: a.rig()?,
+        sync_offset: a.sync_offset()?,
     };
     let report = runtime()?.block_on(stream::run(&a.url, pairs, &opts))?;
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;

@@ -39,6 +39,8 @@ pub struct StreamOptions {
     pub method: Option<String>,
     /// Rig calibration: `none`, or the JSON text of a rig.json; `None`: the server's `--rig`.
     pub rig: Option<String>,
+    /// The cameras' trigger offset in readouts; `None`: the rig's.
+    pub sync_offset: Option<f64>,
 }
 
 /// A received frame.
@@ -88,6 +90,8 @@ pub struct PairResult {
 #[derive(Debug, Clone, Serialize)]
 pub struct StreamReport {
     pub window: u32,
+    /// The trigger offset the server corrects the stream's pairs with (readouts; Ready).
+    pub sync_offset: f64,
     /// Pairs in the order their answers completed.
     pub pairs: Vec<PairResult>,
     /// Connection-level errors (no seq).
@@ -159,11 +163,13 @@ pub async fn run_source(
         window: opts.window,
         method: opts.method.clone().unwrap_or_default(),
         rig: opts.rig.clone().unwrap_or_default(),
+        sync_offset: opts.sync_offset,
     })))
     .await
     .map_err(net)?;
     let mut report = StreamReport {
         window: 0,
+        sync_offset: 0.0,
         pairs: Vec::new(),
         errors: Vec::new(),
         events: Vec::new(),
@@ -179,6 +185,7 @@ pub async fn run_source(
                 match m.msg {
                     Some(server_message::Msg::Ready(r)) => {
                         report.window = r.window;
+                        report.sync_offset = r.sync_offset;
                         break i64::from(r.window);
                     }
                     Some(server_message::Msg::Error(e)) => {

@@ -32,9 +32,10 @@ pub struct VideoStream {
     pub live: bool,
     /// API token for servers started with `--api-keys-file`.
     pub token: Option<String>,
-    /// Server corrector and rig calibration, as in [`StreamOptions`].
+    /// Server corrector, rig calibration and trigger offset, as in [`StreamOptions`].
     pub method: Option<String>,
     pub rig: Option<String>,
+    pub sync_offset: Option<f64>,
 }
 
 /// The stream's outcome.
@@ -46,6 +47,8 @@ pub struct VideoStreamSummary {
     pub pairs_failed: u64,
     pub gs_frames: u64,
     pub output_fps: String,
+    /// The trigger offset the server corrected the pairs with (readouts; its `Ready`).
+    pub sync_offset: f64,
     pub wall_s: f64,
     pub manifest: PathBuf,
     pub errors: Vec<String>,
@@ -127,6 +130,7 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
         token: job.token.clone(),
         method: job.method.clone(),
         rig: job.rig.clone(),
+        sync_offset: job.sync_offset,
     };
     let mut written = 0u64;
     let on_pair = |p: &PairResult| -> Result<()> {
@@ -167,6 +171,7 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
         pairs_failed: count(|o| matches!(o, Outcome::Error { .. })) as u64,
         gs_frames: written,
         output_fps: out_fps.to_string(),
+        sync_offset: report.sync_offset,
         wall_s: report.wall_s,
         manifest: manifest_path,
         errors: report

@@ -38,6 +38,9 @@ pub struct Submission {
     pub rig_hint: Option<Misalignment>,
     /// Bits per sample of the frames.
     pub depth: imageio::Depth,
+    /// The cameras' trigger offset in readouts, already resolved against the rig's
+    /// ([`super::options::resolve_sync_offset`]).
+    pub sync_offset: f64,
 }
 
 /// A pair handed to the engine.
@@ -206,7 +209,7 @@ pub async fn admit(state: &AppState, s: Submission) -> Result<Admitted, ApiError
         (n * usize::from(s.depth.bits() / 8)).saturating_add(2),
     ))?;
     let t = Instant::now();
-    let sync_offset = s.rig.as_ref().map_or(0.0, |r| r.sync_offset);
+    let sync_offset = s.sync_offset;
     let (t2b, b2t, rig) = (s.t2b, s.b2t, s.rig);
     // Both images at once, b2t on a scoped thread: the pair's latency pays for one decode, not
     // two. (Not rayon's pool: its idle threads spin for a while after the decode, just when the

@@ -1,5 +1,6 @@
 //! Per-request correction options shared by REST and the WebSocket stream: which corrector
-//! (`method`) and which rig calibration (`rig`) a pair is corrected with.
+//! (`method`), which rig calibration (`rig`) and which trigger offset (`sync_offset`) a pair is
+//! corrected with.
 
 use super::ApiError;
 use crate::rig::Rig;
@@ -69,6 +70,29 @@ impl RigChoice {
     }
 }
 
+/// Parses a `sync_offset` value: the cameras' trigger offset in readouts (b2t starts reading
+/// this long after t2b; [`crate::pair::RsPair::sync_offset`]).
+///
+/// # Errors
+/// 400 `bad_request` for a value that is not a number or lies outside
+/// ±[`crate::pair::MAX_SYNC_OFFSET`].
+pub fn parse_sync_offset(v: &str) -> Result<f64, ApiError> {
+    let d: f64 = v.trim().parse().map_err(|_| {
+        ApiError::bad_request(format!(
+            "sync_offset: cannot parse {v:?} as a number (readouts, e.g. 0.05)"
+        ))
+    })?;
+    crate::pair::check_sync_offset(d)
+        .map_err(|e| ApiError::bad_request(format!("sync_offset: {e}")))?;
+    Ok(d)
+}
+
+/// The trigger offset a pair is corrected with: the request's own, else its rig's
+/// ([`Rig::sync_offset`]), else 0 (cameras triggered together).
+pub fn resolve_sync_offset(given: Option<f64>, rig: Option<&Rig>) -> f64 {
+    given.unwrap_or_else(|| rig.map_or(0.0, |r| r.sync_offset))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -99,5 +123,21 @@ mod tests {
         let e = RigChoice::parse("{\"version\": 7}").unwrap_err();
         assert_eq!(e.code, "bad_rig");
         assert!(e.message.contains("version 7"), "{}", e.message);
+    }
+
+    #[test]
+    fn sync_offsets_parse_override_the_rigs_or_name_the_problem() {
+        assert_eq!(parse_sync_offset(" -0.08 ").unwrap(), -0.08);
+        for bad in ["0.6", "-0.51", "NaN", "inf", "late"] {
+            let e = parse_sync_offset(bad).unwrap_err();
+            assert_eq!(e.status, axum::http::StatusCode::BAD_REQUEST, "{bad}");
+            assert!(e.message.starts_with("sync_offset: "), "{}", e.message);
+        }
+        let mut rig = Rig::identity((16, 16));
+        rig.sync_offset = 0.1;
+        assert_eq!(resolve_sync_offset(None, None), 0.0);
+        assert_eq!(resolve_sync_offset(None, Some(&rig)), 0.1);
+        assert_eq!(resolve_sync_offset(Some(0.0), Some(&rig)), 0.0);
+        assert_eq!(resolve_sync_offset(Some(-0.2), None), -0.2);
     }
 }

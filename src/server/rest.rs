@@ -2,7 +2,7 @@
 
 use super::admit::{admit, Submission};
 use super::encode::{self, Format};
-use super::options::{parse_method, RigChoice};
+use super::options::{parse_method, parse_sync_offset, resolve_sync_offset, RigChoice};
 use super::rig_sessions::parse_session;
 use super::{ApiError, AppState};
 use crate::engine::{EngineError, EngineInfo};
@@ -84,6 +84,11 @@ pub struct CorrectParams {
     /// Bits per sample of the frame PNGs: 8 (default) or 16 (zip, multipart, json; keeps what
     /// a 16-bit PNG or TIFF source resolves; `frames.json` `bits`).
     depth: Option<u8>,
+    /// The cameras' trigger offset in readouts, in [−0.5, 0.5]: b2t starts reading this long
+    /// after t2b (negative: before). Overrides the rig's `sync_offset` (default: the rig's,
+    /// else 0). Only the geometric corrector models it; the learned ones refuse a non-zero
+    /// offset (400). `frames.json` `sync_offset` reports it.
+    sync_offset: Option<f64>,
 }
 
 /// Parameters as given, before validation.
@@ -95,6 +100,7 @@ struct RawParams {
     rig: Option<RigChoice>,
     session: Option<String>,
     depth: Option<Depth>,
+    sync_offset: Option<f64>,
 }
 
 fn parse_num<T: std::str::FromStr>(name: &str, v: &str) -> Result<T, ApiError> {
@@ -116,6 +122,9 @@ impl RawParams {
             "rig" if self.rig.is_none() => self.rig = Some(RigChoice::parse(value)?),
             "session" if self.session.is_none() => self.session = Some(parse_session(value)?),
             "depth" if self.depth.is_none() => self.depth = Some(Depth::parse(value, name)?),
+            "sync_offset" if self.sync_offset.is_none() => {
+                self.sync_offset = Some(parse_sync_offset(value)?)
+            }
             // The API token (read by the auth layer), accepted here as a query parameter only.
             "token" if from_query => {}
             n if PARAMS.contains(&n) => return Err(dup()),
@@ -126,7 +135,7 @@ impl RawParams {
 }
 
 /// The parameters of `POST /v1/correct` besides the image parts.
-const PARAMS: [&str; 9] = [
+const PARAMS: [&str; 10] = [
     "frames",
     "times",
     "fps",
@@ -136,6 +145,7 @@ const PARAMS: [&str; 9] = [
     "rig",
     "session",
     "depth",
+    "sync_offset",
 ];
 
 fn unknown_param(name: &str) -> ApiError {
@@ -303,6 +313,7 @@ async fn handle(
         .rig
         .unwrap_or_default()
         .resolve(state.cfg.rig.as_ref());
+    let sync_offset = resolve_sync_offset(params.sync_offset, rig.as_deref());
     // One key's sessions never mix with another's.
     let session = params.session.take().map(|id| {
         match super::auth::token_tag(headers, &pairs).filter(|_| state.keys.is_some()) {
@@ -323,6 +334,7 @@ async fn handle(
             rig: rig.clone(),
             rig_hint,
             depth,
+            sync_offset,
         },
     )
     .await?;
@@ -337,7 +349,7 @@ async fn handle(
     let mut manifest = FramesJson::new((out.width, out.height), &timing, model, &out.times);
     manifest.realigned = out.rig.realignment();
     manifest.bits = out.depth.bits();
-    manifest.sync_offset = rig.as_ref().map(|r| r.sync_offset).filter(|&d| d != 0.0);
+    manifest.sync_offset = Some(sync_offset).filter(|&d| d != 0.0);
     let t = Instant::now();
     let (out, encoded) = tokio::task::spawn_blocking(move || {
         let e = encode::encode(&out, &manifest, format);

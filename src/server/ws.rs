@@ -25,7 +25,7 @@
 
 use super::admit::{admit, Admitted, PixelPermit, Submission};
 use super::encode::EncodeResult;
-use super::options::{parse_method, RigChoice};
+use super::options::{parse_method, resolve_sync_offset, RigChoice};
 use super::{ApiError, AppState};
 use crate::engine::{EngineError, Output};
 use crate::geometric::RigTracker;
@@ -104,6 +104,8 @@ struct StreamConfig {
     /// The corrector by method (`None`: the server's).
     method: Option<String>,
     rig: Option<Arc<Rig>>,
+    /// The trigger offset, resolved against the rig's.
+    sync_offset: f64,
 }
 
 /// Where a pair in flight stands.
@@ -510,6 +512,7 @@ impl Session {
                 let window = cfg.window;
                 let served = super::rest::served_model(&self.state, cfg.method.as_deref()).ok();
                 let rig = cfg.rig.is_some();
+                let sync_offset = cfg.sync_offset;
                 self.cfg = Some(cfg);
                 let (model, method) = served
                     .map(|m| (format!("{} ({})", m.source, m.preset), m.method))
@@ -521,6 +524,7 @@ impl Session {
                         max_frames: self.state.cfg.limits.max_frames as u32,
                         method,
                         rig,
+                        sync_offset,
                     })),
                 }
             }
@@ -568,6 +572,27 @@ impl Session {
         let rig = RigChoice::parse(&c.rig)
             .map_err(|e| e.message)?
             .resolve(self.state.cfg.rig.as_ref());
+        let given = c
+            .sync_offset
+            .map(|d| {
+                crate::pair::check_sync_offset(d).map_err(|e| format!("sync_offset: {e}"))?;
+                Ok::<_, String>(d)
+            })
+            .transpose()?;
+        let sync_offset = resolve_sync_offset(given, rig.as_deref());
+        if sync_offset != 0.0 {
+            // Refused now rather than on every pair.
+            let served =
+                super::rest::served_model(&self.state, method.as_deref()).map_err(|e| e.message)?;
+            if served.method != "geometric" {
+                return Err(format!(
+                    "sync offset {sync_offset}: the {} corrector assumes cameras that start \
+                     reading together; only the geometric corrector models a trigger offset \
+                     (method \"geometric\")",
+                    served.method
+                ));
+            }
+        }
         Ok(StreamConfig {
             timing,
             encoding,
@@ -575,6 +600,7 @@ impl Session {
             window,
             method,
             rig,
+            sync_offset,
         })
     }
 
@@ -685,6 +711,7 @@ impl Session {
             rig: cfg.rig.clone(),
             rig_hint: self.rig.hint(),
             depth: crate::imageio::Depth::Eight,
+            sync_offset: cfg.sync_offset,
         };
         let fut = async move { admit(&state, sub).await };
         let pending = Pending {

@@ -34,7 +34,7 @@ class ClientMessage(_message.Message):
     def __init__(self, config: _Optional[_Union[Config, _Mapping]] = ..., pair: _Optional[_Union[Pair, _Mapping]] = ..., end: _Optional[_Union[End, _Mapping]] = ...) -> None: ...
 
 class Config(_message.Message):
-    __slots__ = ("frames", "times", "fps", "readout_us", "encoding", "drop_policy", "window", "method", "rig")
+    __slots__ = ("frames", "times", "fps", "readout_us", "encoding", "drop_policy", "window", "method", "rig", "sync_offset")
     FRAMES_FIELD_NUMBER: _ClassVar[int]
     TIMES_FIELD_NUMBER: _ClassVar[int]
     FPS_FIELD_NUMBER: _ClassVar[int]
@@ -44,6 +44,7 @@ class Config(_message.Message):
     WINDOW_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
     RIG_FIELD_NUMBER: _ClassVar[int]
+    SYNC_OFFSET_FIELD_NUMBER: _ClassVar[int]
     frames: int
     times: Times
     fps: float
@@ -53,7 +54,8 @@ class Config(_message.Message):
     window: int
     method: str
     rig: str
-    def __init__(self, frames: _Optional[int] = ..., times: _Optional[_Union[Times, _Mapping]] = ..., fps: _Optional[float] = ..., readout_us: _Optional[float] = ..., encoding: _Optional[_Union[Encoding, str]] = ..., drop_policy: _Optional[_Union[DropPolicy, str]] = ..., window: _Optional[int] = ..., method: _Optional[str] = ..., rig: _Optional[str] = ...) -> None: ...
+    sync_offset: float
+    def __init__(self, frames: _Optional[int] = ..., times: _Optional[_Union[Times, _Mapping]] = ..., fps: _Optional[float] = ..., readout_us: _Optional[float] = ..., encoding: _Optional[_Union[Encoding, str]] = ..., drop_policy: _Optional[_Union[DropPolicy, str]] = ..., window: _Optional[int] = ..., method: _Optional[str] = ..., rig: _Optional[str] = ..., sync_offset: _Optional[float] = ...) -> None: ...
 
 class Times(_message.Message):
     __slots__ = ("times",)
@@ -94,18 +96,20 @@ class ServerMessage(_message.Message):
     def __init__(self, ready: _Optional[_Union[Ready, _Mapping]] = ..., frame: _Optional[_Union[Frame, _Mapping]] = ..., pair_done: _Optional[_Union[PairDone, _Mapping]] = ..., dropped: _Optional[_Union[Dropped, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ..., credit: _Optional[_Union[Credit, _Mapping]] = ...) -> None: ...
 
 class Ready(_message.Message):
-    __slots__ = ("window", "model", "max_frames", "method", "rig")
+    __slots__ = ("window", "model", "max_frames", "method", "rig", "sync_offset")
     WINDOW_FIELD_NUMBER: _ClassVar[int]
     MODEL_FIELD_NUMBER: _ClassVar[int]
     MAX_FRAMES_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
     RIG_FIELD_NUMBER: _ClassVar[int]
+    SYNC_OFFSET_FIELD_NUMBER: _ClassVar[int]
     window: int
     model: str
     max_frames: int
     method: str
     rig: bool
-    def __init__(self, window: _Optional[int] = ..., model: _Optional[str] = ..., max_frames: _Optional[int] = ..., method: _Optional[str] = ..., rig: _Optional[bool] = ...) -> None: ...
+    sync_offset: float
+    def __init__(self, window: _Optional[int] = ..., model: _Optional[str] = ..., max_frames: _Optional[int] = ..., method: _Optional[str] = ..., rig: _Optional[bool] = ..., sync_offset: _Optional[float] = ...) -> None: ...
 
 class Frame(_message.Message):
     __slots__ = ("seq", "index", "time", "timestamp_ns", "offset_us", "width", "height", "encoding", "image")
