@@ -7,7 +7,7 @@
 //! pip-installs `clients/python/requirements-dev.txt` from PyPI (about 30 s); later runs reuse
 //! it until the requirements change.
 
-use crate::common::server::{decode_rgb8, png};
+use crate::common::server::{decode_rgb8, png, png16};
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};
@@ -553,6 +553,42 @@ fn stream_of_a_folder_honours_credits_and_reports_every_pair() {
             assert_eq!(decode_rgb8(&f).0, 64);
         }
     }
+
+    // 16-bit pairs in 16 bits: PNG16 frames as sent, raw RGB16 frames encoded to 16-bit PNG
+    // by the client; the two hold the same samples.
+    let deep = dir.path().join("deep");
+    std::fs::create_dir(&deep).unwrap();
+    for n in 0..2u32 {
+        std::fs::write(deep.join(format!("{n}_t2b.png")), png16(64, 64, n)).unwrap();
+        std::fs::write(deep.join(format!("{n}_b2t.png")), png16(64, 64, n + 3)).unwrap();
+    }
+    let mut got = Vec::new();
+    for encoding in ["png16", "raw16"] {
+        let out = dir.path().join(format!("out-{encoding}"));
+        let args = [
+            "stream",
+            "--url",
+            &srv.ws(),
+            "--pairs",
+            s(&deep),
+            "--out",
+            s(&out),
+        ];
+        let extra = ["--frames", "2", "--encoding", encoding];
+        let summary = ok_json(
+            &py("drsc_client.py", &[&args[..], &extra[..]].concat()),
+            "drsc_client.py stream --encoding png16/raw16",
+        );
+        assert_eq!(summary["done"], 2, "{summary}");
+        let img = image::open(out.join("1_frame_001.png")).unwrap();
+        assert_eq!(img.color(), image::ColorType::Rgb16, "{encoding}");
+        got.push(img.to_rgb16().into_raw());
+    }
+    assert!(
+        got[0] == got[1],
+        "raw16 frames encoded by the client differ from PNG16 ones"
+    );
+    assert!(got[0].iter().filter(|&&x| x % 257 != 0).count() > 1000);
 
     // A pair of another size: that pair's error, the others corrected, exit status 1.
     std::fs::write(pairs.join("3_b2t.png"), png(64, 48, 7)).unwrap();

@@ -652,3 +652,83 @@ async fn a_stream_reports_the_rig_realignment_pooled_over_its_pairs() {
     );
     s.stop().await;
 }
+
+/// The 16-bit encodings (`ENCODING_PNG16`, `ENCODING_RAW_RGB16`, big-endian) carry what REST
+/// `depth=16` answers for the same 16-bit pair, sample for sample; `ENCODING_PNG` stays 8-bit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_in_16_bits_gets_what_rest_depth_16_answers() {
+    use base64::Engine as _;
+    let (w, h) = (48u32, 40u32);
+    let s = geometric_server(48).await;
+    let (t2b, b2t) = (png16(w, h, 1), png16(w, h, 4));
+    let v: serde_json::Value = reqwest::Client::new()
+        .post(s.url("/v1/correct?frames=3&format=json&depth=16"))
+        .multipart(form(t2b.clone(), b2t.clone()))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let rgb16 = |png: &[u8]| {
+        let img = image::load_from_memory(png).unwrap();
+        assert_eq!(img.color(), image::ColorType::Rgb16);
+        img.to_rgb16().into_raw()
+    };
+    let want: Vec<Vec<u16>> = v["frames"]
+        .as_array()
+        .expect("frames")
+        .iter()
+        .map(|f| {
+            rgb16(
+                &base64::engine::general_purpose::STANDARD
+                    .decode(f["png_base64"].as_str().unwrap())
+                    .unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(want.len(), 3);
+    assert!(
+        want[1].iter().filter(|&&x| x % 257 != 0).count() > 1000,
+        "the reference holds more than 8 bits"
+    );
+    for enc in [
+        v1::Encoding::Png16,
+        v1::Encoding::RawRgb16,
+        v1::Encoding::Png,
+    ] {
+        let mut c = Raw::connect(&s.ws_url()).await;
+        c.send(client_message::Msg::Config(v1::Config {
+            timing: Some(v1::config::Timing::Frames(3)),
+            encoding: enc as i32,
+            ..Default::default()
+        }))
+        .await;
+        assert!(matches!(c.recv().await, server_message::Msg::Ready(_)));
+        c.pair(1, t2b.clone(), b2t.clone()).await;
+        for (k, want) in want.iter().enumerate() {
+            let server_message::Msg::Frame(f) = c.recv().await else {
+                panic!("{enc:?}: expected frame {k}");
+            };
+            assert_eq!((f.index as usize, f.encoding), (k, enc as i32));
+            match enc {
+                v1::Encoding::Png16 => assert_eq!(&rgb16(&f.image), want, "{enc:?} {k}"),
+                v1::Encoding::RawRgb16 => {
+                    assert_eq!(f.image.len(), (w * h * 6) as usize);
+                    let got: Vec<u16> = f
+                        .image
+                        .chunks_exact(2)
+                        .map(|b| u16::from_be_bytes([b[0], b[1]]))
+                        .collect();
+                    assert_eq!(&got, want, "{enc:?} {k}");
+                }
+                _ => {
+                    let img = image::load_from_memory(&f.image).unwrap();
+                    assert_eq!(img.color(), image::ColorType::Rgb8, "{enc:?}");
+                }
+            }
+        }
+        assert!(matches!(c.recv().await, server_message::Msg::PairDone(_)));
+    }
+    s.stop().await;
+}

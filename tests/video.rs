@@ -703,6 +703,74 @@ fn correct_video_keeps_a_deep_source_deep() {
     assert!(e.contains("16-bit") && e.contains("ffv1"), "{e}");
 }
 
+/// A deep video streamed to a server (`drsc stream --t2b-video`, FFV1 out) stays deep: its
+/// pairs go up as 16-bit PNGs, the frames come back as raw RGB16 and the GS video holds exactly
+/// what `correct-video` writes from the same videos; H.264 out stays 8-bit.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stream_keeps_a_deep_video_deep() {
+    use crate::common::server::geometric_server;
+    let server = geometric_server(64).await;
+    let dir = tempfile::tempdir().unwrap();
+    let v = clip(dir.path(), "v", small(3));
+    let (t2b, b2t) = (dir.path().join("t2b16.mkv"), dir.path().join("b2t16.mkv"));
+    deep_copy(&v.join("t2b.mkv"), &t2b);
+    deep_copy(&v.join("b2t.mkv"), &b2t);
+    let stream = |out: PathBuf, codec: &'static str| {
+        let (url, a, b) = (server.ws_url(), t2b.clone(), b2t.clone());
+        tokio::task::spawn_blocking(move || {
+            Command::new(env!("CARGO_BIN_EXE_drsc"))
+                .args(["stream", "--url", &url, "--frames", "2"])
+                .args(["--t2b-video", s(&a), "--b2t-video", s(&b), "--out", s(&out)])
+                .args(["--codec", codec])
+                .output()
+                .unwrap()
+        })
+    };
+    let mp4 = dir.path().join("streamed.mp4");
+    ok(&stream(mp4, "h264").await.unwrap());
+    assert_eq!(json(&dir.path().join("streamed.frames.json"))["bits"], 8);
+    let streamed = dir.path().join("streamed.mkv");
+    let stdout = ok(&stream(streamed.clone(), "ffv1").await.unwrap());
+    assert!(stdout.contains("3 pairs: 3 corrected"), "{stdout}");
+    assert_eq!(probe(&streamed).unwrap().bits, 16);
+    assert_eq!(json(&dir.path().join("streamed.frames.json"))["bits"], 16);
+    let local = dir.path().join("local.mkv");
+    ok(&drsc(&[
+        "correct-video",
+        "--t2b",
+        s(&t2b),
+        "--b2t",
+        s(&b2t),
+        "--out",
+        s(&local),
+        "--frames",
+        "2",
+        "--method",
+        "geometric",
+        "--codec",
+        "ffv1",
+    ]));
+    let deep = |p: &Path| {
+        let mut d = Decoder::open(p, None, None).unwrap();
+        let mut v = Vec::new();
+        while let Some(px) = d.next_pixels().unwrap() {
+            match px.samples {
+                drsc::imageio::Samples::U16(s) => v.push(s),
+                drsc::imageio::Samples::U8(_) => panic!("{}: 8-bit frames", p.display()),
+            }
+        }
+        v
+    };
+    let (got, want) = (deep(&streamed), deep(&local));
+    assert_eq!(got.len(), 6);
+    assert!(
+        got == want,
+        "the streamed GS video differs from correct-video's"
+    );
+    assert!(got[1].iter().filter(|&&x| x % 257 != 0).count() > 1000);
+    server.stop().await;
+}
+
 /// `correct-video --sync-offset` (the b2t camera starts reading late) reaches the corrector
 /// and the manifest, `auto` estimates it on the first pairs of a rig whose b2t camera starts
 /// 0.12 readouts late; out of range it is refused by name.

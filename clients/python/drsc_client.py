@@ -319,14 +319,23 @@ class PairInput:
     b2t: bytes = field(repr=False)
 
 
-ENCODINGS = {"png": pb.ENCODING_PNG, "jpeg": pb.ENCODING_JPEG, "raw": pb.ENCODING_RAW_RGB8}
+# "png16" and "raw16": 16 bits per sample (a 16-bit PNG; raw RGB16 big-endian, 6 bytes per
+# pixel), keeping what a 16-bit PNG or TIFF pair resolves.
+ENCODINGS = {
+    "png": pb.ENCODING_PNG,
+    "jpeg": pb.ENCODING_JPEG,
+    "raw": pb.ENCODING_RAW_RGB8,
+    "png16": pb.ENCODING_PNG16,
+    "raw16": pb.ENCODING_RAW_RGB16,
+}
 POLICIES = {"block": pb.DROP_POLICY_BLOCK, "drop-oldest": pb.DROP_POLICY_DROP_OLDEST}
 _ENCODING_NAMES = {v: k for k, v in ENCODINGS.items()}
 
 
 @dataclass
 class Frame:
-    """A GS frame received on the stream (``image``: PNG, JPEG or raw RGB8 per ``encoding``)."""
+    """A GS frame received on the stream (``image`` per ``encoding``: PNG, JPEG, raw RGB8, a
+    16-bit PNG, or raw RGB16 big-endian)."""
 
     seq: int
     index: int
@@ -339,11 +348,14 @@ class Frame:
     image: bytes = field(repr=False)
 
     def png(self) -> bytes:
-        """The frame as PNG bytes (raw RGB8 is encoded here; JPEG is refused)."""
-        if self.encoding == "png":
+        """The frame as PNG bytes (raw frames are encoded here, at their depth; JPEG is
+        refused)."""
+        if self.encoding in ("png", "png16"):
             return self.image
         if self.encoding == "raw":
             return encode_png(self.image, self.width, self.height)
+        if self.encoding == "raw16":
+            return encode_png(self.image, self.width, self.height, bits=16)
         raise DrscError("a JPEG frame cannot be turned into PNG without an image library")
 
 
@@ -642,11 +654,14 @@ def write_stream_result(report: StreamReport, out: Union[str, os.PathLike]) -> i
 # PNG and video (ffmpeg subprocesses, raw RGB pipes)
 
 
-def encode_png(rgb: bytes, width: int, height: int, level: int = 6) -> bytes:
-    """8-bit RGB, rows top to bottom, as a PNG (filter 0, zlib)."""
-    stride = width * 3
+def encode_png(rgb: bytes, width: int, height: int, level: int = 6, bits: int = 8) -> bytes:
+    """RGB, rows top to bottom, as a PNG (filter 0, zlib): 8-bit, or with ``bits=16``
+    16-bit big-endian samples (PNG's order)."""
+    if bits not in (8, 16):
+        raise DrscError(f"bits must be 8 or 16, got {bits}")
+    stride = width * 3 * (bits // 8)
     if len(rgb) != stride * height:
-        raise DrscError(f"{len(rgb)} bytes are not a {width}x{height} RGB image")
+        raise DrscError(f"{len(rgb)} bytes are not a {width}x{height} {bits}-bit RGB image")
     view = memoryview(rgb)
     raw = b"".join(b"\x00" + view[y * stride : (y + 1) * stride] for y in range(height))
 
@@ -654,7 +669,7 @@ def encode_png(rgb: bytes, width: int, height: int, level: int = 6) -> bytes:
         crc = zlib.crc32(kind + data) & 0xFFFFFFFF
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", crc)
 
-    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    ihdr = struct.pack(">IIBBBBB", width, height, bits, 2, 0, 0, 0)
     return (
         b"\x89PNG\r\n\x1a\n"
         + chunk(b"IHDR", ihdr)

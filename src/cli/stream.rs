@@ -13,7 +13,12 @@ use std::time::Duration;
 pub enum EncodingArg {
     Png,
     Jpeg,
+    /// Interleaved 8-bit RGB (`.rgb` files).
     Raw,
+    /// 16-bit PNG frames: what a 16-bit PNG or TIFF pair resolves.
+    Png16,
+    /// Interleaved 16-bit RGB, big-endian (`.rgb16` files).
+    Raw16,
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -190,6 +195,8 @@ pub fn run(a: StreamArgs) -> Result<()> {
         EncodingArg::Png => (v1::Encoding::Png, "png"),
         EncodingArg::Jpeg => (v1::Encoding::Jpeg, "jpg"),
         EncodingArg::Raw => (v1::Encoding::RawRgb8, "rgb"),
+        EncodingArg::Png16 => (v1::Encoding::Png16, "png"),
+        EncodingArg::Raw16 => (v1::Encoding::RawRgb16, "rgb16"),
     };
     let opts = stream::StreamOptions {
         timing: a.timing.spec()?,

@@ -3,6 +3,7 @@
 //! GS frames received as raw RGB and written to a video with its manifest as they arrive.
 
 use super::stream::{run_source, Outcome, PairBytes, PairResult, StreamOptions, StreamReport};
+use crate::imageio::Depth;
 use crate::proto::v1;
 use crate::timing::{FrameTimes, Names, RawTiming};
 use crate::video::{Codec, Decoder, Encoder, Rational};
@@ -57,7 +58,7 @@ pub struct VideoStreamSummary {
 /// A decoded video frame as PNG, at its depth (a 10- or 12-bit source's frames go up as
 /// 16-bit PNGs, so the server corrects them at full precision).
 fn png(px: &crate::imageio::Pixels) -> Result<Vec<u8>> {
-    use crate::imageio::{png_interleaved, Depth, Samples};
+    use crate::imageio::{png_interleaved, Samples};
     let (w, h) = (px.width, px.height);
     match &px.samples {
         Samples::U8(rgb) => png_interleaved(rgb, w, h, Depth::Eight, true),
@@ -90,7 +91,19 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
             .ok_or_else(|| Error::InvalidArgument(format!("--fps must be > 0, got {f}")))?,
         _ => fps.times(n as u64),
     };
-    let mut enc = Encoder::create(&job.out, (w, h), out_fps, job.codec, job.crf)?;
+    // A deep source (10 bits or more) stays deep where the output holds it (FFV1, PNG): its
+    // pairs go up as 16-bit PNGs and the frames come back as raw RGB16, as `correct-video` keeps
+    // them.
+    let depth = if job.codec.holds_16_bit() {
+        Depth::keeping(t2b.info.bits.max(b2t.info.bits))
+    } else {
+        Depth::Eight
+    };
+    let encoding = match depth {
+        Depth::Eight => v1::Encoding::RawRgb8,
+        Depth::Sixteen => v1::Encoding::RawRgb16,
+    };
+    let mut enc = Encoder::create_with_depth(&job.out, (w, h), out_fps, job.codec, job.crf, depth)?;
     let stem = job.out.file_stem().unwrap_or_default().to_string_lossy();
     let manifest_path = job.out.with_file_name(format!("{stem}.frames.json"));
     let mut manifest = ManifestWriter::create(
@@ -99,6 +112,7 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
             "t2b": job.t2b, "b2t": job.b2t, "width": w, "height": h,
             "input_fps": fps.to_string(), "output_fps": out_fps.to_string(),
             "frames_per_pair": n, "readout_us": timing.readout_us(), "server": url,
+            "bits": depth.bits(),
         }),
     )?;
     let period_ns = 1e9 / fps.as_f64();
@@ -121,7 +135,7 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
     });
     let opts = StreamOptions {
         timing: timing.clone(),
-        encoding: v1::Encoding::RawRgb8,
+        encoding,
         policy: job.policy,
         window: job.window,
         pace: job

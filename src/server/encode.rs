@@ -107,7 +107,7 @@ pub fn png_frame(rgb: &[u8], w: usize, h: usize) -> EncodeResult<Vec<u8>> {
 }
 
 /// One frame of `depth` (interleaved RGB; 16-bit big-endian) as PNG, fast compression.
-fn png_frame_of(rgb: &[u8], w: usize, h: usize, depth: Depth) -> EncodeResult<Vec<u8>> {
+pub fn png_frame_of(rgb: &[u8], w: usize, h: usize, depth: Depth) -> EncodeResult<Vec<u8>> {
     crate::imageio::png_interleaved(rgb, w, h, depth, true).map_err(|e| enc_err("png encoder", e))
 }
 

@@ -29,6 +29,7 @@ use super::options::{parse_method, resolve_sync_offset, RigChoice};
 use super::{ApiError, AppState};
 use crate::engine::{EngineError, Output};
 use crate::geometric::RigTracker;
+use crate::imageio::Depth;
 use crate::proto::v1::{self, client_message, config, server_message, ServerMessage};
 use crate::proto::SUBPROTOCOL_V1;
 use crate::rig::Rig;
@@ -710,7 +711,7 @@ impl Session {
             method: cfg.method.clone(),
             rig: cfg.rig.clone(),
             rig_hint: self.rig.hint(),
-            depth: crate::imageio::Depth::Eight,
+            depth: depth_of(cfg.encoding),
             sync_offset: cfg.sync_offset,
         };
         let fut = async move { admit(&state, sub).await };
@@ -724,21 +725,30 @@ impl Session {
     }
 }
 
-/// Encodes the frames of a pair as the stream asked.
+/// Bits per sample of the frames an encoding carries (the engine renders them at that depth).
+fn depth_of(enc: v1::Encoding) -> Depth {
+    match enc {
+        v1::Encoding::Png | v1::Encoding::Jpeg | v1::Encoding::RawRgb8 => Depth::Eight,
+        v1::Encoding::Png16 | v1::Encoding::RawRgb16 => Depth::Sixteen,
+    }
+}
+
+/// Encodes the frames of a pair (rendered at [`depth_of`] `enc`) as the stream asked.
 fn encode_frames(
     frames: Vec<Vec<u8>>,
     w: usize,
     h: usize,
     enc: v1::Encoding,
 ) -> EncodeResult<Vec<Vec<u8>>> {
+    let depth = depth_of(enc);
     match enc {
-        v1::Encoding::Png => {
-            super::encode::par_frames(&frames, |rgb| super::encode::png_frame(rgb, w, h))
+        v1::Encoding::Png | v1::Encoding::Png16 => {
+            super::encode::par_frames(&frames, |rgb| super::encode::png_frame_of(rgb, w, h, depth))
         }
         v1::Encoding::Jpeg => {
             super::encode::par_frames(&frames, |rgb| super::encode::jpeg_frame(rgb, w, h))
         }
-        v1::Encoding::RawRgb8 => Ok(frames),
+        v1::Encoding::RawRgb8 | v1::Encoding::RawRgb16 => Ok(frames),
     }
 }
 

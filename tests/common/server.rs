@@ -270,6 +270,19 @@ pub fn png(w: u32, h: u32, seed: u32) -> Vec<u8> {
     c.into_inner()
 }
 
+/// A 16-bit PNG of `w`x`h` whose samples use all 16 bits, with a pattern depending on `seed`.
+pub fn png16(w: u32, h: u32, seed: u32) -> Vec<u8> {
+    let img = image::ImageBuffer::<image::Rgb<u16>, _>::from_fn(w, h, |x, y| {
+        let v = |k: u32| (900 + x * 811 + y * 997 + (k + seed) * 3001 + (x * y * 37) % 251) as u16;
+        image::Rgb([v(0), v(1), v(2)])
+    });
+    let mut c = std::io::Cursor::new(Vec::new());
+    image::DynamicImage::ImageRgb16(img)
+        .write_to(&mut c, image::ImageFormat::Png)
+        .unwrap();
+    c.into_inner()
+}
+
 /// `png` mirrored left to right: what a beam-splitter's reflected camera records.
 pub fn mirrored(png: &[u8]) -> Vec<u8> {
     let img = image::load_from_memory(png).unwrap().to_rgb8();

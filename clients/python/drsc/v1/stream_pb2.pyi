@@ -12,6 +12,8 @@ class Encoding(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     ENCODING_PNG: _ClassVar[Encoding]
     ENCODING_JPEG: _ClassVar[Encoding]
     ENCODING_RAW_RGB8: _ClassVar[Encoding]
+    ENCODING_PNG16: _ClassVar[Encoding]
+    ENCODING_RAW_RGB16: _ClassVar[Encoding]
 
 class DropPolicy(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
@@ -20,6 +22,8 @@ class DropPolicy(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
 ENCODING_PNG: Encoding
 ENCODING_JPEG: Encoding
 ENCODING_RAW_RGB8: Encoding
+ENCODING_PNG16: Encoding
+ENCODING_RAW_RGB16: Encoding
 DROP_POLICY_BLOCK: DropPolicy
 DROP_POLICY_DROP_OLDEST: DropPolicy
 
