@@ -645,7 +645,7 @@ fn deep_copy(src: &Path, dst: &Path) {
 
 /// A 16-bit source gives 16-bit GS frames where the output holds them (PNG frames, FFV1) —
 /// the same correction as at 8 bits, with the precision 8 bits round away — and 8-bit H.264,
-/// which refuses `--depth 16` by name.
+/// 10-bit with `--depth 16`.
 #[test]
 fn correct_video_keeps_a_deep_source_deep() {
     let dir = tempfile::tempdir().unwrap();
@@ -699,8 +699,21 @@ fn correct_video_keeps_a_deep_source_deep() {
     let mp4 = dir.path().join("gs.mp4");
     ok(&run(s(&mp4), &[]));
     assert_eq!(json(&dir.path().join("gs.frames.json"))["bits"], 8);
-    let e = error_line(&run(s(&mp4), &["--depth", "16"]));
-    assert!(e.contains("16-bit") && e.contains("ffv1"), "{e}");
+    assert_eq!(probe(&mp4).unwrap().bits, 8);
+    // `--depth 16` into H.264: 10-bit High 10, finer than the 8-bit file (both lossy).
+    let mp4_10 = dir.path().join("gs10.mp4");
+    ok(&run(s(&mp4_10), &["--depth", "16", "--crf", "0"]));
+    assert_eq!(json(&dir.path().join("gs10.frames.json"))["bits"], 10);
+    assert_eq!(probe(&mp4_10).unwrap().bits, 10);
+    let mut d = Decoder::open(&mp4_10, None, None).unwrap();
+    let mut fine = 0usize;
+    while let Some(px) = d.next_pixels().unwrap() {
+        match px.samples {
+            drsc::imageio::Samples::U16(v) => fine += v.iter().filter(|&&x| x % 257 != 0).count(),
+            drsc::imageio::Samples::U8(_) => panic!("a 10-bit file decoded at 8 bits"),
+        }
+    }
+    assert!(fine > 1000, "only {fine} samples between the 8-bit levels");
 }
 
 /// A deep video streamed to a server (`drsc stream --t2b-video`, FFV1 out) stays deep: its

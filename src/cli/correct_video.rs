@@ -78,7 +78,8 @@ pub struct CorrectVideoArgs {
     #[arg(long)]
     pub json: Option<PathBuf>,
     /// Bits per sample of the GS frames: `auto` keeps a 10-, 12- or 16-bit source at 16 bits
-    /// where the output holds them (PNG frames, `--codec ffv1` or `png`; H.264 is 8-bit).
+    /// where the output holds them (PNG frames, `--codec ffv1` or `png`); H.264 stays 8-bit
+    /// unless `16`, which stores 10-bit High 10 (fewer players decode it).
     #[arg(long, value_enum, default_value = "auto")]
     pub depth: DepthArg,
 }

@@ -112,7 +112,7 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
             "t2b": job.t2b, "b2t": job.b2t, "width": w, "height": h,
             "input_fps": fps.to_string(), "output_fps": out_fps.to_string(),
             "frames_per_pair": n, "readout_us": timing.readout_us(), "server": url,
-            "bits": depth.bits(),
+            "bits": job.codec.stored_bits(depth),
         }),
     )?;
     let period_ns = 1e9 / fps.as_f64();

@@ -12,7 +12,8 @@ use std::process::{ChildStdin, Stdio};
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Codec {
-    /// H.264 (libx264, yuv420p, `--crf`): plays everywhere; lossy.
+    /// H.264 (libx264, yuv420p, `--crf`): plays everywhere; lossy. 16-bit frames are stored
+    /// as 10-bit High 10 (yuv420p10le), which fewer players decode.
     #[default]
     H264,
     /// FFV1: lossless RGB (`.mkv`, `.avi`, `.nut`).
@@ -39,25 +40,41 @@ impl Codec {
         }
     }
 
-    /// Whether the codec stores 16-bit samples (FFV1 and PNG; H.264 here is 8-bit).
+    /// Whether the codec stores 16-bit samples (FFV1 and PNG), so that a deep source stays
+    /// deep by default; H.264 stores at most 10 ([`Codec::stored_bits`]) and is 8-bit unless
+    /// asked, for the players that lack High 10.
     pub fn holds_16_bit(self) -> bool {
         self != Codec::H264
+    }
+
+    /// Bits per sample the file holds for frames of `depth`: 10 for 16-bit frames in H.264.
+    pub fn stored_bits(self, depth: Depth) -> u8 {
+        match (self, depth) {
+            (Codec::H264, Depth::Sixteen) => 10,
+            _ => depth.bits(),
+        }
     }
 
     /// ffmpeg output options.
     fn args(self, crf: u8, (w, h): (usize, usize), mp4: bool, depth: Depth) -> Vec<String> {
         let deep = depth == Depth::Sixteen;
         let mut a: Vec<String> = match self {
-            Codec::H264 => vec![
-                "-c:v".into(),
-                "libx264".into(),
-                "-preset".into(),
-                "medium".into(),
-                "-crf".into(),
-                crf.to_string(),
-                "-pix_fmt".into(),
-                "yuv420p".into(),
-            ],
+            Codec::H264 => {
+                let mut a: Vec<String> = vec![
+                    "-c:v".into(),
+                    "libx264".into(),
+                    "-preset".into(),
+                    "medium".into(),
+                    "-crf".into(),
+                    crf.to_string(),
+                    "-pix_fmt".into(),
+                    if deep { "yuv420p10le" } else { "yuv420p" }.into(),
+                ];
+                if deep {
+                    a.extend(["-profile:v".into(), "high10".into()]);
+                }
+                a
+            }
             Codec::Ffv1 => [
                 "-c:v",
                 "ffv1",
@@ -125,10 +142,10 @@ impl Encoder {
 
     /// [`Encoder::create`] for frames of `depth`: 16-bit frames are big-endian `rgb48be`
     /// (the engine's [`crate::engine::Output`]) and stored at 16 bits (FFV1 `gbrp16le`, PNG
-    /// `rgb48be`).
+    /// `rgb48be`) or, in H.264, at 10 (High 10, `yuv420p10le`).
     ///
     /// # Errors
-    /// As [`Encoder::create`]; [`Error::InvalidArgument`] for 16 bits with H.264.
+    /// As [`Encoder::create`].
     pub fn create_with_depth(
         path: &Path,
         (width, height): (usize, usize),
@@ -137,12 +154,6 @@ impl Encoder {
         crf: u8,
         depth: Depth,
     ) -> Result<Self> {
-        if depth == Depth::Sixteen && !codec.holds_16_bit() {
-            return Err(Error::InvalidArgument(format!(
-                "{}: 16-bit frames need --codec ffv1 or png (h264 is 8-bit here)",
-                path.display()
-            )));
-        }
         let ext = path
             .extension()
             .map(|e| e.to_string_lossy().to_ascii_lowercase())

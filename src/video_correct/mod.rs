@@ -146,7 +146,7 @@ struct Header<'a> {
     offset_frames: i64,
     #[serde(skip_serializing_if = "Option::is_none")]
     codec: Option<Codec>,
-    /// Bits per sample of the GS frames.
+    /// Bits per sample of the GS frames as stored (10 for 16-bit frames in H.264).
     bits: u8,
     model: &'a ModelInfo,
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -350,7 +350,10 @@ pub fn correct_video(
             VideoOutput::Video { codec, .. } => Some(*codec),
             VideoOutput::Frames { .. } => None,
         },
-        bits: depth.bits(),
+        bits: match &job.output {
+            VideoOutput::Video { codec, .. } => codec.stored_bits(depth),
+            VideoOutput::Frames { .. } => depth.bits(),
+        },
         model,
         rig: job.rig.as_ref(),
         sync_offset: (sync_offset != 0.0).then_some(sync_offset),
