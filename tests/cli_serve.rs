@@ -50,6 +50,31 @@ fn serve_with_a_bad_rig_file_fails_fast_naming_it_and_the_problem() {
     );
 }
 
+#[test]
+fn serve_with_a_bad_cors_origin_fails_fast_naming_it() {
+    let out = Command::new(env!("CARGO_BIN_EXE_drsc"))
+        .args(["serve", "--listen", "127.0.0.1:0", "--method", "geometric"])
+        .args([
+            "--cors-origin",
+            "https://ok.example",
+            "--cors-origin",
+            "dash.example.com",
+        ])
+        .env_remove("DRSC_CORS_ORIGINS")
+        .output()
+        .unwrap();
+    assert_eq!(
+        out.status.code(),
+        Some(2),
+        "a bad flag value is a usage error"
+    );
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("--cors-origin \"dash.example.com\" is not an origin"),
+        "{err}"
+    );
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn stream_command_writes_the_frames_of_a_folder_of_pairs() {
     let s = TestServer::ready(Opts::default()).await;

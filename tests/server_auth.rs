@@ -1,5 +1,6 @@
 //! Bearer tokens on `/v1/*` (`--api-keys-file`): no token, a wrong one, a right one, rotation
-//! by rewriting the file, the WebSocket upgrade refused before any work; open health/metrics.
+//! by rewriting the file, the WebSocket upgrade refused before any work; open health/metrics;
+//! cross-origin pages (`--cors-origin`) beside the tokens.
 
 use crate::common::server::*;
 use std::time::Duration;
@@ -105,4 +106,83 @@ async fn tokens_are_required_checked_and_rotated() {
     let (ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
     drop(ws);
     s.stop().await;
+}
+
+/// `--cors-origin`: a listed origin's preflight is answered before the token check (browsers
+/// send it without credentials) and names the methods and headers a page may use; its answers,
+/// a 401 included, carry `Access-Control-Allow-Origin` and expose the timing headers; another
+/// origin gets no CORS headers, nor does any origin without `--cors-origin`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn listed_origins_may_call_the_api_from_a_browser() {
+    let dir = tempfile::tempdir().unwrap();
+    let keys = dir.path().join("keys");
+    std::fs::write(&keys, "page-token\n").unwrap();
+    let mut opts = Opts {
+        api_keys: Some(keys),
+        ..Opts::default()
+    };
+    opts.server.cors =
+        drsc::server::cors::parse_origins(&["https://dash.example.com".into()]).unwrap();
+    let s = TestServer::ready(opts).await;
+    let http = reqwest::Client::new();
+    let preflight = |origin: &'static str| {
+        http.request(reqwest::Method::OPTIONS, s.url("/v1/correct?frames=3"))
+            .header("origin", origin)
+            .header("access-control-request-method", "POST")
+            .header("access-control-request-headers", "authorization")
+            .send()
+    };
+    let ok = preflight("https://dash.example.com").await.unwrap();
+    assert_eq!(ok.status(), 200);
+    let h = ok.headers();
+    assert_eq!(h["access-control-allow-origin"], "https://dash.example.com");
+    assert!(h["access-control-allow-methods"]
+        .to_str()
+        .unwrap()
+        .contains("POST"));
+    assert!(h["access-control-allow-headers"]
+        .to_str()
+        .unwrap()
+        .contains("authorization"));
+    let other = preflight("https://evil.example.org").await.unwrap();
+    assert!(other.headers().get("access-control-allow-origin").is_none());
+
+    let post = |token: Option<&'static str>| {
+        let mut r = http
+            .post(s.url("/v1/correct?frames=3&format=json"))
+            .header("origin", "https://dash.example.com")
+            .multipart(form(png(32, 32, 1), png(32, 32, 2)));
+        if let Some(t) = token {
+            r = r.bearer_auth(t);
+        }
+        r.send()
+    };
+    let denied = post(None).await.unwrap();
+    assert_eq!(denied.status(), 401);
+    assert_eq!(
+        denied.headers()["access-control-allow-origin"],
+        "https://dash.example.com",
+        "a page can read the JSON error"
+    );
+    let served = post(Some("page-token")).await.unwrap();
+    assert_eq!(served.status(), 200);
+    let exposed = served.headers()["access-control-expose-headers"]
+        .to_str()
+        .unwrap()
+        .to_string();
+    for h in ["x-drsc-engine-ms", "x-drsc-method", "server-timing"] {
+        assert!(exposed.contains(h), "{h} not in {exposed}");
+    }
+    s.stop().await;
+
+    let plain = TestServer::ready(Opts::default()).await;
+    let r = reqwest::Client::new()
+        .get(plain.url("/v1/models"))
+        .header("origin", "https://dash.example.com")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(r.headers().get("access-control-allow-origin").is_none());
+    plain.stop().await;
 }

@@ -44,7 +44,7 @@ CONTRACT_ENV = {
     "DRSC_MAX_BODY_MB", "DRSC_MAX_PIXELS", "DRSC_MAX_FRAMES",
     # bounded memory and access control of issue 13
     "DRSC_MAX_INFLIGHT_PIXELS", "DRSC_MAX_WS_SESSIONS", "DRSC_WS_MAX_SESSION_MB",
-    "DRSC_API_KEYS_FILE", "DRSC_TLS_CERT", "DRSC_TLS_KEY",
+    "DRSC_API_KEYS_FILE", "DRSC_TLS_CERT", "DRSC_TLS_KEY", "DRSC_CORS_ORIGINS",
 }
 COUNTERS = {"drsc_http_requests_total", "drsc_gs_frames_total", "drsc_worker_restarts_total"}
 GAUGES = {"drsc_queue_depth", "drsc_ready"}

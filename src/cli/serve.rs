@@ -93,6 +93,11 @@ pub struct ServeArgs {
     /// (or `?token=`). Reloaded on SIGHUP and when the file changes.
     #[arg(long, env = "DRSC_API_KEYS_FILE")]
     pub api_keys_file: Option<std::path::PathBuf>,
+    /// Web origins besides the server's own whose pages may call the API from a browser
+    /// (CORS), e.g. `https://dash.example.com:8443`; repeat, or comma-separate; `*` for any.
+    /// Default: none.
+    #[arg(long = "cors-origin", env = "DRSC_CORS_ORIGINS", value_name = "ORIGIN")]
+    pub cors_origins: Vec<String>,
     /// Serve HTTPS/WSS with this PEM certificate chain (needs --tls-key).
     #[arg(long, env = "DRSC_TLS_CERT", requires = "tls_key")]
     pub tls_cert: Option<std::path::PathBuf>,
@@ -159,6 +164,7 @@ impl ServeArgs {
                 .map(crate::rig::Rig::load)
                 .transpose()?
                 .map(Arc::new),
+            cors: server::cors::parse_origins(&self.cors_origins)?,
         };
         Ok((engine, server))
     }

@@ -19,6 +19,7 @@
 pub mod admit;
 pub mod auth;
 pub mod body;
+pub mod cors;
 pub mod encode;
 pub mod error;
 pub mod health;
@@ -119,6 +120,9 @@ pub struct ServerConfig {
     /// The rig calibration applied to every b2t image unless a request gives its own or
     /// `rig=none` (`--rig`).
     pub rig: Option<Arc<crate::rig::Rig>>,
+    /// Origins whose pages may call the API from a browser (`--cors-origin`); `None`: only
+    /// the server's own.
+    pub cors: Option<cors::CorsOrigins>,
 }
 
 /// The default `--max-inflight-pixels`: one request at the default limits (4096², 64 frames)
@@ -135,6 +139,7 @@ impl Default for ServerConfig {
             max_inflight_pixels: DEFAULT_MAX_INFLIGHT_PIXELS,
             ws: WsConfig::default(),
             rig: None,
+            cors: None,
         }
     }
 }
@@ -306,9 +311,13 @@ pub fn app(state: AppState) -> Router {
     // The routes as one service under the JSON errors: a layer on the routes themselves runs
     // inside each method router, before it adds the `Allow` header of its 405. (The HTTP
     // metrics stay inside, where the matched route is known.)
+    let cors = state.cfg.cors.as_ref().map(cors::layer);
     Router::new()
         .fallback_service(routes)
         .layer(axum::middleware::from_fn(error::json_errors))
+        // Outside the routes: preflights are answered before the token check, and every
+        // answer, errors included, carries the headers.
+        .layer(tower::util::option_layer(cors))
         .layer(
             ServiceBuilder::new()
                 .layer(SetRequestIdLayer::new(request_id.clone(), Counter::default()))

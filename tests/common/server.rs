@@ -115,6 +115,7 @@ impl Default for Opts {
                     max_session_bytes: 64 << 20,
                 },
                 rig: None,
+                cors: None,
             },
             fail_batches: 0,
             hold_warmup: None,
