@@ -836,3 +836,58 @@ fn correct_video_takes_the_trigger_offset() {
         "{e}"
     );
 }
+
+/// `drsc calibrate --moving-t2b-video/--moving-b2t-video` measures the trigger offset on a
+/// recording of a rig whose b2t camera starts 0.12 readouts late, into a rig file that
+/// `correct-video --rig` then applies; videos that do not pair are refused by name.
+#[test]
+fn calibrate_measures_the_trigger_offset_on_recorded_videos() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = SynthVideoConfig {
+        width: 128,
+        height: 96,
+        motion: 8.0,
+        sync_offset: 0.12,
+        ..small(24)
+    };
+    let v = clip(dir.path(), "v", cfg);
+    let (t, b) = (v.join("t2b.mkv"), v.join("b2t.mkv"));
+    let rig = dir.path().join("rig.json");
+    let out = ok(&drsc(&[
+        "calibrate",
+        "--moving-t2b-video",
+        s(&t),
+        "--moving-b2t-video",
+        s(&b),
+        "--out",
+        s(&rig),
+    ]));
+    assert!(out.contains("trigger offset"), "{out}");
+    let got = json(&rig)["sync_offset"].as_f64().unwrap();
+    assert!((got - 0.12).abs() < 0.03, "estimated {got}");
+    assert!(json(&rig)["note"].as_str().unwrap().contains("t2b.mkv"));
+    let gs = dir.path().join("gs");
+    ok(&drsc(&[
+        "correct-video",
+        "--t2b",
+        s(&t),
+        "--b2t",
+        s(&b),
+        "--rig",
+        s(&rig),
+        "--out",
+        &format!("{}/", gs.display()),
+        "--method",
+        "geometric",
+    ]));
+    assert_eq!(json(&gs.join("frames.json"))["sync_offset"], got);
+    let other = clip(dir.path(), "other", small(4));
+    let e = error_line(&drsc(&[
+        "calibrate",
+        "--moving-t2b-video",
+        s(&t),
+        "--moving-b2t-video",
+        s(&other.join("b2t.mkv")),
+    ]));
+    assert!(e.contains("128x96") && e.contains("64x48"), "{e}");
+}

@@ -5,8 +5,10 @@ use crate::data::readers;
 use crate::imageio;
 use crate::pair::bgr_to_rgb;
 use crate::rig::{estimate, estimate_sync_offset, Rig};
+use crate::video::Decoder;
+use crate::video_correct::check_pairable;
 use crate::{Error, Result};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use tch::Tensor;
 
 /// At most this many moving pairs (spread over the folder) go into the offset's estimate.
@@ -17,17 +19,24 @@ const MIN_SHIFT: f64 = 0.05;
 #[derive(Debug, clap::Args)]
 pub struct CalibrateArgs {
     /// t2b image(s) of a static scene (repeat the flag for several pairs).
-    #[arg(long, required_unless_present_any = ["moving"])]
+    #[arg(long, required_unless_present_any = ["moving", "moving_t2b_video"])]
     pub t2b: Vec<PathBuf>,
     /// The b2t image(s), in the same order, as the b2t camera records them (unflipped).
-    #[arg(long, required_unless_present_any = ["moving"])]
+    #[arg(long, required_unless_present_any = ["moving", "moving_t2b_video"])]
     pub b2t: Vec<PathBuf>,
     /// Pairs of a moving scene (a folder of `N_t2b.png` / `N_b2t.png`, or the RS-GOPRO
     /// layout): the cameras' trigger offset is estimated on them (`sync_offset` in the rig
     /// file). Pan or rotate the camera; pairs that move differently (left, then right) tell
     /// the offset from a residual shift of the rig when no static pairs are given.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "moving_t2b_video")]
     pub moving: Option<PathBuf>,
+    /// Instead of `--moving`: a recorded t2b video of a moving scene (any format ffmpeg
+    /// reads; needs --moving-b2t-video). Up to 32 pairs spread over it go into the estimate.
+    #[arg(long, requires = "moving_b2t_video")]
+    pub moving_t2b_video: Option<PathBuf>,
+    /// The b2t video, recorded with it (same size and frame rate, frame k with frame k).
+    #[arg(long, requires = "moving_t2b_video")]
+    pub moving_b2t_video: Option<PathBuf>,
     /// Start from this rig file instead of static pairs (with `--moving`: add the trigger
     /// offset to an existing calibration).
     #[arg(long, conflicts_with_all = ["t2b", "b2t"])]
@@ -45,12 +54,20 @@ pub fn run(a: CalibrateArgs) -> Result<()> {
     } else {
         Some(static_calibration(&a)?)
     };
-    let rig = match (spatial, &a.moving) {
+    let moving = match (&a.moving, &a.moving_t2b_video, &a.moving_b2t_video) {
+        (Some(dir), _, _) => Some((folder_pairs(dir)?, dir.display().to_string())),
+        (None, Some(t), Some(b)) => Some((
+            video_pairs(t, b)?,
+            format!("{} and {}", t.display(), b.display()),
+        )),
+        _ => None,
+    };
+    let rig = match (spatial, moving) {
         (Some(rig), None) => rig,
-        (spatial, Some(dir)) => with_sync_offset(spatial, dir)?,
+        (spatial, Some((pairs, source))) => with_sync_offset(spatial, pairs, &source)?,
         (None, None) => {
             return Err(Error::InvalidArgument(
-                "give static pairs (--t2b/--b2t), --rig or --moving".into(),
+                "give static pairs (--t2b/--b2t), --rig, --moving or --moving-t2b-video".into(),
             ))
         }
     };
@@ -59,9 +76,8 @@ pub fn run(a: CalibrateArgs) -> Result<()> {
     Ok(())
 }
 
-/// The rig `spatial` (the identity when there is none) with the trigger offset estimated on
-/// the moving pairs in `dir`, aligned by it first.
-fn with_sync_offset(spatial: Option<Rig>, dir: &std::path::Path) -> Result<Rig> {
+/// Up to [`MAX_MOVING`] moving pairs spread over the folder `dir`, as `[3, H, W]` RGB.
+fn folder_pairs(dir: &Path) -> Result<Vec<(Tensor, Tensor)>> {
     let data = readers::open(dir)?;
     if data.is_empty() {
         return Err(Error::InvalidArgument(format!(
@@ -71,16 +87,54 @@ fn with_sync_offset(spatial: Option<Rig>, dir: &std::path::Path) -> Result<Rig> 
     }
     let n = data.samples.len();
     let k = n.min(MAX_MOVING);
-    let mut pairs: Vec<(Tensor, Tensor)> = Vec::with_capacity(k);
+    (0..k)
+        .map(|i| {
+            let x = bgr_to_rgb(&readers::load(&data.samples[i * n / k], false)?.x, 1);
+            Ok((x.get(0), x.get(1)))
+        })
+        .collect()
+}
+
+/// Up to [`MAX_MOVING`] pairs spread evenly over two recorded videos (frame k with frame k),
+/// as `[3, H, W]` RGB.
+fn video_pairs(t2b: &Path, b2t: &Path) -> Result<Vec<(Tensor, Tensor)>> {
+    let mut a = Decoder::open(t2b, None, None)?;
+    let mut b = Decoder::open(b2t, None, None)?;
+    check_pairable(&a.info, &b.info)?;
+    let frames = a.info.frames.min(b.info.frames).max(1);
+    let step = frames.div_ceil(MAX_MOVING as u64).max(1);
+    let mut pairs = Vec::new();
+    let mut k = 0u64;
+    while pairs.len() < MAX_MOVING {
+        let (Some(x), Some(y)) = (a.next_pixels()?, b.next_pixels()?) else {
+            break;
+        };
+        if k % step == 0 {
+            pairs.push((x.to_tensor(), y.to_tensor()));
+        }
+        k += 1;
+    }
+    if pairs.is_empty() {
+        return Err(Error::Video(format!(
+            "{} / {}: no frames could be read",
+            t2b.display(),
+            b2t.display()
+        )));
+    }
+    Ok(pairs)
+}
+
+/// The rig `spatial` (the identity when there is none) with the trigger offset estimated on
+/// the moving `pairs` (read from `source`), aligned by it first.
+fn with_sync_offset(spatial: Option<Rig>, raw: Vec<(Tensor, Tensor)>, source: &str) -> Result<Rig> {
+    let mut pairs: Vec<(Tensor, Tensor)> = Vec::with_capacity(raw.len());
     let mut rig = spatial.clone();
-    for i in 0..k {
-        let s = &data.samples[i * n / k];
-        let x = bgr_to_rgb(&readers::load(s, false)?.x, 1);
-        let (t2b, b2t) = (x.get(0), x.get(1));
+    for (t2b, b2t) in raw {
         let (h, w) = (t2b.size()[1] as usize, t2b.size()[2] as usize);
         let r = rig.get_or_insert_with(|| Rig::identity((w, h)));
         r.check_size((w, h))?;
-        pairs.push((t2b, r.apply(&b2t)));
+        let b2t = r.apply(&b2t);
+        pairs.push((t2b, b2t));
     }
     let mut rig = rig.ok_or_else(|| Error::Internal("no moving pair was read".into()))?;
     let fix_shift = spatial.is_some();
@@ -118,11 +172,7 @@ fn with_sync_offset(spatial: Option<Rig>, dir: &std::path::Path) -> Result<Rig> 
         rig.homography[0][2] += e.shift.0;
         rig.homography[1][2] += e.shift.1;
     }
-    let note = format!(
-        "trigger offset from {} moving pair(s) of {}",
-        e.pairs,
-        dir.display()
-    );
+    let note = format!("trigger offset from {} moving pair(s) of {source}", e.pairs);
     rig.note = Some(match rig.note.take() {
         Some(n) => format!("{n}; {note}"),
         None => note,
