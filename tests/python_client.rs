@@ -757,4 +757,75 @@ fn two_videos_stream_into_the_gs_video_drsc_itself_makes() {
             "GS frame {k}: max difference {d} from correct-video's frame"
         );
     }
+
+    // A 16-bit copy of the clip stays 16-bit into FFV1 (PNG16 pairs up, raw RGB16 back), as
+    // `correct-video` keeps it.
+    let deep = |src: &Path, name: &str| {
+        let dst = dir.path().join(name);
+        let st = Command::new("ffmpeg")
+            .args(["-nostdin", "-v", "error", "-y", "-i", s(src)])
+            .args(["-c:v", "ffv1", "-pix_fmt", "gbrp16le", s(&dst)])
+            .status()
+            .unwrap();
+        assert!(st.success(), "ffmpeg could not write {name}");
+        dst
+    };
+    let (t16, b16) = (deep(&t2b, "t2b16.mkv"), deep(&b2t, "b2t16.mkv"));
+    let gs16 = dir.path().join("gs16.mkv");
+    let summary = ok_json(
+        &py(
+            "drsc_client.py",
+            &[
+                "stream",
+                "--url",
+                &srv.ws(),
+                "--t2b-video",
+                s(&t16),
+                "--b2t-video",
+                s(&b16),
+                "--out",
+                s(&gs16),
+                "--codec",
+                "ffv1",
+                "--frames",
+                "3",
+            ],
+        ),
+        "drsc_client.py stream --t2b-video (16-bit)",
+    );
+    assert_eq!(summary["pairs_done"], 6, "{summary}");
+    assert_eq!(read_json(&dir.path().join("gs16.frames.json"))["bits"], 16);
+    let ref16 = dir.path().join("ref16.mkv");
+    let out = Command::new(env!("CARGO_BIN_EXE_drsc"))
+        .args(["correct-video", "--method", "geometric", "--codec", "ffv1"])
+        .args(["--frames", "3", "--threads", "1"])
+        .args(["--t2b", s(&t16), "--b2t", s(&b16), "--out", s(&ref16)])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "correct-video: {}", text(&out.stderr));
+    assert_eq!(drsc::video::probe(&gs16).unwrap().bits, 16);
+    let samples = |p: &Path| {
+        let mut d = drsc::video::Decoder::open(p, None, None).unwrap();
+        let mut v = Vec::new();
+        while let Some(px) = d.next_pixels().unwrap() {
+            match px.samples {
+                drsc::imageio::Samples::U16(x) => v.push(x),
+                drsc::imageio::Samples::U8(_) => panic!("{}: 8-bit frames", p.display()),
+            }
+        }
+        v
+    };
+    let (ours, theirs) = (samples(&gs16), samples(&ref16));
+    assert_eq!((ours.len(), theirs.len()), (18, 18));
+    for (k, (a, b)) in ours.iter().zip(&theirs).enumerate() {
+        let d = a
+            .iter()
+            .zip(b)
+            .map(|(x, y)| x.abs_diff(*y))
+            .max()
+            .unwrap_or(0);
+        assert!(d <= 257, "16-bit GS frame {k}: max difference {d}");
+    }
+    let fine = ours[4].iter().filter(|&&x| x % 257 != 0).count();
+    assert!(fine > 1000, "only {fine} samples between the 8-bit levels");
 }

@@ -693,13 +693,34 @@ class VideoInfo:
     width: int
     height: int
     fps: Fraction
+    # Bits per sample (8; 10 for yuv420p10le, 16 for gbrp16le ...).
+    bits: int = 8
+
+
+def _pix_fmt_bits(name: str) -> int:
+    """Bits per sample an ffmpeg pixel format states (``yuv420p10le`` 10, ``gbrp16le`` and
+    ``rgb48be`` 16, ``p010le`` 10), else 8 (``nv12``, ``rgb24``: layouts, not depths)."""
+    n = re.sub(r"(le|be)$", "", name)
+    if n.startswith(("rgb48", "bgr48", "rgba64", "bgra64")):
+        return 16
+    if n.startswith("nv"):
+        return 10 if n == "nv20" else 8
+    m = re.search(r"(\d+)$", n)
+    if not m:
+        return 8
+    digits = m.group(1)
+    if len(n) == 4 and n.startswith("p"):  # semi-planar p010 / p016 / p210 / p416
+        digits = digits[1:]
+    b = int(digits)
+    return b if 9 <= b <= 16 else 8
 
 
 def probe_video(path: Union[str, os.PathLike]) -> VideoInfo:
-    """Size and frame rate of the first video stream (ffprobe)."""
+    """Size, frame rate and bits per sample of the first video stream (ffprobe)."""
     r = subprocess.run(
         [_tool("ffprobe"), "-v", "error", "-select_streams", "v:0", "-show_entries",
-         "stream=width,height,avg_frame_rate,r_frame_rate", "-of", "json", str(path)],
+         "stream=width,height,avg_frame_rate,r_frame_rate,pix_fmt,bits_per_raw_sample",
+         "-of", "json", str(path)],
         capture_output=True,
         text=True,
     )
@@ -715,17 +736,25 @@ def probe_video(path: Union[str, os.PathLike]) -> VideoInfo:
     num, _, den = rate.partition("/")
     if int(den or 1) == 0 or int(num) == 0:
         raise DrscError(f"{path}: unknown frame rate {rate!r}")
-    return VideoInfo(int(s["width"]), int(s["height"]), Fraction(int(num), int(den or 1)))
+    raw_bits = str(s.get("bits_per_raw_sample", ""))
+    bits = int(raw_bits) if raw_bits.isdigit() and 1 <= int(raw_bits) <= 32 else 0
+    bits = bits or _pix_fmt_bits(s.get("pix_fmt", ""))
+    return VideoInfo(int(s["width"]), int(s["height"]), Fraction(int(num), int(den or 1)), bits)
 
 
-def video_frames(path: Union[str, os.PathLike], width: int, height: int) -> Iterator[bytes]:
-    """Yields the video's frames as raw RGB8 (``width`` x ``height`` x 3 bytes each), one at a
-    time, from an ``ffmpeg`` child."""
-    n = width * height * 3
+def video_frames(
+    path: Union[str, os.PathLike], width: int, height: int, bits: int = 8
+) -> Iterator[bytes]:
+    """Yields the video's frames as raw RGB8 (``width`` x ``height`` x 3 bytes each), or with
+    ``bits=16`` as RGB16 big-endian (6 bytes per pixel, PNG's order), one at a time, from an
+    ``ffmpeg`` child."""
+    if bits not in (8, 16):
+        raise DrscError(f"bits must be 8 or 16, got {bits}")
+    n = width * height * 3 * (bits // 8)
     with tempfile.TemporaryFile() as err:
         p = subprocess.Popen(
             [_tool("ffmpeg"), "-v", "error", "-nostdin", "-i", str(path), "-map", "0:v:0",
-             "-f", "rawvideo", "-pix_fmt", "rgb24", "-"],
+             "-f", "rawvideo", "-pix_fmt", "rgb24" if bits == 8 else "rgb48be", "-"],
             stdout=subprocess.PIPE,
             stderr=err,
             start_new_session=True,  # Ctrl-C reaches this process, which stops the child
@@ -751,11 +780,19 @@ def video_frames(path: Union[str, os.PathLike], width: int, height: int) -> Iter
 
 class VideoWriter:
     """Raw RGB8 frames into a video by an ``ffmpeg`` child: ``h264`` (libx264, yuv420p,
-    ``crf``; odd sizes padded by one row/column), ``ffv1`` or ``png`` (lossless, .mkv)."""
+    ``crf``; odd sizes padded by one row/column), ``ffv1`` or ``png`` (lossless, .mkv). With
+    ``bits=16`` the frames are RGB16 big-endian, stored at 16 bits (``ffv1`` gbrp16le,
+    ``png`` rgb48be; not ``h264``)."""
 
-    def __init__(self, path, width: int, height: int, fps: Fraction, codec="h264", crf=18):
-        self.path, self.size = Path(path), (width, height)
-        args = [_tool("ffmpeg"), "-y", "-v", "error", "-f", "rawvideo", "-pix_fmt", "rgb24",
+    def __init__(self, path, width: int, height: int, fps: Fraction, codec="h264", crf=18,
+                 bits: int = 8):
+        if bits not in (8, 16):
+            raise DrscError(f"bits must be 8 or 16, got {bits}")
+        if bits == 16 and codec == "h264":
+            raise DrscError("16-bit frames need codec ffv1 or png")
+        self.path, self.size, self.bits = Path(path), (width, height), bits
+        args = [_tool("ffmpeg"), "-y", "-v", "error", "-f", "rawvideo",
+                "-pix_fmt", "rgb24" if bits == 8 else "rgb48be",
                 "-s", f"{width}x{height}", "-r", f"{fps.numerator}/{fps.denominator}",
                 "-i", "-"]
         if codec == "h264":
@@ -763,6 +800,8 @@ class VideoWriter:
                      "-pix_fmt", "yuv420p", "-crf", str(crf)]
         elif codec in ("ffv1", "png"):
             args += ["-c:v", codec]
+            if bits == 16:
+                args += ["-pix_fmt", "gbrp16le" if codec == "ffv1" else "rgb48be"]
         else:
             raise DrscError(f"codec must be h264, ffv1 or png, got {codec!r}")
         self._err = tempfile.TemporaryFile()
@@ -776,8 +815,8 @@ class VideoWriter:
 
     def write(self, rgb: bytes) -> None:
         w, h = self.size
-        if len(rgb) != w * h * 3:
-            raise DrscError(f"frame of {len(rgb)} bytes for a {w}x{h} RGB video")
+        if len(rgb) != w * h * 3 * (self.bits // 8):
+            raise DrscError(f"frame of {len(rgb)} bytes for a {w}x{h} {self.bits}-bit RGB video")
         try:
             self._p.stdin.write(rgb)
         except BrokenPipeError:
@@ -809,9 +848,10 @@ class VideoWriter:
         self.close()
 
 
-def _rgb(frame: Frame) -> bytes:
-    if frame.encoding != "raw":
-        raise DrscError("video streaming asks the server for raw RGB8 frames")
+def _rgb(frame: Frame, bits: int) -> bytes:
+    want = "raw16" if bits == 16 else "raw"
+    if frame.encoding != want:
+        raise DrscError(f"video streaming asked the server for {want} frames, got {frame.encoding}")
     return frame.image
 
 
@@ -858,19 +898,22 @@ def stream_videos(
     out = Path(out)
     manifest_path = out.with_name(out.stem + ".frames.json")
     entries = []
+    # A deep source (10 bits or more) stays deep where the output holds it (FFV1, PNG): 16-bit
+    # PNG pairs up, raw RGB16 frames back, as `drsc stream --t2b-video` does.
+    bits = 16 if max(a.bits, b.bits) > 8 and codec in ("ffv1", "png") else 8
 
     def source() -> Iterator[PairInput]:
         # Pairs until the shorter video ends; both decoders stop with the stream.
-        ga, gb = video_frames(t2b_video, w, h), video_frames(b2t_video, w, h)
+        ga, gb = video_frames(t2b_video, w, h, bits), video_frames(b2t_video, w, h, bits)
         try:
             for seq, (fa, fb) in enumerate(zip(ga, gb)):
-                yield PairInput(seq, round(seq * period_ns), encode_png(fa, w, h, 1),
-                                encode_png(fb, w, h, 1))
+                yield PairInput(seq, round(seq * period_ns), encode_png(fa, w, h, 1, bits),
+                                encode_png(fb, w, h, 1, bits))
         finally:
             ga.close()
             gb.close()
 
-    with VideoWriter(out, w, h, out_fps, codec, crf) as writer:
+    with VideoWriter(out, w, h, out_fps, codec, crf, bits) as writer:
 
         def on_pair(p: PairResult) -> None:
             if p.outcome != "done":
@@ -881,7 +924,7 @@ def stream_videos(
                         f"pair {p.seq}: the server sent a {f.width}x{f.height} frame "
                         f"for {w}x{h} inputs"
                     )
-                writer.write(_rgb(f))
+                writer.write(_rgb(f, bits))
                 entries.append({
                     "index": len(entries), "pair": p.seq, "time": f.time,
                     "pair_time_s": p.seq / float(a.fps),
@@ -889,7 +932,8 @@ def stream_videos(
                 })
 
         report = stream_pairs(
-            source(), timing, url=url, encoding="raw", policy=policy, window=window,
+            source(), timing, url=url, encoding="raw16" if bits == 16 else "raw",
+            policy=policy, window=window,
             pace_s=(1.0 / float(a.fps)) if live else None, token=token,
             on_pair=on_pair, keep_frames=False, method=method, rig=rig,
             sync_offset=sync_offset,
@@ -911,6 +955,7 @@ def stream_videos(
     manifest = {
         "t2b": str(t2b_video), "b2t": str(b2t_video), "width": w, "height": h,
         "input_fps": str(a.fps), "output_fps": str(out_fps), "readout_us": timing.readout_us,
+        "bits": bits,
         "server": url, "model": report.model, "frames": entries, "summary": summary,
     }
     manifest_path.write_text(json.dumps(manifest, indent=2) + "\n")
