@@ -6,7 +6,7 @@ use crate::imageio;
 use crate::pair::bgr_to_rgb;
 use crate::rig::{estimate, estimate_sync_offset, Rig};
 use crate::video::Decoder;
-use crate::video_correct::check_pairable;
+use crate::video_correct::{check_pairable, sample_pairs};
 use crate::{Error, Result};
 use std::path::{Path, PathBuf};
 use tch::Tensor;
@@ -102,18 +102,11 @@ fn video_pairs(t2b: &Path, b2t: &Path) -> Result<Vec<(Tensor, Tensor)>> {
     let mut b = Decoder::open(b2t, None, None)?;
     check_pairable(&a.info, &b.info)?;
     let frames = a.info.frames.min(b.info.frames).max(1);
-    let step = frames.div_ceil(MAX_MOVING as u64).max(1);
-    let mut pairs = Vec::new();
-    let mut k = 0u64;
-    while pairs.len() < MAX_MOVING {
-        let (Some(x), Some(y)) = (a.next_pixels()?, b.next_pixels()?) else {
-            break;
-        };
-        if k % step == 0 {
-            pairs.push((x.to_tensor(), y.to_tensor()));
-        }
-        k += 1;
-    }
+    let step = frames.div_ceil(MAX_MOVING as u64);
+    let pairs: Vec<(Tensor, Tensor)> = sample_pairs(&mut a, &mut b, step, MAX_MOVING)?
+        .into_iter()
+        .map(|(x, y)| (x.to_tensor(), y.to_tensor()))
+        .collect();
     if pairs.is_empty() {
         return Err(Error::Video(format!(
             "{} / {}: no frames could be read",
@@ -133,8 +126,7 @@ fn with_sync_offset(spatial: Option<Rig>, raw: Vec<(Tensor, Tensor)>, source: &s
         let (h, w) = (t2b.size()[1] as usize, t2b.size()[2] as usize);
         let r = rig.get_or_insert_with(|| Rig::identity((w, h)));
         r.check_size((w, h))?;
-        let b2t = r.apply(&b2t);
-        pairs.push((t2b, b2t));
+        pairs.push((t2b, r.apply(&b2t)));
     }
     let mut rig = rig.ok_or_else(|| Error::Internal("no moving pair was read".into()))?;
     let fix_shift = spatial.is_some();

@@ -94,11 +94,7 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
     // A deep source (10 bits or more) stays deep where the output holds it (FFV1, PNG): its
     // pairs go up as 16-bit PNGs and the frames come back as raw RGB16, as `correct-video` keeps
     // them.
-    let depth = if job.codec.holds_16_bit() {
-        Depth::keeping(t2b.info.bits.max(b2t.info.bits))
-    } else {
-        Depth::Eight
-    };
+    let depth = job.codec.default_depth(t2b.info.bits.max(b2t.info.bits));
     let encoding = match depth {
         Depth::Eight => v1::Encoding::RawRgb8,
         Depth::Sixteen => v1::Encoding::RawRgb16,

@@ -82,6 +82,14 @@ pub fn parse_sync_offset(v: &str) -> Result<f64, ApiError> {
             "sync_offset: cannot parse {v:?} as a number (readouts, e.g. 0.05)"
         ))
     })?;
+    sync_offset_in_range(d)
+}
+
+/// `d` if it is a trigger offset the correctors accept ([`crate::pair::check_sync_offset`]).
+///
+/// # Errors
+/// 400 `bad_request` naming `sync_offset` and the range.
+pub fn sync_offset_in_range(d: f64) -> Result<f64, ApiError> {
     crate::pair::check_sync_offset(d)
         .map_err(|e| ApiError::bad_request(format!("sync_offset: {e}")))?;
     Ok(d)

@@ -25,7 +25,7 @@
 
 use super::admit::{admit, Admitted, PixelPermit, Submission};
 use super::encode::EncodeResult;
-use super::options::{parse_method, resolve_sync_offset, RigChoice};
+use super::options::{parse_method, resolve_sync_offset, sync_offset_in_range, RigChoice};
 use super::{ApiError, AppState};
 use crate::engine::{EngineError, Output};
 use crate::geometric::RigTracker;
@@ -575,11 +575,9 @@ impl Session {
             .resolve(self.state.cfg.rig.as_ref());
         let given = c
             .sync_offset
-            .map(|d| {
-                crate::pair::check_sync_offset(d).map_err(|e| format!("sync_offset: {e}"))?;
-                Ok::<_, String>(d)
-            })
-            .transpose()?;
+            .map(sync_offset_in_range)
+            .transpose()
+            .map_err(|e| e.message)?;
         let sync_offset = resolve_sync_offset(given, rig.as_deref());
         if sync_offset != 0.0 {
             // Refused now rather than on every pair.

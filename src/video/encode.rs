@@ -40,11 +40,15 @@ impl Codec {
         }
     }
 
-    /// Whether the codec stores 16-bit samples (FFV1 and PNG), so that a deep source stays
-    /// deep by default; H.264 stores at most 10 ([`Codec::stored_bits`]) and is 8-bit unless
-    /// asked, for the players that lack High 10.
-    pub fn holds_16_bit(self) -> bool {
-        self != Codec::H264
+    /// The depth the GS frames of a source of `bits` per sample get in this codec unless asked
+    /// otherwise: a deep source stays 16-bit where the codec stores 16 bits (FFV1 and PNG);
+    /// H.264 stores at most 10 ([`Codec::stored_bits`]) and stays 8-bit unless asked, for the
+    /// players that lack High 10.
+    pub fn default_depth(self, bits: u8) -> Depth {
+        match self {
+            Codec::H264 => Depth::Eight,
+            Codec::Ffv1 | Codec::Png => Depth::keeping(bits),
+        }
     }
 
     /// Bits per sample the file holds for frames of `depth`: 10 for 16-bit frames in H.264.

@@ -179,6 +179,31 @@ pub fn check_pairable(t2b: &VideoInfo, b2t: &VideoInfo) -> Result<()> {
     Ok(())
 }
 
+/// Every `step`-th pair of two decoders (frame k with frame k, from where they stand), until
+/// `max` pairs are taken or either video ends.
+///
+/// # Errors
+/// The decoders' errors.
+pub fn sample_pairs(
+    t2b: &mut Decoder,
+    b2t: &mut Decoder,
+    step: u64,
+    max: usize,
+) -> Result<Vec<(Pixels, Pixels)>> {
+    let mut pairs = Vec::new();
+    let mut k = 0u64;
+    while pairs.len() < max {
+        let (Some(a), Some(b)) = (t2b.next_pixels()?, b2t.next_pixels()?) else {
+            break;
+        };
+        if k % step.max(1) == 0 {
+            pairs.push((a, b));
+        }
+        k += 1;
+    }
+    Ok(pairs)
+}
+
 fn schedule_of(per_pair: &FramesPerPair, readout_us: Option<f64>, h: usize) -> Result<Schedule> {
     match *per_pair {
         FramesPerPair::Time(t) => Schedule::from_times(&[t]),
@@ -274,8 +299,10 @@ pub fn correct_video(
     let schedule = schedule_of(&job.per_pair, job.readout_us, h)?;
     let depth = match (job.depth, &job.output) {
         (Some(d), _) => d,
-        (None, VideoOutput::Video { codec, .. }) if !codec.holds_16_bit() => Depth::Eight,
-        (None, _) => Depth::keeping(t2b.info.bits.max(b2t.info.bits)),
+        (None, VideoOutput::Video { codec, .. }) => {
+            codec.default_depth(t2b.info.bits.max(b2t.info.bits))
+        }
+        (None, VideoOutput::Frames { .. }) => Depth::keeping(t2b.info.bits.max(b2t.info.bits)),
     };
     let n = schedule.len();
     let in_fps = t2b.info.fps;

@@ -1,7 +1,7 @@
 //! `correct-video --sync-offset auto`: the cameras' trigger offset estimated on the videos'
 //! first pairs ([`crate::rig::estimate_sync_offset`]) before they are corrected.
 
-use super::{align_b2t, VideoJob};
+use super::{align_b2t, sample_pairs, VideoJob};
 use crate::rig::estimate_sync_offset;
 use crate::video::Decoder;
 use crate::Result;
@@ -32,16 +32,10 @@ pub(super) fn estimate(job: &VideoJob, (skip_t2b, skip_b2t): (u64, u64)) -> Resu
     let mut b2t = Decoder::open(&job.b2t, job.start, job.duration)?;
     t2b.skip(skip_t2b)?;
     b2t.skip(skip_b2t)?;
-    let mut pairs: Vec<(Tensor, Tensor)> = Vec::new();
-    for i in 0..SCAN {
-        let (Some(a), Some(b)) = (t2b.next_pixels()?, b2t.next_pixels()?) else {
-            break;
-        };
-        if i % STRIDE == 0 {
-            let b = align_b2t(job.rig.as_ref(), b)?;
-            pairs.push((a.to_tensor(), b.to_tensor()));
-        }
-    }
+    let pairs = sample_pairs(&mut t2b, &mut b2t, STRIDE as u64, SCAN.div_ceil(STRIDE))?
+        .into_iter()
+        .map(|(a, b)| Ok((a.to_tensor(), align_b2t(job.rig.as_ref(), b)?.to_tensor())))
+        .collect::<Result<Vec<(Tensor, Tensor)>>>()?;
     let fallback = job.rig.as_ref().map_or(0.0, |r| r.sync_offset);
     let e = match estimate_sync_offset(&pairs, job.rig.is_some()) {
         Ok(e) => e,
