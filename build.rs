@@ -10,20 +10,25 @@ fn main() {
     if let Ok(dir) = std::env::var("DEP_TCH_LIBTORCH_LIB") {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{dir}");
     }
-    println!("cargo::rustc-check-cfg=cfg(drsc_default_model)");
-    println!("cargo:rerun-if-changed=models/default.safetensors");
-    if std::path::Path::new("models/default.safetensors").exists() {
-        println!("cargo:rustc-cfg=drsc_default_model");
-    }
-    println!("cargo::rustc-check-cfg=cfg(drsc_selfdrsc_model)");
-    println!("cargo:rerun-if-changed=models/selfdrsc-lite.safetensors");
-    if std::path::Path::new("models/selfdrsc-lite.safetensors").exists() {
-        println!("cargo:rustc-cfg=drsc_selfdrsc_model");
-    }
+    embed_if_present("models/default.safetensors", "drsc_default_model");
+    embed_if_present("models/selfdrsc-lite.safetensors", "drsc_selfdrsc_model");
     if std::env::var_os("CARGO_FEATURE_CUDA").is_some() {
         link_cuda();
     }
     compile_protos();
+}
+
+/// Sets `cfg` when the model file `path` exists. A present file is watched; for an absent one
+/// the `models` folder is (its entries change when the file appears): Cargo treats a watched
+/// path that does not exist as always stale, which would rebuild the crate on every build.
+fn embed_if_present(path: &str, cfg: &str) {
+    println!("cargo::rustc-check-cfg=cfg({cfg})");
+    if std::path::Path::new(path).exists() {
+        println!("cargo:rerun-if-changed={path}");
+        println!("cargo:rustc-cfg={cfg}");
+    } else {
+        println!("cargo:rerun-if-changed=models");
+    }
 }
 
 fn compile_protos() {
