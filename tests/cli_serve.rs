@@ -199,11 +199,21 @@ async fn stream_command_writes_the_frames_of_a_folder_of_pairs() {
     );
     let err = String::from_utf8_lossy(&res.stderr);
     assert!(err.contains("drsc: error: sync offset 0.7"), "{err}");
+    let res = stream_with("soon").await.unwrap();
+    assert_eq!(res.status.code(), Some(2), "neither auto nor a number");
     let res = stream_with("-0.1").await.unwrap();
     assert!(!res.status.success());
     let err = String::from_utf8_lossy(&res.stderr);
     assert!(
         err.contains("refused the config") && err.contains("geometric"),
+        "{err}"
+    );
+    // `auto` asks the server to estimate it (Config.estimate_sync_offset): refused by name too.
+    let res = stream_with("auto").await.unwrap();
+    assert!(!res.status.success());
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(
+        err.contains("refused the config") && err.contains("estimate_sync_offset"),
         "{err}"
     );
     s.stop().await;

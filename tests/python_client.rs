@@ -661,13 +661,42 @@ try:
     bad = None
 except c.ApiError as e:
     bad = {{"code": e.code, "message": e.message}}
-print(json.dumps({{"sync_offset": r.sync_offset, "done": r.count("done"), "bad": bad}}))
+a = c.stream_folder({pairs:?}, c.Timing(frames=2), url={url:?}, sync_offset="auto")
+try:
+    c.correct_pair({a_png:?}, {a_png:?}, url={http:?}, sync_offset="auto")
+    rest_auto = None
+except c.DrscError as e:
+    rest_auto = str(e)
+print(json.dumps({{"sync_offset": r.sync_offset, "done": r.count("done"), "bad": bad,
+                  "auto": a.sync_estimate, "auto_done": a.count("done"),
+                  "auto_offsets": [p.sync_offset for p in a.pairs if p.outcome == "done"],
+                  "rest_auto": rest_auto}}))
 "#,
         pairs = s(&pairs),
-        url = srv.ws()
+        url = srv.ws(),
+        a_png = s(&pairs.join("0_t2b.png")),
+        http = srv.http()
     );
     let e = ok_json(&py_code(&code), "stream with a sync offset");
     assert_eq!(e["sync_offset"], 0.1, "{e}");
+    // `auto`: the server estimates it on the stream's pairs and says what it found when the
+    // stream ends (unrelated random views cannot tell it: not adopted, every pair keeps 0);
+    // REST cannot take it (one pair).
+    assert_eq!(e["auto_done"], 5, "{e}");
+    assert_eq!(e["auto"]["adopted"], false, "{e}");
+    assert!(!e["auto"]["message"].as_str().unwrap().is_empty(), "{e}");
+    assert!(
+        e["auto_offsets"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|o| o == 0.0),
+        "{e}"
+    );
+    assert!(
+        e["rest_auto"].as_str().unwrap().contains("needs a stream"),
+        "{e}"
+    );
     assert_eq!(e["done"], 5, "every pair but the odd-sized one: {e}");
     assert_eq!(e["bad"]["code"], "bad_config", "{e}");
     assert!(

@@ -10,10 +10,15 @@ use tch::Tensor;
 /// Renders a `drsc synth` split (128 px, one pair per sequence, half the sequences with moving
 /// objects) of a rig whose b2t camera starts `sync_offset` readouts late into `out`.
 fn synth_rig(out: &Path, sync_offset: f64) {
+    synth_rig_of(out, sync_offset, 10);
+}
+
+/// [`synth_rig`] with `sequences` sequences (split into train/valid/test under `out/synth`).
+pub(crate) fn synth_rig_of(out: &Path, sync_offset: f64, sequences: usize) {
     let photos = out.join("photos");
     crate::common::scene::write_scene_photos(&photos, 3, 70);
     let cfg = SynthConfig {
-        sequences: 10,
+        sequences,
         pairs_per_seq: 1,
         height: 128,
         width: 128,

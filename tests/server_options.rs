@@ -209,28 +209,35 @@ async fn ws_config_with(
     rig: &str,
     sync_offset: Option<f64>,
 ) -> (Option<v1::Ready>, WsConn) {
+    let cfg = v1::Config {
+        timing: Some(v1::config::Timing::Frames(3)),
+        encoding: v1::Encoding::RawRgb8 as i32,
+        method: method.into(),
+        rig: rig.into(),
+        sync_offset,
+        ..Default::default()
+    };
+    let (ready, ws) = ws_open(s, cfg).await;
+    (ready.ok(), ws)
+}
+
+/// A stream configured with `cfg`: its Ready, or the message of its `bad_config` error.
+async fn ws_open(s: &TestServer, cfg: v1::Config) -> (Result<v1::Ready, String>, WsConn) {
     let mut req = s.ws_url().into_client_request().unwrap();
     req.headers_mut()
         .insert("sec-websocket-protocol", "drsc.v1".parse().unwrap());
     let (mut ws, _) = tokio_tungstenite::connect_async(req).await.unwrap();
     let cfg = ClientMessage {
-        msg: Some(client_message::Msg::Config(v1::Config {
-            timing: Some(v1::config::Timing::Frames(3)),
-            encoding: v1::Encoding::RawRgb8 as i32,
-            method: method.into(),
-            rig: rig.into(),
-            sync_offset,
-            ..Default::default()
-        })),
+        msg: Some(client_message::Msg::Config(cfg)),
     };
     ws.send(Message::Binary(cfg.encode_to_vec().into()))
         .await
         .unwrap();
     match next(&mut ws).await.msg {
-        Some(server_message::Msg::Ready(r)) => (Some(r), ws),
+        Some(server_message::Msg::Ready(r)) => (Ok(r), ws),
         Some(server_message::Msg::Error(e)) => {
             assert_eq!(e.code, "bad_config", "{e:?}");
-            (None, ws)
+            (Err(e.message), ws)
         }
         other => panic!("expected Ready or Error, got {other:?}"),
     }
@@ -254,26 +261,7 @@ async fn next(ws: &mut WsConn) -> ServerMessage {
 
 /// Sends one pair and returns its frames (raw RGB8).
 async fn ws_pair(ws: &mut WsConn, t2b: &[u8], b2t: &[u8]) -> Vec<Vec<u8>> {
-    let pair = ClientMessage {
-        msg: Some(client_message::Msg::Pair(v1::Pair {
-            seq: 1,
-            capture_ts_ns: 0,
-            t2b: t2b.to_vec(),
-            b2t: b2t.to_vec(),
-        })),
-    };
-    ws.send(Message::Binary(pair.encode_to_vec().into()))
-        .await
-        .unwrap();
-    let mut frames = Vec::new();
-    loop {
-        match next(ws).await.msg {
-            Some(server_message::Msg::Frame(f)) => frames.push(f.image),
-            Some(server_message::Msg::PairDone(_)) => return frames,
-            Some(server_message::Msg::Error(e)) => panic!("pair refused: {e:?}"),
-            _ => {}
-        }
-    }
+    ws_pair_done(ws, 1, (t2b, b2t), &mut None).await.0
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -377,5 +365,177 @@ async fn a_rigs_trigger_offset_reaches_the_corrector() {
         .await
         .0
         .is_none());
+    s.stop().await;
+}
+
+/// A stream of 3 raw frames with `method` and `estimate_sync_offset`.
+async fn ws_estimating(s: &TestServer, method: &str) -> (Result<v1::Ready, String>, WsConn) {
+    let cfg = v1::Config {
+        timing: Some(v1::config::Timing::Frames(3)),
+        encoding: v1::Encoding::RawRgb8 as i32,
+        method: method.into(),
+        estimate_sync_offset: true,
+        ..Default::default()
+    };
+    ws_open(s, cfg).await
+}
+
+/// Sends one pair and waits for its answer: (frames, PairDone), and any SyncEstimate that
+/// arrived meanwhile into `estimate`.
+async fn ws_pair_done(
+    ws: &mut WsConn,
+    seq: u64,
+    (t2b, b2t): (&[u8], &[u8]),
+    estimate: &mut Option<v1::SyncEstimate>,
+) -> (Vec<Vec<u8>>, v1::PairDone) {
+    let pair = ClientMessage {
+        msg: Some(client_message::Msg::Pair(v1::Pair {
+            seq,
+            capture_ts_ns: 0,
+            t2b: t2b.to_vec(),
+            b2t: b2t.to_vec(),
+        })),
+    };
+    ws.send(Message::Binary(pair.encode_to_vec().into()))
+        .await
+        .unwrap();
+    let mut frames = Vec::new();
+    loop {
+        match next(ws).await.msg {
+            Some(server_message::Msg::Frame(f)) => frames.push(f.image),
+            Some(server_message::Msg::PairDone(d)) => return (frames, d),
+            Some(server_message::Msg::SyncEstimate(e)) => {
+                assert!(estimate.replace(e).is_none(), "a second SyncEstimate");
+            }
+            Some(server_message::Msg::Error(e)) => panic!("pair refused: {e:?}"),
+            _ => {}
+        }
+    }
+}
+
+/// Sends End and reads to the Close: the SyncEstimate that arrives before it, if any.
+async fn ws_end(ws: &mut WsConn, estimate: &mut Option<v1::SyncEstimate>) -> u16 {
+    let end = ClientMessage {
+        msg: Some(client_message::Msg::End(v1::End {})),
+    };
+    ws.send(Message::Binary(end.encode_to_vec().into()))
+        .await
+        .unwrap();
+    loop {
+        let m = tokio::time::timeout(Duration::from_secs(60), ws.next())
+            .await
+            .expect("the server closes within 60 s");
+        match m {
+            Some(Ok(Message::Binary(b))) => {
+                if let Some(server_message::Msg::SyncEstimate(e)) =
+                    ServerMessage::decode(b.as_ref()).unwrap().msg
+                {
+                    assert!(estimate.replace(e).is_none(), "a second SyncEstimate");
+                }
+            }
+            Some(Ok(Message::Close(f))) => return f.map_or(0, |f| u16::from(f.code)),
+            Some(Ok(_)) => {}
+            other => panic!("stream ended without a Close: {other:?}"),
+        }
+    }
+}
+
+/// `Config.estimate_sync_offset`: on a rig whose b2t camera starts 0.1 readouts late, the
+/// server estimates the offset on the stream's pairs, says so once (SyncEstimate), and corrects
+/// the pairs that start after it with it, as REST does with that `sync_offset` (PairDone says
+/// which offset each pair had); a static stream that cannot tell the offset gets a SyncEstimate
+/// that is not adopted when it ends, and keeps 0; only the geometric corrector takes it.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stream_estimates_its_trigger_offset_on_its_pairs() {
+    let mut opts = Opts {
+        alternative: true,
+        ..Opts::default()
+    };
+    opts.server.limits.max_pixels = 128 * 128;
+    opts.server.limits.max_body_bytes = 4 << 20;
+    let s = TestServer::ready(opts).await;
+    let d = tempfile::tempdir().unwrap();
+    crate::rig_sync::synth_rig_of(d.path(), 0.1, 16);
+    let mut pairs = Vec::new();
+    for split in ["train", "valid", "test"] {
+        let data = drsc::data::readers::open(&d.path().join("synth").join(split)).unwrap();
+        for p in &data.samples {
+            pairs.push((
+                std::fs::read(&p.t2b).unwrap(),
+                std::fs::read(&p.b2t).unwrap(),
+            ));
+        }
+    }
+    assert!(pairs.len() >= 14, "{} pairs", pairs.len());
+
+    let (ready, mut ws) = ws_estimating(&s, "geometric").await;
+    assert_eq!(ready.expect("Ready").sync_offset, 0.0);
+    let mut estimate = None;
+    for (i, (a, b)) in pairs.iter().enumerate().take(14) {
+        let (_, done) = ws_pair_done(&mut ws, i as u64, (a, b), &mut estimate).await;
+        let had = estimate
+            .as_ref()
+            .filter(|e| e.adopted)
+            .map_or(0.0, |e| e.offset);
+        // A pair started before the estimate arrived has 0; one after it, the estimate.
+        assert!(
+            done.sync_offset == 0.0 || done.sync_offset == had,
+            "{done:?}"
+        );
+    }
+    // The sixth kept pair (every second one) starts the first estimate: wait for it.
+    let e = loop {
+        if let Some(e) = estimate.clone() {
+            break e;
+        }
+        match next(&mut ws).await.msg {
+            Some(server_message::Msg::SyncEstimate(e)) => estimate = Some(e),
+            Some(server_message::Msg::Credit(_)) => {}
+            other => panic!("expected a SyncEstimate, got {other:?}"),
+        }
+    };
+    assert!(e.adopted, "{e:?}");
+    assert!((e.offset - 0.1).abs() < 0.03, "{e:?}");
+    assert!(e.pairs >= 6 && e.spread >= 0.02, "{e:?}");
+    assert!(e.message.contains("trigger offset"), "{e:?}");
+    // The next pair is corrected with it, exactly as REST corrects it with that offset.
+    let (a, b) = &pairs[0];
+    let (frames, done) = ws_pair_done(&mut ws, 99, (a, b), &mut estimate).await;
+    assert_eq!(done.sync_offset, e.offset);
+    let fields = [
+        ("method", "geometric".to_string()),
+        ("sync_offset", e.offset.to_string()),
+    ];
+    let rest = correct(&s, &fields, a, b).await;
+    assert_eq!(rest.status, 200, "{}", rest.body);
+    assert_eq!(frames, rest.frames);
+    let zero = correct(&s, &fields[..1], a, b).await;
+    assert_ne!(frames, zero.frames, "the estimate changes the frames");
+    assert_eq!(ws_end(&mut ws, &mut estimate).await, 1000);
+
+    // A static scene (both views show the same image) cannot tell the offset: the stream
+    // keeps 0 and hears so when it ends.
+    let (ready, mut ws) = ws_estimating(&s, "geometric").await;
+    assert!(ready.is_ok());
+    let still = png(W, H, 5);
+    let mut estimate = None;
+    for seq in 0..3 {
+        let (_, done) = ws_pair_done(&mut ws, seq, (&still, &still), &mut estimate).await;
+        assert_eq!(done.sync_offset, 0.0);
+    }
+    assert_eq!(ws_end(&mut ws, &mut estimate).await, 1000);
+    let e = estimate.expect("a SyncEstimate before the Close");
+    assert!(!e.adopted, "{e:?}");
+    assert!(
+        e.message.contains("cannot tell") || e.message.contains("could not"),
+        "{e:?}"
+    );
+
+    // The network assumes cameras that start together: refused at Config.
+    let refused = ws_estimating(&s, "network").await.0.unwrap_err();
+    assert!(
+        refused.contains("estimate_sync_offset") && refused.contains("geometric"),
+        "{refused}"
+    );
     s.stop().await;
 }

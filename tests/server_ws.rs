@@ -166,6 +166,7 @@ async fn frames_come_in_order_with_absolute_timestamps() {
         method: None,
         rig: None,
         sync_offset: None,
+        estimate_sync_offset: false,
     };
     let r = stream::run(&s.ws_url(), pairs.clone(), &opts)
         .await
@@ -623,6 +624,7 @@ async fn a_stream_reports_the_rig_realignment_pooled_over_its_pairs() {
         method: None,
         rig: None,
         sync_offset: None,
+        estimate_sync_offset: false,
     };
     let r = stream::run(&s.ws_url(), pairs, &opts).await.unwrap();
     assert!(r.errors.is_empty(), "{:?}", r.errors);

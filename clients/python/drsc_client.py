@@ -262,6 +262,9 @@ def correct_pair(
         fields["session"] = rig_session
     if depth is not None:
         fields["depth"] = str(depth)
+    if sync_offset == "auto":
+        raise DrscError("sync_offset 'auto' needs a stream (stream_pairs): one pair cannot "
+                        "tell the trigger offset; give a number of readouts")
     if sync_offset is not None:
         fields["sync_offset"] = repr(float(sync_offset))
     http = session or requests
@@ -374,6 +377,8 @@ class PairResult:
     message: Optional[str] = None
     latency_ms: float = 0.0
     realigned: Optional[dict] = None
+    # The trigger offset the pair was corrected with (readouts).
+    sync_offset: Optional[float] = None
 
 
 @dataclass
@@ -383,6 +388,9 @@ class StreamReport:
     max_frames: int
     # The trigger offset the server corrects this stream's pairs with (readouts; 0: none).
     sync_offset: float = 0.0
+    # sync_offset="auto": the server's estimate on the stream's pairs (offset, adopted, pairs,
+    # spread, message), once made.
+    sync_estimate: Optional[dict] = None
     # In the order the answers completed.
     pairs: list = field(default_factory=list)
     # Connection-level errors ("code: message") and pairs left unanswered.
@@ -421,7 +429,7 @@ def stream_pairs(
     open_timeout: float = 30.0,
     method: Optional[str] = None,
     rig: Optional[Union[str, os.PathLike]] = None,
-    sync_offset: Optional[float] = None,
+    sync_offset: Union[float, str, None] = None,
 ) -> StreamReport:
     """Streams ``pairs`` over ``GET /v1/stream`` and collects every answer.
 
@@ -431,7 +439,10 @@ def stream_pairs(
     only when a pair may be sent, so a generator that decodes video holds one pair at a time.
     ``on_pair`` gets each answered pair as it completes; with ``keep_frames`` False the report
     keeps outcomes but not frames. ``method``, ``rig`` and ``sync_offset`` as in
-    :func:`correct_pair` (``report.sync_offset``: the offset the server uses).
+    :func:`correct_pair` (``report.sync_offset``: the offset the server uses); ``sync_offset``
+    ``"auto"`` asks the server to estimate it on the stream's pairs and to correct the pairs
+    after a confident estimate with it (``report.sync_estimate``; each pair's
+    ``sync_offset`` says which it had).
 
     Raises :class:`ApiError` when the server refuses the upgrade (HTTP status and JSON error)
     or the Config (``bad_config``)."""
@@ -445,7 +456,9 @@ def stream_pairs(
     config.window = int(window)
     config.method = method or ""
     config.rig = _rig_text(rig) or ""
-    if sync_offset is not None:
+    if sync_offset == "auto":
+        config.estimate_sync_offset = True
+    elif sync_offset is not None:
         config.sync_offset = float(sync_offset)
     t0 = time.monotonic()
     try:
@@ -567,6 +580,7 @@ def _session(ws, url, config, pairs, policy, pace_s, on_pair, keep_frames) -> St
                     frames.pop(d.seq, []),
                     engine_ms=d.engine_ms,
                     realigned=realigned,
+                    sync_offset=d.sync_offset,
                 )
             )
         elif kind == "dropped":
@@ -583,6 +597,10 @@ def _session(ws, url, config, pairs, policy, pace_s, on_pair, keep_frames) -> St
                 report.errors.append(f"{e.code}: {e.message}")
         elif kind == "credit":
             credits += m.credit.credits
+        elif kind == "sync_estimate":
+            e = m.sync_estimate
+            report.sync_estimate = {"offset": e.offset, "adopted": e.adopted, "pairs": e.pairs,
+                                    "spread": e.spread, "message": e.message}
     if answered < total:
         report.errors.append(
             f"{total - answered} of {total} pairs got no answer before the connection closed"
@@ -870,7 +888,7 @@ def stream_videos(
     token: Optional[str] = None,
     method: Optional[str] = None,
     rig: Optional[Union[str, os.PathLike]] = None,
-    sync_offset: Optional[float] = None,
+    sync_offset: Union[float, str, None] = None,
 ) -> dict:
     """Streams two recorded RS videos (same size and frame rate) pair by pair and writes the
     GS video ``out`` plus ``<stem>.frames.json`` beside it (per GS frame: the pair, its scan
@@ -946,6 +964,7 @@ def stream_videos(
         "gs_frames": len(entries),
         "output_fps": str(out_fps),
         "sync_offset": report.sync_offset,
+        "sync_estimate": report.sync_estimate,
         "wall_s": report.wall_s,
         "out": str(out),
         "manifest": str(manifest_path),
@@ -973,6 +992,15 @@ def _times(s: str) -> list:
         raise argparse.ArgumentTypeError(f"not a comma-separated list of numbers: {s!r}")
 
 
+def _sync_offset(s: str) -> Union[float, str]:
+    if s == "auto":
+        return s
+    try:
+        return float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"neither 'auto' nor a number of readouts: {s!r}")
+
+
 def _timing_args(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--frames", type=int, help="N frames at k/(N-1)")
@@ -984,9 +1012,10 @@ def _timing_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", choices=["auto", "geometric", "network", "guided"],
                    default="auto", help="server corrector (default: the server's)")
     p.add_argument("--rig", help="rig.json for b2t, or 'none' (default: the server's --rig)")
-    p.add_argument("--sync-offset", type=float, default=None,
+    p.add_argument("--sync-offset", type=_sync_offset, default=None,
                    help="cameras' trigger offset in readouts, in [-0.5, 0.5] (b2t starts this "
-                        "long after t2b; default: the rig's)")
+                        "long after t2b; default: the rig's); stream: 'auto' has the server "
+                        "estimate it on the stream's pairs")
 
 
 def _method(a: argparse.Namespace) -> Optional[str]:
@@ -1039,6 +1068,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     a = _parser().parse_args(argv)
     try:
         if a.cmd == "rest":
+            if a.sync_offset == "auto":
+                print("drsc_client: error: --sync-offset auto needs a stream (one pair cannot "
+                      "tell the offset); give a number", file=sys.stderr)
+                return 2
             res = correct_pair(a.t2b, a.b2t, _timing(a), url=a.url, token=a.token,
                                method=_method(a), rig=a.rig, depth=a.depth,
                                sync_offset=a.sync_offset)
@@ -1069,6 +1102,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                               "dropped": report.count("dropped"),
                               "failed": report.count("error"), "frames": written,
                               "window": report.window, "close_code": report.close_code,
+                              "sync_offset": report.sync_offset,
+                              "sync_estimate": report.sync_estimate,
                               "wall_s": report.wall_s, "out": str(a.out)}))
         for e in errors:
             print(f"drsc_client: {e}", file=sys.stderr)

@@ -72,7 +72,7 @@ pub struct CorrectVideoArgs {
     /// t2b (negative: before), as for `drsc correct`; overrides the `--rig` file's. `auto`:
     /// estimated on the first pairs (as `drsc calibrate --moving` does). Whole frames of
     /// offset are `--offset-frames`.
-    #[arg(long, allow_hyphen_values = true, value_parser = parse_sync)]
+    #[arg(long, allow_hyphen_values = true, value_parser = super::values::parse_sync)]
     pub sync_offset: Option<SyncOffset>,
     /// Also write the run's summary (pairs, frames, fps, peak memory) as JSON here.
     #[arg(long)]
@@ -82,16 +82,6 @@ pub struct CorrectVideoArgs {
     /// unless `16`, which stores 10-bit High 10 (fewer players decode it).
     #[arg(long, value_enum, default_value = "auto")]
     pub depth: DepthArg,
-}
-
-/// `--sync-offset`: `auto` or a number of readouts.
-fn parse_sync(s: &str) -> std::result::Result<SyncOffset, String> {
-    if s == "auto" {
-        return Ok(SyncOffset::Estimate);
-    }
-    s.parse::<f64>()
-        .map(SyncOffset::Fixed)
-        .map_err(|_| format!("{s:?} is neither `auto` nor a number of readouts"))
 }
 
 impl CorrectVideoArgs {

@@ -5,6 +5,7 @@
 use super::correct::TimingArgs;
 use crate::client::{self, stream};
 use crate::proto::v1;
+use crate::video_correct::SyncOffset;
 use crate::{Error, Result};
 use std::path::PathBuf;
 use std::time::Duration;
@@ -85,9 +86,11 @@ pub struct StreamArgs {
     #[arg(long)]
     pub rig: Option<String>,
     /// The cameras' trigger offset in readouts, in [−0.5, 0.5] (b2t starts reading this long
-    /// after t2b); overrides the rig's `sync_offset`. Only the geometric corrector models it.
-    #[arg(long, allow_hyphen_values = true)]
-    pub sync_offset: Option<f64>,
+    /// after t2b); overrides the rig's `sync_offset`. `auto`: the server estimates it on the
+    /// stream's pairs and corrects the pairs after a confident estimate with it (stream.json's
+    /// `sync_estimate`). Only the geometric corrector models it.
+    #[arg(long, allow_hyphen_values = true, value_parser = super::values::parse_sync)]
+    pub sync_offset: Option<SyncOffset>,
 }
 
 impl StreamArgs {
@@ -111,12 +114,17 @@ impl StreamArgs {
         }
     }
 
-    /// `--sync-offset`, checked here so that an out-of-range value fails before connecting.
-    fn sync_offset(&self) -> Result<Option<f64>> {
-        if let Some(d) = self.sync_offset {
-            crate::pair::check_sync_offset(d)?;
+    /// `--sync-offset` as sent (the offset, and whether the server estimates it), checked here
+    /// so that an out-of-range value fails before connecting.
+    fn sync_offset(&self) -> Result<(Option<f64>, bool)> {
+        match self.sync_offset {
+            None | Some(SyncOffset::Rig) => Ok((None, false)),
+            Some(SyncOffset::Estimate) => Ok((None, true)),
+            Some(SyncOffset::Fixed(d)) => {
+                crate::pair::check_sync_offset(d)?;
+                Ok((Some(d), false))
+            }
         }
-        Ok(self.sync_offset)
     }
 }
 
@@ -135,6 +143,7 @@ fn runtime() -> Result<tokio::runtime::Runtime> {
 }
 
 fn run_videos(a: &StreamArgs, t2b: &std::path::Path, b2t: &std::path::Path) -> Result<()> {
+    let sync = a.sync_offset()?;
     let job = client::video::VideoStream {
         t2b: t2b.to_path_buf(),
         b2t: b2t.to_path_buf(),
@@ -148,7 +157,8 @@ fn run_videos(a: &StreamArgs, t2b: &std::path::Path, b2t: &std::path::Path) -> R
         token: a.token.clone(),
         method: a.method(),
         rig: a.rig()?,
-        sync_offset: a.sync_offset()?,
+        sync_offset: sync.0,
+        estimate_sync_offset: sync.1,
     };
     let s = runtime()?.block_on(client::video::stream_videos(&a.url, &job))?;
     println!(
@@ -164,6 +174,9 @@ fn run_videos(a: &StreamArgs, t2b: &std::path::Path, b2t: &std::path::Path) -> R
         s.wall_s,
         s.manifest.display()
     );
+    if let Some(e) = &s.sync_estimate {
+        println!("{}", e.message);
+    }
     for e in &s.errors {
         eprintln!("drsc stream: {e}");
     }
@@ -198,6 +211,7 @@ pub fn run(a: StreamArgs) -> Result<()> {
         EncodingArg::Png16 => (v1::Encoding::Png16, "png"),
         EncodingArg::Raw16 => (v1::Encoding::RawRgb16, "rgb16"),
     };
+    let sync = a.sync_offset()?;
     let opts = stream::StreamOptions {
         timing: a.timing.spec()?,
         encoding,
@@ -209,7 +223,8 @@ pub fn run(a: StreamArgs) -> Result<()> {
         token: a.token.clone(),
         method: a.method(),
         rig: a.rig()?,
-        sync_offset: a.sync_offset()?,
+        sync_offset: sync.0,
+        estimate_sync_offset: sync.1,
     };
     let report = runtime()?.block_on(stream::run(&a.url, pairs, &opts))?;
     std::fs::create_dir_all(&a.out).map_err(|e| Error::io(&a.out, e))?;
@@ -235,6 +250,9 @@ pub fn run(a: StreamArgs) -> Result<()> {
         a.out.display(),
         report.wall_s
     );
+    if let Some(e) = &report.sync_estimate {
+        println!("{}", e.message);
+    }
     for e in &report.errors {
         eprintln!("drsc stream: {e}");
     }

@@ -4,6 +4,7 @@
 use crate::device::DeviceChoice;
 use crate::infer::{Method, Precision};
 use crate::net::Preset;
+use crate::video_correct::SyncOffset;
 
 /// `--preset`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -152,4 +153,15 @@ impl DepthArg {
             Self::Sixteen => Depth::Sixteen,
         }
     }
+}
+
+/// `--sync-offset` of `correct-video` and `stream`: `auto` (estimated on the pairs) or a number
+/// of readouts.
+pub fn parse_sync(s: &str) -> std::result::Result<SyncOffset, String> {
+    if s == "auto" {
+        return Ok(SyncOffset::Estimate);
+    }
+    s.parse::<f64>()
+        .map(SyncOffset::Fixed)
+        .map_err(|_| format!("{s:?} is neither `auto` nor a number of readouts"))
 }

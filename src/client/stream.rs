@@ -41,6 +41,19 @@ pub struct StreamOptions {
     pub rig: Option<String>,
     /// The cameras' trigger offset in readouts; `None`: the rig's.
     pub sync_offset: Option<f64>,
+    /// Ask the server to estimate the offset on the stream's pairs (`Config.estimate_sync_offset`).
+    pub estimate_sync_offset: bool,
+}
+
+/// The server's estimate of the trigger offset on the stream's pairs (`SyncEstimate`).
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct SyncEstimateOut {
+    pub offset: f64,
+    /// Whether the pairs after it were corrected with it.
+    pub adopted: bool,
+    pub pairs: u32,
+    pub spread: f64,
+    pub message: String,
 }
 
 /// A received frame.
@@ -62,6 +75,8 @@ pub struct FrameOut {
 pub enum Outcome {
     Done {
         engine_ms: f64,
+        /// The trigger offset the pair was corrected with (readouts).
+        sync_offset: f64,
         /// How the server resampled the pair's b2t image onto t2b (a misaligned rig).
         #[serde(skip_serializing_if = "Option::is_none")]
         realigned: Option<Realignment>,
@@ -92,6 +107,9 @@ pub struct StreamReport {
     pub window: u32,
     /// The trigger offset the server corrects the stream's pairs with (readouts; Ready).
     pub sync_offset: f64,
+    /// The server's estimate of it on the stream's pairs, when one was asked for and made.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sync_estimate: Option<SyncEstimateOut>,
     /// Pairs in the order their answers completed.
     pub pairs: Vec<PairResult>,
     /// Connection-level errors (no seq).
@@ -164,12 +182,14 @@ pub async fn run_source(
         method: opts.method.clone().unwrap_or_default(),
         rig: opts.rig.clone().unwrap_or_default(),
         sync_offset: opts.sync_offset,
+        estimate_sync_offset: opts.estimate_sync_offset,
     })))
     .await
     .map_err(net)?;
     let mut report = StreamReport {
         window: 0,
         sync_offset: 0.0,
+        sync_estimate: None,
         pairs: Vec::new(),
         errors: Vec::new(),
         events: Vec::new(),
@@ -284,6 +304,7 @@ pub async fn run_source(
                             seq: d.seq,
                             outcome: Outcome::Done {
                                 engine_ms: d.engine_ms,
+                                sync_offset: d.sync_offset,
                                 realigned: d.realigned.map(|r| Realignment {
                                     tx_px: r.tx_px,
                                     ty_px: r.ty_px,
@@ -320,6 +341,16 @@ pub async fn run_source(
                         None => report.errors.push(format!("{}: {}", e.code, e.message)),
                     },
                     Some(server_message::Msg::Credit(c)) => credits += i64::from(c.credits),
+                    Some(server_message::Msg::SyncEstimate(e)) => {
+                        event(&mut report, "sync_estimate".into());
+                        report.sync_estimate = Some(SyncEstimateOut {
+                            offset: e.offset,
+                            adopted: e.adopted,
+                            pairs: e.pairs,
+                            spread: e.spread,
+                            message: e.message,
+                        });
+                    }
                     Some(server_message::Msg::Ready(_)) | None => {}
                 }
             }

@@ -37,6 +37,7 @@ pub struct VideoStream {
     pub method: Option<String>,
     pub rig: Option<String>,
     pub sync_offset: Option<f64>,
+    pub estimate_sync_offset: bool,
 }
 
 /// The stream's outcome.
@@ -50,6 +51,9 @@ pub struct VideoStreamSummary {
     pub output_fps: String,
     /// The trigger offset the server corrected the pairs with (readouts; its `Ready`).
     pub sync_offset: f64,
+    /// The server's estimate of it on the stream's pairs (`--sync-offset auto`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub sync_estimate: Option<super::stream::SyncEstimateOut>,
     pub wall_s: f64,
     pub manifest: PathBuf,
     pub errors: Vec<String>,
@@ -141,6 +145,7 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
         method: job.method.clone(),
         rig: job.rig.clone(),
         sync_offset: job.sync_offset,
+        estimate_sync_offset: job.estimate_sync_offset,
     };
     let mut written = 0u64;
     let on_pair = |p: &PairResult| -> Result<()> {
@@ -182,6 +187,7 @@ pub async fn stream_videos(url: &str, job: &VideoStream) -> Result<VideoStreamSu
         gs_frames: written,
         output_fps: out_fps.to_string(),
         sync_offset: report.sync_offset,
+        sync_estimate: report.sync_estimate.clone(),
         wall_s: report.wall_s,
         manifest: manifest_path,
         errors: report

@@ -28,6 +28,7 @@ pub mod openapi;
 pub mod options;
 pub mod rest;
 pub mod rig_sessions;
+pub mod sync_probe;
 pub mod tls;
 pub mod web;
 pub mod ws;

@@ -26,6 +26,7 @@
 use super::admit::{admit, Admitted, PixelPermit, Submission};
 use super::encode::EncodeResult;
 use super::options::{parse_method, resolve_sync_offset, sync_offset_in_range, RigChoice};
+use super::sync_probe::SyncProbe;
 use super::{ApiError, AppState};
 use crate::engine::{EngineError, Output};
 use crate::geometric::RigTracker;
@@ -34,6 +35,7 @@ use crate::proto::v1::{self, client_message, config, server_message, ServerMessa
 use crate::proto::SUBPROTOCOL_V1;
 use crate::rig::Rig;
 use crate::timing::{Names, RawTiming, TimingSpec};
+use axum::body::Bytes;
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
 use axum::http::StatusCode;
@@ -105,8 +107,11 @@ struct StreamConfig {
     /// The corrector by method (`None`: the server's).
     method: Option<String>,
     rig: Option<Arc<Rig>>,
-    /// The trigger offset, resolved against the rig's.
+    /// The trigger offset, resolved against the rig's (once a stream's own estimate is
+    /// adopted: that).
     sync_offset: f64,
+    /// Estimate the offset on the stream's pairs ([`SyncProbe`]).
+    estimate_sync_offset: bool,
 }
 
 /// Where a pair in flight stands.
@@ -138,6 +143,8 @@ enum Step {
 struct Pending {
     seq: u64,
     capture_ts_ns: i64,
+    /// The trigger offset it was submitted with (PairDone reports it).
+    sync_offset: f64,
     /// Encoded size of the pair as received.
     bytes: usize,
     stage: Stage,
@@ -231,6 +238,8 @@ struct Session {
     out: Outbox,
     /// The rig's misalignment pooled over the stream's corrected pairs (one rig per stream).
     rig: RigTracker,
+    /// The trigger offset's estimate on the stream's pairs (`Config.estimate_sync_offset`).
+    sync: Option<SyncProbe>,
 }
 
 /// Runs one session until the client leaves, ends, idles out, or the server shuts down.
@@ -275,6 +284,7 @@ where
         waiting: None,
         out,
         rig: RigTracker::new(),
+        sync: None,
     };
     let mut ping = tokio::time::interval_at(
         tokio::time::Instant::now() + ws.ping_interval,
@@ -290,7 +300,14 @@ where
             return;
         }
         if let Some((code, reason)) = closing {
-            if s.outstanding.is_empty() && s.waiting.is_none() {
+            // The client ended (or idled out): it hears what its pairs told of the trigger
+            // offset before the Close. A server shutting down does not wait for that.
+            let ended = code == CLOSE_NORMAL;
+            if let Some(p) = s.sync.as_mut().filter(|_| ended) {
+                p.finish();
+            }
+            let probing = ended && s.sync.as_ref().is_some_and(SyncProbe::pending);
+            if s.outstanding.is_empty() && s.waiting.is_none() && !probing {
                 let frame = CloseFrame {
                     code,
                     reason: reason.into(),
@@ -299,13 +316,14 @@ where
                 return;
             }
         }
-        let idle = s.outstanding.is_empty() && s.waiting.is_none();
+        let probing = s.sync.as_ref().is_some_and(SyncProbe::pending);
+        let idle = s.outstanding.is_empty() && s.waiting.is_none() && !probing;
         let idle_at = tokio::time::Instant::from_std(last_active + ws.idle_timeout);
         let blocked = s.blocked_on_writer();
         let room = sent.notified();
         tokio::select! {
             biased;
-            _ = std::future::poll_fn(|cx| s.poll_progress(cx)), if !s.outstanding.is_empty() => {}
+            _ = std::future::poll_fn(|cx| s.poll_progress(cx)), if !s.outstanding.is_empty() || probing => {}
             _ = room, if blocked => {}
             m = stream.next() => match m {
                 None => return,
@@ -401,11 +419,14 @@ impl Session {
 
     /// Advances every pair as far as it can go; ready when any moved.
     fn poll_progress(&mut self, cx: &mut Context<'_>) -> Poll<()> {
+        let estimated = self.poll_sync(cx);
         let room = self.out.queued() < self.state.cfg.ws.max_session_bytes;
         let cfg = self.cfg.as_ref();
         let encoding = cfg.map_or(v1::Encoding::Png, |c| c.encoding);
         let mut moved = false;
         let rig = &mut self.rig;
+        // Only pairs corrected with the stream's current offset measure its rig.
+        let offset = cfg.map(|c| c.sync_offset);
         for p in self.outstanding.iter_mut() {
             loop {
                 let step = match &mut p.stage {
@@ -429,7 +450,9 @@ impl Session {
                     (_, Step::Admitted(Ok(a))) => Stage::Queued(a),
                     (_, Step::Admitted(Err(e))) => Stage::Done(refusal(p.seq, &e)),
                     (Stage::Queued(a), Step::Ran(Ok(o))) => {
-                        rig.record(&o.rig);
+                        if offset == Some(p.sync_offset) {
+                            rig.record(&o.rig);
+                        }
                         Stage::Finished(o, a.permit)
                     }
                     (_, Step::Ran(Err(e))) => Stage::Done(refusal(p.seq, &ApiError::from(e))),
@@ -442,7 +465,7 @@ impl Session {
                     }
                     (Stage::Encoding(_, o, permit), Step::Encoded(r)) => {
                         let msgs = match r {
-                            Ok(Ok(images)) => answer(p.seq, p.capture_ts_ns, &o, images, cfg),
+                            Ok(Ok(images)) => answer(p, &o, images, cfg),
                             Ok(Err(e)) => refusal(p.seq, &ApiError::from(e)),
                             Err(e) => refusal(
                                 p.seq,
@@ -465,11 +488,48 @@ impl Session {
                 ..
             })
         );
-        if moved || front_done {
+        if moved || front_done || estimated {
             Poll::Ready(())
         } else {
             Poll::Pending
         }
+    }
+
+    /// Sends the trigger offset's estimate once it is made, and adopts it for the pairs that
+    /// start from now on where it is confident. True when it was sent.
+    fn poll_sync(&mut self, cx: &mut Context<'_>) -> bool {
+        let Some(probe) = self.sync.as_mut() else {
+            return false;
+        };
+        let Poll::Ready(o) = probe.poll_outcome(cx) else {
+            return false;
+        };
+        match (o.adopted, o.offset, self.cfg.as_mut()) {
+            (true, Some(d), Some(cfg)) => {
+                tracing::info!(
+                    offset = d,
+                    pairs = o.pairs,
+                    spread = o.spread,
+                    "stream: {}",
+                    o.message
+                );
+                cfg.sync_offset = d;
+                // What the pairs corrected with the old offset measured of the rig: a wrong
+                // offset shows at the middle rows as a misalignment that is not there.
+                self.rig = RigTracker::new();
+            }
+            _ => tracing::warn!(pairs = o.pairs, spread = o.spread, "stream: {}", o.message),
+        }
+        self.out.send(&ServerMessage {
+            msg: Some(server_message::Msg::SyncEstimate(v1::SyncEstimate {
+                offset: o.offset.unwrap_or(0.0),
+                adopted: o.adopted,
+                pairs: o.pairs as u32,
+                spread: o.spread,
+                message: o.message,
+            })),
+        });
+        true
     }
 
     fn on_message(&mut self, bytes: &[u8], closing: &mut Option<(u16, &'static str)>) {
@@ -514,6 +574,9 @@ impl Session {
                 let served = super::rest::served_model(&self.state, cfg.method.as_deref()).ok();
                 let rig = cfg.rig.is_some();
                 let sync_offset = cfg.sync_offset;
+                if cfg.estimate_sync_offset {
+                    self.sync = Some(SyncProbe::new(cfg.rig.clone()));
+                }
                 self.cfg = Some(cfg);
                 let (model, method) = served
                     .map(|m| (format!("{} ({})", m.source, m.preset), m.method))
@@ -579,15 +642,19 @@ impl Session {
             .transpose()
             .map_err(|e| e.message)?;
         let sync_offset = resolve_sync_offset(given, rig.as_deref());
-        if sync_offset != 0.0 {
+        if sync_offset != 0.0 || c.estimate_sync_offset {
             // Refused now rather than on every pair.
             let served =
                 super::rest::served_model(&self.state, method.as_deref()).map_err(|e| e.message)?;
             if served.method != "geometric" {
+                let what = if sync_offset != 0.0 {
+                    format!("sync offset {sync_offset}")
+                } else {
+                    "estimate_sync_offset".to_string()
+                };
                 return Err(format!(
-                    "sync offset {sync_offset}: the {} corrector assumes cameras that start \
-                     reading together; only the geometric corrector models a trigger offset \
-                     (method \"geometric\")",
+                    "{what}: the {} corrector assumes cameras that start reading together; \
+                     only the geometric corrector models a trigger offset (method \"geometric\")",
                     served.method
                 ));
             }
@@ -600,6 +667,7 @@ impl Session {
             method,
             rig,
             sync_offset,
+            estimate_sync_offset: c.estimate_sync_offset,
         })
     }
 
@@ -700,9 +768,13 @@ impl Session {
                 }
             }
         }
+        let (t2b, b2t): (Bytes, Bytes) = (p.t2b.into(), p.b2t.into());
+        if let Some(probe) = self.sync.as_mut() {
+            probe.offer(&t2b, &b2t);
+        }
         let sub = Submission {
-            t2b: p.t2b.into(),
-            b2t: p.b2t.into(),
+            t2b,
+            b2t,
             timing: cfg.timing.clone(),
             expect_size: self.size,
             deadline: Instant::now() + state.cfg.request_timeout,
@@ -716,6 +788,7 @@ impl Session {
         let pending = Pending {
             seq: p.seq,
             capture_ts_ns: p.capture_ts_ns,
+            sync_offset: cfg.sync_offset,
             bytes,
             stage: Stage::Admitting(Box::pin(fut)),
         };
@@ -752,12 +825,12 @@ fn encode_frames(
 
 /// The messages answering a corrected pair: its frames, PairDone, a Credit.
 fn answer(
-    seq: u64,
-    capture_ts_ns: i64,
+    p: &Pending,
     o: &Output,
     images: Vec<Vec<u8>>,
     cfg: Option<&StreamConfig>,
 ) -> Vec<ServerMessage> {
+    let (seq, capture_ts_ns) = (p.seq, p.capture_ts_ns);
     let enc = cfg.map_or(v1::Encoding::Png, |c| c.encoding);
     let window_us = cfg.and_then(|c| c.timing.window_us(o.height));
     let n = images.len();
@@ -795,6 +868,7 @@ fn answer(
                 rotation_deg: r.rotation_deg,
                 pooled: r.pooled,
             }),
+            sync_offset: p.sync_offset,
         })),
     });
     msgs.push(credit());

@@ -38,7 +38,7 @@ class ClientMessage(_message.Message):
     def __init__(self, config: _Optional[_Union[Config, _Mapping]] = ..., pair: _Optional[_Union[Pair, _Mapping]] = ..., end: _Optional[_Union[End, _Mapping]] = ...) -> None: ...
 
 class Config(_message.Message):
-    __slots__ = ("frames", "times", "fps", "readout_us", "encoding", "drop_policy", "window", "method", "rig", "sync_offset")
+    __slots__ = ("frames", "times", "fps", "readout_us", "encoding", "drop_policy", "window", "method", "rig", "sync_offset", "estimate_sync_offset")
     FRAMES_FIELD_NUMBER: _ClassVar[int]
     TIMES_FIELD_NUMBER: _ClassVar[int]
     FPS_FIELD_NUMBER: _ClassVar[int]
@@ -49,6 +49,7 @@ class Config(_message.Message):
     METHOD_FIELD_NUMBER: _ClassVar[int]
     RIG_FIELD_NUMBER: _ClassVar[int]
     SYNC_OFFSET_FIELD_NUMBER: _ClassVar[int]
+    ESTIMATE_SYNC_OFFSET_FIELD_NUMBER: _ClassVar[int]
     frames: int
     times: Times
     fps: float
@@ -59,7 +60,8 @@ class Config(_message.Message):
     method: str
     rig: str
     sync_offset: float
-    def __init__(self, frames: _Optional[int] = ..., times: _Optional[_Union[Times, _Mapping]] = ..., fps: _Optional[float] = ..., readout_us: _Optional[float] = ..., encoding: _Optional[_Union[Encoding, str]] = ..., drop_policy: _Optional[_Union[DropPolicy, str]] = ..., window: _Optional[int] = ..., method: _Optional[str] = ..., rig: _Optional[str] = ..., sync_offset: _Optional[float] = ...) -> None: ...
+    estimate_sync_offset: bool
+    def __init__(self, frames: _Optional[int] = ..., times: _Optional[_Union[Times, _Mapping]] = ..., fps: _Optional[float] = ..., readout_us: _Optional[float] = ..., encoding: _Optional[_Union[Encoding, str]] = ..., drop_policy: _Optional[_Union[DropPolicy, str]] = ..., window: _Optional[int] = ..., method: _Optional[str] = ..., rig: _Optional[str] = ..., sync_offset: _Optional[float] = ..., estimate_sync_offset: _Optional[bool] = ...) -> None: ...
 
 class Times(_message.Message):
     __slots__ = ("times",)
@@ -84,20 +86,22 @@ class End(_message.Message):
     def __init__(self) -> None: ...
 
 class ServerMessage(_message.Message):
-    __slots__ = ("ready", "frame", "pair_done", "dropped", "error", "credit")
+    __slots__ = ("ready", "frame", "pair_done", "dropped", "error", "credit", "sync_estimate")
     READY_FIELD_NUMBER: _ClassVar[int]
     FRAME_FIELD_NUMBER: _ClassVar[int]
     PAIR_DONE_FIELD_NUMBER: _ClassVar[int]
     DROPPED_FIELD_NUMBER: _ClassVar[int]
     ERROR_FIELD_NUMBER: _ClassVar[int]
     CREDIT_FIELD_NUMBER: _ClassVar[int]
+    SYNC_ESTIMATE_FIELD_NUMBER: _ClassVar[int]
     ready: Ready
     frame: Frame
     pair_done: PairDone
     dropped: Dropped
     error: Error
     credit: Credit
-    def __init__(self, ready: _Optional[_Union[Ready, _Mapping]] = ..., frame: _Optional[_Union[Frame, _Mapping]] = ..., pair_done: _Optional[_Union[PairDone, _Mapping]] = ..., dropped: _Optional[_Union[Dropped, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ..., credit: _Optional[_Union[Credit, _Mapping]] = ...) -> None: ...
+    sync_estimate: SyncEstimate
+    def __init__(self, ready: _Optional[_Union[Ready, _Mapping]] = ..., frame: _Optional[_Union[Frame, _Mapping]] = ..., pair_done: _Optional[_Union[PairDone, _Mapping]] = ..., dropped: _Optional[_Union[Dropped, _Mapping]] = ..., error: _Optional[_Union[Error, _Mapping]] = ..., credit: _Optional[_Union[Credit, _Mapping]] = ..., sync_estimate: _Optional[_Union[SyncEstimate, _Mapping]] = ...) -> None: ...
 
 class Ready(_message.Message):
     __slots__ = ("window", "model", "max_frames", "method", "rig", "sync_offset")
@@ -138,16 +142,32 @@ class Frame(_message.Message):
     def __init__(self, seq: _Optional[int] = ..., index: _Optional[int] = ..., time: _Optional[float] = ..., timestamp_ns: _Optional[int] = ..., offset_us: _Optional[float] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., encoding: _Optional[_Union[Encoding, str]] = ..., image: _Optional[bytes] = ...) -> None: ...
 
 class PairDone(_message.Message):
-    __slots__ = ("seq", "frames", "engine_ms", "realigned")
+    __slots__ = ("seq", "frames", "engine_ms", "realigned", "sync_offset")
     SEQ_FIELD_NUMBER: _ClassVar[int]
     FRAMES_FIELD_NUMBER: _ClassVar[int]
     ENGINE_MS_FIELD_NUMBER: _ClassVar[int]
     REALIGNED_FIELD_NUMBER: _ClassVar[int]
+    SYNC_OFFSET_FIELD_NUMBER: _ClassVar[int]
     seq: int
     frames: int
     engine_ms: float
     realigned: Realignment
-    def __init__(self, seq: _Optional[int] = ..., frames: _Optional[int] = ..., engine_ms: _Optional[float] = ..., realigned: _Optional[_Union[Realignment, _Mapping]] = ...) -> None: ...
+    sync_offset: float
+    def __init__(self, seq: _Optional[int] = ..., frames: _Optional[int] = ..., engine_ms: _Optional[float] = ..., realigned: _Optional[_Union[Realignment, _Mapping]] = ..., sync_offset: _Optional[float] = ...) -> None: ...
+
+class SyncEstimate(_message.Message):
+    __slots__ = ("offset", "adopted", "pairs", "spread", "message")
+    OFFSET_FIELD_NUMBER: _ClassVar[int]
+    ADOPTED_FIELD_NUMBER: _ClassVar[int]
+    PAIRS_FIELD_NUMBER: _ClassVar[int]
+    SPREAD_FIELD_NUMBER: _ClassVar[int]
+    MESSAGE_FIELD_NUMBER: _ClassVar[int]
+    offset: float
+    adopted: bool
+    pairs: int
+    spread: float
+    message: str
+    def __init__(self, offset: _Optional[float] = ..., adopted: _Optional[bool] = ..., pairs: _Optional[int] = ..., spread: _Optional[float] = ..., message: _Optional[str] = ...) -> None: ...
 
 class Realignment(_message.Message):
     __slots__ = ("tx_px", "ty_px", "scale", "rotation_deg", "pooled")
