@@ -359,6 +359,19 @@ async fn web_page_uploads_a_pair_and_plays_the_frames() {
     assert_eq!(cdp.eval(STRIP_SRCS).await, aligned);
     cdp.eval("document.getElementById('rig-clear').click(); true")
         .await;
+    // A trigger offset goes with the request (the geometric corrector models it) and the
+    // answer says so.
+    cdp.eval(
+        "document.getElementById('sync-offset').value = '0.05'; \
+         document.getElementById('status').textContent = ''; \
+         document.getElementById('run').click(); true",
+    )
+    .await;
+    cdp.wait_for(five, "the frames with a trigger offset").await;
+    let timings = cdp.text("timings").await;
+    assert!(timings.contains("trigger offset 0.05"), "{timings}");
+    cdp.eval("document.getElementById('sync-offset').value = ''; true")
+        .await;
 
     // The built-in sample, corrected at once.
     cdp.eval("document.getElementById('status').textContent = ''; document.getElementById('sample').click(); true")
@@ -376,6 +389,7 @@ async fn web_page_uploads_a_pair_and_plays_the_frames() {
     cdp.set_file("#live-b2t", &v_b2t).await;
     cdp.eval(
         "document.getElementById('live-fps').value = '10'; \
+         document.getElementById('live-sync-auto').checked = true; \
          document.getElementById('live-start').click(); true",
     )
     .await;
@@ -390,6 +404,8 @@ async fn web_page_uploads_a_pair_and_plays_the_frames() {
         live.starts_with("6/6 pairs corrected, 6 GS frames"),
         "{live}"
     );
+    // The server's word on the trigger offset it estimated on the stream (adopted or not).
+    assert!(live.contains("trigger offset"), "{live}");
     // DRSC_WEB_SCREENSHOT=FILE.png keeps a picture of the page, for a human look.
     if let Ok(path) = std::env::var("DRSC_WEB_SCREENSHOT") {
         use base64::Engine as _;

@@ -73,9 +73,11 @@ pub struct SyncEstimate {
 }
 
 impl SyncEstimate {
-    /// Whether the pairs tell the offset apart (its cost rises clearly either side).
+    /// Whether the pairs tell the offset apart: its cost rises clearly either side, and both
+    /// sides lie inside the search (a minimum at the edge of ±0.5 readouts is where the cost
+    /// merely keeps falling, as it does on views that barely match, not an offset).
     pub fn tells(&self) -> bool {
-        self.spread >= MIN_SPREAD
+        self.spread >= MIN_SPREAD && self.offset.abs() <= MAX_SYNC_OFFSET - 0.1 + 1e-9
     }
 
     /// The offset to the search's finest step (0.001 readouts), as a rig file keeps it.
@@ -337,4 +339,27 @@ pub fn estimate_sync_offset(pairs: &[(Tensor, Tensor)], fix_shift: bool) -> Resu
         cost_at_zero: cost(0.0),
         spread,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_offset_at_the_edge_of_the_search_does_not_tell() {
+        let e = |offset: f64, spread: f64| SyncEstimate {
+            offset,
+            shift: (0.0, 0.0),
+            pairs: 3,
+            points: 1000,
+            cost: 0.1,
+            cost_at_zero: 0.2,
+            spread,
+        };
+        assert!(e(0.12, 0.5).tells());
+        assert!(e(-0.4, 0.5).tells());
+        assert!(!e(0.12, 0.01).tells(), "not sharp");
+        assert!(!e(-0.5, 3.0).tells(), "at the edge");
+        assert!(!e(0.45, 3.0).tells(), "a side outside the search");
+    }
 }

@@ -147,7 +147,15 @@ function body() {
   fd.append("t2b", files.t2b, files.t2b.name || "t2b.png");
   fd.append("b2t", files.b2t, files.b2t.name || "b2t.png");
   if (rigText) fd.append("rig", rigText);
+  const d = syncOffset();
+  if (d !== null) fd.append("sync_offset", String(d));
   return fd;
+}
+
+// The trigger offset field: a number of readouts, or null (empty: the rig's).
+function syncOffset() {
+  const v = $("sync-offset").value.trim();
+  return v === "" || !Number.isFinite(Number(v)) ? null : Number(v);
 }
 
 async function request(format) {
@@ -242,7 +250,8 @@ async function run() {
     compareWith();
     wipe();
     show(Math.floor((frames.length - 1) / 2));
-    $("timings").textContent = "method " + method + " · rig " + rig + " · server: decode " +
+    const offset = json.sync_offset ? " · trigger offset " + json.sync_offset : "";
+    $("timings").textContent = "method " + method + " · rig " + rig + offset + " · server: decode " +
       ms(timing.decode) + ", queue " + ms(timing.queue) + ", engine " + ms(timing.engine) +
       ", encode " + ms(timing.encode) + ", total " + ms(timing.total) + " · round trip " +
       ms(wall);

@@ -12,6 +12,8 @@ const live = {
   frames: 0,
   engineMs: 0,
   realigned: null, // the last pair's realignment (PairDone.realigned)
+  offset: 0,       // the trigger offset the last pair was corrected with
+  estimate: null,  // the server's SyncEstimate, once sent
   t0: 0,
   ending: false,
   pumping: false,
@@ -56,7 +58,19 @@ function liveProgress() {
   liveStatus(live.done + "/" + live.sent + " pairs corrected, " + live.frames + " GS frames, " +
     (live.done / Math.max(s, 1e-3)).toFixed(1) + " pairs/s, engine " +
     (live.done ? (live.engineMs / live.done).toFixed(0) : "?") + " ms/pair" +
-    (live.realigned ? ", " + realignedText(live.realigned) : ""));
+    (live.realigned ? ", " + realignedText(live.realigned) : "") +
+    offsetText());
+}
+
+// The trigger offset: the server's estimate once it has said (adopted or why not), else the
+// one the last pair was corrected with.
+function offsetText() {
+  const e = live.estimate;
+  if (e) {
+    return ", " + (e.adopted ? "trigger offset " + e.offset.toFixed(3) + " estimated on " +
+      e.pairs + " pairs" : e.message);
+  }
+  return live.offset ? ", trigger offset " + live.offset.toFixed(3) : "";
 }
 
 // The rig's misalignment the server measured and removed on the last pair.
@@ -120,6 +134,11 @@ function onServer(ev) {
       live.done += 1;
       live.engineMs += m.engine_ms;
       live.realigned = m.realigned;
+      live.offset = m.sync_offset;
+      liveProgress();
+      break;
+    case "sync_estimate":
+      live.estimate = m;
       liveProgress();
       break;
     case "credit":
@@ -156,14 +175,15 @@ async function startLive() {
   const t = token();
   const url = proto + "//" + location.host + "/v1/stream" + (t ? "?token=" + encodeURIComponent(t) : "");
   Object.assign(live, { credits: 0, next: 0, sent: 0, done: 0, frames: 0, engineMs: 0,
-    realigned: null, t0: performance.now(), ending: false });
+    realigned: null, offset: 0, estimate: null, t0: performance.now(), ending: false });
   const ws = new WebSocket(url, "drsc.v1");
   ws.binaryType = "arraybuffer";
   live.ws = ws;
   ws.onopen = () => {
     const time = Number($("live-time").value);
     ws.send(pb.config({ times: [Number.isFinite(time) ? time : 0.5], encoding: pb.ENCODING_JPEG,
-      window: 2, method: selectedMethod(), rig: rigText || "" }));
+      window: 2, method: selectedMethod(), rig: rigText || "", sync_offset: syncOffset(),
+      estimate_sync_offset: $("live-sync-auto").checked }));
   };
   ws.onmessage = onServer;
   ws.onerror = () => liveStatus("the WebSocket connection failed", true);

@@ -26,6 +26,13 @@ const pb = (() => {
       new DataView(b.buffer).setFloat64(0, x, true);
       this.bytes(b);
     }
+    // A double that is sent even when 0 (a proto3 `optional` field: present means given).
+    present(field, x) {
+      this.key(field, 1);
+      const b = new Uint8Array(8);
+      new DataView(b.buffer).setFloat64(0, x, true);
+      this.bytes(b);
+    }
     blob(field, b) { this.key(field, 2); this.varint(b.length); this.bytes(b); }
     string(field, s) { if (s) this.blob(field, utf8.encode(s)); }
     message(field, w) { this.blob(field, w.finish()); }
@@ -38,7 +45,7 @@ const pb = (() => {
   }
 
   // ClientMessage{config}: c = {frames | times | fps, readout_us, encoding, drop_policy,
-  // window, method, rig}.
+  // window, method, rig, sync_offset (a number, or null: the rig's), estimate_sync_offset}.
   function config(c) {
     const w = new Writer();
     if (c.frames) w.uint(1, c.frames);
@@ -60,6 +67,8 @@ const pb = (() => {
     w.uint(7, c.window || 0);
     w.string(8, c.method || "");
     w.string(9, c.rig || "");
+    if (typeof c.sync_offset === "number") w.present(10, c.sync_offset);
+    w.uint(11, c.estimate_sync_offset ? 1 : 0);
     const m = new Writer();
     m.message(1, w);
     return m.finish();
@@ -120,14 +129,16 @@ const pb = (() => {
   // ServerMessage → {kind, ...fields}.
   function server(buf) {
     const top = fields(buf);
-    const kinds = { 1: "ready", 2: "frame", 3: "pair_done", 4: "dropped", 5: "error", 6: "credit" };
+    const kinds = { 1: "ready", 2: "frame", 3: "pair_done", 4: "dropped", 5: "error", 6: "credit",
+      7: "sync_estimate" };
     for (const k of Object.keys(top)) {
       const kind = kinds[k];
       if (!kind) continue;
       const f = fields(one(top, k));
       switch (kind) {
         case "ready": return { kind, window: one(f, 1, 0), model: str(f, 2),
-          max_frames: one(f, 3, 0), method: str(f, 4), rig: !!one(f, 5, 0) };
+          max_frames: one(f, 3, 0), method: str(f, 4), rig: !!one(f, 5, 0),
+          sync_offset: one(f, 6, 0) };
         case "frame": return { kind, seq: one(f, 1, 0), index: one(f, 2, 0),
           time: one(f, 3, 0), timestamp_ns: one(f, 4, 0), offset_us: one(f, 5, 0),
           width: one(f, 6, 0), height: one(f, 7, 0), encoding: one(f, 8, 0),
@@ -137,12 +148,15 @@ const pb = (() => {
           const r = f[4] ? fields(one(f, 4)) : null;
           return { kind, seq: one(f, 1, 0), frames: one(f, 2, 0), engine_ms: one(f, 3, 0),
             realigned: r && { tx_px: one(r, 1, 0), ty_px: one(r, 2, 0), scale: one(r, 3, 0),
-              rotation_deg: one(r, 4, 0), pooled: !!one(r, 5, 0) } };
+              rotation_deg: one(r, 4, 0), pooled: !!one(r, 5, 0) },
+            sync_offset: one(f, 5, 0) };
         }
         case "dropped": return { kind, seq: one(f, 1, 0), reason: str(f, 2) };
         case "error": return { kind, seq: f[1] ? one(f, 1) : null, code: str(f, 2),
           message: str(f, 3) };
         case "credit": return { kind, credits: one(f, 1, 0) };
+        case "sync_estimate": return { kind, offset: one(f, 1, 0), adopted: !!one(f, 2, 0),
+          pairs: one(f, 3, 0), spread: one(f, 4, 0), message: str(f, 5) };
       }
     }
     return { kind: "unknown" };
