@@ -22,6 +22,10 @@ pub struct ModelInfo {
     /// The geometric corrector's mode: `full`, `fast` or `custom` (absent for the others).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub mode: Option<String>,
+    /// Whether it models the cameras' trigger offset (REST `sync_offset`, a stream's
+    /// `Config.sync_offset` and `estimate_sync_offset`); a corrector that does not assumes
+    /// cameras that start reading together and refuses a non-zero offset.
+    pub sync_offset: bool,
 }
 
 impl ModelInfo {
@@ -40,6 +44,7 @@ impl ModelInfo {
             source: "training-free".into(),
             device: device_name(device),
             mode: Some(mode.into()),
+            sync_offset: true,
         }
     }
 }

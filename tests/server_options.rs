@@ -317,6 +317,18 @@ async fn a_rigs_trigger_offset_reaches_the_corrector() {
     assert_eq!(p.body.get("sync_offset"), None);
     assert_eq!(l.body["sync_offset"], 0.1);
     assert_ne!(p.frames, l.frames, "the offset changes the frames");
+    // /v1/models says which corrector models it.
+    let listed = models(&s).await;
+    let models_offset = |m: &str| {
+        listed["methods"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|i| i["method"] == m)
+            .map(|i| i["sync_offset"].clone())
+    };
+    assert_eq!(models_offset("geometric"), Some(true.into()), "{listed}");
+    assert_eq!(models_offset("network"), Some(false.into()), "{listed}");
     let net = correct(&s, &[("rig", late.clone())], &a, &b).await;
     assert_eq!(net.status, 400, "{}", net.body);
     let msg = net.body["error"]["message"].as_str().unwrap();

@@ -84,6 +84,7 @@ impl Correct for GuidedCorrector {
             source: self.source.clone(),
             device: device_name(Device::Cpu),
             mode: None,
+            sync_offset: false,
         }
     }
 

@@ -28,6 +28,7 @@ impl Model {
             source,
             device: device_name(device),
             mode: None,
+            sync_offset: false,
         };
         Self { vs, net, info }
     }

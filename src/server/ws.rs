@@ -646,7 +646,7 @@ impl Session {
             // Refused now rather than on every pair.
             let served =
                 super::rest::served_model(&self.state, method.as_deref()).map_err(|e| e.message)?;
-            if served.method != "geometric" {
+            if !served.sync_offset {
                 let what = if sync_offset != 0.0 {
                     format!("sync offset {sync_offset}")
                 } else {
