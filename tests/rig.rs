@@ -209,3 +209,105 @@ fn calibrate_command_writes_a_rig_that_correct_uses_and_bad_files_are_named() {
     let e = String::from_utf8_lossy(&run(&p("small.json")).stderr).to_string();
     assert!(e.contains("64x48") && e.contains("128x96"), "{e}");
 }
+
+/// Writes `frames` (`[3, H, W]` RGB in [0, 1]) as a lossless FFV1 video.
+fn write_video(path: &std::path::Path, frames: &[Tensor]) {
+    let s = frames[0].size();
+    let (h, w) = (s[1] as usize, s[2] as usize);
+    let fps = drsc::video::Rational { num: 30, den: 1 };
+    let mut enc =
+        drsc::video::Encoder::create(path, (w, h), fps, drsc::video::Codec::Ffv1, 0).unwrap();
+    for f in frames {
+        let img = drsc::imageio::RgbImage::from_tensor(&f.clamp(0.0, 1.0)).unwrap();
+        enc.write_frame(&img.to_rgb8()).unwrap();
+    }
+    enc.finish().unwrap();
+}
+
+/// `drsc calibrate --t2b-video/--b2t-video`: two recordings of a static scene with sensor
+/// noise (σ 8 levels, new in every frame) calibrate the rig from their averaged frames as well
+/// as a clean pair does, better than one noisy frame does; a recording in which the scene
+/// moves is flagged; recordings of different sizes are refused naming both.
+#[test]
+fn calibrate_from_static_recordings_averages_their_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let truth = true_rig(128, 96);
+    let stat = scene((0.0, 0.0), STILL, 3).gs(0.0);
+    let seen = truth.simulate(&stat);
+    tch::manual_seed(11);
+    let noisy = |t: &Tensor| t + Tensor::randn_like(t) * (8.0 / 255.0);
+    let t2b: Vec<Tensor> = (0..16).map(|_| noisy(&stat)).collect();
+    let b2t: Vec<Tensor> = (0..16).map(|_| noisy(&seen)).collect();
+    write_video(&dir.path().join("t.mkv"), &t2b);
+    write_video(&dir.path().join("b.mkv"), &b2t);
+    let out = drsc(&[
+        "calibrate",
+        "--t2b-video",
+        &p("t.mkv"),
+        "--b2t-video",
+        &p("b.mkv"),
+        "--out",
+        &p("rig.json"),
+    ]);
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "{stderr}");
+    assert!(stdout.contains("16 frame(s) averaged"), "{stdout}");
+    assert!(!stderr.contains("warning"), "{stderr}");
+    let rig = Rig::load(&dir.path().join("rig.json")).unwrap();
+    assert_eq!(rig.orientation, truth.orientation);
+    let averaged = corner_error(&rig.homography, &truth.homography, (128, 96));
+    let one = estimate(&[(t2b[0].clamp(0.0, 1.0), b2t[0].clamp(0.0, 1.0))]).unwrap();
+    let single = corner_error(&one.rig.homography, &truth.homography, (128, 96));
+    eprintln!("corner error: averaged {averaged:.3} px, one noisy frame {single:.3} px");
+    assert!(averaged <= 0.5, "{averaged:.3} px");
+    assert!(averaged < single, "{averaged:.3} vs {single:.3} px");
+    for (g, t) in rig.gain.iter().zip(truth.gain) {
+        assert!(
+            (g - t).abs() < 0.05,
+            "gain {:?} vs {:?}",
+            rig.gain,
+            truth.gain
+        );
+    }
+
+    // The scene pans through the recording: flagged.
+    let moving: Vec<Tensor> = (0..8)
+        .map(|k| scene((0.0, 0.0), STILL, 3).gs(0.0).roll([k * 2], [2]))
+        .collect();
+    write_video(&dir.path().join("m.mkv"), &moving);
+    let seen_moving: Vec<Tensor> = moving.iter().map(|f| truth.simulate(f)).collect();
+    write_video(&dir.path().join("mb.mkv"), &seen_moving);
+    let out = drsc(&[
+        "calibrate",
+        "--t2b-video",
+        &p("m.mkv"),
+        "--b2t-video",
+        &p("mb.mkv"),
+        "--out",
+        &p("m.json"),
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(stderr.contains("static scene"), "{stderr}");
+
+    let small: Vec<Tensor> = t2b.iter().map(|f| f.narrow(1, 0, 64)).collect();
+    write_video(&dir.path().join("s.mkv"), &small);
+    let out = drsc(&[
+        "calibrate",
+        "--t2b-video",
+        &p("s.mkv"),
+        "--b2t-video",
+        &p("b.mkv"),
+        "--out",
+        &p("s.json"),
+    ]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        stderr.contains("128x64") && stderr.contains("128x96"),
+        "{stderr}"
+    );
+}

@@ -15,15 +15,29 @@ use tch::Tensor;
 const MAX_MOVING: usize = 32;
 /// A shift fitted with the offset (no static pairs) smaller than this (px) is not written.
 const MIN_SHIFT: f64 = 0.05;
+/// At most this many frames (spread over the recording) are averaged into a static pair.
+const MAX_STATIC: usize = 32;
+/// A static recording whose first and last averaged t2b frames differ by more than this (mean
+/// absolute difference of 8 × 8 block means, 8-bit levels) is not static: the average smears
+/// what moved.
+const STATIC_CHANGE: f64 = 3.0;
 
 #[derive(Debug, clap::Args)]
 pub struct CalibrateArgs {
     /// t2b image(s) of a static scene (repeat the flag for several pairs).
-    #[arg(long, required_unless_present_any = ["moving", "moving_t2b_video"])]
+    #[arg(long, required_unless_present_any = ["moving", "moving_t2b_video", "t2b_video"])]
     pub t2b: Vec<PathBuf>,
     /// The b2t image(s), in the same order, as the b2t camera records them (unflipped).
-    #[arg(long, required_unless_present_any = ["moving", "moving_t2b_video"])]
+    #[arg(long, required_unless_present_any = ["moving", "moving_t2b_video", "t2b_video"])]
     pub b2t: Vec<PathBuf>,
+    /// Instead of --t2b/--b2t: a recorded t2b video of a static scene (any format ffmpeg reads;
+    /// needs --b2t-video). Up to 32 frames spread over it are averaged, which removes most of
+    /// the sensor noise and compression artefacts the match would otherwise fit.
+    #[arg(long, requires = "b2t_video", conflicts_with_all = ["t2b", "b2t"])]
+    pub t2b_video: Option<PathBuf>,
+    /// The b2t video of the static scene, recorded with it (same size and frame rate).
+    #[arg(long, requires = "t2b_video")]
+    pub b2t_video: Option<PathBuf>,
     /// Pairs of a moving scene (a folder of `N_t2b.png` / `N_b2t.png`, or the RS-GOPRO
     /// layout): the cameras' trigger offset is estimated on them (`sync_offset` in the rig
     /// file). Pan or rotate the camera; pairs that move differently (left, then right) tell
@@ -39,7 +53,7 @@ pub struct CalibrateArgs {
     pub moving_b2t_video: Option<PathBuf>,
     /// Start from this rig file instead of static pairs (with `--moving`: add the trigger
     /// offset to an existing calibration).
-    #[arg(long, conflicts_with_all = ["t2b", "b2t"])]
+    #[arg(long, conflicts_with_all = ["t2b", "b2t", "t2b_video"])]
     pub rig: Option<PathBuf>,
     /// Output rig file.
     #[arg(long, default_value = "rig.json")]
@@ -49,6 +63,8 @@ pub struct CalibrateArgs {
 pub fn run(a: CalibrateArgs) -> Result<()> {
     let spatial = if let Some(path) = &a.rig {
         Some(Rig::load(path)?)
+    } else if let (Some(t), Some(b)) = (&a.t2b_video, &a.b2t_video) {
+        Some(static_video_calibration(t, b)?)
     } else if a.t2b.is_empty() && a.b2t.is_empty() {
         None
     } else {
@@ -62,15 +78,16 @@ pub fn run(a: CalibrateArgs) -> Result<()> {
         )),
         _ => None,
     };
-    let rig = match (spatial, moving) {
-        (Some(rig), None) => rig,
-        (spatial, Some((pairs, source))) => with_sync_offset(spatial, pairs, &source)?,
-        (None, None) => {
-            return Err(Error::InvalidArgument(
-                "give static pairs (--t2b/--b2t), --rig, --moving or --moving-t2b-video".into(),
-            ))
-        }
-    };
+    let rig =
+        match (spatial, moving) {
+            (Some(rig), None) => rig,
+            (spatial, Some((pairs, source))) => with_sync_offset(spatial, pairs, &source)?,
+            (None, None) => return Err(Error::InvalidArgument(
+                "give static pairs (--t2b/--b2t or --t2b-video/--b2t-video), --rig, --moving or \
+                 --moving-t2b-video"
+                    .into(),
+            )),
+        };
     rig.save(&a.out)?;
     println!("wrote {}", a.out.display());
     Ok(())
@@ -197,28 +214,68 @@ fn static_calibration(a: &CalibrateArgs) -> Result<Rig> {
         }
         pairs.push((ti.to_tensor(), bi.to_tensor()));
     }
-    let cal = estimate(&pairs)?;
-    let m = cal.rig.homography;
-    println!(
-        "static pairs: orientation {:?}, homography [{:.5} {:.5} {:.3}; {:.5} {:.5} {:.3}; {:.2e} {:.2e} 1], \
-         gain {:.3?}, offset {:.3?}; residual misalignment {:.3} px, photometric RMSE {:.2} (8-bit)",
-        cal.rig.orientation,
-        m[0][0],
-        m[0][1],
-        m[0][2],
-        m[1][0],
-        m[1][1],
-        m[1][2],
-        m[2][0],
-        m[2][1],
-        cal.rig.gain,
-        cal.rig.offset,
-        cal.residual_px,
-        cal.photometric_rmse
-    );
-    for w in &cal.warnings {
+    spatial_rig(&pairs)
+}
+
+/// The spatial and photometric calibration from two recordings of a static scene: up to
+/// [`MAX_STATIC`] frames spread over them, averaged per camera into one pair.
+fn static_video_calibration(t2b: &Path, b2t: &Path) -> Result<Rig> {
+    let mut a = Decoder::open(t2b, None, None)?;
+    let mut b = Decoder::open(b2t, None, None)?;
+    check_pairable(&a.info, &b.info)?;
+    let frames = a.info.frames.min(b.info.frames).max(1);
+    let step = frames.div_ceil(MAX_STATIC as u64);
+    let pairs = sample_pairs(&mut a, &mut b, step, MAX_STATIC)?;
+    let (Some(first), Some(last)) = (pairs.first(), pairs.last()) else {
+        return Err(Error::Video(format!(
+            "{} / {}: no frames could be read",
+            t2b.display(),
+            b2t.display()
+        )));
+    };
+    // On 8 × 8 block means: sensor noise mostly averages out, a moving scene does not.
+    let blocks = |p: &crate::imageio::Pixels| {
+        p.to_tensor()
+            .unsqueeze(0)
+            .avg_pool2d([8, 8], [8, 8], [0, 0], true, true, None)
+    };
+    let change = f64::try_from(
+        (blocks(&first.0) - blocks(&last.0))
+            .abs()
+            .mean(tch::Kind::Float),
+    )
+    .map_err(|e| Error::Internal(e.to_string()))?
+        * 255.0;
+    if change > STATIC_CHANGE {
+        let w = format!(
+            "{}: the scene changes by {change:.1} levels on average between the first and the \
+             last frame used: calibrate on a static scene (a still rig, nothing moving)",
+            t2b.display()
+        );
         tracing::warn!("{w}");
         eprintln!("drsc calibrate: warning: {w}");
     }
+    let n = pairs.len();
+    let mean = |view: fn(&(crate::imageio::Pixels, crate::imageio::Pixels)) -> Tensor| {
+        Tensor::stack(&pairs.iter().map(view).collect::<Vec<_>>(), 0).mean_dim(
+            0,
+            false,
+            tch::Kind::Float,
+        )
+    };
+    let pair = (mean(|p| p.0.to_tensor()), mean(|p| p.1.to_tensor()));
+    println!("static recordings: {n} frame(s) averaged per camera (every {step}th of {frames})");
+    let mut rig = spatial_rig(&[pair])?;
+    rig.note = Some(format!(
+        "drsc calibrate from {n} averaged frames of the static recordings {} and {}",
+        t2b.display(),
+        b2t.display()
+    ));
+    Ok(rig)
+}
+
+/// The spatial and photometric calibration from static `pairs` (`[3, H, W]` RGB), reported.
+fn spatial_rig(pairs: &[(Tensor, Tensor)]) -> Result<Rig> {
+    let cal = estimate(pairs)?;
     Ok(cal.rig)
 }
