@@ -277,5 +277,27 @@ fn static_video_calibration(t2b: &Path, b2t: &Path) -> Result<Rig> {
 /// The spatial and photometric calibration from static `pairs` (`[3, H, W]` RGB), reported.
 fn spatial_rig(pairs: &[(Tensor, Tensor)]) -> Result<Rig> {
     let cal = estimate(pairs)?;
+    let m = cal.rig.homography;
+    println!(
+        "static pairs: orientation {:?}, homography [{:.5} {:.5} {:.3}; {:.5} {:.5} {:.3}; {:.2e} {:.2e} 1], \
+         gain {:.3?}, offset {:.3?}; residual misalignment {:.3} px, photometric RMSE {:.2} (8-bit)",
+        cal.rig.orientation,
+        m[0][0],
+        m[0][1],
+        m[0][2],
+        m[1][0],
+        m[1][1],
+        m[1][2],
+        m[2][0],
+        m[2][1],
+        cal.rig.gain,
+        cal.rig.offset,
+        cal.residual_px,
+        cal.photometric_rmse
+    );
+    for w in &cal.warnings {
+        tracing::warn!("{w}");
+        eprintln!("drsc calibrate: warning: {w}");
+    }
     Ok(cal.rig)
 }
