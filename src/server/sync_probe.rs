@@ -21,7 +21,8 @@ pub const STRIDE: u64 = 2;
 pub const FIRST: usize = 6;
 /// Kept pairs at most: with this many and no confident estimate, the probe gives up.
 pub const MAX_PAIRS: usize = 24;
-/// Encoded bytes kept at most (the pairs as received).
+/// Encoded bytes kept at most (the pairs as received), and no more than a quarter of the
+/// session's byte budget ([`SyncProbe::new`]).
 pub const MAX_BYTES: usize = 32 << 20;
 
 /// How a probe ended.
@@ -41,6 +42,7 @@ type Job = JoinHandle<Result<SyncEstimate, String>>;
 /// The probe of one stream.
 pub struct SyncProbe {
     rig: Option<Arc<Rig>>,
+    max_bytes: usize,
     offered: u64,
     kept: Vec<(Bytes, Bytes)>,
     bytes: usize,
@@ -57,10 +59,12 @@ pub struct SyncProbe {
 
 impl SyncProbe {
     /// A probe whose b2t images are aligned by `rig` before the estimate (with a rig, its
-    /// residual shift is held at zero: it was calibrated).
-    pub fn new(rig: Option<Arc<Rig>>) -> Self {
+    /// residual shift is held at zero: it was calibrated), keeping at most [`MAX_BYTES`] and a
+    /// quarter of `session_bytes` (the session's budget, `--ws-max-session-mb`).
+    pub fn new(rig: Option<Arc<Rig>>, session_bytes: usize) -> Self {
         Self {
             rig,
+            max_bytes: MAX_BYTES.min(session_bytes / 4),
             offered: 0,
             kept: Vec::new(),
             bytes: 0,
@@ -102,7 +106,7 @@ impl SyncProbe {
         if (self.offered - 1) % STRIDE != 0 {
             return;
         }
-        if self.bytes + n > MAX_BYTES {
+        if self.bytes + n > self.max_bytes {
             // No room for more: the next outcome is the last.
             self.finish();
             return;
@@ -278,7 +282,7 @@ mod tests {
     /// naming the problem, and nothing is estimated after that.
     #[tokio::test]
     async fn keeps_every_second_pair_and_gives_a_final_outcome_at_the_end() {
-        let mut p = SyncProbe::new(None);
+        let mut p = SyncProbe::new(None, usize::MAX);
         for _ in 0..2 * FIRST - 1 {
             p.offer(&junk(10), &junk(10));
         }
@@ -310,12 +314,12 @@ mod tests {
     /// budget stops keeping them and estimates on what it has.
     #[tokio::test]
     async fn an_early_end_and_the_byte_budget_are_final() {
-        let mut p = SyncProbe::new(None);
+        let mut p = SyncProbe::new(None, usize::MAX);
         p.finish();
         let o = outcome(&mut p).await;
         assert!(o.message.contains("too few"), "{o:?}");
 
-        let mut p = SyncProbe::new(None);
+        let mut p = SyncProbe::new(None, usize::MAX);
         let big = junk(MAX_BYTES / 5);
         for _ in 0..10 {
             p.offer(&big, &big);
@@ -324,5 +328,12 @@ mod tests {
         assert!(p.pending(), "over the budget: the last estimate runs");
         let o = outcome(&mut p).await;
         assert!(!o.adopted, "{o:?}");
+        // A small session budget bounds it further: a quarter of it.
+        let mut p = SyncProbe::new(None, 400);
+        for _ in 0..6 {
+            p.offer(&junk(20), &junk(20));
+        }
+        assert_eq!(p.kept.len(), 2, "100 bytes: two pairs of 40");
+        assert!(p.pending());
     }
 }

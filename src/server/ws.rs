@@ -575,7 +575,8 @@ impl Session {
                 let rig = cfg.rig.is_some();
                 let sync_offset = cfg.sync_offset;
                 if cfg.estimate_sync_offset {
-                    self.sync = Some(SyncProbe::new(cfg.rig.clone()));
+                    let budget = self.state.cfg.ws.max_session_bytes;
+                    self.sync = Some(SyncProbe::new(cfg.rig.clone(), budget));
                 }
                 self.cfg = Some(cfg);
                 let (model, method) = served
