@@ -4,9 +4,9 @@
 use crate::data::readers;
 use crate::imageio;
 use crate::pair::bgr_to_rgb;
-use crate::rig::{estimate, estimate_sync_offset, Rig};
+use crate::rig::{estimate, Rig, SyncPairs};
 use crate::video::Decoder;
-use crate::video_correct::{check_pairable, sample_pairs};
+use crate::video_correct::{check_pairable, for_sampled_pairs};
 use crate::{Error, Result};
 use std::path::{Path, PathBuf};
 use tch::Tensor;
@@ -70,18 +70,26 @@ pub fn run(a: CalibrateArgs) -> Result<()> {
     } else {
         Some(static_calibration(&a)?)
     };
-    let moving = match (&a.moving, &a.moving_t2b_video, &a.moving_b2t_video) {
-        (Some(dir), _, _) => Some((folder_pairs(dir)?, dir.display().to_string())),
-        (None, Some(t), Some(b)) => Some((
-            video_pairs(t, b)?,
-            format!("{} and {}", t.display(), b.display()),
-        )),
+    let given = spatial.is_some();
+    let mut moving = MovingPairs {
+        rig: spatial,
+        pairs: SyncPairs::new(),
+    };
+    let source = match (&a.moving, &a.moving_t2b_video, &a.moving_b2t_video) {
+        (Some(dir), _, _) => {
+            folder_pairs(dir, &mut moving)?;
+            Some(dir.display().to_string())
+        }
+        (None, Some(t), Some(b)) => {
+            video_pairs(t, b, &mut moving)?;
+            Some(format!("{} and {}", t.display(), b.display()))
+        }
         _ => None,
     };
     let rig =
-        match (spatial, moving) {
+        match (moving.rig.take(), source) {
             (Some(rig), None) => rig,
-            (spatial, Some((pairs, source))) => with_sync_offset(spatial, pairs, &source)?,
+            (rig, Some(source)) => with_sync_offset(rig, given, &moving.pairs, &source)?,
             (None, None) => return Err(Error::InvalidArgument(
                 "give static pairs (--t2b/--b2t or --t2b-video/--b2t-video), --rig, --moving or \
                  --moving-t2b-video"
@@ -93,8 +101,26 @@ pub fn run(a: CalibrateArgs) -> Result<()> {
     Ok(())
 }
 
-/// Up to [`MAX_MOVING`] moving pairs spread over the folder `dir`, as `[3, H, W]` RGB.
-fn folder_pairs(dir: &Path) -> Result<Vec<(Tensor, Tensor)>> {
+/// The moving pairs of the offset's estimate, taken one at a time: each b2t aligned by the
+/// rig (the identity, of the first pair's size, when there is none), then reduced
+/// ([`SyncPairs`]), so no more than one full-resolution pair is held.
+struct MovingPairs {
+    rig: Option<Rig>,
+    pairs: SyncPairs,
+}
+
+impl MovingPairs {
+    /// Adds a pair `[3, H, W]` RGB.
+    fn push(&mut self, t2b: &Tensor, b2t: &Tensor) -> Result<()> {
+        let (h, w) = (t2b.size()[1] as usize, t2b.size()[2] as usize);
+        let r = self.rig.get_or_insert_with(|| Rig::identity((w, h)));
+        r.check_size((w, h))?;
+        self.pairs.add(t2b, &r.apply(b2t))
+    }
+}
+
+/// Up to [`MAX_MOVING`] moving pairs spread over the folder `dir`.
+fn folder_pairs(dir: &Path, into: &mut MovingPairs) -> Result<()> {
     let data = readers::open(dir)?;
     if data.is_empty() {
         return Err(Error::InvalidArgument(format!(
@@ -104,50 +130,40 @@ fn folder_pairs(dir: &Path) -> Result<Vec<(Tensor, Tensor)>> {
     }
     let n = data.samples.len();
     let k = n.min(MAX_MOVING);
-    (0..k)
-        .map(|i| {
-            let x = bgr_to_rgb(&readers::load(&data.samples[i * n / k], false)?.x, 1);
-            Ok((x.get(0), x.get(1)))
-        })
-        .collect()
+    for i in 0..k {
+        let x = bgr_to_rgb(&readers::load(&data.samples[i * n / k], false)?.x, 1);
+        into.push(&x.get(0), &x.get(1))?;
+    }
+    Ok(())
 }
 
-/// Up to [`MAX_MOVING`] pairs spread evenly over two recorded videos (frame k with frame k),
-/// as `[3, H, W]` RGB.
-fn video_pairs(t2b: &Path, b2t: &Path) -> Result<Vec<(Tensor, Tensor)>> {
+/// Up to [`MAX_MOVING`] pairs spread evenly over two recorded videos (frame k with frame k).
+fn video_pairs(t2b: &Path, b2t: &Path, into: &mut MovingPairs) -> Result<()> {
     let mut a = Decoder::open(t2b, None, None)?;
     let mut b = Decoder::open(b2t, None, None)?;
     check_pairable(&a.info, &b.info)?;
     let frames = a.info.frames.min(b.info.frames).max(1);
     let step = frames.div_ceil(MAX_MOVING as u64);
-    let pairs: Vec<(Tensor, Tensor)> = sample_pairs(&mut a, &mut b, step, MAX_MOVING)?
-        .into_iter()
-        .map(|(x, y)| (x.to_tensor(), y.to_tensor()))
-        .collect();
-    if pairs.is_empty() {
+    let taken = for_sampled_pairs(&mut a, &mut b, step, MAX_MOVING, |x, y| {
+        into.push(&x.to_tensor(), &y.to_tensor())
+    })?;
+    if taken == 0 {
         return Err(Error::Video(format!(
             "{} / {}: no frames could be read",
             t2b.display(),
             b2t.display()
         )));
     }
-    Ok(pairs)
+    Ok(())
 }
 
-/// The rig `spatial` (the identity when there is none) with the trigger offset estimated on
-/// the moving `pairs` (read from `source`), aligned by it first.
-fn with_sync_offset(spatial: Option<Rig>, raw: Vec<(Tensor, Tensor)>, source: &str) -> Result<Rig> {
-    let mut pairs: Vec<(Tensor, Tensor)> = Vec::with_capacity(raw.len());
-    let mut rig = spatial.clone();
-    for (t2b, b2t) in raw {
-        let (h, w) = (t2b.size()[1] as usize, t2b.size()[2] as usize);
-        let r = rig.get_or_insert_with(|| Rig::identity((w, h)));
-        r.check_size((w, h))?;
-        pairs.push((t2b, r.apply(&b2t)));
-    }
+/// `rig` (aligned by when `pairs` were added; `given`: it came from a calibration, so its
+/// shift is known) with the trigger offset estimated on the moving `pairs` (read from
+/// `source`).
+fn with_sync_offset(rig: Option<Rig>, given: bool, pairs: &SyncPairs, source: &str) -> Result<Rig> {
     let mut rig = rig.ok_or_else(|| Error::Internal("no moving pair was read".into()))?;
-    let fix_shift = spatial.is_some();
-    let e = estimate_sync_offset(&pairs, fix_shift)?;
+    let fix_shift = given;
+    let e = pairs.estimate(fix_shift)?;
     println!(
         "trigger offset {:+.3} readouts (b2t starts reading {} t2b) from {} moving pair(s), \
          {} flow vectors; model cost {:.4} against {:.4} with simultaneous cameras, \
@@ -218,33 +234,41 @@ fn static_calibration(a: &CalibrateArgs) -> Result<Rig> {
 }
 
 /// The spatial and photometric calibration from two recordings of a static scene: up to
-/// [`MAX_STATIC`] frames spread over them, averaged per camera into one pair.
+/// [`MAX_STATIC`] frames spread over them, averaged per camera into one pair (running sums:
+/// one frame of each camera in memory at a time).
 fn static_video_calibration(t2b: &Path, b2t: &Path) -> Result<Rig> {
     let mut a = Decoder::open(t2b, None, None)?;
     let mut b = Decoder::open(b2t, None, None)?;
     check_pairable(&a.info, &b.info)?;
     let frames = a.info.frames.min(b.info.frames).max(1);
     let step = frames.div_ceil(MAX_STATIC as u64);
-    let pairs = sample_pairs(&mut a, &mut b, step, MAX_STATIC)?;
-    let (Some(first), Some(last)) = (pairs.first(), pairs.last()) else {
+    // On 8 × 8 block means: sensor noise mostly averages out, a moving scene does not.
+    let blocks = |t: &Tensor| {
+        t.unsqueeze(0)
+            .avg_pool2d([8, 8], [8, 8], [0, 0], true, true, None)
+    };
+    let mut sums: Option<(Tensor, Tensor)> = None;
+    let (mut first, mut last) = (None, None);
+    let n = for_sampled_pairs(&mut a, &mut b, step, MAX_STATIC, |x, y| {
+        let (x, y) = (x.to_tensor(), y.to_tensor());
+        let coarse = blocks(&x);
+        first.get_or_insert_with(|| coarse.shallow_clone());
+        last = Some(coarse);
+        sums = Some(match sums.take() {
+            Some((sx, sy)) => (sx + x, sy + y),
+            None => (x, y),
+        });
+        Ok(())
+    })?;
+    let (Some((sx, sy)), Some(first), Some(last)) = (sums, first, last) else {
         return Err(Error::Video(format!(
             "{} / {}: no frames could be read",
             t2b.display(),
             b2t.display()
         )));
     };
-    // On 8 × 8 block means: sensor noise mostly averages out, a moving scene does not.
-    let blocks = |p: &crate::imageio::Pixels| {
-        p.to_tensor()
-            .unsqueeze(0)
-            .avg_pool2d([8, 8], [8, 8], [0, 0], true, true, None)
-    };
-    let change = f64::try_from(
-        (blocks(&first.0) - blocks(&last.0))
-            .abs()
-            .mean(tch::Kind::Float),
-    )
-    .map_err(|e| Error::Internal(e.to_string()))?
+    let change = f64::try_from((first - last).abs().mean(tch::Kind::Float))
+        .map_err(|e| Error::Internal(e.to_string()))?
         * 255.0;
     if change > STATIC_CHANGE {
         let w = format!(
@@ -255,16 +279,8 @@ fn static_video_calibration(t2b: &Path, b2t: &Path) -> Result<Rig> {
         tracing::warn!("{w}");
         eprintln!("drsc calibrate: warning: {w}");
     }
-    let n = pairs.len();
-    let mean = |view: fn(&(crate::imageio::Pixels, crate::imageio::Pixels)) -> Tensor| {
-        Tensor::stack(&pairs.iter().map(view).collect::<Vec<_>>(), 0).mean_dim(
-            0,
-            false,
-            tch::Kind::Float,
-        )
-    };
-    let pair = (mean(|p| p.0.to_tensor()), mean(|p| p.1.to_tensor()));
-    println!("static recordings: {n} frame(s) averaged per camera (every {step}th of {frames})");
+    let pair = (sx / n as f64, sy / n as f64);
+    println!("static recordings: {n} frame(s) averaged per camera (one in {step} of {frames})");
     let mut rig = spatial_rig(&[pair])?;
     rig.note = Some(format!(
         "drsc calibrate from {n} averaged frames of the static recordings {} and {}",

@@ -25,7 +25,7 @@ pub mod sync;
 mod warp;
 
 pub use align::{estimate, Calibration};
-pub use sync::{estimate_sync_offset, SyncEstimate};
+pub use sync::{estimate_sync_offset, SyncEstimate, SyncPairs};
 
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};

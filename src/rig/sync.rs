@@ -276,38 +276,94 @@ fn factor(d: f64, y: f32, fy: f32, hm: f32) -> f64 {
     1.0 + d - f64::from(2.0 * y + fy) / f64::from(hm)
 }
 
-/// Estimates the trigger offset from `pairs` of a moving scene (`[3, H, W]` RGB in [0, 1],
-/// b2t already aligned by the rig's spatial calibration). `fix_shift`: the rig is known to
-/// be spatially aligned (calibrated on static pairs), so the shift is held at zero and any
-/// moving pair shows the offset; otherwise the shift is fitted too.
-///
-/// # Errors
-/// [`Error::InvalidImage`] when no pair has enough usable flow (a static or textureless
-/// scene) or the images are not RGB.
-pub fn estimate_sync_offset(pairs: &[(Tensor, Tensor)], fix_shift: bool) -> Result<SyncEstimate> {
-    let mut flows = Vec::new();
-    let mut scale = 1.0;
-    for (a, b) in pairs {
-        let ((ga, k), (gb, _)) = (small_luma(a)?, small_luma(b)?);
+/// Moving pairs reduced to what the offset's estimate needs, one at a time: each pair's
+/// usable flow vectors on a copy at most [`MAX_SIDE`] pixels on the long side, so that the
+/// full-resolution images are dropped as soon as they are added (32 pairs of 4K frames would
+/// otherwise hold gigabytes).
+#[derive(Default)]
+pub struct SyncPairs {
+    flows: Vec<PairFlow>,
+    /// Reduced-grid pixels → full-resolution pixels.
+    scale: f64,
+    /// Pairs added (with enough usable flow or not).
+    added: usize,
+}
+
+impl SyncPairs {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Adds a pair (`[3, H, W]` RGB in [0, 1], b2t already aligned by the rig's spatial
+    /// calibration). A pair with too little usable flow (a static or textureless view) counts
+    /// but adds nothing.
+    ///
+    /// # Errors
+    /// [`Error::InvalidImage`] when the images are not RGB or the two views differ in size.
+    pub fn add(&mut self, t2b: &Tensor, b2t: &Tensor) -> Result<()> {
+        let ((ga, k), (gb, _)) = (small_luma(t2b)?, small_luma(b2t)?);
         if (ga.w, ga.h) != (gb.w, gb.h) {
             return Err(Error::InvalidImage(
                 "the two views of a pair differ in size".into(),
             ));
         }
-        scale = k;
+        self.added += 1;
+        self.scale = k;
         let f = pair_flow(&ga, &gb);
         if f.points.len() >= MIN_POINTS {
-            flows.push(f);
+            self.flows.push(f);
         }
+        Ok(())
     }
+
+    /// Pairs added so far.
+    pub fn len(&self) -> usize {
+        self.added
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.added == 0
+    }
+
+    /// The estimate on the pairs added so far (see [`estimate_sync_offset`]).
+    ///
+    /// # Errors
+    /// [`Error::InvalidImage`] when no pair has enough usable flow.
+    pub fn estimate(&self, fix_shift: bool) -> Result<SyncEstimate> {
+        estimate_on(&self.flows, self.added, self.scale, fix_shift)
+    }
+}
+
+/// Estimates the trigger offset from `pairs` of a moving scene (`[3, H, W]` RGB in [0, 1],
+/// b2t already aligned by the rig's spatial calibration). `fix_shift`: the rig is known to
+/// be spatially aligned (calibrated on static pairs), so the shift is held at zero and any
+/// moving pair shows the offset; otherwise the shift is fitted too. [`SyncPairs`] takes the
+/// pairs one at a time instead.
+///
+/// # Errors
+/// [`Error::InvalidImage`] when no pair has enough usable flow (a static or textureless
+/// scene) or the images are not RGB.
+pub fn estimate_sync_offset(pairs: &[(Tensor, Tensor)], fix_shift: bool) -> Result<SyncEstimate> {
+    let mut s = SyncPairs::new();
+    for (a, b) in pairs {
+        s.add(a, b)?;
+    }
+    s.estimate(fix_shift)
+}
+
+fn estimate_on(
+    flows: &[PairFlow],
+    added: usize,
+    scale: f64,
+    fix_shift: bool,
+) -> Result<SyncEstimate> {
     if flows.is_empty() {
         return Err(Error::InvalidImage(format!(
-            "none of the {} moving pairs has enough usable flow between its views to show \
-             the trigger offset (a static or textureless scene?)",
-            pairs.len()
+            "none of the {added} moving pairs has enough usable flow between its views to show \
+             the trigger offset (a static or textureless scene?)"
         )));
     }
-    let cost = |d: f64| cost_at(&flows, d, fix_shift).0;
+    let cost = |d: f64| cost_at(flows, d, fix_shift).0;
     let steps = (MAX_SYNC_OFFSET / COARSE_STEP).round() as i64;
     let (mut best, mut best_cost) = (0.0, f64::INFINITY);
     for i in -steps..=steps {
@@ -327,7 +383,7 @@ pub fn estimate_sync_offset(pairs: &[(Tensor, Tensor)], fix_shift: bool) -> Resu
             (best, best_cost) = (d, c);
         }
     }
-    let (cost_best, shift) = cost_at(&flows, best, fix_shift);
+    let (cost_best, shift) = cost_at(flows, best, fix_shift);
     let side = |d: f64| cost(d.clamp(-MAX_SYNC_OFFSET, MAX_SYNC_OFFSET));
     let spread = 0.5 * (side(best - 0.1) + side(best + 0.1)) / cost_best.max(1e-12) - 1.0;
     Ok(SyncEstimate {

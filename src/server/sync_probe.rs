@@ -1,18 +1,17 @@
 //! A stream's trigger offset estimated on its own pairs (`Config.estimate_sync_offset`): the
 //! session keeps every [`STRIDE`]-th pair as received and, from [`FIRST`] kept pairs on and
-//! again after every [`FIRST`] more, runs [`crate::rig::estimate_sync_offset`] on all of them
+//! again after every [`FIRST`] more, runs the trigger offset's estimate ([`SyncPairs`]) on all of them
 //! on the blocking pool (one thread, so the engine's workers keep their cores). The first
 //! confident estimate is adopted for the pairs that start after it; after [`MAX_PAIRS`] pairs
 //! without one, the stream keeps the offset it had. A stream that ends first gets the outcome
 //! of one last estimate on what it kept ([`SyncProbe::finish`]).
 
-use crate::rig::{estimate_sync_offset, Rig, SyncEstimate};
+use crate::rig::{Rig, SyncEstimate, SyncPairs};
 use axum::body::Bytes;
 use std::future::Future;
 use std::pin::Pin;
 use std::sync::Arc;
 use std::task::{Context, Poll};
-use tch::Tensor;
 use tokio::task::JoinHandle;
 
 /// Every this-many-th pair is kept (consecutive pairs of a live stream move alike).
@@ -222,11 +221,12 @@ fn estimate_on(pairs: &[(Bytes, Bytes)], rig: Option<&Rig>) -> Result<SyncEstima
         .map_err(|e| e.to_string())?;
     pool.install(|| {
         let _g = tch::no_grad_guard();
-        let mut tensors = Vec::with_capacity(pairs.len());
+        // One decoded pair at a time: each is reduced as it is added.
+        let mut sync = SyncPairs::new();
         let mut size = None;
         let mut first_error = None;
         for (i, (a, b)) in pairs.iter().enumerate() {
-            let mut pair = || -> Result<(Tensor, Tensor), String> {
+            let mut add = || -> Result<(), String> {
                 let decode = |bytes: &[u8], what| {
                     crate::imageio::decode_pixels(bytes, what).map_err(|e| e.to_string())
                 };
@@ -239,23 +239,21 @@ fn estimate_on(pairs: &[(Bytes, Bytes)], rig: Option<&Rig>) -> Result<SyncEstima
                     b = r.apply_pixels(&b).map_err(|e| e.to_string())?;
                 }
                 size = Some(s);
-                Ok((a.to_tensor(), b.to_tensor()))
+                sync.add(&a.to_tensor(), &b.to_tensor())
+                    .map_err(|e| e.to_string())
             };
-            match pair() {
-                Ok(p) => tensors.push(p),
-                Err(e) => {
-                    first_error.get_or_insert(format!("pair {i} of those kept: {e}"));
-                }
+            if let Err(e) = add() {
+                first_error.get_or_insert(format!("pair {i} of those kept: {e}"));
             }
         }
-        if tensors.is_empty() {
+        if sync.is_empty() {
             let why = first_error.unwrap_or_default();
             return Err(format!(
                 "none of the {} kept pairs can be used ({why})",
                 pairs.len()
             ));
         }
-        estimate_sync_offset(&tensors, rig.is_some()).map_err(|e| e.to_string())
+        sync.estimate(rig.is_some()).map_err(|e| e.to_string())
     })
 }
 

@@ -179,29 +179,31 @@ pub fn check_pairable(t2b: &VideoInfo, b2t: &VideoInfo) -> Result<()> {
     Ok(())
 }
 
-/// Every `step`-th pair of two decoders (frame k with frame k, from where they stand), until
-/// `max` pairs are taken or either video ends.
+/// Hands every `step`-th pair of two decoders (frame k with frame k, from where they stand)
+/// to `each`, one at a time, until `max` pairs are taken or either video ends; returns how
+/// many were taken.
 ///
 /// # Errors
-/// The decoders' errors.
-pub fn sample_pairs(
+/// The decoders' errors and `each`'s.
+pub fn for_sampled_pairs(
     t2b: &mut Decoder,
     b2t: &mut Decoder,
     step: u64,
     max: usize,
-) -> Result<Vec<(Pixels, Pixels)>> {
-    let mut pairs = Vec::new();
-    let mut k = 0u64;
-    while pairs.len() < max {
+    mut each: impl FnMut(Pixels, Pixels) -> Result<()>,
+) -> Result<usize> {
+    let (mut taken, mut k) = (0usize, 0u64);
+    while taken < max {
         let (Some(a), Some(b)) = (t2b.next_pixels()?, b2t.next_pixels()?) else {
             break;
         };
         if k % step.max(1) == 0 {
-            pairs.push((a, b));
+            each(a, b)?;
+            taken += 1;
         }
         k += 1;
     }
-    Ok(pairs)
+    Ok(taken)
 }
 
 fn schedule_of(per_pair: &FramesPerPair, readout_us: Option<f64>, h: usize) -> Result<Schedule> {

@@ -1,11 +1,11 @@
 //! `correct-video --sync-offset auto`: the cameras' trigger offset estimated on the videos'
-//! first pairs ([`crate::rig::estimate_sync_offset`]) before they are corrected.
+//! first pairs ([`crate::rig::SyncPairs`], one pair in memory at a time) before they are
+//! corrected.
 
-use super::{align_b2t, sample_pairs, VideoJob};
-use crate::rig::estimate_sync_offset;
+use super::{align_b2t, for_sampled_pairs, VideoJob};
+use crate::rig::SyncPairs;
 use crate::video::Decoder;
 use crate::Result;
-use tch::Tensor;
 
 /// Pairs read from the start of the videos …
 const SCAN: usize = 96;
@@ -32,12 +32,19 @@ pub(super) fn estimate(job: &VideoJob, (skip_t2b, skip_b2t): (u64, u64)) -> Resu
     let mut b2t = Decoder::open(&job.b2t, job.start, job.duration)?;
     t2b.skip(skip_t2b)?;
     b2t.skip(skip_b2t)?;
-    let pairs = sample_pairs(&mut t2b, &mut b2t, STRIDE as u64, SCAN.div_ceil(STRIDE))?
-        .into_iter()
-        .map(|(a, b)| Ok((a.to_tensor(), align_b2t(job.rig.as_ref(), b)?.to_tensor())))
-        .collect::<Result<Vec<(Tensor, Tensor)>>>()?;
+    let mut pairs = SyncPairs::new();
+    for_sampled_pairs(
+        &mut t2b,
+        &mut b2t,
+        STRIDE as u64,
+        SCAN.div_ceil(STRIDE),
+        |a, b| {
+            let b = align_b2t(job.rig.as_ref(), b)?;
+            pairs.add(&a.to_tensor(), &b.to_tensor())
+        },
+    )?;
     let fallback = job.rig.as_ref().map_or(0.0, |r| r.sync_offset);
-    let e = match estimate_sync_offset(&pairs, job.rig.is_some()) {
+    let e = match pairs.estimate(job.rig.is_some()) {
         Ok(e) => e,
         Err(err) => {
             tracing::warn!(%err, fallback, "the trigger offset could not be estimated");
