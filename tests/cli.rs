@@ -520,4 +520,12 @@ fn correct_takes_the_rigs_trigger_offset() {
         &run(&bad, &[&geo[..], &["--rig", s(&rig_path)]].concat()),
         "sync offset",
     );
+    // `auto` is a usage error that says where the offset can be estimated.
+    let auto = run(&bad, &[&geo[..], &["--sync-offset", "auto"]].concat());
+    assert_eq!(auto.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&auto.stderr);
+    assert!(
+        err.contains("one pair cannot tell") && err.contains("--sync-offset auto"),
+        "{err}"
+    );
 }

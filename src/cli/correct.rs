@@ -39,7 +39,7 @@ pub struct CorrectArgs {
     /// t2b (negative: before), e.g. a 1.5 ms trigger delay on a 30 ms readout is 0.05. The
     /// frames' times stay on t2b's clock. Overrides the `--rig` file's `sync_offset`; the
     /// geometric corrector only.
-    #[arg(long, allow_hyphen_values = true)]
+    #[arg(long, allow_hyphen_values = true, value_parser = one_pair_sync_offset)]
     pub sync_offset: Option<f64>,
     /// Bits per sample of the frame PNGs: `auto` writes 16 when either input has more than 8
     /// (16-bit PNG or TIFF, float TIFF), so their precision is not rounded away.
@@ -135,4 +135,19 @@ pub fn run(a: CorrectArgs) -> Result<()> {
         a.out.display()
     );
     Ok(())
+}
+
+/// `--sync-offset` of one pair: a number of readouts. `auto` is refused with what to use
+/// instead: one pair cannot tell the offset.
+fn one_pair_sync_offset(s: &str) -> std::result::Result<f64, String> {
+    if s == "auto" {
+        return Err(
+            "one pair cannot tell the trigger offset: measure it with `drsc calibrate \
+                    --moving DIR` (or --moving-t2b-video), or let `correct-video --sync-offset \
+                    auto` or `drsc stream --sync-offset auto` estimate it on many pairs"
+                .into(),
+        );
+    }
+    s.parse::<f64>()
+        .map_err(|_| format!("{s:?} is not a number of readouts"))
 }
