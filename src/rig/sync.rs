@@ -277,7 +277,7 @@ fn factor(d: f64, y: f32, fy: f32, hm: f32) -> f64 {
 }
 
 /// Moving pairs reduced to what the offset's estimate needs, one at a time: each pair's
-/// usable flow vectors on a copy at most [`MAX_SIDE`] pixels on the long side, so that the
+/// usable flow vectors on a copy at most 256 pixels on the long side, so that the
 /// full-resolution images are dropped as soon as they are added (32 pairs of 4K frames would
 /// otherwise hold gigabytes).
 #[derive(Default)]
