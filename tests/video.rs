@@ -784,12 +784,9 @@ async fn stream_keeps_a_deep_video_deep() {
     server.stop().await;
 }
 
-/// `correct-video --sync-offset` (the b2t camera starts reading late) reaches the corrector
-/// and the manifest, `auto` estimates it on the first pairs of a rig whose b2t camera starts
-/// 0.12 readouts late; out of range it is refused by name.
-#[test]
-fn correct_video_takes_the_trigger_offset() {
-    let dir = tempfile::tempdir().unwrap();
+/// A 24-frame 128 × 96 recording (in `dir/v`) of a rig whose b2t camera starts reading 0.12
+/// readouts late.
+fn late_rig(dir: &Path) -> PathBuf {
     let cfg = SynthVideoConfig {
         width: 128,
         height: 96,
@@ -797,7 +794,16 @@ fn correct_video_takes_the_trigger_offset() {
         sync_offset: 0.12,
         ..small(24)
     };
-    let v = clip(dir.path(), "v", cfg);
+    clip(dir, "v", cfg)
+}
+
+/// `correct-video --sync-offset` (the b2t camera starts reading late) reaches the corrector
+/// and the manifest, `auto` estimates it on the first pairs of a rig whose b2t camera starts
+/// 0.12 readouts late; out of range it is refused by name.
+#[test]
+fn correct_video_takes_the_trigger_offset() {
+    let dir = tempfile::tempdir().unwrap();
+    let v = late_rig(dir.path());
     let run = |out: &Path, extra: &[&str]| {
         let mut args = vec!["correct-video", "--t2b"];
         let (t, b) = (v.join("t2b.mkv"), v.join("b2t.mkv"));
@@ -843,14 +849,7 @@ fn correct_video_takes_the_trigger_offset() {
 #[test]
 fn calibrate_measures_the_trigger_offset_on_recorded_videos() {
     let dir = tempfile::tempdir().unwrap();
-    let cfg = SynthVideoConfig {
-        width: 128,
-        height: 96,
-        motion: 8.0,
-        sync_offset: 0.12,
-        ..small(24)
-    };
-    let v = clip(dir.path(), "v", cfg);
+    let v = late_rig(dir.path());
     let (t, b) = (v.join("t2b.mkv"), v.join("b2t.mkv"));
     let rig = dir.path().join("rig.json");
     let out = ok(&drsc(&[

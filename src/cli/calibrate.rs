@@ -139,14 +139,30 @@ fn folder_pairs(dir: &Path, into: &mut MovingPairs) -> Result<()> {
 
 /// Up to [`MAX_MOVING`] pairs spread evenly over two recorded videos (frame k with frame k).
 fn video_pairs(t2b: &Path, b2t: &Path, into: &mut MovingPairs) -> Result<()> {
+    sample_recordings(t2b, b2t, MAX_MOVING, |x, y| {
+        into.push(&x.to_tensor(), &y.to_tensor())
+    })?;
+    Ok(())
+}
+
+/// Hands up to `max` pairs spread evenly over two recordings (frame k with frame k) to `each`,
+/// one at a time; returns how many were taken (at least one), every how many frames, and of
+/// how many.
+///
+/// # Errors
+/// Recordings that do not pair ([`check_pairable`]) or that give no frame, and `each`'s.
+fn sample_recordings(
+    t2b: &Path,
+    b2t: &Path,
+    max: usize,
+    each: impl FnMut(imageio::Pixels, imageio::Pixels) -> Result<()>,
+) -> Result<(usize, u64, u64)> {
     let mut a = Decoder::open(t2b, None, None)?;
     let mut b = Decoder::open(b2t, None, None)?;
     check_pairable(&a.info, &b.info)?;
     let frames = a.info.frames.min(b.info.frames).max(1);
-    let step = frames.div_ceil(MAX_MOVING as u64);
-    let taken = for_sampled_pairs(&mut a, &mut b, step, MAX_MOVING, |x, y| {
-        into.push(&x.to_tensor(), &y.to_tensor())
-    })?;
+    let step = frames.div_ceil(max as u64);
+    let taken = for_sampled_pairs(&mut a, &mut b, step, max, each)?;
     if taken == 0 {
         return Err(Error::Video(format!(
             "{} / {}: no frames could be read",
@@ -154,15 +170,19 @@ fn video_pairs(t2b: &Path, b2t: &Path, into: &mut MovingPairs) -> Result<()> {
             b2t.display()
         )));
     }
-    Ok(())
+    Ok((taken, step, frames))
 }
 
-/// `rig` (aligned by when `pairs` were added; `given`: it came from a calibration, so its
-/// shift is known) with the trigger offset estimated on the moving `pairs` (read from
+/// `rig` (aligned by when `pairs` were added; `fix_shift`: it came from a calibration, so
+/// its shift is known) with the trigger offset estimated on the moving `pairs` (read from
 /// `source`).
-fn with_sync_offset(rig: Option<Rig>, given: bool, pairs: &SyncPairs, source: &str) -> Result<Rig> {
+fn with_sync_offset(
+    rig: Option<Rig>,
+    fix_shift: bool,
+    pairs: &SyncPairs,
+    source: &str,
+) -> Result<Rig> {
     let mut rig = rig.ok_or_else(|| Error::Internal("no moving pair was read".into()))?;
-    let fix_shift = given;
     let e = pairs.estimate(fix_shift)?;
     println!(
         "trigger offset {:+.3} readouts (b2t starts reading {} t2b) from {} moving pair(s), \
@@ -237,11 +257,6 @@ fn static_calibration(a: &CalibrateArgs) -> Result<Rig> {
 /// [`MAX_STATIC`] frames spread over them, averaged per camera into one pair (running sums:
 /// one frame of each camera in memory at a time).
 fn static_video_calibration(t2b: &Path, b2t: &Path) -> Result<Rig> {
-    let mut a = Decoder::open(t2b, None, None)?;
-    let mut b = Decoder::open(b2t, None, None)?;
-    check_pairable(&a.info, &b.info)?;
-    let frames = a.info.frames.min(b.info.frames).max(1);
-    let step = frames.div_ceil(MAX_STATIC as u64);
     // On 8 × 8 block means: sensor noise mostly averages out, a moving scene does not.
     let blocks = |t: &Tensor| {
         t.unsqueeze(0)
@@ -249,7 +264,7 @@ fn static_video_calibration(t2b: &Path, b2t: &Path) -> Result<Rig> {
     };
     let mut sums: Option<(Tensor, Tensor)> = None;
     let (mut first, mut last) = (None, None);
-    let n = for_sampled_pairs(&mut a, &mut b, step, MAX_STATIC, |x, y| {
+    let (n, step, frames) = sample_recordings(t2b, b2t, MAX_STATIC, |x, y| {
         let (x, y) = (x.to_tensor(), y.to_tensor());
         let coarse = blocks(&x);
         first.get_or_insert_with(|| coarse.shallow_clone());
@@ -261,11 +276,7 @@ fn static_video_calibration(t2b: &Path, b2t: &Path) -> Result<Rig> {
         Ok(())
     })?;
     let (Some((sx, sy)), Some(first), Some(last)) = (sums, first, last) else {
-        return Err(Error::Video(format!(
-            "{} / {}: no frames could be read",
-            t2b.display(),
-            b2t.display()
-        )));
+        return Err(Error::Internal("no frame was averaged".into()));
     };
     let change = f64::try_from((first - last).abs().mean(tch::Kind::Float))
         .map_err(|e| Error::Internal(e.to_string()))?

@@ -316,11 +316,7 @@ impl SyncPairs {
         Ok(())
     }
 
-    /// Pairs added so far.
-    pub fn len(&self) -> usize {
-        self.added
-    }
-
+    /// Whether no pair was added yet.
     pub fn is_empty(&self) -> bool {
         self.added == 0
     }
