@@ -99,6 +99,48 @@ fn synth_groups_and_eval_reports_them() {
     assert!(text.contains("| **mean** | 2 |"), "{text}");
     assert_eq!(String::from_utf8_lossy(&r.stdout), text);
 
+    // --rig: a copy of the test split recorded through a mirroring rig scores as the original
+    // once the rig is given, and far lower without it; a rig of another size is refused.
+    let mirrored = dir.path().join("mirrored");
+    copy_mirrored(&data.join("test"), &mirrored);
+    let mut rig = drsc::rig::Rig::identity((72, 64)); // `--size` is H×W
+    rig.orientation = drsc::rig::Orientation::FlipHorizontal;
+    let rig_path = dir.path().join("rig.json");
+    rig.save(&rig_path).unwrap();
+    let score = |extra: &[&str]| -> Result<f64, String> {
+        let out = dir.path().join("m.json");
+        let mut args = vec![
+            "eval",
+            "--data",
+            mirrored.to_str().unwrap(),
+            "--methods",
+            "geometric",
+            "--border",
+            "4",
+            "--json",
+            out.to_str().unwrap(),
+        ];
+        args.extend_from_slice(extra);
+        let r = drsc(&args);
+        if !r.status.success() {
+            return Err(String::from_utf8_lossy(&r.stderr).to_string());
+        }
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&out).unwrap()).unwrap();
+        Ok(v["mean"]["geometric"]["psnr"].as_f64().unwrap())
+    };
+    let through = score(&["--rig", rig_path.to_str().unwrap()]).unwrap();
+    assert!(
+        (through - psnr("geometric")).abs() < 0.01,
+        "{through} vs {}",
+        psnr("geometric")
+    );
+    let raw = score(&[]).unwrap();
+    assert!(raw < psnr("geometric") - 3.0, "without the rig: {raw}");
+    drsc::rig::Rig::identity((32, 32)).save(&rig_path).unwrap();
+    let e = score(&["--rig", rig_path.to_str().unwrap()]).unwrap_err();
+    assert!(e.contains("32x32") && e.contains("72x64"), "{e}");
+
     // --record writes the mean scores into the model file, where `--method auto` reads them for
     // the embedded model: untrained weights lose to the geometric corrector.
     let model = dir.path().join("untrained.safetensors");
@@ -273,5 +315,22 @@ fn synth_writes_the_exact_motion_the_geometric_corrector_estimates() {
         );
         assert!(err < 0.2 * zero, "{view}: median error {err}, |v| {zero}");
         assert!(err * 5.0 < flipped, "{view}: {err} vs negated {flipped}");
+    }
+}
+
+/// Copies an RS-GOPRO split with every b2t image mirrored (what a beam-splitter's reflection
+/// records).
+fn copy_mirrored(src: &std::path::Path, dst: &std::path::Path) {
+    std::fs::create_dir_all(dst).unwrap();
+    for e in std::fs::read_dir(src).unwrap().flatten() {
+        let to = dst.join(e.file_name());
+        if e.path().is_dir() {
+            copy_mirrored(&e.path(), &to);
+        } else if e.file_name().to_string_lossy().ends_with("_rs_b2t.png") {
+            let img = image::open(e.path()).unwrap().to_rgb8();
+            image::imageops::flip_horizontal(&img).save(&to).unwrap();
+        } else {
+            std::fs::copy(e.path(), &to).unwrap();
+        }
     }
 }

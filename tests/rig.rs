@@ -4,7 +4,9 @@
 
 use crate::common::scene::{psnr, Scene};
 use drsc::infer::{Correct, Geometric, RsPair, Schedule};
-use drsc::rig::{corner_error, estimate, Orientation, Rig};
+use drsc::rig::{
+    corner_error, estimate, estimate_with, Distortion, EstimateOptions, Orientation, Rig,
+};
 use tch::Tensor;
 
 /// The b2t camera of a real rig: mirrored by the splitter, rotated 0.8°, scaled 1.5 %, shifted
@@ -108,6 +110,142 @@ fn calibration_recovers_a_known_misalignment_and_restores_correction() {
     );
 }
 
+/// The true rig plus a lens-distortion difference: b2t's lens has 1.2 px more barrel
+/// distortion at the corners (radial, r² about a point off the centre), on a fine grid.
+fn distorted_rig(w: usize, h: usize) -> Rig {
+    let mut rig = true_rig(w, h);
+    let (cols, rows) = (33usize, 25usize);
+    let (cx, cy) = (0.52 * (w - 1) as f64, 0.47 * (h - 1) as f64);
+    let r2max = cx.max(w as f64 - 1.0 - cx).powi(2) + cy.max(h as f64 - 1.0 - cy).powi(2);
+    let mut d = Distortion::zero(cols, rows);
+    for j in 0..rows {
+        for i in 0..cols {
+            let x = i as f64 * (w - 1) as f64 / (cols - 1) as f64;
+            let y = j as f64 * (h - 1) as f64 / (rows - 1) as f64;
+            let r2 = ((x - cx).powi(2) + (y - cy).powi(2)) / r2max;
+            // 1.2 px at the far corner, pointing inwards.
+            let k = -1.2 * r2 / r2max.sqrt();
+            d.dx[j][i] = k * (x - cx);
+            d.dy[j][i] = k * (y - cy);
+        }
+    }
+    rig.distortion = Some(d);
+    rig
+}
+
+/// Largest distance over interior points between where two rigs sample b2t, px.
+fn position_error(a: &Rig, b: &Rig, margin: f64) -> f64 {
+    let (w, h) = (a.size[0] as f64, a.size[1] as f64);
+    let mut worst = 0.0f64;
+    for j in 0..=10 {
+        for i in 0..=10 {
+            let x = margin + (w - 1.0 - 2.0 * margin) * i as f64 / 10.0;
+            let y = margin + (h - 1.0 - 2.0 * margin) * j as f64 / 10.0;
+            let (p, q) = (a.position(x, y), b.position(x, y));
+            worst = worst.max((p.0 - q.0).hypot(p.1 - q.1));
+        }
+    }
+    worst
+}
+
+#[test]
+fn a_lens_distortion_difference_is_calibrated_and_restores_correction() {
+    let (w, h) = (128usize, 96usize);
+    let truth = distorted_rig(w, h);
+    let stat = scene((0.0, 0.0), STILL, 3).gs(0.0);
+    let pair = [(stat.shallow_clone(), truth.simulate(&stat))];
+    let cal = estimate(&pair).unwrap();
+    let plain = estimate_with(&pair, EstimateOptions { distortion: false }).unwrap();
+    let (before, after) = cal.distortion_residuals.unwrap();
+    eprintln!(
+        "residual {before:.3} → {after:.3} px; field up to {:.2} px; homography only: {:.3} px",
+        cal.rig.distortion.as_ref().map_or(0.0, |d| d.max_px()),
+        plain.residual_px
+    );
+    assert!(cal.rig.distortion.is_some(), "the field was not kept");
+    assert!(plain.rig.distortion.is_none());
+    assert_eq!(plain.residual_px, before);
+    assert!(after < 0.6 * before, "residual {before:.3} → {after:.3} px");
+    // Where b2t is sampled: within a few hundredths of a pixel of the truth with the field,
+    // several tenths off with the homography alone.
+    let with = position_error(&cal.rig, &truth, 6.0);
+    let without = position_error(&plain.rig, &truth, 6.0);
+    eprintln!(
+        "sample position error: {with:.3} px with the field ({:.3} px 16 px in), {without:.3} px without",
+        position_error(&cal.rig, &truth, 16.0)
+    );
+    assert!(with < 0.08, "{with:.3} px");
+    assert!(without > 3.0 * with, "{without:.3} vs {with:.3} px");
+
+    // A moving scene through the same rig: the field's correction shows in the GS frame.
+    let moving = scene((14.0, 5.0), [[0.01, -0.03], [0.03, 0.01]], 5);
+    let (t2b, b2t, gt) = (moving.t2b(), moving.b2t(), moving.gs(0.5));
+    let raw = truth.simulate(&b2t);
+    let full = geometric_psnr(&t2b, &cal.rig.apply(&raw), &gt);
+    let homography = geometric_psnr(&t2b, &plain.rig.apply(&raw), &gt);
+    let exact = geometric_psnr(&t2b, &truth.apply(&raw), &gt);
+    eprintln!(
+        "with the field {full:.2} dB, homography only {homography:.2} dB, true rig {exact:.2} dB"
+    );
+    assert!(full > homography + 1.5, "{full:.2} vs {homography:.2} dB");
+    assert!(full > exact - 2.5, "{full:.2} vs {exact:.2} dB");
+
+    // The command: the field is printed and written, `--no-distortion` leaves it out, and
+    // `correct --rig` with the field's file corrects better.
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    save_png(&stat, &dir.path().join("t.png"));
+    save_png(&truth.simulate(&stat), &dir.path().join("b.png"));
+    save_png(&t2b, &dir.path().join("mt.png"));
+    save_png(&raw, &dir.path().join("mb.png"));
+    let (t_png, b_png) = (p("t.png"), p("b.png"));
+    let mut psnrs = Vec::new();
+    for (out, extra) in [
+        ("field.json", None),
+        ("plain.json", Some("--no-distortion")),
+    ] {
+        let mut args = vec!["calibrate", "--t2b", &t_png, "--b2t", &b_png];
+        args.extend(extra);
+        let rig_file = p(out);
+        args.extend(["--out", &rig_file]);
+        let r = drsc(&args);
+        let stdout = String::from_utf8_lossy(&r.stdout);
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        let rig = Rig::load(std::path::Path::new(&rig_file)).unwrap();
+        assert_eq!(rig.distortion.is_some(), extra.is_none(), "{stdout}");
+        assert_eq!(
+            stdout.contains("lens distortion: a 9x7 field"),
+            extra.is_none(),
+            "{stdout}"
+        );
+        let r = correct_half(dir.path(), &rig_file);
+        assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+        let got = drsc::imageio::read(&dir.path().join("o/frame_000.png"))
+            .unwrap()
+            .to_tensor();
+        psnrs.push(psnr(&got, &gt, 12));
+    }
+    assert!(
+        psnrs[0] > psnrs[1] + 1.0,
+        "field {:.2} dB vs homography {:.2} dB",
+        psnrs[0],
+        psnrs[1]
+    );
+
+    // A rig without a distortion difference gets no field: its file stays as before.
+    let clean = estimate(&[(stat.shallow_clone(), true_rig(w, h).simulate(&stat))]).unwrap();
+    eprintln!(
+        "undistorted rig: position error {:.3} px, residuals {:?}",
+        position_error(&clean.rig, &true_rig(w, h), 6.0),
+        clean.distortion_residuals
+    );
+    assert!(
+        clean.rig.distortion.is_none(),
+        "{:?}",
+        clean.distortion_residuals
+    );
+}
+
 #[test]
 fn a_moving_scene_is_flagged() {
     // Two RS views of a moving scene are not related by a homography: the residual says so.
@@ -132,6 +270,27 @@ fn drsc(args: &[&str]) -> std::process::Output {
         .env("RUST_LOG", "warn")
         .output()
         .unwrap()
+}
+
+/// `drsc correct` of `dir/mt.png` + `dir/mb.png` at t = ½ with the geometric corrector and
+/// `--rig rig` into `dir/o`.
+fn correct_half(dir: &std::path::Path, rig: &str) -> std::process::Output {
+    let p = |n: &str| dir.join(n).to_str().unwrap().to_string();
+    drsc(&[
+        "correct",
+        "--t2b",
+        &p("mt.png"),
+        "--b2t",
+        &p("mb.png"),
+        "--out",
+        &p("o"),
+        "--method",
+        "geometric",
+        "--times",
+        "0.5",
+        "--rig",
+        rig,
+    ])
 }
 
 #[test]
@@ -167,23 +326,7 @@ fn calibrate_command_writes_a_rig_that_correct_uses_and_bad_files_are_named() {
     let moving = scene((6.0, 2.0), STILL, 5);
     save_png(&moving.t2b(), &dir.path().join("mt.png"));
     save_png(&truth.simulate(&moving.b2t()), &dir.path().join("mb.png"));
-    let run = |rig: &str| {
-        drsc(&[
-            "correct",
-            "--t2b",
-            &p("mt.png"),
-            "--b2t",
-            &p("mb.png"),
-            "--out",
-            &p("o"),
-            "--method",
-            "geometric",
-            "--times",
-            "0.5",
-            "--rig",
-            rig,
-        ])
-    };
+    let run = |rig: &str| correct_half(dir.path(), rig);
     let ok = run(&p("rig.json"));
     assert!(
         ok.status.success(),

@@ -5,7 +5,7 @@
 use crate::common::server::*;
 use base64::Engine as _;
 use drsc::proto::v1::{self, client_message, server_message, ClientMessage, ServerMessage};
-use drsc::rig::{Orientation, Rig};
+use drsc::rig::{Distortion, Orientation, Rig};
 use futures_util::{SinkExt, StreamExt};
 use prost::Message as _;
 use std::sync::Arc;
@@ -167,6 +167,38 @@ async fn a_rig_calibration_aligns_b2t_per_request_or_server_wide() {
     );
     let uncalibrated = correct(&s, &[], &a, &raw_b).await;
     assert_ne!(uncalibrated.frames, aligned.frames);
+
+    // A rig whose lenses differ (a lens-distortion field): the server resamples b2t through
+    // the field as the library does, and the field changes the answer.
+    let mut lens = mirror_rig();
+    let mut field = Distortion::zero(3, 3);
+    field.dx = vec![
+        vec![1.5, 0.0, -1.0],
+        vec![0.5, 0.0, -0.5],
+        vec![1.0, 0.0, -1.5],
+    ];
+    field.dy = vec![
+        vec![1.0, 0.8, 1.0],
+        vec![0.0, 0.0, 0.0],
+        vec![-1.0, -0.8, -1.0],
+    ];
+    lens.distortion = Some(field);
+    let lens_json = serde_json::to_string(&lens).unwrap();
+    let through = correct(&s, &[("rig", lens_json)], &a, &raw_b).await;
+    assert_eq!((through.status, through.rig.as_str()), (200, "applied"));
+    assert_ne!(through.frames, calibrated.frames, "the field was ignored");
+    let raw = drsc::imageio::decode_pixels(&raw_b, "b2t").unwrap();
+    let by_hand = lens.apply_pixels(&raw).unwrap();
+    let drsc::imageio::Samples::U8(rgb) = by_hand.samples else {
+        panic!("8-bit in, 8-bit out")
+    };
+    let by_hand = drsc::imageio::RgbImage::from_rgb8(by_hand.width, by_hand.height, &rgb).unwrap();
+    let pre = drsc::imageio::encode_png(&by_hand).unwrap();
+    let same = correct(&s, &[], &a, &pre).await;
+    assert_eq!(
+        through.frames, same.frames,
+        "the server's field is the library's"
+    );
 
     // A rig for another frame size, and one that is not a rig.json: 400 naming the problem.
     let other = serde_json::to_string(&Rig::identity((64, 48))).unwrap();

@@ -195,7 +195,7 @@ fn smoke_config_trains_and_resumes_exactly() {
         ),
         Subject::new("geometric", Box::new(Geometric::default())),
     ];
-    let rep = evaluate(&subjects, &test, Device::Cpu, 4, None, |_, _| {}).unwrap();
+    let rep = evaluate(&subjects, &test, Device::Cpu, 4, None, None, |_, _| {}).unwrap();
     assert_eq!(rep.pairs, 2);
     assert_eq!(rep.methods, ["model", "geometric", "t2b", "b2t", "mean"]);
     // Every synthetic sequence here has moving objects: one group, the same pairs as the mean.

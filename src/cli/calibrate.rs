@@ -4,7 +4,7 @@
 use crate::data::readers;
 use crate::imageio;
 use crate::pair::bgr_to_rgb;
-use crate::rig::{estimate, Rig, SyncPairs};
+use crate::rig::{estimate_with, EstimateOptions, Rig, SyncPairs};
 use crate::video::Decoder;
 use crate::video_correct::{check_pairable, for_sampled_pairs};
 use crate::{Error, Result};
@@ -55,20 +55,28 @@ pub struct CalibrateArgs {
     /// offset to an existing calibration).
     #[arg(long, conflicts_with_all = ["t2b", "b2t", "t2b_video"])]
     pub rig: Option<PathBuf>,
+    /// Fit only the homography: no lens-distortion field (`distortion` in the rig file), which
+    /// is otherwise fitted on the static pairs and kept where it cuts the residual
+    /// misalignment by a fifth or more.
+    #[arg(long)]
+    pub no_distortion: bool,
     /// Output rig file.
     #[arg(long, default_value = "rig.json")]
     pub out: PathBuf,
 }
 
 pub fn run(a: CalibrateArgs) -> Result<()> {
+    let opts = EstimateOptions {
+        distortion: !a.no_distortion,
+    };
     let spatial = if let Some(path) = &a.rig {
         Some(Rig::load(path)?)
     } else if let (Some(t), Some(b)) = (&a.t2b_video, &a.b2t_video) {
-        Some(static_video_calibration(t, b)?)
+        Some(static_video_calibration(t, b, opts)?)
     } else if a.t2b.is_empty() && a.b2t.is_empty() {
         None
     } else {
-        Some(static_calibration(&a)?)
+        Some(static_calibration(&a, opts)?)
     };
     let given = spatial.is_some();
     let mut moving = MovingPairs {
@@ -226,7 +234,7 @@ fn with_sync_offset(
 }
 
 /// The spatial and photometric calibration from the static pairs of `a`.
-fn static_calibration(a: &CalibrateArgs) -> Result<Rig> {
+fn static_calibration(a: &CalibrateArgs, opts: EstimateOptions) -> Result<Rig> {
     if a.t2b.len() != a.b2t.len() {
         return Err(Error::InvalidArgument(format!(
             "{} --t2b images but {} --b2t images: give them in pairs",
@@ -250,13 +258,13 @@ fn static_calibration(a: &CalibrateArgs) -> Result<Rig> {
         }
         pairs.push((ti.to_tensor(), bi.to_tensor()));
     }
-    spatial_rig(&pairs)
+    spatial_rig(&pairs, opts)
 }
 
 /// The spatial and photometric calibration from two recordings of a static scene: up to
 /// [`MAX_STATIC`] frames spread over them, averaged per camera into one pair (running sums:
 /// one frame of each camera in memory at a time).
-fn static_video_calibration(t2b: &Path, b2t: &Path) -> Result<Rig> {
+fn static_video_calibration(t2b: &Path, b2t: &Path, opts: EstimateOptions) -> Result<Rig> {
     // On 8 × 8 block means: sensor noise mostly averages out, a moving scene does not.
     let blocks = |t: &Tensor| {
         t.unsqueeze(0)
@@ -292,7 +300,7 @@ fn static_video_calibration(t2b: &Path, b2t: &Path) -> Result<Rig> {
     }
     let pair = (sx / n as f64, sy / n as f64);
     println!("static recordings: {n} frame(s) averaged per camera (one in {step} of {frames})");
-    let mut rig = spatial_rig(&[pair])?;
+    let mut rig = spatial_rig(&[pair], opts)?;
     rig.note = Some(format!(
         "drsc calibrate from {n} averaged frames of the static recordings {} and {}",
         t2b.display(),
@@ -302,8 +310,8 @@ fn static_video_calibration(t2b: &Path, b2t: &Path) -> Result<Rig> {
 }
 
 /// The spatial and photometric calibration from static `pairs` (`[3, H, W]` RGB), reported.
-fn spatial_rig(pairs: &[(Tensor, Tensor)]) -> Result<Rig> {
-    let cal = estimate(pairs)?;
+fn spatial_rig(pairs: &[(Tensor, Tensor)], opts: EstimateOptions) -> Result<Rig> {
+    let cal = estimate_with(pairs, opts)?;
     let m = cal.rig.homography;
     println!(
         "static pairs: orientation {:?}, homography [{:.5} {:.5} {:.3}; {:.5} {:.5} {:.3}; {:.2e} {:.2e} 1], \
@@ -322,6 +330,20 @@ fn spatial_rig(pairs: &[(Tensor, Tensor)]) -> Result<Rig> {
         cal.residual_px,
         cal.photometric_rmse
     );
+    match (&cal.rig.distortion, cal.distortion_residuals) {
+        (Some(d), Some((before, after))) => println!(
+            "lens distortion: a {}x{} field up to {:.2} px (residual {before:.3} px with the \
+             homography alone, {after:.3} px with the field)",
+            d.grid[0],
+            d.grid[1],
+            d.max_px()
+        ),
+        (None, Some((before, after))) => println!(
+            "lens distortion: none measured (a field would leave {after:.3} px against \
+             {before:.3} px; not kept)"
+        ),
+        _ => {}
+    }
     for w in &cal.warnings {
         tracing::warn!("{w}");
         eprintln!("drsc calibrate: warning: {w}");

@@ -67,6 +67,10 @@ pub struct EvalArgs {
     /// --sync-offset` records it in `scene.json`, else 0.
     #[arg(long, allow_hyphen_values = true)]
     pub sync_offset: Option<f64>,
+    /// A rig calibration (`drsc calibrate`) that every b2t image is aligned with before it is
+    /// corrected, as `drsc correct --rig` does: scores a split recorded through a rig.
+    #[arg(long)]
+    pub rig: Option<PathBuf>,
     #[command(flatten)]
     pub model: ModelArgs,
 }
@@ -112,9 +116,16 @@ pub fn run(a: EvalArgs) -> Result<()> {
         subjects.push(if a.stream { s.in_stream() } else { s });
     }
     let bar = ProgressBar::new(data.len() as u64);
-    let rep = evaluate(&subjects, &data, device, a.border, a.sync_offset, |i, _| {
-        bar.set_position(i as u64)
-    })?;
+    let rig = a.rig.as_deref().map(crate::rig::Rig::load).transpose()?;
+    let rep = evaluate(
+        &subjects,
+        &data,
+        device,
+        a.border,
+        a.sync_offset,
+        rig.as_ref(),
+        |i, _| bar.set_position(i as u64),
+    )?;
     bar.finish_and_clear();
     for s in &subjects {
         if let Some((pairs, pooled)) = s.stream_rig() {

@@ -160,12 +160,15 @@ fn scene_of(s: &Sample) -> (String, f64) {
 /// Evaluates every subject on every pair of `data` (which must have GT), with the baselines.
 /// `sync_offset`: the rig's trigger offset ([`RsPair::sync_offset`]) for every pair; `None`:
 /// each sequence's own (`drsc synth --sync-offset` records it in its `scene.json`), else 0.
+/// `rig`: the calibration every b2t image is aligned with first (as `drsc correct --rig`); the
+/// b2t baseline is then the aligned image.
 pub fn evaluate(
     subjects: &[Subject],
     data: &Dataset,
     device: Device,
     border: i64,
     sync_offset: Option<f64>,
+    rig: Option<&crate::rig::Rig>,
     mut progress: impl FnMut(usize, usize),
 ) -> Result<EvalReport> {
     if !data.has_gt() {
@@ -211,7 +214,15 @@ pub fn evaluate(
             })?;
             // Readers give BGR (the network's order); scoring is per channel, done in RGB.
             let gt = bgr_to_rgb(&gt, 1);
-            let pair = RsPair::from_bgr(&l.x)?;
+            let mut pair = RsPair::from_bgr(&l.x)?;
+            if let Some(rig) = rig {
+                let sz = pair.b2t.size();
+                rig.check_size((sz[sz.len() - 1] as usize, sz[sz.len() - 2] as usize))
+                    .map_err(|e| Error::InvalidArgument(format!("{}: {e}", s.b2t.display())))?;
+                pair.b2t = rig
+                    .apply(&pair.b2t.view([3, sz[sz.len() - 2], sz[sz.len() - 1]]))
+                    .view(&sz[..]);
+            }
             let on_device = RsPair {
                 t2b: pair.t2b.to_device(device),
                 b2t: pair.b2t.to_device(device),

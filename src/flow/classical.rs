@@ -64,7 +64,7 @@ fn luma(x: &Tensor) -> Tensor {
 }
 
 /// Separable Gaussian blur with replicate padding, `[N, 1, H, W]`.
-fn blur(x: &Tensor, sigma: f64) -> Tensor {
+pub(crate) fn blur(x: &Tensor, sigma: f64) -> Tensor {
     if sigma <= 0.0 {
         return x.shallow_clone();
     }

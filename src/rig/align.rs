@@ -9,6 +9,25 @@ use tch::{Kind, Tensor};
 
 /// A residual above this (px) gets a warning.
 pub const RESIDUAL_WARN_PX: f64 = 1.0;
+/// A fitted lens-distortion field is kept when it moves some control point by at least this
+/// (px) …
+const DISTORTION_MIN_PX: f64 = 0.15;
+/// … and cuts the residual misalignment to this share of the homography's at most.
+const DISTORTION_GAIN: f64 = 0.8;
+
+/// What [`estimate_with`] fits beyond the orientation, homography and gain/offset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EstimateOptions {
+    /// Fit a residual lens-distortion field ([`super::Distortion`]) and keep it where it
+    /// measurably reduces the residual misalignment.
+    pub distortion: bool,
+}
+
+impl Default for EstimateOptions {
+    fn default() -> Self {
+        Self { distortion: true }
+    }
+}
 
 /// What [`estimate`] found.
 #[derive(Debug, Clone, Serialize)]
@@ -16,6 +35,9 @@ pub struct Calibration {
     pub rig: Rig,
     /// Mean optical-flow magnitude between t2b and the aligned b2t (interior), px.
     pub residual_px: f64,
+    /// The residual with the homography alone, where a distortion field was fitted (kept or
+    /// not): `(homography only, with the field)`, px.
+    pub distortion_residuals: Option<(f64, f64)>,
     /// RMS difference between t2b and the aligned, photometrically matched b2t (8-bit levels).
     pub photometric_rmse: f64,
     /// Normalised cross-correlation of each orientation with t2b (the best one is used).
@@ -183,11 +205,20 @@ fn refine_level(pairs: &[(Tensor, Tensor)], p: &mut [f64; 8], iters: usize) {
 }
 
 /// Estimates the rig from one or more pairs `(t2b, b2t)` of a static scene, each `[3, H, W]`
-/// RGB in [0, 1] and all of one size.
+/// RGB in [0, 1] and all of one size, with the default [`EstimateOptions`] (a lens-distortion
+/// field where it helps).
 ///
 /// # Errors
 /// [`Error::InvalidImage`] for no pairs, mixed sizes or images under 32 px.
 pub fn estimate(pairs: &[(Tensor, Tensor)]) -> Result<Calibration> {
+    estimate_with(pairs, EstimateOptions::default())
+}
+
+/// [`estimate`] with explicit options.
+///
+/// # Errors
+/// As [`estimate`].
+pub fn estimate_with(pairs: &[(Tensor, Tensor)], opts: EstimateOptions) -> Result<Calibration> {
     let _g = tch::no_grad_guard();
     let Some((first, _)) = pairs.first() else {
         return Err(Error::InvalidImage(
@@ -280,6 +311,7 @@ pub fn estimate(pairs: &[(Tensor, Tensor)]) -> Result<Calibration> {
             pairs.len()
         )),
         sync_offset: 0.0,
+        distortion: None,
     };
     // Gain/offset per channel by least squares over the interior of the warped view (on
     // block means).
@@ -327,7 +359,53 @@ pub fn estimate(pairs: &[(Tensor, Tensor)]) -> Result<Calibration> {
     }
     rig.gain = gain;
     rig.offset = offset;
-    // Residuals: optical flow between t2b and the aligned b2t, and the photometric error.
+    let (mut residual_px, mut photometric_rmse) = residuals(pairs, &rig, &inner)?;
+    let mut distortion_residuals = None;
+    if opts.distortion {
+        let oriented: Vec<(Tensor, Tensor)> = grays
+            .iter()
+            .map(|(a, b)| (a.shallow_clone(), orientation.apply(b)))
+            .collect();
+        if let Some(d) = super::distortion::fit(&oriented, &rig.homography) {
+            let with = Rig {
+                distortion: Some(d),
+                ..rig.clone()
+            };
+            let (res, rmse) = residuals(pairs, &with, &inner)?;
+            distortion_residuals = Some((residual_px, res));
+            let big = with.distortion.as_ref().map_or(0.0, |d| d.max_px());
+            if big >= DISTORTION_MIN_PX && res <= DISTORTION_GAIN * residual_px {
+                rig = with;
+                residual_px = res;
+                photometric_rmse = rmse;
+            }
+        }
+    }
+    rig.residual_px = Some(residual_px);
+    if residual_px > RESIDUAL_WARN_PX {
+        warnings.push(format!(
+            "large residual misalignment ({residual_px:.2} px): the scene may not have been \
+             static, or the views differ by more than a homography and a smooth lens-distortion \
+             field can model (parallax, a near object)"
+        ));
+    }
+    Ok(Calibration {
+        rig,
+        residual_px,
+        distortion_residuals,
+        photometric_rmse,
+        orientation_scores: scores,
+        warnings,
+    })
+}
+
+/// The residual misalignment (mean optical-flow magnitude between t2b and the aligned b2t over
+/// `inner`, px) and the photometric RMSE (8-bit levels) of `rig` on `pairs`.
+fn residuals(
+    pairs: &[(Tensor, Tensor)],
+    rig: &Rig,
+    inner: &dyn Fn(&Tensor) -> Tensor,
+) -> Result<(f64, f64)> {
     let flow = Classical::new(ClassicalConfig::default());
     let (mut res, mut se) = (0.0, 0.0);
     for (a, b) in pairs {
@@ -338,20 +416,8 @@ pub fn estimate(pairs: &[(Tensor, Tensor)]) -> Result<Calibration> {
         res += f64::try_from(mag.mean(Kind::Double))?;
         se += f64::try_from((inner(a) - inner(&aligned)).square().mean(Kind::Double))?;
     }
-    let residual_px = res / pairs.len() as f64;
-    let photometric_rmse = 255.0 * (se / pairs.len() as f64).sqrt();
-    rig.residual_px = Some(residual_px);
-    if residual_px > RESIDUAL_WARN_PX {
-        warnings.push(format!(
-            "large residual misalignment ({residual_px:.2} px): the scene may not have been \
-             static, or the views differ by more than a homography (parallax, lens distortion)"
-        ));
-    }
-    Ok(Calibration {
-        rig,
-        residual_px,
-        photometric_rmse,
-        orientation_scores: scores,
-        warnings,
-    })
+    Ok((
+        res / pairs.len() as f64,
+        255.0 * (se / pairs.len() as f64).sqrt(),
+    ))
 }

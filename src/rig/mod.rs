@@ -11,7 +11,9 @@
 //!
 //! with `O` the orientation (identity, vertical flip, horizontal flip or 180° rotation), `H` a
 //! homography from t2b pixel coordinates to oriented-b2t pixel coordinates (pixel centres at
-//! integers, `x = (col, row, 1)`), and a per-channel gain/offset on [0, 1] values.
+//! integers, `x = (col, row, 1)`), and a per-channel gain/offset on [0, 1] values. Where the two
+//! lenses distort differently, an optional smooth [`Distortion`] field `d` moves the t2b
+//! position first: the sample is taken at `H·(x + d(x))`.
 //!
 //! [`estimate`] recovers it from pairs of a *static* scene (the two views then differ only by the
 //! rig): the orientation by normalised cross-correlation, `H` by coarse-to-fine direct alignment
@@ -21,10 +23,12 @@
 //! aligned b2t.
 
 mod align;
+pub mod distortion;
 pub mod sync;
 mod warp;
 
-pub use align::{estimate, Calibration};
+pub use align::{estimate, estimate_with, Calibration, EstimateOptions};
+pub use distortion::Distortion;
 pub use sync::{estimate_sync_offset, SyncEstimate, SyncPairs};
 
 use crate::{Error, Result};
@@ -97,6 +101,10 @@ pub struct Rig {
     /// non-zero offset.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub sync_offset: f64,
+    /// The residual lens distortion between the views (absent: none), added to the t2b position
+    /// before the homography.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub distortion: Option<Distortion>,
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -116,6 +124,7 @@ impl Rig {
             residual_px: None,
             note: None,
             sync_offset: 0.0,
+            distortion: None,
         }
     }
 
@@ -176,6 +185,9 @@ impl Rig {
         if det.abs() < 1e-9 {
             return Err("the homography is singular".into());
         }
+        if let Some(d) = &self.distortion {
+            d.validate((self.size[0], self.size[1]))?;
+        }
         Ok(())
     }
 
@@ -207,7 +219,7 @@ impl Rig {
         let s = b2t.size();
         let (h, w) = (s[1], s[2]);
         let o = self.orientation.apply(&b2t.to_kind(Kind::Float));
-        let grid = homography_grid(&self.homography, h, w, o.device());
+        let grid = sample_grid(&self.homography, self.distortion.as_ref(), h, w, o.device());
         let warped = o
             .unsqueeze(0)
             .grid_sampler(&grid, 2, 1, true)
@@ -215,6 +227,21 @@ impl Rig {
         let gain = Tensor::from_slice(&self.gain.map(|g| g as f32)).view([3, 1, 1]);
         let offset = Tensor::from_slice(&self.offset.map(|g| g as f32)).view([3, 1, 1]);
         (warped * gain.to_device(o.device()) + offset.to_device(o.device())).clamp(0.0, 1.0)
+    }
+
+    /// Where t2b pixel position `(x, y)` is sampled in the oriented b2t image: `H·(x + d(x))`.
+    pub fn position(&self, x: f64, y: f64) -> (f64, f64) {
+        let (dx, dy) = self
+            .distortion
+            .as_ref()
+            .map_or((0.0, 0.0), |d| d.at(x, y, (self.size[0], self.size[1])));
+        let (x, y) = (x + dx, y + dy);
+        let m = self.homography;
+        let d = m[2][0] * x + m[2][1] * y + m[2][2];
+        (
+            (m[0][0] * x + m[0][1] * y + m[0][2]) / d,
+            (m[1][0] * x + m[1][1] * y + m[1][2]) / d,
+        )
     }
 
     /// The inverse of [`Rig::apply`]: what a camera with this rig records of a scene whose
@@ -227,7 +254,22 @@ impl Rig {
         let offset = Tensor::from_slice(&self.offset.map(|g| g as f32)).view([3, 1, 1]);
         let photo = ((aligned.to_kind(Kind::Float) - offset) / gain).clamp(0.0, 1.0);
         let inv = invert3(&self.homography);
-        let grid = homography_grid(&inv, h, w, aligned.device());
+        let mut grid = homography_grid(&inv, h, w, aligned.device());
+        if let Some(d) = &self.distortion {
+            // The t2b position x of the oriented-b2t pixel p solves x + d(x) = H⁻¹·p: a fixed
+            // point (d is smooth and small).
+            let field = d
+                .field((w as usize, h as usize), aligned.device())
+                .unsqueeze(0);
+            let scale = Tensor::from_slice(&[2.0 / (w - 1) as f32, 2.0 / (h - 1) as f32])
+                .to_device(aligned.device())
+                .view([1, 1, 1, 2]);
+            let base = grid.shallow_clone();
+            for _ in 0..4 {
+                let at = field.grid_sampler(&grid, 0, 1, true).permute([0, 2, 3, 1]);
+                grid = &base - at * &scale;
+            }
+        }
         let oriented = photo
             .unsqueeze(0)
             .grid_sampler(&grid, 2, 1, true)
@@ -238,9 +280,29 @@ impl Rig {
 
 /// `[1, H, W, 2]` sampling grid (normalised, align_corners) of `x ↦ H·x` in pixel coordinates.
 pub(crate) fn homography_grid(m: &[[f64; 3]; 3], h: i64, w: i64, dev: Device) -> Tensor {
+    sample_grid(m, None, h, w, dev)
+}
+
+/// `[1, H, W, 2]` sampling grid (normalised, align_corners) of `x ↦ H·(x + d(x))` in pixel
+/// coordinates.
+pub(crate) fn sample_grid(
+    m: &[[f64; 3]; 3],
+    d: Option<&Distortion>,
+    h: i64,
+    w: i64,
+    dev: Device,
+) -> Tensor {
     let o = (Kind::Double, dev);
     let xs = Tensor::arange(w, o).view([1, w]).expand([h, w], false);
     let ys = Tensor::arange(h, o).view([h, 1]).expand([h, w], false);
+    // (Not in place: the coordinates are expanded views.)
+    let (xs, ys) = match d {
+        Some(d) => {
+            let f = d.field((w as usize, h as usize), dev).to_kind(Kind::Double);
+            (&xs + f.get(0), &ys + f.get(1))
+        }
+        None => (xs, ys),
+    };
     let d = &xs * m[2][0] + &ys * m[2][1] + m[2][2];
     let u = (&xs * m[0][0] + &ys * m[0][1] + m[0][2]) / &d;
     let v = (&xs * m[1][0] + &ys * m[1][1] + m[1][2]) / &d;
@@ -304,6 +366,16 @@ mod tests {
         assert!(Rig::from_json(&sing).unwrap_err().contains("singular"));
         let orient = text.replace("\"none\"", "\"sideways\"");
         assert!(Rig::from_json(&orient).unwrap_err().contains("sideways"));
+        let mut d = r.clone();
+        d.distortion = Some(Distortion::zero(3, 2));
+        d.distortion.as_mut().unwrap().dx[1][2] = 0.25;
+        let dt = serde_json::to_string(&d).unwrap();
+        assert!(dt.contains("\"distortion\":{\"grid\":[3,2]"), "{dt}");
+        assert_eq!(Rig::from_json(&dt).unwrap(), d);
+        let short = dt.replace("[0.0,0.0,0.25]", "[0.0,0.25]");
+        assert!(Rig::from_json(&short)
+            .unwrap_err()
+            .contains("dx must be 2 rows of 3"));
     }
 
     #[test]
@@ -325,12 +397,44 @@ mod tests {
         rig.homography = [[1.01, 0.02, -1.5], [-0.015, 0.99, 2.0], [0.0, 0.0, 1.0]];
         rig.gain = [0.8, 1.1, 0.9];
         rig.offset = [0.02, -0.03, 0.05];
-        let raw = rig.simulate(&img);
-        let back = rig.apply(&raw);
         let m = 6;
         let inner = |t: &Tensor| t.narrow(1, m, h - 2 * m).narrow(2, m, w - 2 * m);
-        let err = f64::try_from((inner(&back) - inner(&img)).abs().max()).unwrap();
+        let round_trip = |rig: &Rig| {
+            let back = rig.apply(&rig.simulate(&img));
+            f64::try_from((inner(&back) - inner(&img)).abs().max()).unwrap()
+        };
+        let err = round_trip(&rig);
         assert!(err < 0.02, "{err}");
+        // With a lens-distortion field: the same, and the field does move the samples.
+        let mut d = Distortion::zero(3, 3);
+        d.dx = vec![
+            vec![1.5, 0.0, -1.5],
+            vec![0.8, 0.0, -0.8],
+            vec![1.5, 0.0, -1.5],
+        ];
+        d.dy = vec![
+            vec![1.2, 1.0, 1.2],
+            vec![0.0, 0.0, 0.0],
+            vec![-1.2, -1.0, -1.2],
+        ];
+        let plain = rig.apply(&rig.simulate(&img));
+        rig.distortion = Some(d);
+        let err = round_trip(&rig);
+        assert!(err < 0.02, "with a distortion: {err}");
+        let other = Rig {
+            distortion: None,
+            ..rig.clone()
+        }
+        .apply(&rig.simulate(&img));
+        let diff = f64::try_from((inner(&other) - inner(&plain)).abs().max()).unwrap();
+        assert!(diff > 0.05, "the field changed nothing: {diff}");
+        let (u, v) = rig.position(0.0, 0.0);
+        let h0 = Rig {
+            distortion: None,
+            ..rig.clone()
+        };
+        let (u0, v0) = h0.position(1.5, 1.2);
+        assert!((u - u0).abs() < 1e-12 && (v - v0).abs() < 1e-12);
         let inv = invert3(&rig.homography);
         assert!(corner_error(&invert3(&inv), &rig.homography, (56, 40)) < 1e-9);
     }

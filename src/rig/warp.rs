@@ -44,9 +44,13 @@ impl Rig {
         out.par_chunks_mut(3 * w)
             .enumerate()
             .for_each(|(row, line)| {
-                let y = row as f64;
+                // The lens-distortion field along this row, if any.
+                let field = self.distortion.as_ref().map(|d| d.row(row, (w, h)));
                 for col in 0..w {
-                    let x = col as f64;
+                    let (x, y) = match &field {
+                        Some((dx, dy)) => (col as f64 + dx[col], row as f64 + dy[col]),
+                        None => (col as f64, row as f64),
+                    };
                     let d = m[2][0] * x + m[2][1] * y + m[2][2];
                     // Oriented-b2t coordinates of the sample.
                     let u = (m[0][0] * x + m[0][1] * y + m[0][2]) / d;
@@ -116,9 +120,17 @@ mod tests {
             .map(|i| ((i * 37 + (i / (3 * w)) * 11) % 251) as u8)
             .collect();
         let img = Pixels::from_rgb8(w, h, rgb.clone()).unwrap();
-        for orientation in Orientation::ALL {
+        let mut field = super::super::Distortion::zero(3, 2);
+        field.dx = vec![vec![1.2, -0.4, 0.3], vec![0.0, 0.7, -1.1]];
+        field.dy = vec![vec![-0.6, 0.2, 0.9], vec![0.5, -0.3, 0.0]];
+        let cases = Orientation::ALL
+            .into_iter()
+            .map(|o| (o, None))
+            .chain([(Orientation::FlipHorizontal, Some(field))]);
+        for (orientation, distortion) in cases {
             let mut rig = Rig::identity((w, h));
             rig.orientation = orientation;
+            rig.distortion = distortion;
             rig.homography = [[1.02, 0.03, -1.2], [-0.02, 0.98, 1.7], [1e-4, -2e-4, 1.0]];
             rig.gain = [0.9, 1.1, 1.05];
             rig.offset = [0.02, -0.03, 0.01];
