@@ -843,6 +843,76 @@ fn correct_video_takes_the_trigger_offset() {
     );
 }
 
+/// A recording that starts still for more than the first window of pairs `auto` reads (96),
+/// then pans: the estimate reads on until the motion tells the offset (before, it kept the
+/// rig's, 0).
+#[test]
+fn correct_video_auto_reads_past_a_still_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let still = clip(
+        dir.path(),
+        "still",
+        SynthVideoConfig {
+            width: 128,
+            height: 96,
+            motion: 0.0,
+            sync_offset: 0.12,
+            ..small(110)
+        },
+    );
+    let late = late_rig(dir.path());
+    let joined = dir.path().join("joined");
+    std::fs::create_dir_all(&joined).unwrap();
+    for cam in ["t2b.mkv", "b2t.mkv"] {
+        let list = dir.path().join(format!("{cam}.txt"));
+        std::fs::write(
+            &list,
+            format!(
+                "file '{}'\nfile '{}'\n",
+                s(&still.join(cam)),
+                s(&late.join(cam))
+            ),
+        )
+        .unwrap();
+        let r = std::process::Command::new("ffmpeg")
+            .args([
+                "-v",
+                "error",
+                "-f",
+                "concat",
+                "-safe",
+                "0",
+                "-i",
+                s(&list),
+                "-c",
+                "copy",
+            ])
+            .arg(joined.join(cam))
+            .status()
+            .unwrap();
+        assert!(r.success(), "ffmpeg concat");
+    }
+    let out = dir.path().join("auto");
+    ok(&drsc(&[
+        "correct-video",
+        "--t2b",
+        s(&joined.join("t2b.mkv")),
+        "--b2t",
+        s(&joined.join("b2t.mkv")),
+        "--out",
+        &format!("{}/", out.display()),
+        "--frames",
+        "2",
+        "--method",
+        "geometric",
+        "--sync-offset",
+        "auto",
+    ]));
+    let manifest = json(&out.join("frames.json"));
+    let got = manifest["sync_offset"].as_f64().unwrap_or(0.0);
+    assert!((got - 0.12).abs() < 0.03, "estimated {got}");
+}
+
 /// `drsc calibrate --moving-t2b-video/--moving-b2t-video` measures the trigger offset on a
 /// recording of a rig whose b2t camera starts 0.12 readouts late, into a rig file that
 /// `correct-video --rig` then applies; videos that do not pair are refused by name.

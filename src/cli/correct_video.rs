@@ -70,8 +70,8 @@ pub struct CorrectVideoArgs {
     pub rig: Option<PathBuf>,
     /// The rig's trigger offset, in readouts: the b2t camera starts reading this long after
     /// t2b (negative: before), as for `drsc correct`; overrides the `--rig` file's. `auto`:
-    /// estimated on the first pairs (as `drsc calibrate --moving` does). Whole frames of
-    /// offset are `--offset-frames`.
+    /// estimated on the first pairs, and further into the videos while they cannot tell it (as
+    /// `drsc calibrate --moving` does). Whole frames of offset are `--offset-frames`.
     #[arg(long, allow_hyphen_values = true, value_parser = super::values::parse_sync)]
     pub sync_offset: Option<SyncOffset>,
     /// Also write the run's summary (pairs, frames, fps, peak memory) as JSON here.
