@@ -174,7 +174,7 @@ fn cell(p: f64, side: usize, points: usize) -> (usize, f64) {
 const STAGES: [(f64, usize); 3] = [(2.0, 8), (1.0, 6), (0.0, 6)];
 /// Weight of the grid's second differences against the data (relative to the mean data weight
 /// per control point).
-const SMOOTH: f64 = 0.01;
+const SMOOTH: f64 = 0.05;
 
 /// Fits the displacement field of a rig whose orientation and homography are known: `pairs`
 /// are `(t2b, oriented b2t)` gray images `[H, W]` of a static scene, normalised per channel
