@@ -229,6 +229,8 @@ async fn web_page_uploads_a_pair_and_plays_the_frames() {
     let rig = dir.path().join("rig.json");
     let mut r = drsc::rig::Rig::identity((48, 40));
     r.orientation = drsc::rig::Orientation::FlipHorizontal;
+    // A lens-distortion field of zeros: shown by the page, applied by the server, no change.
+    r.distortion = Some(drsc::rig::Distortion::zero(2, 2));
     r.save(&rig).unwrap();
     let (v_t2b, v_b2t) = (dir.path().join("t2b.webm"), dir.path().join("b2t.webm"));
     webm(&v_t2b, 0);
@@ -347,7 +349,8 @@ async fn web_page_uploads_a_pair_and_plays_the_frames() {
     cdp.set_file("#b2t", &raw_b2t).await;
     cdp.set_file("#rig", &rig).await;
     cdp.wait_for(
-        "document.getElementById('rig-info').textContent.includes('flip_horizontal')",
+        "document.getElementById('rig-info').textContent.includes('flip_horizontal') && \
+         document.getElementById('rig-info').textContent.includes('lens distortion on a 2x2 grid')",
         "the rig file to be read",
     )
     .await;

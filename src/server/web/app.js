@@ -54,8 +54,10 @@ $("rig").addEventListener("change", async () => {
     const v = JSON.parse(text);
     if (v.version === undefined) throw new Error("no \"version\" field: is this a drsc rig.json?");
     rigText = text;
+    const lens = v.distortion && v.distortion.grid
+      ? ", lens distortion on a " + v.distortion.grid.join("x") + " grid" : "";
     $("rig-info").textContent = f.name + ": " + (v.orientation || "none") + ", " +
-      (v.size ? v.size.join("x") : "?") + " frames";
+      (v.size ? v.size.join("x") : "?") + " frames" + lens;
   } catch (err) {
     $("rig").value = "";
     $("rig-info").textContent = "not used: " + err.message;
