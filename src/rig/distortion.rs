@@ -216,8 +216,7 @@ pub fn fit(pairs: &[(Tensor, Tensor)], homography: &[[f64; 3]; 3]) -> Option<Dis
             let c = d.flat();
             for comp in 0..2 {
                 let o = comp * n;
-                for (k, row) in reg.iter().enumerate() {
-                    let _ = k;
+                for row in &reg {
                     let rc: f64 = row.iter().map(|&(i, v)| v * c[o + i]).sum();
                     for &(i, vi) in row {
                         rhs[o + i] -= lambda * vi * rc;
