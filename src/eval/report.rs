@@ -217,11 +217,10 @@ pub fn evaluate(
             let mut pair = RsPair::from_bgr(&l.x)?;
             if let Some(rig) = rig {
                 let sz = pair.b2t.size();
-                rig.check_size((sz[sz.len() - 1] as usize, sz[sz.len() - 2] as usize))
+                let (h, w) = (sz[sz.len() - 2], sz[sz.len() - 1]);
+                rig.check_size((w as usize, h as usize))
                     .map_err(|e| Error::InvalidArgument(format!("{}: {e}", s.b2t.display())))?;
-                pair.b2t = rig
-                    .apply(&pair.b2t.view([3, sz[sz.len() - 2], sz[sz.len() - 1]]))
-                    .view(&sz[..]);
+                pair.b2t = rig.apply(&pair.b2t.view([3, h, w])).view(&sz[..]);
             }
             let on_device = RsPair {
                 t2b: pair.t2b.to_device(device),

@@ -362,11 +362,8 @@ pub fn estimate_with(pairs: &[(Tensor, Tensor)], opts: EstimateOptions) -> Resul
     let (mut residual_px, mut photometric_rmse) = residuals(pairs, &rig, &inner)?;
     let mut distortion_residuals = None;
     if opts.distortion {
-        let oriented: Vec<(Tensor, Tensor)> = grays
-            .iter()
-            .map(|(a, b)| (a.shallow_clone(), orientation.apply(b)))
-            .collect();
-        if let Some(d) = super::distortion::fit(&oriented, &rig.homography) {
+        // The pyramid's finest level: the full-resolution (t2b, oriented b2t) grays.
+        if let Some(d) = super::distortion::fit(&levels[0], &rig.homography) {
             let with = Rig {
                 distortion: Some(d),
                 ..rig.clone()
